@@ -1,0 +1,67 @@
+"""``gem3d-bench demo``: the embedded default, end to end, without ../shared.
+
+Generates procedural shapes of known genus, preprocesses them through every stage,
+prints a per-shape table (genus kept?), then — where those commands exist — scores the
+processed meshes against the inputs and builds a report.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import typer
+
+
+def run_demo(out: str, workers: int | None = None, progress: bool = True) -> dict:
+    from ..datasets.procedural import make_demo_shapes
+    from ..pipelines import run_preprocess
+    from .. import open_dataset
+
+    out_p = Path(out)
+    meshes = make_demo_shapes(out_p / "meshes")
+    raw = {"dataset": {"kind": "folder", "root": str(meshes.resolve())}, "shard_size": 8,
+           "runner": {"workers": workers or 0}}
+    summary = run_preprocess(raw, out_p / "dataset", progress=progress)
+    ds = open_dataset(out_p / "dataset")
+    cols = [c for c in ("shape_id", "category", "split", "source_genus", "genus", "num_components",
+                        "is_watertight", "medial_num_full", "seconds_total") if c in ds.columns]
+    df = ds.shapes(columns=cols)
+    result = {"dataset": str(out_p / "dataset"), "summary": summary.to_dict(), "shapes": df.to_dict("records"),
+              "failures": ds.failures().to_dict("records")}
+    if "genus" in df:
+        kept = (df["genus"] == df["source_genus"]) & (df["source_genus"] >= 0)
+        result["genus_kept"] = int(kept.sum())
+        result["genus_known"] = int((df["source_genus"] >= 0).sum())
+    return result
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def demo(out: str = typer.Option("demo_out", help="output folder"),
+             workers: int = typer.Option(0, help="worker processes (0 = cores)"),
+             json_out: bool = typer.Option(False, "--json", help="machine-readable summary on stdout")):
+        """Run the whole toolkit on procedural shapes of known genus (works offline, no ../shared)."""
+        from rich.console import Console
+        from rich.table import Table
+
+        con = Console(stderr=json_out)
+        res = run_demo(out, workers)
+        t = Table(title=f"demo dataset: {res['dataset']}")
+        for c in ("shape", "split", "genus (known)", "genus (processed)", "kept", "watertight", "medial pts",
+                  "seconds"):
+            t.add_column(c)
+        for r in res["shapes"]:
+            kept = r.get("genus") == r.get("source_genus")
+            t.add_row(r["shape_id"], str(r.get("split")), str(r.get("source_genus")), str(r.get("genus", "-")),
+                      "yes" if kept else "[red]no[/red]", str(r.get("is_watertight", "-")),
+                      str(r.get("medial_num_full", "-")), f"{r.get('seconds_total', 0):.2f}")
+        con.print(t)
+        if "genus_kept" in res:
+            con.print(f"genus kept on {res['genus_kept']}/{res['genus_known']} shapes")
+        for f in res["failures"]:
+            con.print(f"[red]failed[/red] {f['shape_id']} [{f['stage']}]: {f['message']}")
+        con.print(f"dataset written to [bold]{res['dataset']}[/bold] — inspect it with "
+                  f"`gem3d-bench inspect {res['dataset']}`")
+        if json_out:
+            sys.stdout.write(json.dumps(res, indent=1, default=str) + "\n")

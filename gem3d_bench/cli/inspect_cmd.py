@@ -1,0 +1,87 @@
+"""``gem3d-bench inspect DATASET``: counts per category/split/genus, failures by stage, config."""
+from __future__ import annotations
+
+import json
+import sys
+
+import typer
+
+
+def dataset_report(path: str) -> dict:
+    from .. import open_dataset
+
+    ds = open_dataset(path)
+    scalar = [c for c in ("shape_id", "category", "split", "genus", "source_genus", "is_watertight")
+              if c in ds.columns]
+    df = ds.shapes(columns=scalar) if len(ds) else None
+    fails = ds.failures()
+    rep = {
+        "path": str(ds.path), "status": ds.manifest.get("status"), "config_hash": ds.manifest["config_hash"],
+        "schema_version": ds.manifest["schema_version"], "toolkit_version": ds.manifest["toolkit_version"],
+        "frame": ds.frame, "shapes": len(ds), "failures": int(len(fails)),
+        "shards": {"complete": len(ds._shape_files), "planned": ds.manifest["num_shards"]},
+        "stages": list(ds.config["stages"]), "config": ds.config,
+        "by_category_split": {}, "by_genus": {}, "failures_by_stage": {},
+        "missing_from_disk": ds.manifest.get("listing", {}).get("missing_from_disk", {}),
+    }
+    if df is not None and len(df):
+        g = df.fillna({"split": "(none)"}).groupby(["category", "split"], dropna=False).size()
+        rep["by_category_split"] = {f"{c}/{s}": int(n) for (c, s), n in g.items()}
+        if "genus" in df:
+            rep["by_genus"] = {str(k): int(v) for k, v in df["genus"].value_counts().sort_index().items()}
+        if "is_watertight" in df:
+            rep["watertight_fraction"] = float(df["is_watertight"].mean())
+    if len(fails):
+        rep["failures_by_stage"] = {str(k): int(v) for k, v in fails["stage"].value_counts().items()}
+        rep["failure_examples"] = [
+            {"shape_id": r.shape_id, "stage": r.stage, "message": str(r.message)[:200]}
+            for r in fails.head(10).itertuples()]
+    return rep
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def inspect(path: str = typer.Argument(..., help="dataset folder made by preprocess"),
+                json_out: bool = typer.Option(False, "--json", help="machine-readable output"),
+                show_config: bool = typer.Option(False, "--config", help="print the full config")):
+        """Counts per category/split/genus, failures by stage, and the config of a dataset."""
+        rep = dataset_report(path)
+        if json_out:
+            sys.stdout.write(json.dumps(rep, indent=1) + "\n")
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        con = Console()
+        con.print(f"[bold]{rep['path']}[/bold]  status={rep['status']}  shapes={rep['shapes']}  "
+                  f"failures={rep['failures']}  shards={rep['shards']['complete']}/{rep['shards']['planned']}  "
+                  f"frame={rep['frame']}  config={rep['config_hash']}")
+        con.print(f"stages: {', '.join(rep['stages'])}")
+        t = Table(title="shapes per category / split")
+        t.add_column("category")
+        t.add_column("split")
+        t.add_column("shapes", justify="right")
+        for k, v in rep["by_category_split"].items():
+            c, s = k.split("/", 1)
+            t.add_row(c, s, str(v))
+        con.print(t)
+        if rep["by_genus"]:
+            g = Table(title="processed-mesh genus (-1 = not closed)")
+            g.add_column("genus", justify="right")
+            g.add_column("shapes", justify="right")
+            for k, v in rep["by_genus"].items():
+                g.add_row(k, str(v))
+            con.print(g)
+        if rep["failures_by_stage"]:
+            f = Table(title="failures by stage")
+            f.add_column("stage")
+            f.add_column("count", justify="right")
+            for k, v in rep["failures_by_stage"].items():
+                f.add_row(k, str(v))
+            con.print(f)
+            for ex in rep.get("failure_examples", []):
+                con.print(f"  {ex['shape_id']} [{ex['stage']}]: {ex['message']}")
+        if rep["missing_from_disk"]:
+            con.print(f"split entries with no model on disk: {rep['missing_from_disk']}")
+        if show_config:
+            con.print_json(json.dumps(rep["config"]))

@@ -1,0 +1,154 @@
+"""``gem3d-bench preprocess``: a dataset folder in, a sharded resumable Parquet dataset out."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from . import UserError
+
+
+def _split_list(s: str | None) -> list[str] | None:
+    return [x.strip() for x in s.split(",") if x.strip()] if s else None
+
+
+def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, split=None, metadata=None,
+                     category=None, stages=None, config_file=None, sets=(), seed=None, shard_size=None,
+                     workers=None, timeout=None, max_memory_mb=None, executor=None) -> dict:
+    from ..pipelines.config import set_by_path
+
+    raw: dict = {}
+    if config_file:
+        p = Path(config_file)
+        if not p.is_file():
+            raise UserError(f"config file does not exist: {config_file}")
+        text = p.read_text()
+        if p.suffix == ".toml":
+            import tomllib
+
+            raw = tomllib.loads(text)
+        else:
+            raw = json.loads(text)
+    ds = raw.setdefault("dataset", {})
+    ds.update({"kind": dataset, "root": str(Path(root).resolve())})
+    for k, v in [("splits", str(Path(splits).resolve()) if splits else None), ("categories", _split_list(categories)),
+                 ("split", _split_list(split)), ("metadata", str(Path(metadata).resolve()) if metadata else None),
+                 ("category", category)]:
+        if v is not None:
+            ds[k] = v
+    if stages:
+        raw["stages"] = {name: raw.get("stages", {}).get(name, {}) if isinstance(raw.get("stages"), dict) else {}
+                         for name in _split_list(stages)}
+    if seed is not None:
+        raw["seed"] = seed
+    if shard_size is not None:
+        raw["shard_size"] = shard_size
+    runner = raw.setdefault("runner", {})
+    for k, v in [("workers", workers), ("timeout", timeout), ("max_memory_mb", max_memory_mb),
+                 ("executor", executor)]:
+        if v is not None:
+            runner[k] = v
+    for s in sets:
+        if "=" not in s:
+            raise UserError(f"--set expects KEY=VALUE, got {s!r}")
+        k, v = s.split("=", 1)
+        if "stages" in k and "stages" not in raw:
+            from ..pipelines.config import default_stage_names
+
+            raw["stages"] = {n: {} for n in default_stage_names()}
+        set_by_path(raw, k.strip(), v.strip())
+    return raw
+
+
+def print_summary(summary, console, manifest) -> None:
+    from rich.table import Table
+
+    t = Table(title=f"preprocess → {summary.out}", show_header=True)
+    t.add_column("")
+    t.add_column("value", justify="right")
+    t.add_row("shapes listed", str(summary.total))
+    t.add_row("processed ok (this run)", str(summary.ok))
+    t.add_row("failed (this run)", str(summary.failed))
+    t.add_row("already done (resumed)", str(summary.skipped))
+    t.add_row("in dataset: shapes / failures",
+              f"{manifest['counts'].get('shapes', 0)} / {manifest['counts'].get('failures', 0)}")
+    t.add_row("workers", str(summary.workers))
+    t.add_row("wall time", f"{summary.wall_seconds:.1f} s ({summary.shapes_per_second:.2f} shapes/s)")
+    console.print(t)
+    if summary.failed_by_stage:
+        ft = Table(title="failures by stage")
+        ft.add_column("stage")
+        ft.add_column("count", justify="right")
+        for k, v in sorted(summary.failed_by_stage.items()):
+            ft.add_row(k, str(v))
+        console.print(ft)
+    if summary.seconds_by_stage:
+        st = Table(title="seconds per stage")
+        for c in ("stage", "median", "mean", "total"):
+            st.add_column(c, justify="right" if c != "stage" else "left")
+        for k, v in summary.seconds_by_stage.items():
+            st.add_row(k, f"{v['median']:.3f}", f"{v['mean']:.3f}", f"{v['total']:.1f}")
+        console.print(st)
+    if summary.missing_from_disk:
+        console.print(f"split entries with no model on disk: {summary.missing_from_disk} (not fatal)")
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def preprocess(
+        dataset: str = typer.Option(..., help="shapenet | thingi10k | folder"),
+        root: str = typer.Option(..., help="dataset root folder"),
+        out: str = typer.Option(..., help="output dataset folder"),
+        splits: Optional[str] = typer.Option(None, help="ShapeNet: folder of <synset>/{train,val,test}.lst"),
+        categories: Optional[str] = typer.Option(None, help="ShapeNet: comma list of names or synset ids"),
+        split: Optional[str] = typer.Option(None, help="ShapeNet: comma list of splits to keep"),
+        metadata: Optional[str] = typer.Option(None, help="Thingi10K metadata folder / folder metadata.csv"),
+        category: Optional[str] = typer.Option(None, help="folder: one category for every shape"),
+        stages: Optional[str] = typer.Option(None, help="comma list of stages (default: all)"),
+        config: Optional[str] = typer.Option(None, help="JSON or TOML config file"),
+        set_: list[str] = typer.Option([], "--set", help="override, e.g. stages.watertight.resolution=128"),
+        seed: Optional[int] = typer.Option(None, help="run seed (per-shape seeds derive from it)"),
+        shard_size: Optional[int] = typer.Option(None, help="shapes per Parquet shard"),
+        workers: Optional[int] = typer.Option(None, help="worker processes (default: cores)"),
+        timeout: Optional[float] = typer.Option(None, help="seconds per shape before it fails"),
+        max_memory_mb: Optional[int] = typer.Option(None, help="per-worker memory cap (MB)"),
+        executor: Optional[str] = typer.Option(None, help="local | inline | ray"),
+        overwrite: bool = typer.Option(False, help="replace a dataset made with another config"),
+        dry_run: bool = typer.Option(False, help="print the resolved config and the shape count, then stop"),
+        json_out: bool = typer.Option(False, "--json", help="machine-readable summary on stdout"),
+    ):
+        """Preprocess a dataset into sharded Parquet (resumable: re-run the same command to finish)."""
+        from rich.console import Console
+
+        from ..pipelines.config import resolve_config
+        from ..pipelines.runner import run_preprocess
+        from ..store.manifest import read_manifest
+
+        err = Console(stderr=True)
+        raw = build_raw_config(dataset=dataset, root=root, splits=splits, categories=categories, split=split,
+                               metadata=metadata, category=category, stages=stages, config_file=config,
+                               sets=set_, seed=seed, shard_size=shard_size, workers=workers, timeout=timeout,
+                               max_memory_mb=max_memory_mb, executor=executor)
+        cfg = resolve_config(raw)
+        err.print("[bold]resolved config[/bold] (hash " + cfg.hash() + ")")
+        err.print_json(json.dumps(cfg.to_dict()))
+        if dry_run:
+            from ..datasets import list_dataset
+
+            ds = cfg.dataset
+            listing = list_dataset(ds.kind, ds.root, splits=ds.splits, categories=list(ds.categories or []) or None,
+                                   split=list(ds.split or []) or None, metadata=ds.metadata, category=ds.category)
+            print(json.dumps({"config": cfg.to_dict(), "config_hash": cfg.hash(), "shapes": len(listing.sources)})
+                  if json_out else f"{len(listing.sources)} shapes would be processed")
+            return
+        summary = run_preprocess(cfg, out, overwrite=overwrite)
+        manifest = read_manifest(Path(out))
+        print_summary(summary, err, manifest)
+        if json_out:
+            d = summary.to_dict()
+            d["config_hash"] = manifest["config_hash"]
+            d["counts"] = manifest["counts"]
+            sys.stdout.write(json.dumps(d, indent=1) + "\n")

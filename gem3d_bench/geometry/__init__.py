@@ -1,0 +1,1 @@
+"""Geometry kernels with no pipeline knowledge (loading, sampling, topology, watertighting, medial axes, rays)."""

@@ -1,0 +1,97 @@
+"""Robust mesh loading: every failure becomes a :class:`MeshLoadError` with a readable reason.
+
+Real datasets contain empty files, truncated files, out-of-range or negative
+indices, NaN attributes, point clouds without faces and multi-object scenes.
+``load_mesh`` returns one triangle mesh (scenes are flattened, polygons are
+triangulated by trimesh) or raises; it never returns an empty mesh.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
+
+
+class MeshLoadError(Exception):
+    """The file could not be turned into a usable triangle mesh (reason in the message)."""
+
+
+def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+def load_mesh(path: str | os.PathLike, *, max_faces: int | None = None, max_bytes: int | None = None):
+    """Load a mesh file as one ``trimesh.Trimesh`` (vertices float64, faces int64).
+
+    path : a mesh file (obj, off, ply, stl, glb, gltf)
+    max_faces : refuse meshes with more faces (a per-shape memory cap)
+    max_bytes : refuse files larger than this before parsing
+
+    Raises MeshLoadError with the reason (missing, empty, unparsable, no faces,
+    non-finite vertices, out-of-range indices, too large).
+    """
+    import trimesh
+
+    p = Path(path)
+    if not p.is_file():
+        raise MeshLoadError(f"file not found: {p}")
+    size = p.stat().st_size
+    if size == 0:
+        raise MeshLoadError("empty file (0 bytes)")
+    if max_bytes is not None and size > max_bytes:
+        raise MeshLoadError(f"file is {size / 2**20:.1f} MiB, over the limit of {max_bytes / 2**20:.1f} MiB")
+    suffix = p.suffix.lower()
+    if suffix not in MESH_SUFFIXES:
+        raise MeshLoadError(f"unsupported file type {suffix!r}")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            # process=False: keep the file's vertices/faces as they are; merging happens in later stages
+            loaded = trimesh.load(str(p), force="mesh", process=False, skip_materials=True)
+    except MeshLoadError:
+        raise
+    except Exception as e:  # parsers raise anything from IndexError to struct.error on bad files
+        raise MeshLoadError(f"could not parse {suffix} file: {type(e).__name__}: {e}".strip()) from None
+    if isinstance(loaded, trimesh.Scene):
+        geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
+        if not geoms:
+            raise MeshLoadError("file contains no triangle geometry")
+        loaded = trimesh.util.concatenate(geoms)
+    if isinstance(loaded, trimesh.PointCloud) or not hasattr(loaded, "faces"):
+        raise MeshLoadError("file has no faces (a point cloud, not a mesh)")
+    v = np.asarray(loaded.vertices, dtype=np.float64)
+    f = np.asarray(loaded.faces)
+    if v.size == 0:
+        raise MeshLoadError("mesh has no vertices and no faces")
+    if f.size == 0 or len(f) == 0:
+        raise MeshLoadError(f"file has {len(v)} vertices but no faces (a point cloud, not a mesh)")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise MeshLoadError(f"faces have shape {f.shape}, expected (F, 3)")
+    if max_faces is not None and len(f) > max_faces:
+        raise MeshLoadError(f"mesh has {len(f)} faces, over the limit of {max_faces}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise MeshLoadError(f"face indices out of range [0, {len(v)}): min {f.min()}, max {f.max()}")
+    finite = np.isfinite(v).all(axis=1)
+    if not finite.all():
+        # drop faces touching non-finite vertices rather than failing a mostly good mesh
+        bad = ~finite[f].all(axis=1)
+        f = f[~bad]
+        if len(f) == 0:
+            raise MeshLoadError("all faces touch non-finite (NaN/inf) vertices")
+    mesh = trimesh.Trimesh(vertices=v, faces=f.astype(np.int64), process=False, validate=False)
+    area = float(mesh.area)
+    if not np.isfinite(area) or area <= 0:
+        raise MeshLoadError("mesh has zero surface area (all faces degenerate)")
+    return mesh

@@ -1,0 +1,228 @@
+"""Run configuration: parsing with unknown keys rejected, resolution of defaults, hashing.
+
+A config is a plain dict (from CLI flags, a JSON/TOML file, or Python)::
+
+    {"dataset": {"kind": "shapenet", "root": ..., "splits": ..., "categories": [...], "split": [...]},
+     "seed": 0, "shard_size": 32,
+     "stages": {"load": {...}, "normalize": {"frame": "unit_cube"}, "surface": {...}, ...}}
+
+``stages`` lists the enabled stages (executed in :data:`STAGE_ORDER`) with their
+parameters; omitted parameters take the stage's defaults and the *resolved* config
+(every parameter spelled out) is what is printed, hashed and saved. Runner settings
+(workers, timeout, memory cap) do not change results and are kept out of the hash.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import typing
+from dataclasses import dataclass, field
+
+from .stage import STAGE_ORDER, STAGES
+
+
+class ConfigError(ValueError):
+    """Invalid configuration (unknown key, wrong type, bad value)."""
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    kind: str
+    root: str
+    splits: str | None = None  # shapenet: folder of <synset>/{train,val,test}.lst
+    categories: tuple[str, ...] | None = None  # shapenet: names or synset ids
+    split: tuple[str, ...] | None = None  # shapenet: keep only these splits
+    metadata: str | None = None  # thingi10k: metadata folder; folder: metadata.csv
+    category: str | None = None  # folder: one category for all shapes
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    """How to run; does not affect results (not hashed)."""
+
+    workers: int = 0  # 0 = as many as cores
+    executor: str = "local"  # local | inline | ray
+    timeout: float = 1800.0  # seconds per shape
+    max_memory_mb: int = 8192  # per worker resident memory; over it the shape fails with stage 'memory'
+    progress: bool = True
+
+
+@dataclass
+class RunConfig:
+    dataset: DatasetConfig
+    stages: dict[str, typing.Any]  # name -> stage Config instance, in execution order
+    seed: int = 0
+    shard_size: int = 32
+    runner: RunnerConfig = field(default_factory=RunnerConfig)
+
+    def to_dict(self, *, runner: bool = True) -> dict:
+        d = {
+            "dataset": _plain(dataclasses.asdict(self.dataset)),
+            "seed": self.seed,
+            "shard_size": self.shard_size,
+            "stages": {k: _plain(dataclasses.asdict(v)) for k, v in self.stages.items()},
+        }
+        if runner:
+            d["runner"] = dataclasses.asdict(self.runner)
+        return d
+
+    def hash(self) -> str:
+        """Hash of everything that affects the output (not runner settings)."""
+        blob = json.dumps(self.to_dict(runner=False), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _plain(x):
+    if isinstance(x, tuple):
+        return [_plain(v) for v in x]
+    if isinstance(x, list):
+        return [_plain(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _plain(v) for k, v in x.items()}
+    return x
+
+
+def _coerce(cls, values: dict, where: str):
+    """Build dataclass ``cls`` from ``values``, rejecting unknown keys and checking types."""
+    if values is None:
+        values = {}
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where}: expected a table of settings, got {type(values).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(fields)}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for k, v in values.items():
+        kwargs[k] = _check_type(v, hints[k], f"{where}.{k}")
+    try:
+        return cls(**kwargs)
+    except TypeError as e:
+        raise ConfigError(f"{where}: {e}") from None
+    except (ValueError, AssertionError) as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def _check_type(v, hint, where):
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        if v is None and type(None) in args:
+            return None
+        errs = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _check_type(v, a, where)
+            except ConfigError as e:
+                errs.append(str(e))
+        raise ConfigError(errs[0] if errs else f"{where}: bad value {v!r}")
+    if origin is tuple:
+        if isinstance(v, str):
+            v = [s for s in v.split(",") if s]
+        if not isinstance(v, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {v!r}")
+        inner = args[0] if args else str
+        return tuple(_check_type(x, inner, where) for x in v)
+    if hint is bool:
+        if isinstance(v, bool):
+            return v
+        if isinstance(v, str) and v.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return v.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{where}: expected true/false, got {v!r}")
+    if hint is int:
+        if isinstance(v, bool) or not isinstance(v, (int, str)):
+            raise ConfigError(f"{where}: expected an integer, got {v!r}")
+        try:
+            return int(v)
+        except ValueError:
+            raise ConfigError(f"{where}: expected an integer, got {v!r}") from None
+    if hint is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float, str)):
+            raise ConfigError(f"{where}: expected a number, got {v!r}")
+        try:
+            return float(v)
+        except ValueError:
+            raise ConfigError(f"{where}: expected a number, got {v!r}") from None
+    if hint is str:
+        if not isinstance(v, str):
+            raise ConfigError(f"{where}: expected a string, got {v!r}")
+        return v
+    return v
+
+
+def load_stage_modules() -> None:
+    """Import every stage module so that they register themselves."""
+    import importlib
+    import pkgutil
+
+    from . import stages as pkg
+
+    for m in pkgutil.iter_modules(pkg.__path__):
+        importlib.import_module(f"{pkg.__name__}.{m.name}")
+
+
+def default_stage_names() -> list[str]:
+    load_stage_modules()
+    return [s for s in STAGE_ORDER if s in STAGES and STAGES[s].enabled_by_default]
+
+
+def resolve_config(raw: dict) -> RunConfig:
+    """Validate a raw config dict and fill every default. Raises ConfigError."""
+    load_stage_modules()
+    if not isinstance(raw, dict):
+        raise ConfigError("config must be a table")
+    allowed = {"dataset", "seed", "shard_size", "stages", "runner"}
+    unknown = sorted(set(raw) - allowed)
+    if unknown:
+        raise ConfigError(f"config: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    if "dataset" not in raw:
+        raise ConfigError("config: missing 'dataset'")
+    ds = _coerce(DatasetConfig, raw["dataset"], "dataset")
+    if ds.kind not in ("shapenet", "thingi10k", "folder"):
+        raise ConfigError(f"dataset.kind: expected shapenet, thingi10k or folder, got {ds.kind!r}")
+    runner = _coerce(RunnerConfig, raw.get("runner", {}), "runner")
+    stages_raw = raw.get("stages")
+    if stages_raw is None:
+        stages_raw = {name: {} for name in default_stage_names()}
+    if isinstance(stages_raw, (list, tuple)):
+        stages_raw = {name: {} for name in stages_raw}
+    if not isinstance(stages_raw, dict):
+        raise ConfigError("stages: expected a table of stage settings")
+    unknown = sorted(set(stages_raw) - set(STAGES))
+    if unknown:
+        raise ConfigError(f"stages: unknown stage(s) {unknown}; available: {[s for s in STAGE_ORDER if s in STAGES]}")
+    for required in ("load", "normalize"):
+        if required not in stages_raw:
+            stages_raw = {required: {}, **stages_raw}
+    stages = {}
+    for name in STAGE_ORDER:
+        if name in stages_raw:
+            stages[name] = _coerce(STAGES[name].config_cls, stages_raw[name], f"stages.{name}")
+    seed = _check_type(raw.get("seed", 0), int, "seed")
+    shard_size = _check_type(raw.get("shard_size", 32), int, "shard_size")
+    if shard_size < 1:
+        raise ConfigError(f"shard_size: must be >= 1, got {shard_size}")
+    if runner.workers < 0:
+        raise ConfigError(f"runner.workers: must be >= 0, got {runner.workers}")
+    if runner.executor not in ("local", "inline", "ray"):
+        raise ConfigError(f"runner.executor: expected local, inline or ray, got {runner.executor!r}")
+    return RunConfig(dataset=ds, stages=stages, seed=seed, shard_size=shard_size, runner=runner)
+
+
+def set_by_path(raw: dict, dotted: str, value) -> None:
+    """Apply a ``--set stages.watertight.resolution=128`` style override to a raw config."""
+    keys = dotted.split(".")
+    d = raw
+    for k in keys[:-1]:
+        d = d.setdefault(k, {})
+        if not isinstance(d, dict):
+            raise ConfigError(f"--set {dotted}: {k} is not a table")
+    try:
+        value = json.loads(value)
+    except (json.JSONDecodeError, TypeError):
+        pass
+    d[keys[-1]] = value

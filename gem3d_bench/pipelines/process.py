@@ -1,0 +1,153 @@
+"""Per-shape processing (runs inside a worker): stages in order, one row or one failure out.
+
+Each finished shape is written by the worker as a one-row Arrow IPC file under
+``OUT/.work/part-SSSSS/`` (temp file, then rename), so a killed run loses at
+most the shapes in flight; the runner assembles complete shards from these.
+"""
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.ipc as ipc
+
+from ..store.schema import BASE_COLUMNS, FAILURE_COLUMNS, Column, arrow_schema
+from .config import RunConfig, resolve_config
+from .stage import STAGES, ShapeContext, ShapeSource, StageError
+
+PROCESSED_COLUMNS = [
+    Column("num_vertices", "int64", doc="vertices of the processed mesh"),
+    Column("num_faces", "int64", doc="faces of the processed mesh"),
+    Column("genus", "int64", doc="genus of the processed mesh (-1 when not closed)"),
+    Column("num_components", "int64", doc="connected components of the processed mesh"),
+    Column("is_watertight", "bool", doc="processed mesh is closed and edge-manifold"),
+]
+
+
+def shapes_columns(cfg: RunConfig) -> list[Column]:
+    """All columns of the shapes table for a resolved config (order is the table's order)."""
+    cols = list(BASE_COLUMNS)
+    for name, scfg in cfg.stages.items():
+        cols += STAGES[name].columns(scfg)
+    cols += PROCESSED_COLUMNS
+    cols += [Column(f"seconds_{name}", "float64", doc=f"wall time of stage {name}") for name in cfg.stages]
+    cols.append(Column("seconds_total", "float64", doc="wall time of all stages"))
+    names = [c.name for c in cols]
+    assert len(set(names)) == len(names), f"duplicate columns: {names}"
+    return cols
+
+
+def mesh_summary(mesh) -> dict:
+    from ..geometry.topology import mesh_topology
+
+    topo = mesh_topology(mesh)
+    return {
+        "num_vertices": int(len(mesh.vertices)),
+        "num_faces": int(len(mesh.faces)),
+        "genus": int(topo["genus"]),
+        "num_components": int(topo["num_components"]),
+        "is_watertight": bool(topo["is_watertight"]),
+    }
+
+
+class ShapePipeline:
+    """The enabled stages of one run config, applied to one shape at a time."""
+
+    def __init__(self, cfg: RunConfig, dataset_arrays: dict[str, np.ndarray]):
+        self.cfg = cfg
+        self.dataset_arrays = dataset_arrays
+        self.columns = shapes_columns(cfg)
+        self.schema = arrow_schema(self.columns)
+        self.failure_schema = arrow_schema(FAILURE_COLUMNS)
+
+    def process(self, source: ShapeSource) -> tuple[dict | None, dict | None, dict[str, float]]:
+        """Returns (row, None, seconds) on success or (None, failure, seconds)."""
+        ctx = ShapeContext(source=source, seed=self.cfg.seed, dataset_arrays=self.dataset_arrays)
+        seconds: dict[str, float] = {}
+        t_all = time.perf_counter()
+        stage = "load"
+        try:
+            for stage, scfg in self.cfg.stages.items():
+                t0 = time.perf_counter()
+                STAGES[stage].run(ctx, scfg)
+                seconds[stage] = time.perf_counter() - t0
+            stage = "finalize"
+            ctx.row.update(mesh_summary(ctx.mesh))
+        except Exception as e:  # one bad shape never kills a batch
+            msg = str(e) if isinstance(e, StageError) else f"{e}\n{_short_tb()}"
+            failure = {
+                "shape_id": source.shape_id, "dataset": source.dataset, "category": source.category,
+                "split": source.split, "source_path": source.source_path, "stage": stage,
+                "error_type": "StageError" if isinstance(e, StageError) else type(e).__name__,
+                "message": msg.strip() or type(e).__name__, "seconds": time.perf_counter() - t_all,
+            }
+            return None, failure, seconds
+        row = {k: v for k, v in asdict(source).items()}
+        row.update(ctx.row)
+        for name, s in seconds.items():
+            row[f"seconds_{name}"] = s
+        row["seconds_total"] = time.perf_counter() - t_all
+        return row, None, seconds
+
+    def table(self, rows: list[dict]) -> pa.Table:
+        arrays = [c.encode([r.get(c.name) for r in rows]) for c in self.columns]
+        return pa.Table.from_arrays(arrays, schema=self.schema)
+
+    def failure_table(self, rows: list[dict]) -> pa.Table:
+        arrays = [c.encode([r.get(c.name) for r in rows]) for c in FAILURE_COLUMNS]
+        return pa.Table.from_arrays(arrays, schema=self.failure_schema)
+
+
+def _short_tb(limit: int = 3) -> str:
+    tb = traceback.format_exc(limit=-limit).strip().splitlines()
+    return " | ".join(line.strip() for line in tb[-2 * limit:])
+
+
+def work_file(out: Path, shard: int, index: int, ok: bool) -> Path:
+    return out / ".work" / f"part-{shard:05d}" / f"{index:06d}.{'ok' if ok else 'fail'}.arrow"
+
+
+def write_ipc_atomic(table: pa.Table, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with pa.OSFile(str(tmp), "wb") as sink, ipc.new_file(sink, table.schema) as w:
+        w.write_table(table)
+    os.replace(tmp, path)
+
+
+# ---- worker entry points (module level: picklable for spawn/ray) ------------------------------
+def worker_init(init: dict) -> dict:
+    cfg = resolve_config(init["config"])
+    arrays = {k: np.asarray(v["data"], dtype=v["dtype"]).reshape(v["shape"])
+              for k, v in init["dataset_arrays"].items()}
+    return {"pipeline": ShapePipeline(cfg, arrays), "out": Path(init["out"])}
+
+
+def worker_process(state: dict, task: dict) -> dict:
+    pipe: ShapePipeline = state["pipeline"]
+    src = ShapeSource(**task["source"])
+    row, failure, seconds = pipe.process(src)
+    ok = row is not None
+    table = pipe.table([row]) if ok else pipe.failure_table([failure])
+    write_ipc_atomic(table, work_file(state["out"], task["shard"], task["index"], ok))
+    return {"key": task["key"], "ok": ok, "seconds": seconds,
+            "stage": None if ok else failure["stage"], "message": None if ok else failure["message"]}
+
+
+def lost_task_failure(pipe_failure_schema_cfg: RunConfig, out: Path, task: dict, stage: str, message: str,
+                      seconds: float) -> dict:
+    """Record a shape whose worker was killed (timeout, memory) or crashed, from the parent."""
+    src = task["source"]
+    failure = {"shape_id": src["shape_id"], "dataset": src["dataset"], "category": src.get("category"),
+               "split": src.get("split"), "source_path": src["source_path"], "stage": stage,
+               "error_type": {"timeout": "Timeout", "memory": "MemoryLimit"}.get(stage, "WorkerCrash"),
+               "message": message, "seconds": seconds}
+    arrays = [c.encode([failure.get(c.name)]) for c in FAILURE_COLUMNS]
+    write_ipc_atomic(pa.Table.from_arrays(arrays, schema=arrow_schema(FAILURE_COLUMNS)),
+                     work_file(out, task["shard"], task["index"], False))
+    return {"key": task["key"], "ok": False, "seconds": {}, "stage": stage, "message": message}

@@ -1,0 +1,232 @@
+"""The preprocessing runner: plan shards, resume, execute, assemble, summarise.
+
+Resumability: shapes are assigned to shards by their sorted shape_id, so the plan
+is a function of the dataset listing and ``shard_size``. Finished shapes are
+per-shape work files; a shard whose shapes are all finished is merged into its
+Parquet files atomically. Re-running the same command skips finished shards and
+shapes, so a run killed at any point (SIGKILL included) and restarted ends with
+every shape exactly once. A different config (or a changed listing) than the one
+recorded in ``manifest.json`` is refused unless ``overwrite=True``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__
+from ..datasets import list_dataset
+from ..store.manifest import (MANIFEST, dependency_versions, encode_array, provenance, read_manifest,
+                              write_json_atomic)
+from ..store.schema import FAILURE_COLUMNS, SCHEMA_VERSION, arrow_schema
+from ..store.writer import assemble_shard, shard_name
+from .config import ConfigError, RunConfig, resolve_config
+from .executors import InlineExecutor, LocalProcessExecutor, RayExecutor
+from .process import ShapePipeline, lost_task_failure, shapes_columns, work_file, worker_init, worker_process
+from .progress import Progress
+from .stage import STAGES
+
+
+@dataclass
+class RunSummary:
+    out: str
+    total: int
+    ok: int = 0
+    failed: int = 0
+    skipped: int = 0  # already done before this run
+    failed_by_stage: dict[str, int] = field(default_factory=dict)
+    seconds_by_stage: dict[str, dict[str, float]] = field(default_factory=dict)
+    wall_seconds: float = 0.0
+    shapes_per_second: float = 0.0
+    workers: int = 1
+    missing_from_disk: dict[str, int] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _listing_hash(sources) -> str:
+    h = hashlib.sha256()
+    for s in sources:
+        h.update(json.dumps(dataclasses.asdict(s), sort_keys=True).encode())
+    return h.hexdigest()[:16]
+
+
+def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _config_diff(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k}: {va!r} -> {vb!r}")
+    return out
+
+
+def dataset_arrays_for(cfg: RunConfig) -> dict[str, np.ndarray]:
+    arrays: dict[str, np.ndarray] = {}
+    for name, scfg in cfg.stages.items():
+        fn = STAGES[name].dataset_arrays
+        if fn is not None:
+            arrays.update(fn(scfg, cfg.seed))
+    return arrays
+
+
+def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrite: bool = False,
+                   progress: bool | None = None, log=None) -> RunSummary:
+    """Preprocess a dataset into ``out`` (or resume a run there).
+
+    config : raw config dict (validated here) or a resolved RunConfig
+    out : output folder (created)
+    overwrite : replace an existing dataset made with a different config
+
+    Raises ConfigError / DatasetError (ValueErrors) for user mistakes.
+    """
+    t_start = time.monotonic()
+    cfg = config if isinstance(config, RunConfig) else resolve_config(config)
+    log = log or (lambda msg: print(msg, file=sys.stderr))
+    out = Path(out)
+    ds = cfg.dataset
+    listing = list_dataset(ds.kind, ds.root, splits=ds.splits, categories=list(ds.categories or []) or None,
+                           split=list(ds.split or []) or None, metadata=ds.metadata, category=ds.category)
+    sources = listing.sources
+    lhash = _listing_hash(sources)
+    chash = cfg.hash()
+    old = read_manifest(out)
+    if old is not None and (old.get("config_hash") != chash or old.get("listing_hash") != lhash):
+        if not overwrite:
+            diff = _config_diff(old.get("config", {}), cfg.to_dict(runner=False))
+            why = "; ".join(diff[:6]) if diff else "the dataset listing changed (files added or removed)"
+            raise ConfigError(f"{out} holds a dataset made with a different config ({why}); "
+                              "use --overwrite to replace it or another --out")
+        log(f"overwriting {out} (config changed)")
+        for sub in ("shapes", "failures", ".work"):
+            shutil.rmtree(out / sub, ignore_errors=True)
+        (out / MANIFEST).unlink(missing_ok=True)
+        old = None
+
+    arrays = dataset_arrays_for(cfg)
+    n_shards = max(1, -(-len(sources) // cfg.shard_size))
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "toolkit_version": __version__,
+        "created": (old or {}).get("created") or time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "config": cfg.to_dict(runner=False),
+        "config_hash": chash,
+        "listing_hash": lhash,
+        "runner": dataclasses.asdict(cfg.runner),
+        "dependencies": dependency_versions(),
+        "num_shards": n_shards,
+        "columns": [{"name": c.name, "dtype": c.dtype, "shape": list(c.shape) if c.shape else None, "doc": c.doc}
+                    for c in shapes_columns(cfg)],
+        "dataset_arrays": {k: encode_array(v) for k, v in arrays.items()},
+        "listing": {"dataset": listing.dataset, "root": listing.root, "num_sources": len(sources),
+                    "missing_from_disk": listing.missing_from_disk,
+                    "missing_examples": listing.missing_examples, "notes": listing.notes},
+        "status": "running",
+        "counts": (old or {}).get("counts", {}),
+    }
+    write_json_atomic(out / MANIFEST, manifest)
+
+    pipe = ShapePipeline(cfg, arrays)
+    meta = provenance(manifest)
+    failure_schema = arrow_schema(FAILURE_COLUMNS)
+    shards = [sources[i * cfg.shard_size:(i + 1) * cfg.shard_size] for i in range(n_shards)]
+    remaining: dict[int, int] = {}
+    tasks = []
+    skipped = 0
+    for i, shard in enumerate(shards):
+        if (out / "shapes" / shard_name(i, n_shards)).is_file():
+            skipped += len(shard)
+            shutil.rmtree(out / ".work" / f"part-{i:05d}", ignore_errors=True)  # leftovers of a kill
+            continue
+        todo = 0
+        for j, src in enumerate(shard):
+            if work_file(out, i, j, True).is_file() or work_file(out, i, j, False).is_file():
+                skipped += 1
+                continue
+            todo += 1
+            tasks.append({"key": [i, j], "shard": i, "index": j, "source": dataclasses.asdict(src)})
+        remaining[i] = todo
+
+    summary = RunSummary(out=str(out), total=len(sources), skipped=skipped,
+                         missing_from_disk=listing.missing_from_disk, notes=list(listing.notes))
+    workers = cfg.runner.workers or os.cpu_count() or 1
+    summary.workers = workers if cfg.runner.executor == "local" else 1
+    stage_times: dict[str, list[float]] = {s: [] for s in cfg.stages}
+
+    def finish_shard(i):
+        assemble_shard(out, i, n_shards, pipe.schema, failure_schema, meta)
+
+    for i, left in list(remaining.items()):
+        if left == 0:
+            finish_shard(i)
+            remaining.pop(i)
+
+    init_arg = {"config": cfg.to_dict(), "out": str(out),
+                "dataset_arrays": {k: encode_array(v) for k, v in arrays.items()}}
+
+    def on_lost(task, stage, message, seconds):
+        return lost_task_failure(cfg, out, task, stage, message, seconds)
+
+    if tasks:
+        if cfg.runner.executor == "inline":
+            ex = InlineExecutor(worker_init, init_arg, worker_process, on_lost)
+        elif cfg.runner.executor == "ray":
+            ex = RayExecutor(worker_init, init_arg, worker_process, on_lost, timeout=cfg.runner.timeout)
+        else:
+            ex = LocalProcessExecutor(worker_init, init_arg, worker_process, on_lost, workers=workers,
+                                      timeout=cfg.runner.timeout, max_memory_mb=cfg.runner.max_memory_mb)
+        show = cfg.runner.progress if progress is None else progress
+        prog = Progress(len(sources), already=skipped, enabled=show)
+        try:
+            for res in ex.run(tasks):
+                i = res["key"][0]
+                prog.update(res["ok"])
+                if res["ok"]:
+                    summary.ok += 1
+                else:
+                    summary.failed += 1
+                    summary.failed_by_stage[res["stage"]] = summary.failed_by_stage.get(res["stage"], 0) + 1
+                for s, sec in res["seconds"].items():
+                    stage_times.setdefault(s, []).append(sec)
+                remaining[i] -= 1
+                if remaining[i] == 0:
+                    finish_shard(i)
+                    remaining.pop(i)
+        finally:
+            prog.close()
+            ex.close()
+    assert not remaining, f"unfinished shards: {sorted(remaining)}"
+
+    summary.seconds_by_stage = {
+        s: {"median": statistics.median(v), "mean": statistics.fmean(v), "total": sum(v), "n": len(v)}
+        for s, v in stage_times.items() if v}
+    summary.wall_seconds = time.monotonic() - t_start
+    done_now = summary.ok + summary.failed
+    summary.shapes_per_second = done_now / summary.wall_seconds if summary.wall_seconds > 0 else 0.0
+    manifest["counts"] = _count_outputs(out)
+    manifest["status"] = "complete"
+    write_json_atomic(out / MANIFEST, manifest)
+    return summary
+
+
+def _count_outputs(out: Path) -> dict:
+    import pyarrow.parquet as pq
+
+    n_ok = n_fail = 0
+    for f in sorted((out / "shapes").glob("part-*.parquet")):
+        n_ok += pq.ParquetFile(f).metadata.num_rows
+    for f in sorted((out / "failures").glob("part-*.parquet")):
+        n_fail += pq.ParquetFile(f).metadata.num_rows
+    return {"shapes": n_ok, "failures": n_fail}

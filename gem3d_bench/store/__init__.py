@@ -1,0 +1,1 @@
+"""The on-disk dataset: manifest, sharded Parquet shapes/failures tables, reader."""

@@ -1,0 +1,61 @@
+"""``OUT/manifest.json``: schema/toolkit versions, resolved config and hash, dependencies, dataset arrays."""
+from __future__ import annotations
+
+import json
+import os
+import platform
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from .schema import SCHEMA_VERSION
+
+MANIFEST = "manifest.json"
+DEPENDENCIES = ["numpy", "scipy", "pandas", "pyarrow", "trimesh", "pymeshlab", "embreex", "libigl", "open3d",
+                "numba", "pykdtree", "scikit-image", "torch"]
+
+
+def dependency_versions() -> dict[str, str | None]:
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for d in DEPENDENCIES:
+        try:
+            out[d] = metadata.version(d)
+        except metadata.PackageNotFoundError:
+            out[d] = None
+    return out
+
+
+def encode_array(a: np.ndarray) -> dict:
+    return {"dtype": str(a.dtype), "shape": list(a.shape), "data": a.reshape(-1).tolist()}
+
+
+def decode_array(d: dict) -> np.ndarray:
+    return np.asarray(d["data"], dtype=d["dtype"]).reshape(d["shape"])
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1, sort_keys=False)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_manifest(out: Path) -> dict | None:
+    p = Path(out) / MANIFEST
+    if not p.is_file():
+        return None
+    with open(p) as f:
+        return json.load(f)
+
+
+def provenance(manifest: dict) -> dict[str, str]:
+    """The key-value metadata written into every Parquet file (small: no dataset arrays)."""
+    keep = {k: manifest[k] for k in ("schema_version", "toolkit_version", "config", "config_hash",
+                                     "listing_hash", "dependencies") if k in manifest}
+    return {"gem3d_bench.kind": "shapes", "gem3d_bench.schema_version": str(SCHEMA_VERSION),
+            "gem3d_bench.provenance": json.dumps(keep, sort_keys=True)}

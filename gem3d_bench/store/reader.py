@@ -1,0 +1,165 @@
+"""Reading a preprocessed dataset: ``open_dataset(path)``.
+
+Array columns come back as numpy arrays of their documented shapes, decoded from
+the flat Arrow buffers in one go (see :mod:`gem3d_bench.store.schema`): a
+DataFrame column holds one view per row into a single contiguous block, and
+:meth:`Dataset.array` returns the block itself, ``(n, *shape)``.
+
+Only complete shards are visible, so a dataset can be read while a run is still
+going. The files are plain Parquet: pyarrow, pandas and DuckDB read them directly.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .manifest import MANIFEST, decode_array, read_manifest
+from .schema import decode_array_column
+
+
+class Dataset:
+    """A preprocessed dataset folder (``manifest.json``, ``shapes/``, ``failures/``)."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise ValueError(f"dataset folder does not exist: {self.path}")
+        m = read_manifest(self.path)
+        if m is None:
+            raise ValueError(f"not a gem3d-bench dataset (no {MANIFEST}): {self.path}")
+        self.manifest: dict = m
+        self._shape_files = sorted((self.path / "shapes").glob("part-*.parquet"))
+        self._failure_files = sorted((self.path / "failures").glob("part-*.parquet"))
+
+    # -- metadata --------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return sum(pq.ParquetFile(f).metadata.num_rows for f in self._shape_files)
+
+    def __repr__(self) -> str:
+        return f"Dataset({str(self.path)!r}, shapes={len(self)}, frame={self.frame!r})"
+
+    @property
+    def config(self) -> dict:
+        return self.manifest["config"]
+
+    @property
+    def frame(self) -> str:
+        return self.config.get("stages", {}).get("normalize", {}).get("frame", "unit_cube")
+
+    @property
+    def frame_half_extent(self) -> float:
+        return {"unit_cube": 0.5, "sym_unit_cube": 1.0}[self.frame]
+
+    @property
+    def columns(self) -> list[str]:
+        return [c["name"] for c in self.manifest["columns"]]
+
+    @property
+    def complete(self) -> bool:
+        return self.manifest.get("status") == "complete" and len(self._shape_files) == self.manifest["num_shards"]
+
+    def dataset_array(self, name: str) -> np.ndarray:
+        """A dataset-level array from the manifest, e.g. ``ray_directions`` (D, 3) float32."""
+        arrays = self.manifest.get("dataset_arrays", {})
+        if name not in arrays:
+            raise KeyError(f"no dataset array {name!r}; have {sorted(arrays)}")
+        return decode_array(arrays[name])
+
+    # -- reading ---------------------------------------------------------------------------
+    def _filters(self, categories, splits):
+        f = []
+        if categories is not None:
+            cats = [categories] if isinstance(categories, str) else list(categories)
+            f.append(("category", "in", cats))
+        if splits is not None:
+            sp = [splits] if isinstance(splits, str) else list(splits)
+            f.append(("split", "in", sp))
+        return f or None
+
+    def _check_columns(self, columns):
+        if columns is None:
+            return None
+        columns = list(columns)
+        unknown = [c for c in columns if c not in self.columns]
+        if unknown:
+            raise ValueError(f"unknown column(s) {unknown}; this dataset has {self.columns}")
+        return columns
+
+    def table(self, columns=None, categories=None, splits=None) -> pa.Table:
+        """The shapes table as Arrow (array columns still encoded)."""
+        columns = self._check_columns(columns)
+        if not self._shape_files:
+            raise ValueError(f"dataset {self.path} has no finished shards yet")
+        tables = [pq.read_table(f, columns=columns, filters=self._filters(categories, splits))
+                  for f in self._shape_files]
+        return pa.concat_tables(tables)
+
+    def shapes(self, columns=None, categories=None, splits=None) -> pd.DataFrame:
+        """Shapes as a DataFrame; array columns hold numpy arrays of their documented shapes.
+
+        columns : list of column names (None = all)
+        categories, splits : keep only these (names as stored, e.g. "chair", "test")
+        """
+        return table_to_frame(self.table(columns, categories, splits))
+
+    def array(self, column: str, categories=None, splits=None) -> np.ndarray:
+        """One fixed-shape array column stacked: ``(n, *shape)`` (e.g. (n, 2048, 3) float32)."""
+        t = self.table([column], categories, splits)
+        out = decode_array_column(t.column(column), t.schema.field(column))
+        if isinstance(out, list):
+            raise ValueError(f"column {column!r} has variable-size rows or nulls; use shapes()")
+        return out
+
+    def iter_shapes(self, columns=None, categories=None, splits=None, batch_size: int = 8) -> Iterator[dict]:
+        """Yield one dict per shape, reading a few rows at a time (bounded memory)."""
+        columns = self._check_columns(columns)
+        filt = self._filters(categories, splits)
+        for f in self._shape_files:
+            pf = pq.ParquetFile(f)
+            for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
+                t = pa.Table.from_batches([batch])
+                if filt:
+                    import pyarrow.compute as pc
+
+                    mask = None
+                    for col, _, vals in filt:
+                        m = pc.is_in(t.column(col), value_set=pa.array(vals))
+                        mask = m if mask is None else pc.and_(mask, m)
+                    t = t.filter(mask)
+                df = table_to_frame(t)
+                yield from df.to_dict("records")
+
+    def failures(self) -> pd.DataFrame:
+        if not self._failure_files:
+            return pd.DataFrame(columns=["shape_id", "dataset", "category", "split", "source_path", "stage",
+                                         "error_type", "message", "seconds"])
+        return pa.concat_tables([pq.read_table(f) for f in self._failure_files]).to_pandas()
+
+    def provenance(self) -> dict:
+        md = pq.ParquetFile(self._shape_files[0]).schema_arrow.metadata or {}
+        return json.loads(md.get(b"gem3d_bench.provenance", b"{}"))
+
+
+def table_to_frame(t: pa.Table) -> pd.DataFrame:
+    data = {}
+    for name in t.column_names:
+        field = t.schema.field(name)
+        col = t.column(name)
+        if field.metadata and b"gem3d.shape" in field.metadata:
+            dec = decode_array_column(col, field)
+            data[name] = pd.Series(list(dec) if isinstance(dec, np.ndarray) else dec, dtype=object)
+        else:
+            data[name] = col.to_pandas()
+    return pd.DataFrame(data)
+
+
+def open_dataset(path: str | os.PathLike) -> Dataset:
+    """Open a preprocessed dataset folder. Raises ValueError naming the path when it is not one."""
+    return Dataset(path)

@@ -1,0 +1,219 @@
+"""Column specs of the shapes table and their Arrow encoding.
+
+Array columns are stored flat so that readers get numpy arrays back without a
+Python loop per row:
+
+* fixed shape, e.g. ``surface_points (2048, 3) float32`` → ``fixed_size_list<float32>[6144]``;
+  decoding is one ``reshape`` of the child buffer to ``(n_rows, 2048, 3)``.
+* variable leading dimension, e.g. ``mesh_vertices (V, 3) float32`` (shape ``(-1, 3)``)
+  → ``list<float32>``; decoding splits one flat buffer at the list offsets (views).
+
+The logical shape and dtype of each array column live in the Arrow field
+metadata (``gem3d.shape``, ``gem3d.dtype``), so any reader can restore them.
+Packed-bit columns (``dtype="bits"``) are stored as uint8 from ``np.packbits``
+along the last axis; ``shape`` is the unpacked shape.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+SCHEMA_VERSION = 1
+
+_SCALARS = {
+    "string": pa.string(),
+    "int64": pa.int64(),
+    "int32": pa.int32(),
+    "float64": pa.float64(),
+    "float32": pa.float32(),
+    "bool": pa.bool_(),
+}
+_ARRAY_DTYPES = {
+    "float16": pa.float16(),
+    "float32": pa.float32(),
+    "float64": pa.float64(),
+    "int32": pa.int32(),
+    "int64": pa.int64(),
+    "uint8": pa.uint8(),
+    "bits": pa.uint8(),
+}
+
+
+@dataclass(frozen=True)
+class Column:
+    """One column of the shapes table.
+
+    name : column name (the contract readers rely on)
+    dtype : a scalar type (``string``, ``int64``, ``float64``, ``bool``, …) when ``shape`` is
+        None, else the element dtype of an array column (``float32``, ``float16``, ``int32``, ``bits``)
+    shape : None for scalars; a tuple for arrays, ``-1`` allowed only as the first entry
+    doc : one line for ``inspect`` and the docs
+    """
+
+    name: str
+    dtype: str
+    shape: tuple[int, ...] | None = None
+    doc: str = ""
+
+    def __post_init__(self):
+        if self.shape is None:
+            assert self.dtype in _SCALARS, (self.name, self.dtype)
+        else:
+            assert self.dtype in _ARRAY_DTYPES, (self.name, self.dtype)
+            assert all(s > 0 for s in self.shape[1:]), self.shape
+            assert self.shape[0] == -1 or self.shape[0] > 0, self.shape
+
+    @property
+    def is_array(self) -> bool:
+        return self.shape is not None
+
+    @property
+    def fixed(self) -> bool:
+        return self.shape is not None and self.shape[0] != -1
+
+    def stored_inner(self) -> int:
+        """Number of stored elements per unit of the leading dimension (fixed: per row)."""
+        assert self.shape is not None
+        dims = list(self.shape)
+        if self.dtype == "bits":
+            dims[-1] = (dims[-1] + 7) // 8
+        return int(np.prod(dims[1:] if not self.fixed else dims))
+
+    def arrow_field(self) -> pa.Field:
+        if self.shape is None:
+            return pa.field(self.name, _SCALARS[self.dtype], nullable=True)
+        child = _ARRAY_DTYPES[self.dtype]
+        typ = pa.list_(child, self.stored_inner()) if self.fixed else pa.list_(child)
+        meta = {b"gem3d.shape": json.dumps(list(self.shape)).encode(), b"gem3d.dtype": self.dtype.encode()}
+        return pa.field(self.name, typ, nullable=True, metadata=meta)
+
+    # -- encoding ---------------------------------------------------------------------
+    def encode(self, values: list) -> pa.Array:
+        """values : list of per-row values (scalars or numpy arrays of ``shape``; None = null)."""
+        field = self.arrow_field()
+        if self.shape is None:
+            return pa.array(values, type=field.type)
+        child = _ARRAY_DTYPES[self.dtype]
+        np_dtype = np.uint8 if self.dtype == "bits" else np.dtype(self.dtype)
+        flat_parts, lengths, valid = [], [], []
+        for v in values:
+            if v is None:
+                lengths.append(0)
+                valid.append(False)
+                continue
+            a = np.asarray(v)
+            self.check(a)
+            if self.dtype == "bits":
+                a = np.packbits(a.astype(bool), axis=-1)
+            a = np.ascontiguousarray(a, dtype=np_dtype).reshape(-1)
+            flat_parts.append(a)
+            lengths.append(a.size)
+            valid.append(True)
+        flat = np.concatenate(flat_parts) if flat_parts else np.zeros(0, np_dtype)
+        values_arr = pa.array(flat, type=child)
+        mask = pa.array([not x for x in valid], type=pa.bool_())
+        if self.fixed:
+            n_inner = self.stored_inner()
+            # nulls still need storage in a fixed-size list: pad with zeros
+            if not all(valid):
+                full = np.zeros(len(values) * n_inner, np_dtype)
+                pos = 0
+                for i, ok in enumerate(valid):
+                    if ok:
+                        full[i * n_inner:(i + 1) * n_inner] = flat[pos:pos + n_inner]
+                        pos += n_inner
+                values_arr = pa.array(full, type=child)
+            arr = pa.FixedSizeListArray.from_arrays(values_arr, n_inner, mask=mask)
+        else:
+            offsets = np.zeros(len(values) + 1, np.int32)
+            np.cumsum(lengths, out=offsets[1:])
+            arr = pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), values_arr, mask=mask)
+        return arr
+
+    def check(self, a: np.ndarray) -> None:
+        assert self.shape is not None
+        want = self.shape
+        ok = a.ndim == len(want) and all(w == -1 or w == s for w, s in zip(want, a.shape))
+        assert ok, f"column {self.name}: array of shape {a.shape}, expected {want}"
+
+
+def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> list | np.ndarray:
+    """Decode a stored array column to numpy without a per-row copy.
+
+    Returns ``(n_rows, *shape)`` ndarray for fixed columns without nulls, else a list of
+    per-row arrays (views into one buffer; ``None`` for null rows).
+    """
+    meta = field.metadata or {}
+    shape = json.loads(meta[b"gem3d.shape"])
+    dtype = meta[b"gem3d.dtype"].decode()
+    if isinstance(arr, pa.ChunkedArray):
+        arr = arr.combine_chunks() if arr.num_chunks != 1 else arr.chunk(0)
+    n = len(arr)
+    null_mask = arr.is_null().to_numpy(zero_copy_only=False) if arr.null_count else None
+    if pa.types.is_fixed_size_list(arr.type):
+        flat = arr.flatten() if arr.null_count == 0 else arr.values[arr.offset * arr.type.list_size:
+                                                                    (arr.offset + n) * arr.type.list_size]
+        values = flat.to_numpy(zero_copy_only=False)
+        stored = list(shape)
+        if dtype == "bits":
+            stored[-1] = (stored[-1] + 7) // 8
+        out = values.reshape(n, *stored)
+        if dtype == "bits":
+            out = np.unpackbits(out, axis=-1, count=shape[-1]).astype(bool)
+        if null_mask is None:
+            return out
+        return [None if null_mask[i] else out[i] for i in range(n)]
+    # variable leading dimension
+    offsets = arr.offsets.to_numpy()
+    values = arr.values.to_numpy(zero_copy_only=False)
+    inner = list(shape[1:])
+    if dtype == "bits":
+        inner[-1] = (inner[-1] + 7) // 8
+    k = int(np.prod(inner)) if inner else 1
+    parts = np.split(values[offsets[0]:offsets[-1]], offsets[1:-1] - offsets[0])
+    res: list = []
+    for i, p in enumerate(parts):
+        if null_mask is not None and null_mask[i]:
+            res.append(None)
+            continue
+        a = p.reshape(-1, *inner) if inner else p
+        if dtype == "bits":
+            a = np.unpackbits(a, axis=-1, count=shape[-1]).astype(bool)
+        res.append(a)
+    assert k > 0
+    return res
+
+
+# Columns every shapes table has, whatever stages ran (the #2 contract).
+BASE_COLUMNS = [
+    Column("shape_id", "string", doc="dataset-unique id (ShapeNet: <synset>/<model_id>)"),
+    Column("dataset", "string", doc="shapenet | thingi10k | folder | procedural"),
+    Column("category", "string", doc="category name (ShapeNet name, folder level, …)"),
+    Column("synset", "string", doc="ShapeNet synset id, else null"),
+    Column("split", "string", doc="train | val | test | null"),
+    Column("source_path", "string", doc="input file, as given"),
+    Column("source_sha256", "string", doc="sha256 of the input file's bytes"),
+    Column("source_genus", "int64", doc="genus from dataset metadata, -1 where undefined"),
+    Column("license", "string", doc="license from metadata (Thingi10K), else null"),
+]
+
+FAILURE_COLUMNS = [
+    Column("shape_id", "string"),
+    Column("dataset", "string"),
+    Column("category", "string"),
+    Column("split", "string"),
+    Column("source_path", "string"),
+    Column("stage", "string", doc="stage that failed (load, normalize, …, timeout, memory, worker)"),
+    Column("error_type", "string"),
+    Column("message", "string"),
+    Column("seconds", "float64"),
+]
+
+
+def arrow_schema(columns: list[Column], metadata: dict[str, str] | None = None) -> pa.Schema:
+    fields = [c.arrow_field() for c in columns]
+    md = {k.encode(): v.encode() for k, v in (metadata or {}).items()}
+    return pa.schema(fields, metadata=md or None)
