@@ -1,6 +1,7 @@
 """Any folder of meshes: every mesh file below the root.
 
-``shape_id`` is the path relative to the root without its suffix (POSIX separators); the
+``shape_id`` is the path relative to the root without its suffix (POSIX separators) — where two
+files would share one (``chair.obj`` and ``chair.ply``) both keep their suffix instead; the
 category is the first folder level (files directly in the root get the root's name), or the
 one given. An optional ``metadata.csv`` in the root (columns ``shape_id`` and any of
 ``genus``, ``category``, ``split``, ``license``) adds what a folder cannot say by itself —
@@ -27,16 +28,16 @@ def list_folder(root: Path, *, category: str | None = None, metadata: str | None
             for row in csv.DictReader(f):
                 meta[row["shape_id"]] = row
     listing = DatasetListing(dataset="folder", root=str(root), sources=[])
-    seen: dict[str, str] = {}
-    for p in sorted(root.rglob("*")):
-        if not p.is_file() or p.suffix.lower() not in MESH_SUFFIXES:
-            continue
+    files = [p for p in sorted(root.rglob("*")) if p.is_file() and p.suffix.lower() in MESH_SUFFIXES]
+    stems: dict[str, int] = {}
+    for p in files:
+        k = p.relative_to(root).with_suffix("").as_posix()
+        stems[k] = stems.get(k, 0) + 1
+    for p in files:
         rel = p.relative_to(root)
         sid = rel.with_suffix("").as_posix()
-        if sid in seen:  # chair.obj and chair.ply: keep the first, say so
-            listing.notes.append(f"{rel} skipped: same shape_id as {seen[sid]}")
-            continue
-        seen[sid] = rel.as_posix()
+        if stems[sid] > 1:
+            sid = rel.as_posix()
         m = meta.get(sid, {})
         cat = category or m.get("category") or (rel.parts[0] if len(rel.parts) > 1 else root.name)
         g = m.get("genus")

@@ -58,8 +58,9 @@ def mesh_summary(mesh) -> dict:
 class ShapePipeline:
     """The enabled stages of one run config, applied to one shape at a time."""
 
-    def __init__(self, cfg: RunConfig, dataset_arrays: dict[str, np.ndarray]):
+    def __init__(self, cfg: RunConfig, dataset_arrays: dict[str, np.ndarray], max_memory_mb: float | None = None):
         self.cfg = cfg
+        self.max_memory_mb = max_memory_mb
         self.dataset_arrays = dataset_arrays
         self.columns = shapes_columns(cfg)
         self.schema = arrow_schema(self.columns)
@@ -76,14 +77,22 @@ class ShapePipeline:
                 t0 = time.perf_counter()
                 STAGES[stage].run(ctx, scfg)
                 seconds[stage] = time.perf_counter() - t0
+                if self.max_memory_mb:
+                    # the parent also polls, but a short-lived peak can slip between its polls
+                    rss = current_rss_mb()
+                    if rss > self.max_memory_mb:
+                        raise MemoryLimitError(f"worker memory {rss:.0f} MB over the cap of "
+                                               f"{self.max_memory_mb:g} MB after stage {stage}")
             stage = "finalize"
             ctx.row.update(mesh_summary(ctx.mesh))
         except Exception as e:  # one bad shape never kills a batch
-            msg = str(e) if isinstance(e, StageError) else f"{e}\n{_short_tb()}"
+            msg = str(e) if isinstance(e, (StageError, MemoryLimitError)) else f"{e}\n{_short_tb()}"
+            if isinstance(e, MemoryLimitError):
+                stage = "memory"
             failure = {
                 "shape_id": source.shape_id, "dataset": source.dataset, "category": source.category,
                 "split": source.split, "source_path": source.source_path, "stage": stage,
-                "error_type": "StageError" if isinstance(e, StageError) else type(e).__name__,
+                "error_type": {StageError: "StageError", MemoryLimitError: "MemoryLimit"}.get(type(e), type(e).__name__),
                 "message": msg.strip() or type(e).__name__, "seconds": time.perf_counter() - t_all,
             }
             return None, failure, seconds
@@ -101,6 +110,18 @@ class ShapePipeline:
     def failure_table(self, rows: list[dict]) -> pa.Table:
         arrays = [c.encode([r.get(c.name) for r in rows]) for c in FAILURE_COLUMNS]
         return pa.Table.from_arrays(arrays, schema=self.failure_schema)
+
+
+class MemoryLimitError(Exception):
+    """The worker's resident memory went over the per-worker cap."""
+
+
+def current_rss_mb() -> float:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError):
+        return 0.0
 
 
 def _short_tb(limit: int = 3) -> str:
@@ -125,7 +146,7 @@ def worker_init(init: dict) -> dict:
     cfg = resolve_config(init["config"])
     arrays = {k: np.asarray(v["data"], dtype=v["dtype"]).reshape(v["shape"])
               for k, v in init["dataset_arrays"].items()}
-    return {"pipeline": ShapePipeline(cfg, arrays), "out": Path(init["out"])}
+    return {"pipeline": ShapePipeline(cfg, arrays, cfg.runner.max_memory_mb), "out": Path(init["out"])}
 
 
 def worker_process(state: dict, task: dict) -> dict:
@@ -135,7 +156,10 @@ def worker_process(state: dict, task: dict) -> dict:
     ok = row is not None
     table = pipe.table([row]) if ok else pipe.failure_table([failure])
     write_ipc_atomic(table, work_file(state["out"], task["shard"], task["index"], ok))
-    return {"key": task["key"], "ok": ok, "seconds": seconds,
+    import resource
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+    return {"key": task["key"], "ok": ok, "seconds": seconds, "peak_rss_mb": peak,
             "stage": None if ok else failure["stage"], "message": None if ok else failure["message"]}
 
 

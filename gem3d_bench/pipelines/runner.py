@@ -48,6 +48,7 @@ class RunSummary:
     wall_seconds: float = 0.0
     shapes_per_second: float = 0.0
     workers: int = 1
+    peak_worker_rss_mb: float = 0.0  # high-water mark of a worker's resident memory
     missing_from_disk: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
@@ -198,6 +199,7 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
                 else:
                     summary.failed += 1
                     summary.failed_by_stage[res["stage"]] = summary.failed_by_stage.get(res["stage"], 0) + 1
+                summary.peak_worker_rss_mb = max(summary.peak_worker_rss_mb, res.get("peak_rss_mb", 0.0))
                 for s, sec in res["seconds"].items():
                     stage_times.setdefault(s, []).append(sec)
                 remaining[i] -= 1
