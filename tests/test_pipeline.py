@@ -88,6 +88,8 @@ def test_reader_api(demo_meshes, tmp_path):
     assert np.abs(block).max() <= 0.5 + 1e-6  # the unit-cube frame
     rows = list(ds.iter_shapes(columns=["shape_id", "surface_points"], batch_size=2))
     assert [r["shape_id"] for r in rows] == sorted(r["shape_id"] for r in rows) and len(rows) == 13
+    rows = list(ds.iter_shapes(columns=["shape_id"], categories=["torus"], splits="test"))
+    assert rows == [{"shape_id": "torus/torus_b"}]
     assert ds.provenance()["config_hash"] == ds.manifest["config_hash"]
     with pytest.raises(ValueError, match="unknown column"):
         ds.shapes(columns=["nope"])

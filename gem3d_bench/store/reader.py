@@ -121,9 +121,12 @@ class Dataset:
         """Yield one dict per shape, reading a few rows at a time (bounded memory)."""
         columns = self._check_columns(columns)
         filt = self._filters(categories, splits)
+        # filter columns are read too (and dropped again) when the caller did not ask for them
+        extra = [c for c, _, _ in (filt or []) if columns is not None and c not in columns]
+        read_cols = None if columns is None else columns + extra
         for f in self._shape_files:
             pf = pq.ParquetFile(f)
-            for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
+            for batch in pf.iter_batches(batch_size=batch_size, columns=read_cols):
                 t = pa.Table.from_batches([batch])
                 if filt:
                     import pyarrow.compute as pc
@@ -132,7 +135,7 @@ class Dataset:
                     for col, _, vals in filt:
                         m = pc.is_in(t.column(col), value_set=pa.array(vals))
                         mask = m if mask is None else pc.and_(mask, m)
-                    t = t.filter(mask)
+                    t = t.filter(mask).drop(extra)
                 df = table_to_frame(t)
                 yield from df.to_dict("records")
 

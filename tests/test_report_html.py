@@ -1,0 +1,315 @@
+"""The HTML report: self-contained (inline CSS, base64 PNGs), tables with best cells, plots, gallery;
+rendered in headless Chromium when /usr/bin/chromium (or GEM3D_CHROMIUM) exists."""
+from __future__ import annotations
+
+import base64
+import io
+import json
+from html.parser import HTMLParser
+from pathlib import Path
+
+import matplotlib.image as mpimg
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from gem3d_bench.reports import browser, plots
+from gem3d_bench.reports.build import make_report
+from gem3d_bench.reports.html import gallery_html
+
+
+class FakeDataset:
+    """The ``open_dataset`` API the gallery uses: ``.columns`` and ``.shapes(columns=...)``."""
+
+    def __init__(self, df: pd.DataFrame, with_columns_attr: bool = True):
+        self._df = df
+        if with_columns_attr:
+            self.columns = list(df.columns)
+        self.calls = []
+
+    def shapes(self, columns=None):
+        self.calls.append(columns)
+        return self._df[list(columns)].copy() if columns else self._df.copy()
+
+
+def torus(R=0.3, r=0.1, nu=24, nv=12):
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, nu, endpoint=False), np.linspace(0, 2 * np.pi, nv, endpoint=False),
+                       indexing="ij")
+    verts = np.stack([(R + r * np.cos(v)) * np.cos(u), (R + r * np.cos(v)) * np.sin(u), r * np.sin(v)], -1)
+    verts = verts.reshape(-1, 3).astype(np.float32)
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv), indexing="ij")
+    a, b = i * nv + j, ((i + 1) % nu) * nv + j
+    c, d = ((i + 1) % nu) * nv + (j + 1) % nv, i * nv + (j + 1) % nv
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    t = np.linspace(0, 2 * np.pi, 2048, endpoint=False)
+    medial = np.stack([R * np.cos(t), R * np.sin(t), 0 * t], 1).astype(np.float32)
+    return verts, faces.astype(np.int32), medial
+
+
+def fake_dataset(ids, cats, columns=("mesh_vertices", "mesh_faces", "surface_points", "medial_points"), **kw):
+    rng = np.random.default_rng(0)
+    recs = []
+    for k, (sid, cat) in enumerate(zip(ids, cats)):
+        v, f, med = torus(0.3 + 0.02 * k)
+        rec = {"shape_id": sid, "category": cat, "dataset": "shapenet", "genus": 1, "source_genus": 1,
+               "mesh_vertices": v, "mesh_faces": f, "medial_points": med,
+               "surface_points": v[rng.integers(0, len(v), 2048)]}
+        recs.append({c: rec[c] for c in rec if c in columns or c in ("shape_id", "category", "dataset", "genus",
+                                                                        "source_genus")})
+    return FakeDataset(pd.DataFrame.from_records(recs), **kw)
+
+
+def write_recon(path: Path, method: str, ids, cats, cd, f1, genus):
+    df = pd.DataFrame({"shape_id": ids, "dataset": "shapenet", "category": cats, "synset": None, "split": "test",
+                       "genus": genus, "source_genus": genus, "status": "ok", "reason": None,
+                       "chamfer_3ds2vs": cd, "fscore": f1})
+    t = pa.Table.from_pandas(df, preserve_index=False)
+    meta = {b"gem3d_bench.kind": b"recon_results",
+            b"gem3d_bench.meta": json.dumps({"method": method, "frame": "unit_cube"}).encode()}
+    pq.write_table(t.replace_schema_metadata(meta), path)
+    return path
+
+
+class _Refs(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.imgs, self.refs, self.tags, self.best_cells, self.ids = [], [], [], 0, set()
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        self.tags.append(tag)
+        if "id" in a:
+            self.ids.add(a["id"])
+        if tag == "img":
+            self.imgs.append(a.get("src", ""))
+        for key in ("href", "src"):
+            if key in a and tag != "img":
+                self.refs.append(a[key])
+        if tag == "td" and "best" in (a.get("class") or "").split():
+            self.best_cells += 1
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    d = tmp_path_factory.mktemp("html")
+    ids = [f"s{i}" for i in range(8)]
+    cats = ["chair"] * 3 + ["airplane"] * 3 + ["mug"] * 2
+    genus = [0, 1, 2, 5, 7, 12, -1, 25]
+    rng = np.random.default_rng(1)
+    files = []
+    for m, q in (("Base", 1.3), ("Ours", 1.0)):
+        files.append(write_recon(d / f"{m}.parquet", m, ids, cats, 0.01 * q * rng.uniform(0.9, 1.1, 8),
+                                 1 - 0.05 * q * rng.uniform(0.9, 1.1, 8), genus))
+    ds = fake_dataset(ids[:5], cats[:5])
+    tables, written = make_report(files, d / "out", by=["category", "genus"], dataset=ds, gallery=4,
+                                  formats_=["html"])
+    return tables, written["html"], ds
+
+
+def test_html_is_self_contained_with_valid_images(report):
+    tables, path, _ = report
+    text = path.read_text()
+    p = _Refs()
+    p.feed(text)
+    assert "<script" not in text and "<link" not in text and "@import" not in text and "url(" not in text
+    # every non-image reference is an in-page anchor that exists
+    assert p.refs and all(r.startswith("#") and r[1:] in p.ids for r in p.refs), p.refs
+    n_plots = len(tables[0].metrics) + 1  # one bar chart per metric (category) + one genus figure
+    assert len(p.imgs) == n_plots + 4
+    for src in p.imgs:
+        assert src.startswith("data:image/png;base64,")
+        png = base64.b64decode(src.split(",", 1)[1], validate=True)
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
+        img = mpimg.imread(io.BytesIO(png), format="png")
+        assert img.shape[0] > 50 and img.shape[1] > 50 and img[..., :3].std() > 0.01  # not blank
+    assert p.tags.count("table") == 3  # two result tables + inputs
+    assert p.best_cells == int(sum(t.best.sum() for t in tables)) > 0
+
+
+def test_html_shows_table_values_and_gallery_captions(report):
+    tables, path, _ = report
+    text = path.read_text()
+    t = tables[0]
+    for r in range(len(t.rows)):
+        for k in range(len(t.metrics)):
+            for m in range(len(t.methods)):
+                assert f">{t.text(r, k, m)}</td>" in text
+    assert "mean (all categories)" in text and "genus ≥ 20" in text
+    assert text.count("<figure><img alt=\"shape ") == 4
+    assert "s0</b> · chair · genus 1" in text and "CD (3DS2VS) ×10² ↓: Base" in text
+
+
+def test_gallery_picks_compared_shapes_and_skips_missing_columns(report):
+    from gem3d_bench.reports.load import load_many
+
+    tables = report[0]
+    ds = fake_dataset(["s0", "zz"], ["chair", "chair"], columns=("surface_points",), with_columns_attr=False)
+    results = load_many(sorted((Path(report[1]).parents[1]).glob("*.parquet")))
+    out = gallery_html(ds, tables, results, n=5)
+    assert out.count("<figure>") == 1  # only s0 is among the compared shapes
+    assert "columns drawn: surface_points" in out
+    none = fake_dataset(["s0"], ["chair"], columns=())
+    assert "no gallery" in gallery_html(none, tables, results, n=5)
+
+
+def test_render_shape_validates_and_decimates():
+    v, f, med = torus(nu=80, nv=40)
+    png = plots.render_shape(vertices=v, faces=f, medial=med[None], max_faces=500)
+    assert png[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match=r"medial must be \(N, 3\), got shape \(10, 2\)"):
+        plots.render_shape(medial=np.zeros((10, 2)))
+    with pytest.raises(ValueError, match="nothing to render"):
+        plots.render_shape()
+    nv, nf = plots.decimate(v, f, max_faces=500)
+    assert 0 < len(nf) <= 500 and nf.max() < len(nv)
+    assert (nv.min(0) >= v.min(0) - 1e-6).all() and (nv.max(0) <= v.max(0) + 1e-6).all()
+    assert (nf[:, 0] != nf[:, 1]).all() and (nf[:, 1] != nf[:, 2]).all()
+    same_v, same_f = plots.decimate(v, f, max_faces=len(f))
+    assert len(same_f) == len(f)
+
+
+def test_gen_report_html_without_dataset(tmp_path):
+    doc = {"kind": "gen_results", "schema_version": 1, "method": "A",
+           "categories": {"chair": {"synset": "03001627", "metrics": {"mmd_cd": 2e-3, "cov_cd": 0.5},
+                                    "counts": {"samples": 30, "references": 10}}}}
+    a = tmp_path / "a.json"
+    a.write_text(json.dumps(doc))
+    doc["method"] = "B"
+    doc["categories"]["chair"]["metrics"] = {"mmd_cd": 3e-3, "cov_cd": 0.6}
+    b = tmp_path / "b.json"
+    b.write_text(json.dumps(doc))
+    _, written = make_report([a, b], tmp_path / "o", formats_=["html"])
+    text = written["html"].read_text()
+    assert "Generation by category" in text and "MMD-CD ×10³ ↓" in text and 'id="gallery"' not in text
+
+
+needs_chromium = pytest.mark.skipif(browser.find_chromium() is None, reason="chromium not installed")
+
+
+@needs_chromium
+def test_chromium_renders_tables_and_images(report, tmp_path):
+    tables, path, _ = report
+    check = browser.render_check(path)
+    assert check["broken"] == 0 and check["images"] == len(tables[0].metrics) + 1 + 4
+    assert check["tables"] == 3
+    assert check["rows"] == sum(len(t.rows) * (1 if t.layout == "wide" else len(t.metrics)) for t in tables)
+    png = browser.screenshot(path, tmp_path / "shot.png", width=1400, height=3000)
+    stats = browser.png_stats(png)
+    assert stats["width"] == 1400 and stats["height"] == 3000
+    assert stats["std"] > 0.05 and stats["rows_with_ink"] > 500  # text, tables and plots, not a blank page
+
+
+# -- end to end on a real preprocessed dataset -------------------------------------------
+@pytest.fixture(scope="module")
+def demo_dataset(tmp_path_factory):
+    """Four of the demo's procedural shapes of known genus, preprocessed by the real pipeline with
+    its default stages (no ../shared needed)."""
+    pipelines = pytest.importorskip("gem3d_bench.pipelines")
+    procedural = pytest.importorskip("gem3d_bench.datasets.procedural")
+    d = tmp_path_factory.mktemp("demo")
+    meshes = procedural.make_demo_shapes(d / "meshes")
+    keep = {"torus_a", "double_torus", "plate_3holes", "capsule_a"}  # genus 1, 2, 3, 0; keeps the test quick
+    for p in meshes.rglob("*.ply"):
+        if p.stem not in keep:
+            p.unlink()
+    raw = {"dataset": {"kind": "folder", "root": str(meshes)}, "shard_size": 8, "runner": {"executor": "inline"}}
+    pipelines.run_preprocess(raw, d / "ds", progress=False)
+    return d / "ds"
+
+
+def test_report_from_a_preprocessed_dataset(demo_dataset, tmp_path):
+    """Recon results keyed by the dataset's own shape ids (synthetic numbers: ``score recon`` is
+    not part of this layer), reported by category and genus with the gallery read through
+    ``open_dataset``."""
+    from gem3d_bench import open_dataset
+
+    info = open_dataset(demo_dataset).shapes(columns=["shape_id", "category", "source_genus"])
+    n = len(info)
+    rng = np.random.default_rng(3)
+    files = []
+    for m, q in (("Watertight", 1.0), ("Noisy", 1.4)):
+        df = pd.DataFrame({"shape_id": info["shape_id"], "dataset": "folder", "category": info["category"],
+                           "synset": None, "split": None, "genus": info["source_genus"],
+                           "source_genus": info["source_genus"], "status": "ok", "reason": None,
+                           "chamfer_3ds2vs": 0.01 * q * rng.uniform(0.8, 1.2, n),
+                           "fscore": 1 - 0.04 * q * rng.uniform(0.8, 1.2, n)})
+        t = pa.Table.from_pandas(df, preserve_index=False)
+        p = tmp_path / f"{m}.parquet"
+        pq.write_table(t.replace_schema_metadata({b"gem3d_bench.kind": b"recon_results"}), p)
+        files.append(p)
+    from gem3d_bench.cli import main
+
+    out = tmp_path / "rep"
+    rc = main(["report", *map(str, files), "--names", "Watertight,Noisy", "--by", "category,genus",
+               "--bins", "0,1,3", "--dataset", str(demo_dataset), "--gallery", "3", "--out", str(out), "--quiet"])
+    assert rc == 0
+    text = (out / "report.html").read_text()
+    assert text.count('<figure><img alt="shape ') == 3
+    assert "columns drawn: surface_points" in text or "columns drawn: mesh_vertices" in text
+    if "medial_points" in open_dataset(demo_dataset).columns:
+        assert "medial_points" in text and text.count("medial points") >= 1
+    doc = json.loads((out / "report.json").read_text())
+    cat, gen = doc["tables"]
+    assert [r["label"] for r in cat["rows"]][-1] == "mean (all categories)"
+    assert [r["label"] for r in gen["rows"]] == ["all", "genus ≥ 0", "genus ≥ 1", "genus ≥ 3"]
+    g = info["source_genus"].to_numpy()
+    assert [r["count"] for r in gen["rows"]] == [n, int((g >= 0).sum()), int((g >= 1).sum()), int((g >= 3).sum())]
+    if browser.find_chromium() is not None:
+        check = browser.render_check(out / "report.html")
+        assert check["broken"] == 0 and check["images"] == 2 + 1 + 3
+
+
+def test_report_from_real_score_outputs(demo_dataset, tmp_path):
+    """``score recon`` / ``score gen`` outputs on the demo dataset → a per-category report.
+
+    Predictions are the dataset's own surface points plus noise, saved as ``<shape_id>.npy``;
+    skipped until the scoring commands exist.
+    """
+    pytest.importorskip("gem3d_bench.cli.score_recon")
+    from gem3d_bench import open_dataset
+    from gem3d_bench.cli import main
+
+    df = open_dataset(demo_dataset).shapes(columns=["shape_id", "category", "surface_points"])
+    rng = np.random.default_rng(0)
+    recon = []
+    for name, sigma in (("Small", 0.002), ("Large", 0.01)):
+        pred = tmp_path / f"pred_{name}"
+        for sid, pts in zip(df["shape_id"], df["surface_points"]):
+            p = pred / f"{sid}.npy"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            np.save(p, (pts + rng.normal(0, sigma, pts.shape)).astype(np.float32))
+        out = tmp_path / f"{name}.parquet"
+        assert main(["score", "recon", "--pred", str(pred), "--ref", str(demo_dataset), "--out", str(out)]) == 0
+        recon.append(out)
+    rep = tmp_path / "rep"
+    assert main(["report", *map(str, recon), "--names", "Small,Large", "--by", "category", "--out", str(rep),
+                 "--format", "md,json,html", "--quiet", "--dataset", str(demo_dataset)]) == 0
+    doc = json.loads((rep / "report.json").read_text())
+    rows = {r["label"]: r for r in doc["tables"][0]["rows"]}
+    assert {"torus", "plate", "mean (all categories)"} <= set(rows)
+    cd = rows["mean (all categories)"]["cells"].get("chamfer_3ds2vs")
+    if cd is not None:  # less noise must score the lower Chamfer distance
+        assert cd["methods"]["Small"]["best"] and not cd["methods"]["Large"]["best"]
+    if browser.find_chromium() is not None:
+        assert browser.render_check(rep / "report.html")["broken"] == 0
+    try:
+        import gem3d_bench.cli.score_gen  # noqa: F401
+    except ModuleNotFoundError:
+        return  # score gen not built yet
+    if True:
+        gen = []
+        for name, sigma in (("Small", 0.002), ("Large", 0.02)):
+            samples = tmp_path / f"gen_{name}"
+            samples.mkdir()
+            for i, pts in enumerate(df.loc[df["category"] == "plate", "surface_points"]):
+                np.save(samples / f"s{i}.npy", (pts + rng.normal(0, sigma, pts.shape)).astype(np.float32))
+            out = tmp_path / f"{name}_gen.json"
+            assert main(["score", "gen", "--samples", str(samples), "--ref", str(demo_dataset), "--category",
+                         "plate", "--out", str(out)]) == 0
+            gen.append(out)
+        assert main(["report", *map(str, gen), "--names", "Small,Large", "--out", str(tmp_path / "g"),
+                     "--format", "md,json", "--quiet"]) == 0
+        gdoc = json.loads((tmp_path / "g" / "report.json").read_text())
+        assert gdoc["tables"][0]["rows"][0]["label"] == "plate"
