@@ -1,0 +1,207 @@
+"""First-hit ray casting against a triangle mesh, behind one interface over two backends.
+
+Backends (each optional, see :func:`available_backends`):
+
+* ``embree`` — Intel Embree 2 through ``embreex`` (the library trimesh's
+  ``trimesh.ray.ray_pyembree.RayMeshIntersector`` wraps). Called directly: trimesh's
+  ``intersects_first`` returns only triangle ids, and its ``intersects_location`` does
+  a multi-hit pass; we need the hit distance, which ``EmbreeScene.run(output=1)``
+  gives as ``tfar``. ``run`` releases the GIL, so chunks run on a thread pool.
+* ``open3d`` — ``open3d.t.geometry.RaycastingScene`` (Embree 3/4 inside, its own
+  thread pool).
+
+Both work in float32 (as Embree does); distances are returned as float64 Euclidean
+distances along the *normalised* directions, ``inf`` where the ray misses.
+
+Default backend (``backend="auto"``): the faster one by measurement. ``bench/medial.py``
+times both on the same 2048 × 1000 ray targets (fixed_top.ply) on the 2-core machine
+shared with other jobs. Single-threaded, three runs: embree 6.0 / 4.5 / 1.7 M rays/s,
+open3d 3.9 / 3.6 / 1.9 M rays/s (the last run under a load average of ~4, within noise);
+with 2 threads both 4–9 M rays/s. A preprocessing worker runs one per core, so
+single-threaded speed decides: ``auto`` prefers embree and falls back to open3d.
+"""
+from __future__ import annotations
+
+import importlib.util
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+BACKENDS = ("embree", "open3d")  # in order of preference for "auto" (see module docstring)
+_CHUNK = 1 << 19  # rays per backend call: bounds temporary memory (embree returns 7 arrays)
+
+
+def available_backends() -> list[str]:
+    """Names of the installed backends, in order of preference."""
+    out = []
+    for name, module in (("embree", "embreex"), ("open3d", "open3d")):
+        if importlib.util.find_spec(module) is not None:
+            out.append(name)
+    return out
+
+
+def _default_threads() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
+    v = np.asarray(getattr(mesh, "vertices", None) if not isinstance(mesh, tuple) else mesh[0])
+    f = np.asarray(getattr(mesh, "faces", None) if not isinstance(mesh, tuple) else mesh[1])
+    if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] == 0:
+        raise ValueError(f"mesh vertices must have shape (V, 3) with V > 0, got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or f.shape[0] == 0:
+        raise ValueError(f"mesh faces must have shape (F, 3) with F > 0, got {f.shape}")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"mesh faces must be integers, got dtype {f.dtype}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError(f"mesh faces index outside [0, {len(v)}): range [{f.min()}, {f.max()}]")
+    if not np.isfinite(v).all():
+        raise ValueError("mesh vertices contain NaN or inf")
+    return v, f
+
+
+def _check_rays(origins, directions) -> tuple[np.ndarray, np.ndarray]:
+    o = np.asarray(origins)
+    d = np.asarray(directions)
+    if o.ndim != 2 or o.shape[1] != 3:
+        raise ValueError(f"origins must have shape (N, 3), got {o.shape}")
+    if d.shape != o.shape:
+        raise ValueError(f"directions must have the shape of origins {o.shape}, got {d.shape}")
+    o = np.ascontiguousarray(o, dtype=np.float32)
+    d = np.asarray(d, dtype=np.float64)
+    norm = np.linalg.norm(d, axis=1)
+    if len(d) and not (np.isfinite(norm).all() and norm.min() > 0):
+        raise ValueError("directions must be finite and non-zero")
+    if not np.isfinite(o).all():
+        raise ValueError("origins contain NaN or inf")
+    d = np.ascontiguousarray(d / norm[:, None], dtype=np.float32)
+    return o, d
+
+
+class _Raycaster:
+    """Common front end: validation, chunking, threading. Subclasses implement ``_cast``."""
+
+    backend = ""
+
+    def __init__(self, nthreads: int | None):
+        if nthreads is not None and nthreads < 1:
+            raise ValueError(f"nthreads must be >= 1 or None, got {nthreads}")
+        self.nthreads = _default_threads() if nthreads is None else int(nthreads)
+
+    def first_hit(self, origins, directions, *, return_index: bool = False):
+        """Distance to the first surface hit along each ray.
+
+        origins : (N, 3) float, directions : (N, 3) float, non-zero (normalised here)
+        return_index : also return the hit face index
+
+        Returns distances (N,) float64 (``inf`` for misses), hit (N,) bool and, with
+        ``return_index``, face (N,) int64 (-1 for misses).
+        """
+        o, d = _check_rays(origins, directions)
+        n = len(o)
+        dist = np.full(n, np.inf, dtype=np.float64)
+        face = np.full(n, -1, dtype=np.int64)
+        if n:
+            self._run_chunks(o, d, dist, face)
+        hit = np.isfinite(dist)
+        return (dist, hit, face) if return_index else (dist, hit)
+
+    def _pieces(self, n: int) -> list[slice]:
+        # at least nthreads pieces so every thread has work, at most _CHUNK rays each
+        step = max(1, min(_CHUNK, -(-n // self.nthreads)))
+        return [slice(s, min(s + step, n)) for s in range(0, n, step)]
+
+    def _run_chunks(self, o, d, dist, face):
+        for sl in [slice(s, min(s + _CHUNK, len(o))) for s in range(0, len(o), _CHUNK)]:
+            dist[sl], face[sl] = self._cast(o[sl], d[sl])
+
+
+class EmbreeRaycaster(_Raycaster):
+    """Embree 2 via embreex; chunks run on ``nthreads`` Python threads (``run`` drops the GIL)."""
+
+    backend = "embree"
+
+    def __init__(self, mesh, *, nthreads: int | None = None):
+        super().__init__(nthreads)
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        v, f = _mesh_arrays(mesh)
+        self._scene = rtcore_scene.EmbreeScene()
+        # embreex copies the (F, 3, 3) triangle soup into the scene
+        TriangleMesh(self._scene, np.ascontiguousarray(v[f], dtype=np.float32))
+
+    def _cast(self, o, d):
+        res = self._scene.run(o, d, output=1)
+        miss = res["geomID"] < 0
+        t = res["tfar"].astype(np.float64)
+        t[miss] = np.inf
+        f = res["primID"].astype(np.int64)
+        f[miss] = -1
+        return t, f
+
+    def _run_chunks(self, o, d, dist, face):
+        if self.nthreads == 1 or len(o) < 16384:
+            return super()._run_chunks(o, d, dist, face)
+
+        def work(sl):
+            dist[sl], face[sl] = self._cast(o[sl], d[sl])
+
+        with ThreadPoolExecutor(self.nthreads) as ex:
+            list(ex.map(work, self._pieces(len(o))))
+
+
+class Open3DRaycaster(_Raycaster):
+    """open3d.t.geometry.RaycastingScene (Embree 3/4 with open3d's thread pool)."""
+
+    backend = "open3d"
+
+    def __init__(self, mesh, *, nthreads: int | None = None):
+        super().__init__(nthreads)
+        import open3d as o3d
+
+        v, f = _mesh_arrays(mesh)
+        self._o3c = o3d.core
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3d.core.Tensor(np.ascontiguousarray(v, dtype=np.float32)),
+            o3d.core.Tensor(np.ascontiguousarray(f, dtype=np.uint32)),
+        )
+
+    def _cast(self, o, d):
+        rays = self._o3c.Tensor(np.concatenate([o, d], axis=1))
+        ans = self._scene.cast_rays(rays, nthreads=self.nthreads)
+        t = ans["t_hit"].numpy().astype(np.float64)
+        miss = ~np.isfinite(t)
+        t[miss] = np.inf
+        f = ans["primitive_ids"].numpy().astype(np.int64)
+        f[miss] = -1
+        return t, f
+
+
+_CLASSES = {"embree": EmbreeRaycaster, "open3d": Open3DRaycaster}
+
+
+def make_raycaster(mesh, backend: str = "auto", *, nthreads: int | None = None) -> _Raycaster:
+    """Build a first-hit ray caster for a triangle mesh.
+
+    mesh : trimesh.Trimesh (or a ``(vertices (V, 3), faces (F, 3) int)`` tuple)
+    backend : ``"auto"`` (the faster installed one, see module docstring), ``"embree"`` or ``"open3d"``
+    nthreads : threads per call (None = the cores this process may use)
+
+    Returns an object with ``backend`` (str) and ``first_hit(origins, directions)``.
+    """
+    avail = available_backends()
+    if backend == "auto":
+        if not avail:
+            raise RuntimeError("no ray casting backend installed (need open3d or embreex)")
+        backend = avail[0]
+    if backend not in _CLASSES:
+        raise ValueError(f"backend must be 'auto' or one of {sorted(_CLASSES)}, got {backend!r}")
+    if backend not in avail:
+        raise ValueError(f"backend {backend!r} is not installed (available: {avail})")
+    return _CLASSES[backend](mesh, nthreads=nthreads)

@@ -1,0 +1,92 @@
+"""Stage ``medial``: GEM3D medial points (Algorithm 1) of the watertight mesh.
+
+Writes ``medial_points`` (FPS of the converged set, float32), ``medial_radii``
+(exact distance of each to the surface) and ``medial_num_full`` (size of the
+converged set inside the mesh). When the converged set is smaller than
+``num_points`` (tiny or very thin shapes) it is padded by repeating random points of
+it (``medial_num_full`` tells); below ``min_points`` the shape fails.
+
+Leaves ``ctx.data['medial_points']`` (float64) and ``ctx.data['raycaster']`` for the
+``raycast`` stage. See ``geometry/medial.py`` for the algorithm and its step size.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...geometry.medial import GRAD_SCALE_RELEASED, extract_medial
+from ...geometry.raycast import make_raycaster
+from ...store.schema import Column
+from ..stage import ShapeContext, StageError, StageSpec, register_stage
+
+
+@dataclass(frozen=True)
+class MedialConfig:
+    num_points: int = 2048  # FPS size of the stored set
+    num_samples: int = 6000  # surface samples = initial medial points
+    min_points: int = 64  # fewer converged points than this: the shape fails
+    num_rays: int = 50  # shape-diameter rays per sample
+    cone_deg: float = 30.0
+    k: int = 20
+    sigma2: float = 0.002
+    lam: float = 0.1
+    grad_scale: float = GRAD_SCALE_RELEASED  # λ_eff = lam · grad_scale (see geometry/medial.py)
+    tau: float = 0.6
+    iterations: int = 50
+    step_control: bool = True
+    growth: float = 1.5
+    max_mult: float = 16.0
+    tol: float = 1e-5
+    backend: str = "auto"  # ray casting backend: auto | embree | open3d
+
+    def __post_init__(self):
+        if not 1 <= self.min_points <= self.num_points:
+            raise ValueError(f"need 1 <= min_points <= num_points, got {self.min_points}, {self.num_points}")
+        if self.num_samples <= self.k:
+            raise ValueError(f"num_samples must be > k = {self.k}, got {self.num_samples}")
+        if self.backend not in ("auto", "embree", "open3d"):
+            raise ValueError(f"backend must be auto, embree or open3d, got {self.backend!r}")
+        for name in ("num_rays", "k", "iterations"):
+            if getattr(self, name) < 1 and not (name == "iterations" and self.iterations == 0):
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+def run(ctx: ShapeContext, cfg: MedialConfig) -> None:
+    mesh = ctx.mesh
+    if mesh is None or len(getattr(mesh, "faces", ())) == 0:
+        raise StageError("medial needs a mesh with faces")
+    rng = ctx.rng("medial")
+    try:
+        rc = make_raycaster(mesh, cfg.backend)
+        res = extract_medial(
+            mesh, num_samples=cfg.num_samples, num_points=cfg.num_points, rng=rng, raycaster=rc,
+            num_rays=cfg.num_rays, cone_deg=cfg.cone_deg, k=cfg.k, sigma2=cfg.sigma2, lam=cfg.lam,
+            grad_scale=cfg.grad_scale, tau=cfg.tau, iterations=cfg.iterations, step_control=cfg.step_control,
+            growth=cfg.growth, max_mult=cfg.max_mult, tol=cfg.tol)
+    except ValueError as e:
+        raise StageError(f"medial extraction failed: {e}") from None
+    pts, radii = res.points, res.radii
+    if res.num_full < cfg.min_points:
+        raise StageError(f"only {res.num_full} medial points ended inside the mesh (min_points={cfg.min_points})")
+    if len(pts) < cfg.num_points:
+        extra = rng.integers(len(pts), size=cfg.num_points - len(pts))
+        pts, radii = np.concatenate([pts, pts[extra]]), np.concatenate([radii, radii[extra]])
+    ctx.data["medial_points"] = pts
+    ctx.data["medial_info"] = res.info
+    ctx.data["raycaster"] = (mesh, rc)
+    ctx.row["medial_points"] = pts.astype(np.float32)
+    ctx.row["medial_radii"] = radii.astype(np.float32)
+    ctx.row["medial_num_full"] = int(res.num_full)
+
+
+def columns(cfg: MedialConfig) -> list[Column]:
+    n = cfg.num_points
+    return [
+        Column("medial_points", "float32", (n, 3), doc="GEM3D medial points (Algorithm 1), FPS of the converged set"),
+        Column("medial_radii", "float32", (n,), doc="distance of each medial point to the surface"),
+        Column("medial_num_full", "int64", doc="size of the converged medial set (< num_points: padded by repeats)"),
+    ]
+
+
+register_stage(StageSpec("medial", MedialConfig, run, columns, doc="medial points (GEM3D Algorithm 1)"))
