@@ -1,0 +1,103 @@
+"""``gem3d-bench score recon``: CD / F1 / IoU (/ EMD) of reconstructions against a dataset."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from . import UserError
+
+
+def _print_table(summary: dict, names: list[str], console) -> None:
+    from rich.table import Table
+
+    from ..metrics.registry import lookup
+
+    t = Table(title=f"score recon: {summary['method']} (means over ok shapes)")
+    t.add_column("category")
+    t.add_column("n", justify="right")
+    for m in names:
+        t.add_column(lookup(m).label + " " + lookup(m).arrow, justify="right")
+
+    def fmt(v, m):
+        return "-" if v is None else f"{v * lookup(m).display_scale:.2f}"
+
+    for cat, d in sorted(summary["categories"].items()):
+        t.add_row(cat, str(d["n"]), *[fmt(d[m], m) for m in names])
+    ok = summary["counts"].get("ok", 0)
+    t.add_row("[bold]all[/bold]", str(ok), *[fmt(summary["means"][m], m) for m in names])
+    console.print(t)
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(summary["counts"].items()))
+    console.print(f"{summary['references']} reference shapes: {counts} (coverage {summary['coverage'] * 100:.1f}%; "
+                  "non-ok shapes are excluded from the means)")
+    for r in summary["not_ok"][:20]:
+        console.print(f"  [yellow]{r['status']}[/yellow] {r['shape_id']}: {r['reason']}")
+    if len(summary["not_ok"]) > 20:
+        console.print(f"  … and {len(summary['not_ok']) - 20} more (see the output file)")
+    if summary["unmatched_predictions"]:
+        u = summary["unmatched_predictions"]
+        console.print(f"{len(u)} prediction file(s) match no reference shape: " + ", ".join(u[:20])
+                      + (" …" if len(u) > 20 else ""))
+    if summary["duplicate_predictions"]:
+        console.print(f"ignored duplicate predictions: {', '.join(summary['duplicate_predictions'][:20])}")
+
+
+def register(score_app: typer.Typer) -> None:
+    @score_app.command("recon")
+    def recon(
+        pred: Path = typer.Option(..., "--pred", help="folder of reconstructions: meshes (ply/obj/off/stl/glb) or "
+                                  "point clouds (npy/npz/ply), named by shape_id (see docs of scoring.recon)"),
+        ref: Path = typer.Option(..., "--ref", help="preprocessed reference dataset (gem3d-bench preprocess)"),
+        points: int = typer.Option(100_000, "--points", help="surface samples per shape and side"),
+        out: Path = typer.Option(Path("results/recon.parquet"), "--out", help="per-shape results (.parquet or .csv)"),
+        pred_frame: Optional[str] = typer.Option(None, "--pred-frame",
+                                                 help="frame of the predictions: unit_cube | sym_unit_cube | raw "
+                                                      "(default: the dataset's frame)"),
+        eval_frame: str = typer.Option("sym_unit_cube", "--eval-frame",
+                                       help="frame metrics are computed in (default [-1,1]^3 as GEM3D Tables 2-3)"),
+        threshold: Optional[float] = typer.Option(
+            None, "--fscore-threshold", help="F-score threshold in the eval frame (default 0.02 x half extent)"),
+        iou_resolution: int = typer.Option(256, "--iou-resolution", help="IoU grid resolution"),
+        emd: bool = typer.Option(False, "--emd", help="also compute EMD on FPS-2048 samples"),
+        emd_method: str = typer.Option("approx", "--emd-method", help="approx (Fan et al., as PointFlow) | exact"),
+        method: Optional[str] = typer.Option(None, "--method", help="method name (default: the --pred folder name)"),
+        seed: int = typer.Option(0, "--seed", help="seed of surface sampling"),
+        category: Optional[str] = typer.Option(None, "--category", help="only these categories (comma-separated)"),
+        split: Optional[str] = typer.Option(None, "--split", help="only these splits (comma-separated)"),
+        as_json: bool = typer.Option(False, "--json", help="print a machine-readable summary on stdout"),
+    ) -> None:
+        """Score a method's reconstructions shape by shape against a dataset (CD, F1, IoU, EMD)."""
+        from rich.console import Console
+
+        from ..scoring.recon import ReconConfig, metadata, score_recon, write_results
+
+        if emd_method not in ("approx", "exact"):
+            raise UserError(f"--emd-method must be approx or exact, got {emd_method!r}")
+        if not pred.is_dir():
+            raise UserError(f"--pred {pred}: not a folder")
+        if not ref.exists():
+            raise UserError(f"--ref {ref}: no such dataset folder")
+        cfg = ReconConfig(pred=str(pred), ref=str(ref), points=points, eval_frame=eval_frame, pred_frame=pred_frame,
+                          fscore_threshold=threshold, iou_resolution=iou_resolution,
+                          emd=emd_method if emd else None, seed=seed, method=method,
+                          categories=[c.strip() for c in category.split(",")] if category else None,
+                          splits=[s.strip() for s in split.split(",")] if split else None)
+        cfg.validate()
+        console = Console(stderr=True) if as_json else Console()
+        from .. import open_dataset
+
+        ds = open_dataset(ref)
+        with console.status("scoring…"):
+            df, summary = score_recon(cfg, ds)
+        meta = metadata(cfg, summary)
+        written = write_results(df, out, meta)
+        summary["out"] = str(written)
+        names = [c for c in df.columns if c not in ("pred_file", "seconds") and c not in
+                 ("shape_id", "dataset", "category", "synset", "split", "genus", "source_genus", "status", "reason")]
+        _print_table(summary, names, console)
+        console.print(f"per-shape results written to [bold]{written}[/bold]")
+        if as_json:
+            sys.stdout.write(json.dumps(summary, indent=1, default=str) + "\n")

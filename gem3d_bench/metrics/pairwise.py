@@ -1,0 +1,192 @@
+"""All-pairs Chamfer and EMD matrices between two sets of point clouds (for MMD, COV, 1-NNA).
+
+``pairwise_chamfer(S, R)`` builds the kd-leaf index of every cloud once (|S| + |R| builds,
+see :mod:`.chamfer`) and then evaluates the |S| x |R| pairs tile by tile, in parallel over the
+CPU cores (numba threads); scratch memory is O(N) per thread, so memory stays at the size of
+the inputs plus the output matrix. With ``device=`` (a torch device such as ``"cuda"``) the
+pairs are evaluated as blocked float64 brute force on that device instead, with at most
+``max_block_bytes`` of distance matrices alive at once.
+
+``pairwise_emd(S, R, method="approx")`` runs Fan et al.'s matcher (:mod:`.emd`) on every pair,
+in parallel over cores; ``method="exact"`` solves one assignment problem per pair (slow:
+about a second per pair at 2048 points) in a thread pool.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numba as nb
+import numpy as np
+
+from ._validate import as_batched_points, check_choice, describe
+from .chamfer import CONVENTIONS, build_index, combine, pair_sums
+from .emd import METHODS, approx_match_cost, emd_exact_pair
+
+TILE = 64  # clouds per tile side: a tile's indices stay in the L2/L3 caches
+
+
+@nb.njit(cache=True, parallel=True)
+def _tile_sums(si, sp, ss, snl, sb, sl, ri, rp, rs, rnl, rb, rl, out):
+    """out[a, b, :] = per-direction sums for S cloud si[a] vs R cloud ri[b]."""
+    na = si.shape[0]
+    nb_ = ri.shape[0]
+    nmax = max(sp.shape[2], rp.shape[2])
+    lmax = max(sb.shape[1], rb.shape[1])
+    for t in nb.prange(na * nb_):
+        a = t // nb_
+        b = t % nb_
+        i = si[a]
+        j = ri[b]
+        d2buf = np.empty(nmax)
+        lb = np.empty(lmax)
+        r = pair_sums(sp[i], ss[i], snl[i], sb[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rl[j], d2buf, lb)
+        out[a, b, 0] = r[0]
+        out[a, b, 1] = r[1]
+        out[a, b, 2] = r[2]
+        out[a, b, 3] = r[3]
+
+
+@nb.njit(cache=True, parallel=True)
+def _tile_emd(si, sp, ss, snl, sb, sl, ri, rp, rs, rnl, rb, rl, out):
+    na = si.shape[0]
+    nb_ = ri.shape[0]
+    for t in nb.prange(na * nb_):
+        a = t // nb_
+        b = t % nb_
+        i = si[a]
+        j = ri[b]
+        c, _ = approx_match_cost(sp[i], ss[i], snl[i], sb[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rl[j])
+        out[a, b] = c / max(sl[i], rl[j])
+
+
+class _Threads:
+    """Temporarily set numba's thread count (None = leave as is)."""
+
+    def __init__(self, n):
+        self.n = n
+
+    def __enter__(self):
+        if self.n is not None:
+            self.old = nb.get_num_threads()
+            nb.set_num_threads(max(1, min(int(self.n), nb.config.NUMBA_NUM_THREADS)))
+
+    def __exit__(self, *exc):
+        if self.n is not None:
+            nb.set_num_threads(self.old)
+
+
+def _sets(S, R, S_lengths, R_lengths):
+    sa, sl, sbat = as_batched_points(S, "S", S_lengths, "S_lengths")
+    ra, rl, rbat = as_batched_points(R, "R", R_lengths, "R_lengths")
+    if not sbat:
+        raise ValueError(f"S must be a batch of clouds (|S|, N, 3), got {describe(sa[0])}")
+    if not rbat:
+        raise ValueError(f"R must be a batch of clouds (|R|, N, 3), got {describe(ra[0])}")
+    return sa, sl, ra, rl
+
+
+def _torch_pairwise_chamfer(sa, sl, ra, rl, convention, device, max_block_bytes):
+    import torch
+
+    dev = torch.device(device)
+    st = torch.as_tensor(sa, dtype=torch.float64, device=dev)
+    rt = torch.as_tensor(ra, dtype=torch.float64, device=dev)
+    ns, nr = len(sa), len(ra)
+    n, m = sa.shape[1], ra.shape[1]
+    per_pair = n * m * 8 * 2  # distances + temporaries
+    cols = max(1, min(nr, max_block_bytes // per_pair))
+    out = np.empty((ns, nr))
+    big = torch.finfo(torch.float64).max
+    for i in range(ns):
+        x = st[i, :sl[i]]
+        for c0 in range(0, nr, cols):
+            c1 = min(nr, c0 + cols)
+            y = rt[c0:c1]  # (b, m, 3)
+            d = torch.cdist(x[None].expand(c1 - c0, -1, -1), y, compute_mode="donot_use_mm_for_euclid_dist")
+            valid = torch.arange(m, device=dev)[None, :] < torch.as_tensor(rl[c0:c1], device=dev)[:, None]
+            d = torch.where(valid[:, None, :], d, torch.full_like(d, big))
+            dxy = d.min(dim=2).values  # (b, n)
+            dyx = d.min(dim=1).values  # (b, m)
+            dyx = torch.where(valid, dyx, torch.zeros_like(dyx))
+            s2xy = (dxy * dxy).sum(1).cpu().numpy()
+            s1xy = dxy.sum(1).cpu().numpy()
+            s2yx = (dyx * dyx).sum(1).cpu().numpy()
+            s1yx = dyx.sum(1).cpu().numpy()
+            out[i, c0:c1] = combine(s2xy, s1xy, s2yx, s1yx, sl[i], rl[c0:c1], convention)
+    return out
+
+
+def pairwise_chamfer(S, R, *, convention: str, S_lengths=None, R_lengths=None, device=None,
+                     n_threads: int | None = None, max_block_bytes: int = 1 << 28) -> np.ndarray:
+    """Chamfer distance between every cloud of S and every cloud of R.
+
+    S : (|S|, N, 3) float (numpy or torch), R : (|R|, M, 3); optional lengths (|S|,), (|R|,)
+    convention : "pointflow", "onet_l1" or "3ds2vs" (see :mod:`.chamfer`); required
+    device : None → exact kd-leaf search on CPU cores (numba); a torch device → float64 brute force there
+    n_threads : numba threads for this call (default: numba's setting)
+    max_block_bytes : memory cap of one block of distance matrices on a torch device
+
+    Returns D (|S|, |R|) float64, D[i, j] = CD(S[i], R[j]).
+    """
+    check_choice(convention, "convention", CONVENTIONS)
+    sa, sl, ra, rl = _sets(S, R, S_lengths, R_lengths)
+    if device is not None:
+        return _torch_pairwise_chamfer(sa, sl, ra, rl, convention, device, max_block_bytes)
+    with _Threads(n_threads):
+        si = build_index(sa, sl)
+        ri = build_index(ra, rl)
+        out = np.empty((len(sa), len(ra)))
+        for a0 in range(0, len(sa), TILE):
+            for b0 in range(0, len(ra), TILE):
+                ia = np.arange(a0, min(a0 + TILE, len(sa)))
+                ib = np.arange(b0, min(b0 + TILE, len(ra)))
+                sums = np.empty((len(ia), len(ib), 4))
+                _tile_sums(ia, si.pts, si.start, si.nleaf, si.box, si.lengths,
+                           ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.lengths, sums)
+                out[a0:a0 + len(ia), b0:b0 + len(ib)] = combine(
+                    sums[..., 0], sums[..., 1], sums[..., 2], sums[..., 3],
+                    sl[ia][:, None], rl[ib][None, :], convention)
+    return out
+
+
+def pairwise_emd(S, R, *, method: str, S_lengths=None, R_lengths=None, n_threads: int | None = None) -> np.ndarray:
+    """Earth mover's distance (mean per point) between every cloud of S and every cloud of R.
+
+    S : (|S|, N, 3), R : (|R|, M, 3) float (numpy or torch); optional lengths
+    method : "approx" (Fan et al. 2017, as PointFlow) or "exact" (needs equal sizes); required
+    n_threads : threads for this call (default: all numba threads / CPU cores)
+
+    Returns D (|S|, |R|) float64.
+    """
+    check_choice(method, "method", METHODS)
+    sa, sl, ra, rl = _sets(S, R, S_lengths, R_lengths)
+    if method == "exact":
+        if np.any(sl[:, None] != rl[None, :]):
+            raise ValueError(f"exact EMD needs clouds of equal size, got S {describe(sa)} (lengths "
+                             f"{np.unique(sl).tolist()}) and R {describe(ra)} (lengths {np.unique(rl).tolist()})")
+        out = np.empty((len(sa), len(ra)))
+        jobs = [(i, j) for i in range(len(sa)) for j in range(len(ra))]
+        workers = n_threads or os.cpu_count() or 1
+
+        def one(ij):
+            i, j = ij
+            return emd_exact_pair(sa[i, :sl[i]], ra[j, :rl[j]])
+
+        with ThreadPoolExecutor(max_workers=workers) as ex:
+            for (i, j), v in zip(jobs, ex.map(one, jobs)):
+                out[i, j] = v
+        return out
+    with _Threads(n_threads):
+        si = build_index(sa, sl)
+        ri = build_index(ra, rl)
+        out = np.empty((len(sa), len(ra)))
+        for a0 in range(0, len(sa), TILE):
+            for b0 in range(0, len(ra), TILE):
+                ia = np.arange(a0, min(a0 + TILE, len(sa)))
+                ib = np.arange(b0, min(b0 + TILE, len(ra)))
+                block = np.empty((len(ia), len(ib)))
+                _tile_emd(ia, si.pts, si.start, si.nleaf, si.box, si.lengths,
+                          ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.lengths, block)
+                out[a0:a0 + len(ia), b0:b0 + len(ib)] = block
+    return out

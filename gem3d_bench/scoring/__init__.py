@@ -1,0 +1,1 @@
+"""Scoring of reconstructions and generations against a preprocessed dataset."""

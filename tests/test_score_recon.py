@@ -1,0 +1,271 @@
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+import trimesh
+
+from gem3d_bench.scoring.recon import ReconConfig, match_predictions, score_recon
+
+
+class FakeDataset:
+    """The subset of gem3d_bench.store.reader.Dataset that scoring uses."""
+
+    def __init__(self, df, frame="unit_cube"):
+        self._df = df
+        self.frame = frame
+        self.frame_half_extent = {"unit_cube": 0.5, "sym_unit_cube": 1.0}[frame]
+        self.columns = list(df.columns)
+        self.manifest = {}
+
+    def __len__(self):
+        return len(self._df)
+
+    def shapes(self, columns=None, categories=None, splits=None):
+        df = self._df
+        if categories:
+            df = df[df["category"].isin(categories)]
+        if splits:
+            df = df[df["split"].isin(splits)]
+        return df[columns].reset_index(drop=True) if columns else df.reset_index(drop=True)
+
+
+def _ref_row(sid, mesh, category="chair", split="test"):
+    return {"shape_id": sid, "dataset": "shapenet", "category": category, "synset": sid.split("/")[0],
+            "split": split, "source_genus": 0, "genus": 0, "source_path": f"/nonexistent/{sid}.obj",
+            "center": np.zeros(3), "scale": 1.0,
+            "mesh_vertices": np.asarray(mesh.vertices, np.float32), "mesh_faces": np.asarray(mesh.faces, np.int32)}
+
+
+def test_matching_rules(tmp_path):
+    refs = pd.DataFrame([
+        {"shape_id": "03001627/aaa", "dataset": "shapenet", "split": "test"},
+        {"shape_id": "03001627/bbb", "dataset": "shapenet", "split": "test"},
+        {"shape_id": "02691156/ccc", "dataset": "shapenet", "split": "train"},
+        {"shape_id": "02691156/ddd", "dataset": "shapenet", "split": "val"},
+        {"shape_id": "04379243/ddd", "dataset": "shapenet", "split": "val"},  # model id not unique
+        {"shape_id": "chairs/sub/eee", "dataset": "folder", "split": None},
+    ])
+    names = ["03001627/aaa.ply",  # rule 1: relative path
+             "03001627_bbb.obj",  # rule 2: <synset>_<model_id>
+             "shapenet_train_ccc.npz",  # rule 3: <dataset>_<split>_<id>
+             "ddd.ply",  # rule 4 would be ambiguous: unmatched
+             "chairs/sub/eee.off",
+             "eee.ply",  # rule 4 for a folder id: duplicate of the above
+             "03001627-0-0.ply"]  # GEM3D generation naming: nothing
+    files = []
+    for n in names:
+        p = tmp_path / n
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"x")
+        files.append(p)
+    matched, unmatched, dups = match_predictions(sorted(files), tmp_path, refs)
+    got = {k: v.relative_to(tmp_path).as_posix() for k, v in matched.items()}
+    assert got == {"03001627/aaa": "03001627/aaa.ply", "03001627/bbb": "03001627_bbb.obj",
+                   "02691156/ccc": "shapenet_train_ccc.npz", "chairs/sub/eee": "chairs/sub/eee.off"}
+    assert sorted(unmatched) == ["03001627-0-0.ply", "ddd.ply"]
+    assert dups == ["eee.ply"]
+
+
+@pytest.fixture
+def fake_case(tmp_path):
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.4)
+    box = trimesh.creation.box((0.6, 0.8, 0.5))
+    rows = [_ref_row("03001627/sphere", sphere), _ref_row("03001627/box", box),
+            _ref_row("02691156/cloud", sphere, "airplane"), _ref_row("02691156/missing", box, "airplane"),
+            _ref_row("02691156/empty", box, "airplane"), _ref_row("02691156/garbage", box, "airplane"),
+            _ref_row("02691156/holed", box, "airplane")]
+    ds = FakeDataset(pd.DataFrame(rows))
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    s2 = sphere.copy()
+    s2.apply_scale(1.05)  # a slightly too large reconstruction
+    s2.export(pred / "03001627_sphere.ply")
+    box.export(pred / "shapenet_test_box.obj")  # perfect reconstruction
+    np.save(pred / "02691156_cloud.npy", sphere.sample(3000))
+    (pred / "02691156_empty.ply").write_bytes(b"")
+    (pred / "02691156_garbage.off").write_bytes(b"OFF\nthis is not a mesh\n")
+    trimesh.Trimesh(box.vertices, box.faces[2:], process=False).export(pred / "02691156_holed.stl")
+    (pred / "unrelated_file.ply").write_bytes(sphere.export(file_type="ply"))
+    return ds, pred, sphere
+
+
+def test_score_fake_dataset(fake_case):
+    ds, pred, sphere = fake_case
+    cfg = ReconConfig(pred=str(pred), ref="fake", points=4000, iou_resolution=64)
+    df, summary = score_recon(cfg, ds)
+    df = df.set_index("shape_id")
+    st = df["status"].to_dict()
+    assert st == {"03001627/sphere": "ok", "03001627/box": "ok", "02691156/cloud": "ok",
+                  "02691156/missing": "missing", "02691156/empty": "empty", "02691156/garbage": "unreadable",
+                  "02691156/holed": "ok"}
+    assert summary["counts"] == {"ok": 4, "missing": 1, "empty": 1, "unreadable": 1}
+    assert summary["coverage"] == pytest.approx(4 / 7)
+    assert summary["unmatched_predictions"] == ["unrelated_file.ply"]
+    # the eval frame is [-1, 1]^3: the unit-cube sphere of radius 0.4 has radius 0.8 there
+    iou_sphere = df.loc["03001627/sphere", "iou@64"]
+    assert iou_sphere == pytest.approx(1 / 1.05 ** 3, abs=0.03)
+    assert df.loc["03001627/box", "iou@64"] == pytest.approx(1.0)
+    # a perfect reconstruction scores only sampling noise: 4000 points on the box (area 9.44 in the
+    # eval frame) lie ~0.05 apart, so each one-sided mean is ~0.025
+    assert 0.03 < df.loc["03001627/box", "chamfer_3ds2vs"] < 0.07
+    # the 5% larger sphere (offset 0.04 in the eval frame) scores clearly worse
+    assert df.loc["03001627/sphere", "chamfer_3ds2vs"] > df.loc["03001627/box", "chamfer_3ds2vs"] + 0.02
+    assert df.loc["03001627/sphere", "fscore"] < df.loc["03001627/box", "fscore"]
+    assert df.loc["03001627/sphere", "chamfer_onet_l1"] == pytest.approx(
+        0.5 * df.loc["03001627/sphere", "chamfer_3ds2vs"])
+    assert np.isnan(df.loc["02691156/cloud", "iou@64"]) and "point cloud" in df.loc["02691156/cloud", "reason"]
+    assert np.isfinite(df.loc["02691156/cloud", "chamfer_3ds2vs"])
+    assert np.isnan(df.loc["02691156/holed", "iou@64"]) and "not watertight" in df.loc["02691156/holed", "reason"]
+    for sid in ("02691156/missing", "02691156/empty", "02691156/garbage"):
+        assert np.isnan(df.loc[sid, "chamfer_3ds2vs"]) and df.loc[sid, "reason"]
+    # means exclude non-ok rows
+    ok = df[df["status"] == "ok"]
+    assert summary["means"]["chamfer_3ds2vs"] == pytest.approx(ok["chamfer_3ds2vs"].mean())
+    assert set(summary["categories"]) == {"chair", "airplane"}
+    # deterministic: the same seed gives the same numbers
+    df2, _ = score_recon(cfg, ds)
+    np.testing.assert_array_equal(df2["chamfer_3ds2vs"].to_numpy(), df.reset_index()["chamfer_3ds2vs"].to_numpy())
+
+
+def test_pred_frames(tmp_path):
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.4)
+    ds = FakeDataset(pd.DataFrame([_ref_row("03001627/s", sphere)]))
+    runs = {}
+    for frame, factor in (("unit_cube", 1.0), ("sym_unit_cube", 2.0)):
+        d = tmp_path / frame
+        d.mkdir()
+        m = sphere.copy()
+        m.apply_scale(1.03 * factor)
+        m.export(d / "03001627_s.ply")
+        df, _ = score_recon(ReconConfig(pred=str(d), ref="x", points=3000, pred_frame=frame, iou_resolution=32), ds)
+        runs[frame] = df.iloc[0]
+    assert runs["unit_cube"]["chamfer_3ds2vs"] == pytest.approx(runs["sym_unit_cube"]["chamfer_3ds2vs"], rel=1e-9)
+    assert runs["unit_cube"]["iou@32"] == pytest.approx(runs["sym_unit_cube"]["iou@32"])
+    with pytest.raises(ValueError, match="--pred-frame must be one of"):
+        score_recon(ReconConfig(pred=str(tmp_path), ref="x", pred_frame="cm"), ds)
+
+
+@pytest.fixture(scope="module")
+def mug_dataset(shared_data, tmp_path_factory):
+    from gem3d_bench.pipelines import run_preprocess
+
+    sh = shared_data / "shapenet"
+    out = tmp_path_factory.mktemp("recon") / "ds"
+    raw = {"dataset": {"kind": "shapenet", "root": str(sh / "ShapeNetCore.v2"), "splits": str(sh / "splits"),
+                       "categories": ["mug"]},
+           "stages": ["load", "normalize"], "runner": {"workers": 1, "executor": "inline", "progress": False}}
+    run_preprocess(raw, out)
+    return out
+
+
+def test_cli_end_to_end_on_shapenet_fixtures(mug_dataset, tmp_path, capsys):
+    from gem3d_bench import open_dataset
+    from gem3d_bench.cli import main
+    from gem3d_bench.reports.load import load_results
+
+    ds = open_dataset(mug_dataset)
+    refs = ds.shapes(columns=["shape_id", "source_path", "center", "scale"])
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    for r in refs.itertuples():  # "reconstructions": the normalised inputs, jittered
+        m = trimesh.load(r.source_path, force="mesh")
+        m.vertices = (np.asarray(m.vertices) - r.center) * r.scale * 1.01
+        m.export(pred / (r.shape_id.replace("/", "_") + ".ply"))
+    out = tmp_path / "recon.parquet"
+    rc = main(["score", "recon", "--pred", str(pred), "--ref", str(mug_dataset), "--points", "5000",
+               "--out", str(out), "--json", "--emd"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["counts"] == {"ok": len(refs)} and summary["unmatched_predictions"] == []
+    t = pq.read_table(out)
+    md = t.schema.metadata
+    assert md[b"gem3d_bench.kind"] == b"recon_results"
+    meta = json.loads(md[b"gem3d_bench.meta"])
+    assert meta["eval_frame"] == "sym_unit_cube" and meta["thresholds"]["fscore"] == 0.02
+    df = t.to_pandas()
+    for col in ("chamfer_3ds2vs", "chamfer_pointflow", "fscore", "emd_approx", "normal_consistency"):
+        assert np.isfinite(df[col]).all(), col
+    assert df["iou"].isna().all()  # ShapeNet sources are not watertight
+    assert list(df.columns[:9]) == ["shape_id", "dataset", "category", "synset", "split", "genus",
+                                    "source_genus", "status", "reason"]
+    res = load_results(out)
+    assert "chamfer_3ds2vs" in res.metrics and len(res.frame) == len(refs)
+
+
+def test_cli_generation_outputs_are_unmatched(mug_dataset, shared_data, tmp_path, capsys):
+    from gem3d_bench.cli import main
+
+    gen = shared_data / "gem3d_outputs" / "generation"
+    out = tmp_path / "r.csv"
+    rc = main(["score", "recon", "--pred", str(gen), "--ref", str(mug_dataset), "--out", str(out), "--json"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    n_files = len([p for p in gen.iterdir() if p.suffix in (".ply", ".npy")])
+    assert len(summary["unmatched_predictions"]) == n_files == summary["prediction_files"]
+    assert summary["counts"] == {"missing": summary["references"]}
+    assert summary["means"]["chamfer_3ds2vs"] is None
+    assert pd.read_csv(out)["status"].eq("missing").all()
+    assert Path(str(out) + ".meta.json").exists()
+
+
+def test_cli_user_errors(tmp_path, capsys):
+    from gem3d_bench.cli import main
+
+    assert main(["score", "recon", "--pred", str(tmp_path / "nope"), "--ref", str(tmp_path)]) == 2
+    assert "not a folder" in capsys.readouterr().err
+    assert main(["score", "recon", "--pred", str(tmp_path), "--ref", str(tmp_path), "--emd-method", "x"]) == 2
+
+
+@pytest.fixture(scope="module")
+def mug_watertight_dataset(shared_data, tmp_path_factory):
+    from gem3d_bench.pipelines import run_preprocess
+    from gem3d_bench.pipelines.stage import STAGES
+    from gem3d_bench.pipelines.config import load_stage_modules
+
+    load_stage_modules()
+    if "watertight" not in STAGES:
+        pytest.skip("no watertight stage")
+    sh = shared_data / "shapenet"
+    out = tmp_path_factory.mktemp("recon_wt") / "ds"
+    raw = {"dataset": {"kind": "shapenet", "root": str(sh / "ShapeNetCore.v2"), "splits": str(sh / "splits"),
+                       "categories": ["mug"]},
+           "stages": {"load": {}, "normalize": {}, "watertight": {"resolution": 64, "quality_points": 1000}},
+           "runner": {"workers": 1, "executor": "inline", "progress": False}}
+    run_preprocess(raw, out)
+    return out
+
+
+def test_watertight_reconstructions_score_finite(mug_watertight_dataset, mug_dataset, tmp_path):
+    """The watertight meshes of the pipeline as 'reconstructions': vs themselves (IoU at 256^3) and vs raw inputs."""
+    from gem3d_bench import open_dataset
+
+    ds = open_dataset(mug_watertight_dataset)
+    refs = ds.shapes(columns=["shape_id", "mesh_vertices", "mesh_faces"])
+    assert len(refs) == 7
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    for r in refs.itertuples():
+        m = trimesh.Trimesh(np.asarray(r.mesh_vertices, np.float64) * 1.01, r.mesh_faces, process=False)
+        m.export(pred / (r.shape_id.replace("/", "_") + ".ply"))
+    df, summary = score_recon(ReconConfig(pred=str(pred), ref=str(mug_watertight_dataset), points=5000), ds)
+    assert summary["counts"] == {"ok": 7}
+    for col in ("chamfer_3ds2vs", "chamfer_pointflow", "fscore", "iou", "normal_consistency"):
+        assert np.isfinite(df[col]).all(), (col, df[["shape_id", "reason"]])
+    # 1% larger: IoU below 1, much lower for thin-walled mugs (walls shift by up to half their thickness)
+    assert (df["iou"] > 0.5).all() and (df["iou"] < 1.0).all()
+    same = tmp_path / "same"
+    same.mkdir()
+    for r in refs.itertuples():
+        mesh = trimesh.Trimesh(r.mesh_vertices, r.mesh_faces, process=False)
+        mesh.export(same / f"{r.shape_id.split('/')[1]}.ply")
+    df_same, _ = score_recon(ReconConfig(pred=str(same), ref=str(mug_watertight_dataset), points=2000), ds)
+    assert (df_same["iou"] == 1.0).all()  # matched by model id (rule 4), identical meshes
+    # the same meshes against the raw (normalised, non-watertight) inputs: finite CD/F1, IoU not applicable
+    df2, summary2 = score_recon(ReconConfig(pred=str(pred), ref=str(mug_dataset), points=5000),
+                                open_dataset(mug_dataset))
+    assert summary2["counts"] == {"ok": 7}
+    assert np.isfinite(df2["chamfer_3ds2vs"]).all() and np.isfinite(df2["fscore"]).all()
+    assert df2["iou"].isna().all() and df2["reason"].str.contains("iou n/a").all()
