@@ -1,8 +1,9 @@
 """``gem3d-bench demo``: the embedded default, end to end, without ../shared.
 
 Generates procedural shapes of known genus, preprocesses them through every stage,
-prints a per-shape table (genus kept?), then — where those commands exist — scores the
-processed meshes against the inputs and builds a report.
+prints a per-shape table (genus kept?), scores the inputs against the processed
+(watertight) meshes with ``score recon`` — a measure of how much the watertighting moved
+the surface — and builds a genus-binned report (Markdown, LaTeX, CSV, HTML).
 """
 from __future__ import annotations
 
@@ -33,7 +34,24 @@ def run_demo(out: str, workers: int | None = None, progress: bool = True) -> dic
         kept = (df["genus"] == df["source_genus"]) & (df["source_genus"] >= 0)
         result["genus_kept"] = int(kept.sum())
         result["genus_known"] = int((df["source_genus"] >= 0).sum())
+    result.update(score_and_report(out_p, meshes))
     return result
+
+
+def score_and_report(out_p: Path, meshes: Path) -> dict:
+    """The raw procedural meshes scored as 'predictions' of the processed dataset, then a report."""
+    from ..reports import make_report
+    from ..scoring.recon import ReconConfig, metadata, score_recon, write_results
+
+    cfg = ReconConfig(pred=str(meshes), ref=str(out_p / "dataset"), points=20_000, pred_frame="raw",
+                      method="inputs-vs-watertight")
+    df, summary = score_recon(cfg)
+    results = write_results(df, out_p / "results" / "recon.parquet", metadata(cfg, summary))
+    _, files = make_report([results], out_p / "report", names=["inputs-vs-watertight"], by=["genus", "category"],
+                           bins=(0, 1, 2, 3, 5), genus_column="source_genus", dataset=out_p / "dataset",
+                           formats_=["md", "csv", "tex", "html", "json"], title="gem3d-bench demo")
+    return {"results": str(results), "report": {k: str(v) for k, v in files.items()},
+            "recon_summary": summary}
 
 
 def register(app: typer.Typer) -> None:
@@ -45,7 +63,7 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
         from rich.table import Table
 
-        con = Console(stderr=json_out)
+        con = Console(stderr=json_out, width=None if sys.stdout.isatty() else 130)
         res = run_demo(out, workers)
         t = Table(title=f"demo dataset: {res['dataset']}")
         for c in ("shape", "split", "genus (known)", "genus (processed)", "kept", "watertight", "medial pts",
@@ -61,7 +79,12 @@ def register(app: typer.Typer) -> None:
             con.print(f"genus kept on {res['genus_kept']}/{res['genus_known']} shapes")
         for f in res["failures"]:
             con.print(f"[red]failed[/red] {f['shape_id']} [{f['stage']}]: {f['message']}")
+        md = res["report"].get("md")
+        if md and Path(md).is_file():
+            con.print(Path(md).read_text())
         con.print(f"dataset written to [bold]{res['dataset']}[/bold] — inspect it with "
                   f"`gem3d-bench inspect {res['dataset']}`")
+        con.print(f"per-shape scores: {res['results']}")
+        con.print(f"report (HTML with plots and a gallery of medial points): [bold]{res['report'].get('html')}[/bold]")
         if json_out:
             sys.stdout.write(json.dumps(res, indent=1, default=str) + "\n")
