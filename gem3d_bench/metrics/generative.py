@@ -1,0 +1,417 @@
+"""Point-set generative metrics: MMD / COV / 1-NNA with Chamfer and EMD.
+
+:func:`generative_point_metrics` computes the distance matrices once and returns
+the metrics under stable names (``mmd_cd``, ``cov_cd``, ``1nna_cd``, ``mmd_emd``,
+``cov_emd``, ``1nna_emd``). Rows are generated samples S, columns references R.
+
+Chamfer matrices are computed in full (``pairwise_chamfer``; the two self matrices
+block by block over one triangle). EMD is far too expensive for full matrices at
+the paper's scale (|S| = 1011, |R| = 337 → 900k pairs), but MMD, COV and 1-NNA only
+need nearest neighbours. :class:`EMDNearestNeighbours` finds them exactly by
+best-first search over lower bounds of W₁ (the mean matched distance of the
+optimal bijection):
+
+* centroid distance ‖μx − μy‖ ≤ W₁ (Jensen);
+* 1-D Wasserstein of projections onto fixed directions ≤ W₁ (projection is
+  1-Lipschitz), with the sorted projections averaged in blocks of equal rank
+  (triangle inequality keeps it a lower bound, at 1/32 of the cost);
+* one-sided mean nearest-neighbour distance, max over both directions ≤ W₁ (each
+  point's match is at least as far as its nearest neighbour), evaluated lazily.
+
+Only candidates whose bound does not exceed the best exact value found so far are
+solved, so the result equals the brute-force matrix's; the fraction of pairs
+solved is reported. An approximate EMD (``emd="approx"``) is searched the same way:
+a matching that moves all the mass costs at least W₁, which Fan et al.'s matcher does
+for shapes in a unit frame (25-45% above W₁). It leaves mass unmatched (uncharged)
+for clouds far apart relative to its widest kernel; every solved pair is checked
+against its bound and one violation switches to full matrices (with a warning).
+For the approximate EMD the pruned result therefore equals the full matrices' only
+as far as those checks can see; for the exact EMD it always does.
+"""
+from __future__ import annotations
+
+import heapq
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .sets import coverage, mmd, nearest_reference, one_nna, one_nna_from_minima
+
+CHAMFER_CONVENTIONS = ("pointflow", "onet_l1", "3ds2vs")
+
+
+# --- inputs ----------------------------------------------------------------------------
+
+def _check_clouds(name: str, x, min_count: int = 2) -> np.ndarray:
+    if isinstance(x, (list, tuple)):
+        shapes = {np.shape(c) for c in x}
+        if len(shapes) > 1:
+            raise ValueError(f"{name} have different shapes {sorted(shapes)[:4]}; give (B, N, 3) with one N")
+        x = np.stack([np.asarray(c) for c in x]) if len(x) else np.zeros((0, 0, 3))
+    a = np.asarray(x)
+    if a.ndim != 3 or a.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (B, N, 3), got {a.shape}")
+    if not np.issubdtype(a.dtype, np.number):
+        raise ValueError(f"{name} must be numeric, got dtype {a.dtype}")
+    if a.shape[0] < min_count:
+        raise ValueError(f"{name} needs at least {min_count} clouds, got shape {a.shape}")
+    if a.shape[1] < 1:
+        raise ValueError(f"{name} has empty clouds, shape {a.shape}")
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return a
+
+
+# --- pair kernels: the metrics helper's when present, else small local ones ---------------
+
+def _chamfer_backend():
+    try:
+        from .pairwise import pairwise_chamfer
+    except ImportError:
+        return None
+    return pairwise_chamfer
+
+
+def _pairwise_chamfer_local(s: np.ndarray, r: np.ndarray, convention: str) -> np.ndarray:
+    """KD-tree fallback, (|S|, |R|) float64 in the named convention."""
+    trees_r = [cKDTree(c) for c in r]
+    trees_s = [cKDTree(c) for c in s]
+    out = np.empty((len(s), len(r)))
+    for i, si in enumerate(s):
+        for j, rj in enumerate(r):
+            a = trees_r[j].query(si)[0]
+            b = trees_s[i].query(rj)[0]
+            if convention == "pointflow":
+                out[i, j] = (a * a).mean() + (b * b).mean()
+            elif convention == "3ds2vs":
+                out[i, j] = a.mean() + b.mean()
+            else:
+                out[i, j] = 0.5 * (a.mean() + b.mean())
+    return out
+
+
+def chamfer_matrix(s: np.ndarray, r: np.ndarray, convention: str) -> np.ndarray:
+    fn = _chamfer_backend()
+    if fn is None:
+        return _pairwise_chamfer_local(s, r, convention)
+    return np.asarray(fn(s, r, convention=convention), dtype=np.float64)
+
+
+def chamfer_self_matrix(x: np.ndarray, convention: str, block: int = 128) -> np.ndarray:
+    """(B, B) symmetric Chamfer matrix from the upper block triangle only (zero diagonal)."""
+    n = len(x)
+    out = np.zeros((n, n))
+    for i in range(0, n, block):
+        for j in range(i, n, block):
+            m = chamfer_matrix(x[i:i + block], x[j:j + block], convention)
+            out[i:i + block, j:j + block] = m
+            out[j:j + block, i:i + block] = m.T
+    np.fill_diagonal(out, 0.0)
+    return out
+
+
+def emd_exact_pair_local(x: np.ndarray, y: np.ndarray) -> float:
+    """Exact W₁ of two equal-size clouds (N, 3): mean distance of the optimal bijection."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.spatial.distance import cdist
+
+    c = cdist(x, y)
+    ri, ci = linear_sum_assignment(c)
+    return float(c[ri, ci].mean())
+
+
+def emd_pair_function(method: str):
+    """Pair function (x (N,3), y (N,3)) → float for "exact" or "approx", and its backend name."""
+    try:
+        from . import emd as _emd
+    except ImportError:
+        _emd = None
+    if method == "exact":
+        if _emd is not None and hasattr(_emd, "emd_exact_pair"):
+            return (lambda a, b: float(_emd.emd_exact_pair(a, b))), "metrics.emd.emd_exact_pair"
+        return emd_exact_pair_local, "scipy.linear_sum_assignment"
+    if method == "approx":
+        if _emd is not None and hasattr(_emd, "emd_approx_pair"):
+            return (lambda a, b: float(_emd.emd_approx_pair(a, b))), "metrics.emd.emd_approx_pair"
+        raise ValueError("emd='approx' needs gem3d_bench.metrics.emd.emd_approx_pair, which is not available")
+    raise ValueError(f"emd must be 'exact', 'approx' or None, got {method!r}")
+
+
+# --- exact nearest neighbours under EMD -------------------------------------------------------
+
+def _fibonacci_directions(k: int) -> np.ndarray:
+    i = np.arange(k) + 0.5
+    z = 1.0 - i / k  # upper hemisphere: ±u give the same 1-D bound
+    r = np.sqrt(1.0 - z * z)
+    phi = np.pi * (1.0 + 5**0.5) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+class _BoundsViolated(Exception):
+    pass
+
+
+@dataclass
+class EMDSearchStats:
+    pairs_total: int = 0
+    pairs_solved: int = 0
+    pairs_mid_bound: int = 0
+    seconds: float = 0.0
+
+    @property
+    def fraction_solved(self) -> float:
+        return self.pairs_solved / self.pairs_total if self.pairs_total else 0.0
+
+    def as_dict(self) -> dict:
+        return {"pairs_total": self.pairs_total, "pairs_solved": self.pairs_solved,
+                "fraction_solved": self.fraction_solved, "pairs_nn_bound": self.pairs_mid_bound,
+                "seconds": self.seconds}
+
+
+class EMDNearestNeighbours:
+    """Exact nearest-neighbour queries under an EMD pair function with lower-bound pruning.
+
+    clouds : (n, N, 3) float64 (samples then references, any grouping)
+    pair_fn : (x (N,3), y (N,3)) → float, symmetric, >= the bounds (checked on every solve)
+    """
+
+    def __init__(self, clouds: np.ndarray, pair_fn, *, directions: int = 16, blocks: int = 64,
+                 check_bounds: bool = True) -> None:
+        self.x = clouds
+        self.pair_fn = pair_fn
+        self.check_bounds = check_bounds
+        n, npts, _ = clouds.shape
+        self.centroid = clouds.mean(axis=1)
+        u = _fibonacci_directions(directions)
+        proj = np.sort(np.einsum("bnd,kd->bkn", clouds, u), axis=2)  # (n, K, N)
+        edges = np.linspace(0, npts, min(blocks, npts) + 1).round().astype(np.int64)
+        sizes = np.diff(edges).astype(np.float64)
+        sums = np.add.reduceat(proj, edges[:-1], axis=2)
+        self.qblocks = sums / sizes  # block means of equal rank ranges, (n, K, M)
+        self.qweights = sizes / npts  # (M,)
+        self._trees: dict[int, cKDTree] = {}
+        self.exact: dict[tuple[int, int], float] = {}
+        self.mid: dict[tuple[int, int], float] = {}
+
+    def cheap_bounds(self, i: int, cands: np.ndarray) -> np.ndarray:
+        c = np.linalg.norm(self.centroid[cands] - self.centroid[i], axis=1)
+        p = (np.abs(self.qblocks[cands] - self.qblocks[i]) @ self.qweights).max(axis=1)
+        return np.maximum(c, p)
+
+    def _tree(self, i: int) -> cKDTree:
+        t = self._trees.get(i)
+        if t is None:
+            t = self._trees[i] = cKDTree(self.x[i])
+        return t
+
+    def nn_bound(self, i: int, j: int) -> float:
+        key = (i, j) if i < j else (j, i)
+        v = self.mid.get(key)
+        if v is None:
+            a = self._tree(j).query(self.x[i])[0].mean()
+            b = self._tree(i).query(self.x[j])[0].mean()
+            v = self.mid[key] = float(max(a, b))
+        return v
+
+    def solve(self, i: int, j: int, bound: float) -> float:
+        key = (i, j) if i < j else (j, i)
+        v = self.exact.get(key)
+        if v is None:
+            v = self.exact[key] = float(self.pair_fn(self.x[key[0]], self.x[key[1]]))
+            if self.check_bounds and v < bound - 1e-9 * max(1.0, bound):
+                raise _BoundsViolated(f"pair ({i}, {j}): value {v!r} below its lower bound {bound!r}")
+        return v
+
+    def search(self, i: int, cands: np.ndarray, limit: float = np.inf, stop_below: bool = False
+               ) -> tuple[float, int]:
+        """min over ``cands`` of d(i, ·) and its lowest argmin, exactly.
+
+        With ``stop_below``, returns as soon as a value < ``limit`` is found (the
+        value then only certifies min < limit), and returns (inf, -1) when
+        min > limit. Ties are found: every candidate whose bound is <= the best is examined.
+        """
+        if len(cands) == 0:
+            return np.inf, -1
+        lb = self.cheap_bounds(i, cands)
+        order = np.argsort(lb, kind="stable")
+        best, best_j = np.inf, -1
+        for j in cands:  # pairs solved by earlier queries give a tight starting best for free
+            v = self.exact.get((i, int(j)) if i < j else (int(j), i))
+            if v is not None and (v < best or (v == best and j < best_j)):
+                best, best_j = v, int(j)
+        heap: list[tuple[float, int]] = []
+        p = 0
+        while True:
+            cap = min(best, limit)
+            thr = cap + 1e-9 * max(1.0, cap) if np.isfinite(cap) else np.inf
+            nc = lb[order[p]] if p < len(order) else np.inf
+            nm = heap[0][0] if heap else np.inf
+            if p >= len(order) and not heap:
+                break
+            if min(nc, nm) > thr:
+                break
+            if nc <= nm:
+                j = int(cands[order[p]])
+                b = float(nc)
+                p += 1
+                key = (i, j) if i < j else (j, i)
+                if key in self.exact:
+                    v = self.exact[key]
+                else:
+                    heapq.heappush(heap, (max(self.nn_bound(i, j), b), j))
+                    continue
+            else:
+                b, j = heapq.heappop(heap)
+                v = self.solve(i, j, b)
+            if v < best or (v == best and j < best_j):
+                best, best_j = v, j
+            if stop_below and best < limit:
+                break
+        if stop_below and best > limit:
+            return np.inf, -1
+        return best, best_j
+
+
+def emd_set_minima(s: np.ndarray, r: np.ndarray, pair_fn, *, with_1nna: bool = True
+                   ) -> tuple[dict, EMDSearchStats]:
+    """Nearest-neighbour quantities under EMD for MMD / COV / 1-NNA, by pruned search.
+
+    Returns ({"sr_row_min" (|S|,), "nearest_ref" (|S|,) int64, "rs_min" (|R|,),
+    "ss_min" (|S|,), "rr_min" (|R|,)}, stats). ``ss_min``/``rr_min`` only decide 1-NNA:
+    a value below the other set's minimum is not necessarily the own-set minimum.
+    """
+    t0 = time.perf_counter()
+    ns, nr = len(s), len(r)
+    nn = EMDNearestNeighbours(np.concatenate([s, r]), pair_fn)
+    s_idx = np.arange(ns)
+    r_idx = np.arange(ns, ns + nr)
+    sr_row_min = np.empty(ns)
+    nearest = np.empty(ns, dtype=np.int64)
+    for i in range(ns):
+        sr_row_min[i], j = nn.search(i, r_idx)
+        nearest[i] = j - ns
+    rs_min = np.array([nn.search(int(j), s_idx)[0] for j in r_idx])
+    out = {"sr_row_min": sr_row_min, "nearest_ref": nearest, "rs_min": rs_min}
+    total = ns * nr
+    if with_1nna:
+        out["ss_min"] = np.array([nn.search(i, np.delete(s_idx, i), sr_row_min[i], True)[0] for i in range(ns)])
+        out["rr_min"] = np.array([nn.search(int(j), np.delete(r_idx, k), rs_min[k], True)[0]
+                                  for k, j in enumerate(r_idx)])
+        total += ns * (ns - 1) // 2 + nr * (nr - 1) // 2
+    stats = EMDSearchStats(total, len(nn.exact), len(nn.mid), time.perf_counter() - t0)
+    return out, stats
+
+
+def emd_full_matrices(s: np.ndarray, r: np.ndarray, pair_fn, *, with_1nna: bool = True) -> dict:
+    """Brute-force EMD matrices {"sr", "ss", "rr"} (the reference the pruned search must equal)."""
+    def mat(a, b, sym):
+        m = np.zeros((len(a), len(b)))
+        for i in range(len(a)):
+            for j in range(i + 1 if sym else 0, len(b)):
+                m[i, j] = pair_fn(a[i], b[j])
+                if sym:
+                    m[j, i] = m[i, j]
+        return m
+
+    out = {"sr": mat(s, r, False)}
+    if with_1nna:
+        out["ss"] = mat(s, s, True)
+        out["rr"] = mat(r, r, True)
+    return out
+
+
+# --- the public entry point --------------------------------------------------------------------
+
+@dataclass
+class GenPointResult:
+    metrics: dict[str, float]
+    details: dict = field(default_factory=dict)
+
+
+def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "pointflow",
+                                      emd: str | None = "approx", with_1nna: bool = True,
+                                      emd_search: str = "pruned") -> GenPointResult:
+    """As :func:`generative_point_metrics`, plus details (1-NNA sides, EMD search stats, timing, backends)."""
+    s = _check_clouds("samples", samples)
+    r = _check_clouds("refs", refs)
+    if chamfer is not None and chamfer not in CHAMFER_CONVENTIONS:
+        raise ValueError(f"chamfer must be one of {CHAMFER_CONVENTIONS} or None, got {chamfer!r}")
+    if emd not in (None, "exact", "approx"):
+        raise ValueError(f"emd must be 'exact', 'approx' or None, got {emd!r}")
+    if emd_search not in ("pruned", "brute"):
+        raise ValueError(f"emd_search must be 'pruned' or 'brute', got {emd_search!r}")
+    if emd is not None and s.shape[1] != r.shape[1]:
+        raise ValueError(f"EMD needs equal point counts: samples have {s.shape[1]} points per cloud, "
+                         f"refs have {r.shape[1]}; resample both to one count or use emd=None")
+    metrics: dict[str, float] = {}
+    details: dict = {"timing": {}, "counts": {"samples": len(s), "references": len(r), "points": s.shape[1]}}
+    if chamfer is not None:
+        t0 = time.perf_counter()
+        d_sr = chamfer_matrix(s, r, chamfer)
+        metrics["mmd_cd"] = mmd(d_sr)
+        metrics["cov_cd"] = coverage(d_sr)
+        if with_1nna:
+            res = one_nna(chamfer_self_matrix(s, chamfer), chamfer_self_matrix(r, chamfer), d_sr)
+            metrics["1nna_cd"] = res.accuracy
+            details["1nna_cd_sides"] = {"samples": res.accuracy_samples, "refs": res.accuracy_refs}
+        details["chamfer"] = {"convention": chamfer,
+                              "backend": "metrics.pairwise" if _chamfer_backend() else "local-kdtree"}
+        details["timing"]["chamfer_s"] = time.perf_counter() - t0
+    if emd is not None:
+        t0 = time.perf_counter()
+        pair_fn, backend = emd_pair_function(emd)
+        info = {"method": emd, "backend": backend, "search": emd_search}
+        mins = None
+        if emd_search == "pruned":
+            try:
+                mins, stats = emd_set_minima(s, r, pair_fn, with_1nna=with_1nna)
+                info.update(stats.as_dict())
+            except _BoundsViolated as e:
+                warnings.warn(f"EMD ({emd}) values violate W1 lower bounds ({e}); computing full matrices",
+                              RuntimeWarning, stacklevel=2)
+                info["search"] = "brute (bounds violated)"
+        if mins is None:
+            m = emd_full_matrices(s, r, pair_fn, with_1nna=with_1nna)
+            npairs = m["sr"].size + (len(s) * (len(s) - 1) // 2 + len(r) * (len(r) - 1) // 2 if with_1nna else 0)
+            info.update({"pairs_total": npairs, "pairs_solved": npairs, "fraction_solved": 1.0})
+            metrics["mmd_emd"] = mmd(m["sr"])
+            metrics["cov_emd"] = coverage(m["sr"])
+            if with_1nna:
+                res = one_nna(m["ss"], m["rr"], m["sr"])
+        else:
+            metrics["mmd_emd"] = float(mins["rs_min"].mean())
+            metrics["cov_emd"] = float(np.unique(mins["nearest_ref"]).size / len(r))
+            if with_1nna:
+                res = one_nna_from_minima(mins["ss_min"], mins["sr_row_min"], mins["rs_min"], mins["rr_min"])
+        if with_1nna:
+            metrics["1nna_emd"] = res.accuracy
+            details["1nna_emd_sides"] = {"samples": res.accuracy_samples, "refs": res.accuracy_refs}
+        details["emd"] = info
+        details["timing"]["emd_s"] = time.perf_counter() - t0
+    return GenPointResult(metrics, details)
+
+
+def generative_point_metrics(samples, refs, *, chamfer: str | None = "pointflow", emd: str | None = "approx",
+                             with_1nna: bool = True) -> dict[str, float]:
+    """MMD, COV and 1-NNA of generated clouds against references, under Chamfer and EMD.
+
+    samples : (|S|, N, 3) float, refs : (|R|, M, 3) float, |S|, |R| >= 2 (M == N for EMD)
+    chamfer : Chamfer convention ("pointflow", "onet_l1", "3ds2vs") or None to skip
+    emd : "approx" (Fan et al. matcher), "exact" (optimal bijection) or None to skip
+
+    Returns {"mmd_cd", "cov_cd", "1nna_cd", "mmd_emd", "cov_emd", "1nna_emd"} (floats; the
+    1-NNA entries only with ``with_1nna``). MMD is the mean over references of the
+    distance to the closest sample; COV the share of references that are some sample's
+    nearest; 1-NNA the leave-one-out 1-NN accuracy (ideal 0.5).
+    """
+    return generative_point_metrics_detailed(samples, refs, chamfer=chamfer, emd=emd,
+                                             with_1nna=with_1nna).metrics
+
+
+__all__ = ["CHAMFER_CONVENTIONS", "EMDNearestNeighbours", "EMDSearchStats", "GenPointResult",
+           "chamfer_matrix", "chamfer_self_matrix", "emd_full_matrices", "emd_set_minima",
+           "generative_point_metrics", "generative_point_metrics_detailed", "nearest_reference"]

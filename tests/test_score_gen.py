@@ -1,0 +1,177 @@
+"""``score gen``: sample discovery, reference loading, result JSON, errors, and end to end on real data."""
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import trimesh
+
+from gem3d_bench.metrics.registry import lookup
+from gem3d_bench.scoring.gen import GenConfig, find_sample_files, score_generation
+
+N = 64
+ALL = {"mmd_cd", "cov_cd", "1nna_cd", "mmd_emd", "cov_emd", "1nna_emd", "fid", "kid", "kid_std",
+       "prd_precision", "prd_recall", "ipr_precision", "ipr_recall"}
+
+
+class FakeDataset:
+    """The slice of the reader's Dataset that score gen uses."""
+
+    frame = "unit_cube"
+    config = {"stages": {"surface": {"dense_points": 3000}}}
+
+    def __init__(self, df, path="fake"):
+        self.df, self.path = df, Path(path)
+        self.columns = list(df.columns)
+
+    def shapes(self, columns=None, categories=None, splits=None):
+        d = self.df
+        if categories is not None:
+            d = d[d["category"].isin(list(categories))]
+        if splits is not None:
+            d = d[d["split"].isin(list(splits))]
+        return (d[columns] if columns else d).reset_index(drop=True)
+
+
+def cloud(rng, kind, n=N):
+    p = rng.normal(size=(n, 3)) * (np.array([0.4, 0.1, 0.1]) if kind == "chair" else np.array([0.1, 0.4, 0.2]))
+    return p + rng.normal(size=3) * 0.02
+
+
+@pytest.fixture
+def fake(tmp_path):
+    rng = np.random.default_rng(0)
+    rows = []
+    for cat, syn in [("chair", "03001627"), ("table", "04379243")]:
+        for i in range(4):
+            rows.append({"shape_id": f"{syn}/m{i}", "category": cat, "synset": syn,
+                         "split": "test" if i < 3 else "train", "surface_points": cloud(rng, cat).astype(np.float32)})
+    ds = FakeDataset(pd.DataFrame(rows))
+    samples = tmp_path / "gen"
+    samples.mkdir()
+    for i in range(4):
+        np.save(samples / f"03001627-{i}-0.npy", cloud(rng, "chair"))
+    for i in range(3):
+        np.save(samples / f"04379243-{i}-0.npy", cloud(rng, "table"))
+    np.save(samples / "03001627_gen_skel_seed_0.npy", rng.normal(size=(N, 3)))  # a skeleton, not a sample
+    trimesh.creation.box(extents=(0.1, 0.8, 0.3)).export(samples / "04379243-9-0.ply")  # a mesh sample
+    return ds, samples
+
+
+def cfg(samples, cats, **kw):
+    logs = []
+    c = GenConfig(samples=samples, ref=None, categories=cats, log=logs.append, kid_subsets=5, **kw)
+    return c, logs
+
+
+def test_two_categories_by_prefix(fake):
+    ds, samples = fake
+    c, logs = cfg(samples, ["chair", "04379243"], emd="exact")
+    res = score_generation(c, dataset=ds)
+    assert res["kind"] == "gen_results" and res["schema_version"] == 1 and res["method"] == "gen"
+    assert set(res["categories"]) == {"chair", "table"}
+    chair, table = res["categories"]["chair"], res["categories"]["table"]
+    assert chair["synset"] == "03001627" and table["synset"] == "04379243"
+    assert chair["counts"] == {"samples": 4, "references": 3, "points": N}
+    assert table["counts"]["samples"] == 4  # 3 clouds + the mesh, sampled to N points
+    assert "04379243-9-0.ply" in table["sample_files"] and not any("skel" in f for f in chair["sample_files"])
+    for c_ in (chair, table):
+        assert set(c_["metrics"]) == ALL
+        assert all(np.isfinite(v) for v in c_["metrics"].values())
+        for k in c_["metrics"]:
+            lookup(k)  # every key is a registered metric name
+        assert 0 < c_["details"]["emd"]["fraction_solved"] <= 1
+    assert res["features"]["name"] == "default" and len(res["features"]["hash"]) == 16
+    assert res["conventions"]["chamfer"] == "pointflow" and res["conventions"]["emd"] == "exact"
+    assert res["seeds"]["seed"] == 0 and res["timing"]["total_s"] > 0
+    assert any("3x the references" in w for w in res["warnings"])
+    json.dumps(res)  # serialisable
+
+
+def test_subfolders_and_single_category(fake, tmp_path):
+    ds, samples = fake
+    root = tmp_path / "by_cat"
+    (root / "chair").mkdir(parents=True)
+    for p in samples.glob("03001627-*.npy"):
+        (root / "chair" / p.name).write_bytes(p.read_bytes())
+    files = find_sample_files(root, "03001627", "chair", several=True)
+    assert len(files) == 4
+    c, _ = cfg(root, ["chair"], emd="none")
+    res = score_generation(c, dataset=ds)
+    assert "mmd_emd" not in res["categories"]["chair"]["metrics"]
+    assert res["categories"]["chair"]["metrics"]["cov_cd"] > 0
+
+
+def test_deterministic(fake):
+    ds, samples = fake
+    a = score_generation(cfg(samples, ["table"], emd="none")[0], dataset=ds)
+    b = score_generation(cfg(samples, ["table"], emd="none")[0], dataset=ds)
+    assert a["categories"]["table"]["metrics"] == b["categories"]["table"]["metrics"]
+
+
+def test_errors(fake):
+    ds, samples = fake
+    with pytest.raises(ValueError, match="no references for category 'airplane'"):
+        score_generation(cfg(samples, ["airplane"])[0], dataset=ds)
+    with pytest.raises(ValueError, match="no sample files for category 'chair'"):
+        find_sample_files(_only(samples, "04379243"), "03001627", "chair", several=False)
+    with pytest.raises(ValueError, match="--samples folder does not exist"):
+        find_sample_files(samples / "nope", "03001627", "chair", several=False)
+    np.save(samples / "03001627-7-0.npy", np.zeros((N // 2, 3)) + np.arange(N // 2)[:, None] * 0.01)
+    with pytest.raises(ValueError, match="EMD needs every cloud to have the references' 64 points.*03001627-7-0.npy"):
+        score_generation(cfg(samples, ["chair"], emd="exact")[0], dataset=ds)
+    with pytest.raises(ValueError, match="--normalize must be one of"):
+        score_generation(cfg(samples, ["chair"], normalize="cube")[0], dataset=ds)
+
+
+def _only(samples, prefix):
+    d = samples.parent / f"only_{prefix}"
+    d.mkdir(exist_ok=True)
+    for p in samples.glob(f"{prefix}-*"):
+        (d / p.name).write_bytes(p.read_bytes())
+    return d
+
+
+@pytest.mark.shared
+def test_end_to_end_gem3d_outputs(shared_data, tmp_path, capsys):
+    """The 9 real GEM3D meshes against the ShapeNet fixtures, through preprocess and the CLI."""
+    from gem3d_bench.cli import main
+    from gem3d_bench.pipelines import run_preprocess
+
+    ds_dir = tmp_path / "sn"
+    run_preprocess({"dataset": {"kind": "shapenet", "root": str(shared_data / "shapenet/ShapeNetCore.v2")},
+                    "stages": {"load": {}, "normalize": {}, "surface": {"num_points": 512, "dense_points": 8000}},
+                    "runner": {"progress": False, "workers": 2}}, ds_dir, log=lambda m: None)
+    out = tmp_path / "res" / "gen.json"
+    rc = main(["score", "gen", "--samples", str(shared_data / "gem3d_outputs/generation"), "--ref", str(ds_dir),
+               "--category", "all", "--split", "all", "--emd", "exact", "--method", "GEM3D", "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    cat = res["categories"]["all"]
+    assert cat["counts"] == {"samples": 9, "references": 41, "points": 512}
+    assert set(cat["metrics"]) == ALL
+    assert all(np.isfinite(v) for v in cat["metrics"].values()), cat["metrics"]
+    assert res["method"] == "GEM3D" and res["conventions"]["frame"] == "unit_cube"
+    # one category with prefixed GEM3D file names: 3 chairs against the 11 fixture chairs
+    capsys.readouterr()
+    rc = main(["score", "gen", "--samples", str(shared_data / "gem3d_outputs/generation"), "--ref", str(ds_dir),
+               "--category", "chair", "--split", "all", "--emd", "none", "--json"])
+    assert rc == 0
+    chair = json.loads(capsys.readouterr().out)["categories"]["chair"]
+    assert chair["counts"]["samples"] == 3 and chair["counts"]["references"] == 11
+    # a category without references is a one-line user error
+    assert main(["score", "gen", "--samples", str(shared_data / "gem3d_outputs/generation"), "--ref",
+                 str(ds_dir), "--category", "lamp", "--split", "all", "--emd", "none"]) == 2
+
+
+def test_cli_user_errors(tmp_path, capsys):
+    from gem3d_bench.cli import main
+
+    base = ["score", "gen", "--samples", str(tmp_path), "--ref", str(tmp_path / "nope"), "--category", "chair"]
+    assert main(base + ["--features", "pointbert"]) == 2
+    assert "--pointbert-ckpt" in capsys.readouterr().err
+    assert main(base + ["--emd", "fast"]) == 2
+    assert "--emd must be one of" in capsys.readouterr().err
+    assert main(base) == 2
+    assert "dataset folder does not exist" in capsys.readouterr().err
