@@ -210,7 +210,7 @@ def demo_dataset(tmp_path_factory):
     procedural = pytest.importorskip("gem3d_bench.datasets.procedural")
     d = tmp_path_factory.mktemp("demo")
     meshes = procedural.make_demo_shapes(d / "meshes")
-    keep = {"torus_a", "double_torus", "plate_3holes", "capsule_a"}  # genus 1, 2, 3, 0; keeps the test quick
+    keep = {"torus_a", "double_torus", "plate_1holes", "plate_3holes", "capsule_a"}  # genus 1, 2, 1, 3, 0
     for p in meshes.rglob("*.ply"):
         if p.stem not in keep:
             p.unlink()
@@ -264,10 +264,8 @@ def test_report_from_a_preprocessed_dataset(demo_dataset, tmp_path):
 def test_report_from_real_score_outputs(demo_dataset, tmp_path):
     """``score recon`` / ``score gen`` outputs on the demo dataset → a per-category report.
 
-    Predictions are the dataset's own surface points plus noise, saved as ``<shape_id>.npy``;
-    skipped until the scoring commands exist.
+    Predictions are the dataset's own surface points plus noise, saved as ``<shape_id>.npy``.
     """
-    pytest.importorskip("gem3d_bench.cli.score_recon")
     from gem3d_bench import open_dataset
     from gem3d_bench.cli import main
 
@@ -289,27 +287,24 @@ def test_report_from_real_score_outputs(demo_dataset, tmp_path):
     doc = json.loads((rep / "report.json").read_text())
     rows = {r["label"]: r for r in doc["tables"][0]["rows"]}
     assert {"torus", "plate", "mean (all categories)"} <= set(rows)
-    cd = rows["mean (all categories)"]["cells"].get("chamfer_3ds2vs")
-    if cd is not None:  # less noise must score the lower Chamfer distance
-        assert cd["methods"]["Small"]["best"] and not cd["methods"]["Large"]["best"]
+    cd = rows["mean (all categories)"]["cells"]["chamfer_3ds2vs"]
+    # less noise must score the lower Chamfer distance
+    assert cd["methods"]["Small"]["best"] and not cd["methods"]["Large"]["best"]
     if browser.find_chromium() is not None:
         assert browser.render_check(rep / "report.html")["broken"] == 0
-    try:
-        import gem3d_bench.cli.score_gen  # noqa: F401
-    except ModuleNotFoundError:
-        return  # score gen not built yet
-    if True:
-        gen = []
-        for name, sigma in (("Small", 0.002), ("Large", 0.02)):
-            samples = tmp_path / f"gen_{name}"
-            samples.mkdir()
-            for i, pts in enumerate(df.loc[df["category"] == "plate", "surface_points"]):
-                np.save(samples / f"s{i}.npy", (pts + rng.normal(0, sigma, pts.shape)).astype(np.float32))
-            out = tmp_path / f"{name}_gen.json"
-            assert main(["score", "gen", "--samples", str(samples), "--ref", str(demo_dataset), "--category",
-                         "plate", "--out", str(out)]) == 0
-            gen.append(out)
-        assert main(["report", *map(str, gen), "--names", "Small,Large", "--out", str(tmp_path / "g"),
-                     "--format", "md,json", "--quiet"]) == 0
-        gdoc = json.loads((tmp_path / "g" / "report.json").read_text())
-        assert gdoc["tables"][0]["rows"][0]["label"] == "plate"
+    gen = []
+    for name, sigma in (("Small", 0.002), ("Large", 0.02)):
+        samples = tmp_path / f"gen_{name}"
+        samples.mkdir()
+        for i, pts in enumerate(df.loc[df["category"] == "plate", "surface_points"]):
+            np.save(samples / f"s{i}.npy", (pts + rng.normal(0, sigma, pts.shape)).astype(np.float32))
+        out = tmp_path / f"{name}_gen.json"
+        assert main(["score", "gen", "--samples", str(samples), "--ref", str(demo_dataset), "--category",
+                     "plate", "--split", "all", "--out", str(out)]) == 0
+        gen.append(out)
+    assert main(["report", *map(str, gen), "--names", "Small,Large", "--out", str(tmp_path / "g"),
+                 "--format", "md,json", "--quiet"]) == 0
+    gdoc = json.loads((tmp_path / "g" / "report.json").read_text())
+    assert gdoc["tables"][0]["rows"][0]["label"] == "plate"
+    mmd = gdoc["tables"][0]["rows"][0]["cells"]["mmd_cd"]["methods"]
+    assert mmd["Small"]["best"] and not mmd["Large"]["best"]
