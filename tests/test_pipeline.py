@@ -119,7 +119,9 @@ def test_changed_config_refused_unless_overwrite(demo_meshes, tmp_path):
 
 
 def test_timeout_memory_and_size_caps(demo_meshes, tmp_path):
-    s = run_preprocess(cfg_for(demo_meshes, workers=1, timeout=0.01), tmp_path / "t")
+    # a million surface samples per shape take well over 20 ms on any machine
+    slow = {**CHEAP_STAGES, "surface": {"num_points": 16, "dense_points": 1_000_000}}
+    s = run_preprocess(cfg_for(demo_meshes, stages=slow, workers=1, timeout=0.02), tmp_path / "t")
     assert s.failed == 13 and s.failed_by_stage == {"timeout": 13}
     f = gem3d_bench.open_dataset(tmp_path / "t").failures()
     assert f.message.str.contains("timeout").all() and (f.error_type == "Timeout").all()
