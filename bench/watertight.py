@@ -1,0 +1,238 @@
+"""Benchmark and quality figures of the watertighting kernel (issue #3).
+
+Usage: .venv/bin/python bench/watertight.py [--shared ../shared/data] [--resolution 256]
+       [--genus-resolutions 256,512] [--limit N] [--no-baselines]
+
+Prints, at the given resolution:
+* ShapeNet and Thingi10K fixtures that load: % watertight + winding consistent + positive volume,
+  seconds per mesh (median / max; wall and process CPU, the machine is shared), faces, mean
+  unsquared distance from 10k output samples to the input surface (in 1/256 of the cube side);
+* closed inputs with known genus (Thingi10K meshes whose metadata defines a genus, CAD parts),
+  clean and damaged (3% faces deleted, 3% flipped, 3% duplicated, seed 0): % genus kept, the
+  failures, and the mean distance to the input;
+* baselines timed in the same run: exact distances on the whole (cropped) grid with libigl's
+  AABB tree vs the narrow-band kernel; libigl's fast winding number on a coarse grid (scaled to
+  256^3); pymeshlab's quadric edge collapse vs the numba decimator on one marching-cubes mesh.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from gem3d_bench.geometry.io import MeshLoadError, load_mesh  # noqa: E402
+from gem3d_bench.geometry.normalize import apply, normalization  # noqa: E402
+from gem3d_bench.geometry.topology import mesh_topology  # noqa: E402
+from gem3d_bench.geometry.watertight import damage_mesh, decimate, make_watertight  # noqa: E402
+
+
+def _load_norm(path):
+    import trimesh
+
+    m = load_mesh(path)
+    c, s = normalization(m.vertices)
+    return trimesh.Trimesh(apply(m.vertices, c, s), m.faces, process=False, validate=False)
+
+
+def _dist_to(points, mesh):
+    import igl
+
+    d2, _, _ = igl.point_mesh_squared_distance(points, np.asarray(mesh.vertices, np.float64),
+                                               np.asarray(mesh.faces, np.int64))
+    return np.sqrt(np.maximum(d2, 0))
+
+
+def _one(mesh, resolution, seed=0):
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    out, info = make_watertight(mesh, resolution=resolution)
+    wall, cpu = time.perf_counter() - t_wall, time.process_time() - t_cpu
+    topo = mesh_topology(out, merge=False, speck_size=2.0 / resolution)
+    ok = bool(out.is_watertight and out.is_winding_consistent and out.volume > 0 and topo["is_vertex_manifold"])
+    rng = np.random.default_rng(seed)
+    from gem3d_bench.geometry.sampling import sample_surface
+
+    pts, _, _ = sample_surface(out, 10_000, rng)
+    cd = float(_dist_to(pts, mesh).mean())
+    return dict(ok=ok, wall=wall, cpu=cpu, faces=len(out.faces), genus=topo["genus"], cd=cd, info=info, out=out)
+
+
+def _summary(name, rows):
+    if not rows:
+        print(f"{name}: no meshes")
+        return
+    ok = np.array([r["ok"] for r in rows])
+    wall = np.array([r["wall"] for r in rows])
+    cpu = np.array([r["cpu"] for r in rows])
+    cd = np.array([r["cd"] for r in rows]) * 256
+    print(f"{name}: {len(rows)} meshes, watertight+consistent+manifold+positive volume {ok.mean() * 100:.1f}% | "
+          f"seconds wall median {np.median(wall):.3f} max {wall.max():.3f} | cpu median {np.median(cpu):.3f} "
+          f"max {cpu.max():.3f} | faces median {int(np.median([r['faces'] for r in rows]))} | "
+          f"mean dist to input {cd.mean():.3f}/256 (max {cd.max():.3f}/256)")
+    parts = ["t_prepare", "t_distance", "t_flood", "t_marching_cubes", "t_decimate"]
+    print("   median seconds per step: " + ", ".join(
+        f"{p[2:]} {np.median([r['info'][p] for r in rows]):.3f}" for p in parts))
+    bad = [r["name"] for r in rows if not r["ok"]]
+    if bad:
+        print("   not solid:", bad)
+
+
+def genus_cases(shared: Path):
+    import pandas as pd
+
+    cases = []
+    meta = shared / "thingi10k/metadata/geometry_data.csv"
+    if meta.is_file():
+        df = pd.read_csv(meta)
+        ok = ((df.num_connected_components == 1) & (df.num_boundary_edges == 0) & (df.vertex_manifold == 1)
+              & (df.euler_characteristic % 2 == 0))
+        gen = dict(zip(df.file_id[ok], (2 - df.euler_characteristic[ok]) // 2))
+        for p in sorted(glob.glob(str(shared / "thingi10k/raw_meshes/*.stl"))):
+            fid = int(Path(p).stem)
+            if fid in gen:
+                cases.append((p, int(gen[fid]), "thingi"))
+    for p in sorted(glob.glob(str(shared / "misc/cad/*"))):
+        t = mesh_topology(load_mesh(p))  # closed CAD parts: their genus is the surface's
+        if t["genus"] >= 0:
+            cases.append((p, t["genus"], "cad"))
+    return cases
+
+
+def bench_genus(shared, resolution):
+    cases = genus_cases(shared)
+    res = {False: [], True: []}
+    for p, g, kind in cases:
+        m = _load_norm(p)
+        for dmg in (False, True):
+            mesh = m
+            if dmg:
+                import trimesh
+
+                v, f = damage_mesh(m.vertices, m.faces, np.random.default_rng(0))
+                mesh = trimesh.Trimesh(v, f, process=False, validate=False)
+            r = _one(mesh, resolution)
+            r.update(name=os.path.basename(p), source_genus=g, kind=kind)
+            # distance to the *undamaged* input surface
+            from gem3d_bench.geometry.sampling import sample_surface
+
+            pts, _, _ = sample_surface(r["out"], 10_000, np.random.default_rng(1))
+            r["cd"] = float(_dist_to(pts, m).mean())
+            del r["out"]
+            res[dmg].append(r)
+    for dmg in (False, True):
+        rows = res[dmg]
+        kept = np.array([r["genus"] == r["source_genus"] for r in rows])
+        label = "damaged" if dmg else "clean"
+        print(f"[res {resolution}] genus kept ({label}): {kept.mean() * 100:.1f}% of {len(rows)} "
+              f"(thingi {np.mean([k for k, r in zip(kept, rows) if r['kind'] == 'thingi']) * 100:.1f}%, "
+              f"cad {np.mean([k for k, r in zip(kept, rows) if r['kind'] == 'cad']) * 100:.1f}%) | solid "
+              f"{np.mean([r['ok'] for r in rows]) * 100:.1f}% | mean dist to input "
+              f"{np.mean([r['cd'] for r in rows]) * 256:.3f}/256 (max {np.max([r['cd'] for r in rows]) * 256:.3f}/256)"
+              f" | cpu s median {np.median([r['cpu'] for r in rows]):.3f}")
+        for k, r in zip(kept, rows):
+            if not k:
+                print(f"    {r['name']}: source genus {r['source_genus']} -> {r['genus']}")
+
+
+def bench_baselines(shapenet_files, cad_file, resolution):
+    import igl
+
+    print("baselines (same run):")
+    # 1. exact distances on the whole cropped grid (libigl AABB) vs the narrow-band kernel
+    m = _load_norm(shapenet_files[0])
+    _, info = make_watertight(m, resolution=resolution)
+    shape = info["grid_shape"]
+    h = 1.0 / resolution
+    lo = np.floor((m.vertices.min(0) + 0.5) / h) - 4
+    axes = [(-0.5 + (lo[k] + np.arange(shape[k])) * h) for k in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    t = time.process_time()
+    igl.point_mesh_squared_distance(grid, np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
+    t_full = time.process_time() - t
+    t = time.process_time()
+    _, info2 = make_watertight(m, resolution=resolution)
+    print(f"  distance field on {shape} nodes: libigl AABB, every node {t_full:.2f} s cpu vs band kernel "
+          f"{info2['t_distance']:.3f} s wall ({t_full / max(info2['t_distance'], 1e-9):.0f}x)")
+    # 2. fast winding number on a coarse grid, scaled to a full 256^3
+    c = _load_norm(cad_file)
+    n = 64
+    ax = np.linspace(-0.5, 0.5, n)
+    q = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
+    t = time.process_time()
+    igl.fast_winding_number(np.asarray(c.vertices, np.float64), np.asarray(c.faces, np.int64), q)
+    t_w = time.process_time() - t
+    t = time.process_time()
+    out, info3 = make_watertight(c, resolution=resolution)
+    t_k = time.process_time() - t
+    print(f"  {os.path.basename(cad_file)}: igl fast winding number on {n}^3 {t_w:.2f} s cpu "
+          f"(≈ {t_w * (256 / n) ** 3:.1f} s at 256^3) vs whole watertighting {t_k:.2f} s cpu")
+    # 3. decimation: pymeshlab quadric edge collapse vs the numba decimator
+    big = None
+    for p in shapenet_files:
+        mm = _load_norm(p)
+        o, inf = make_watertight(mm, resolution=resolution, max_faces=None)
+        if len(o.faces) > 300_000:
+            big = o
+            break
+    if big is None:
+        print("  no marching-cubes mesh over 300k faces for the decimation baseline")
+        return
+    import pymeshlab
+
+    v, f = np.asarray(big.vertices), np.asarray(big.faces)
+    t = time.process_time()
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(v, f.astype(np.int32)))
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=200_000, preservetopology=True)
+    t_p = time.process_time() - t
+    t = time.process_time()
+    vd, fd, st = decimate(v, f, 200_000)
+    t_d = time.process_time() - t
+    print(f"  decimation {len(f)} -> 200000 faces: pymeshlab {t_p:.2f} s cpu vs numba {t_d:.2f} s cpu "
+          f"({t_p / t_d:.1f}x), status {st}, genus {mesh_topology((v, f), merge=False)['genus']} -> "
+          f"{mesh_topology((vd, fd), merge=False)['genus']}")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--shared", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
+    ap.add_argument("--resolution", type=int, default=256)
+    ap.add_argument("--genus-resolutions", default="256")
+    ap.add_argument("--limit", type=int, default=0, help="at most N meshes per dataset (0 = all)")
+    ap.add_argument("--no-baselines", action="store_true")
+    a = ap.parse_args()
+    shared = Path(a.shared)
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (shared machine: cpu seconds are "
+          "the steadier figure)")
+    sn = sorted(glob.glob(str(shared / "shapenet/ShapeNetCore.v2/*/*/models/model_normalized.obj")))
+    th = sorted(glob.glob(str(shared / "thingi10k/raw_meshes/*.stl")))
+    if a.limit:
+        sn, th = sn[:a.limit], th[:a.limit]
+    make_watertight(_load_norm(sn[0]) if sn else None, resolution=32)  # compile / load numba caches
+    for name, files in (("ShapeNet", sn), ("Thingi10K", th)):
+        rows, unreadable = [], 0
+        for p in files:
+            try:
+                m = _load_norm(p)
+            except (MeshLoadError, ValueError):
+                unreadable += 1
+                continue
+            r = _one(m, a.resolution)
+            del r["out"]
+            r["name"] = os.path.relpath(p, shared)
+            rows.append(r)
+        _summary(f"{name} (res {a.resolution}, {unreadable} did not load)", rows)
+    for res in [int(x) for x in a.genus_resolutions.split(",") if x]:
+        bench_genus(shared, res)
+    if not a.no_baselines and sn:
+        bench_baselines(sn, str(shared / "misc/cad/fixed_top.ply"), a.resolution)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,286 @@
+"""Combinatorial topology of triangle meshes: edges, boundary loops, components, Euler characteristic, genus.
+
+Conventions (what :func:`mesh_topology` reports):
+
+* Vertices at identical positions are merged first (``merge=True``), faces that repeat a
+  vertex index are dropped (they have no area and no topology).
+* An edge is *boundary* when one face uses it, *non-manifold* when three or more do. The
+  mesh is *closed* when every edge has exactly two faces (what trimesh calls watertight).
+* Components are sets of faces connected through shared edges (faces touching only at a
+  vertex are separate components, as if that pinch vertex were split).
+* ``euler`` is V - E + F of the kept faces (referenced vertices, unique edges).
+* ``genus`` is the total genus sum_i (2 - chi_i) / 2 over the kept components, where chi_i is
+  counted with pinch (non-manifold) vertices split into one vertex per fan of faces, so a closed
+  mesh with pinch vertices still gets the genus of the surface it describes. It is -1 when the
+  kept part is not closed, or a component is non-orientable (odd chi or no consistent orientation).
+* Specks: components whose bounding-box diagonal is below ``speck_size`` are dropped before
+  counting (marching cubes leaves such crumbs around tiny or fragmented input parts). The default
+  ``speck_size`` is ``speck_rel`` (1/128) times the longest side of the whole mesh's bounding box,
+  i.e. two voxels of a 256^3 grid over a mesh that fills the unit cube.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+DEFAULT_SPECK_REL = 1.0 / 128.0
+
+
+def _as_arrays(mesh_or_vf) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(mesh_or_vf, tuple):
+        v, f = mesh_or_vf
+    else:
+        v, f = mesh_or_vf.vertices, mesh_or_vf.faces
+    v = np.asarray(v, dtype=np.float64)
+    f = np.asarray(f)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
+    if f.size == 0:
+        f = f.reshape(0, 3)
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces must be an integer array of shape (F, 3), got {f.shape} {f.dtype}")
+    if len(f) and (f.min() < 0 or f.max() >= len(v)):
+        raise ValueError(f"faces index vertices outside [0, {len(v)}): range [{f.min()}, {f.max()}]")
+    return v, f.astype(np.int64)
+
+
+def merge_vertices(vertices: np.ndarray, faces: np.ndarray, *, rel_tol: float = 1e-9):
+    """Merge vertices that coincide up to ``rel_tol`` times the bounding box's longest side.
+
+    vertices : (V, 3) float ; faces : (F, 3) int ; rel_tol : 0 merges only exact duplicates
+
+    Coordinates are snapped to a grid of that spacing (STL exporters write one float per
+    corner, so copies of a vertex differ in the last bits). Returns vertices (V', 3) float64
+    (referenced ones only, original positions) and faces (F, 3) int64.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0:
+        return np.zeros((0, 3)), f.reshape(0, 3)
+    used = np.unique(f)
+    vu = v[used]
+    if rel_tol > 0:
+        lo = vu.min(axis=0)
+        step = rel_tol * max(float((vu.max(axis=0) - lo).max()), 1e-300)
+        key = np.round((vu - lo) / step).astype(np.int64)
+    else:
+        key = vu + 0.0  # -0.0 → 0.0
+    # one row key (view of 3 int64/float64 as bytes) keeps np.unique 1-d and fast
+    kv = np.ascontiguousarray(key).view(np.dtype((np.void, 24))).reshape(-1)
+    _, first, inv = np.unique(kv, return_index=True, return_inverse=True)
+    remap = np.full(len(v), -1, np.int64)
+    remap[used] = inv.reshape(-1)
+    return vu[first], remap[f]
+
+
+def drop_degenerate_faces(faces: np.ndarray) -> np.ndarray:
+    """faces : (F, 3) int → faces (F', 3) without the ones that repeat a vertex index."""
+    f = np.asarray(faces)
+    keep = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
+    return f[keep]
+
+
+def unique_faces(faces: np.ndarray) -> np.ndarray:
+    """faces : (F, 3) int → faces (F', 3): one face per vertex set (duplicates and flipped copies removed)."""
+    f = np.asarray(faces)
+    if len(f) == 0:
+        return f
+    s = np.sort(f, axis=1).astype(np.int64)
+    n = int(s.max()) + 1
+    if n < 2**21:  # one int64 key per face: much faster than np.unique(axis=0)
+        _, idx = np.unique((s[:, 0] * n + s[:, 1]) * n + s[:, 2], return_index=True)
+    else:
+        _, idx = np.unique(s, axis=0, return_index=True)
+    return f[np.sort(idx)]
+
+
+def edge_table(faces: np.ndarray):
+    """Unique undirected edges of a triangle list.
+
+    faces : (F, 3) int
+
+    Returns edges (E, 2) int64 (sorted pairs), face_edge (F, 3) int64 (edge of corner k = edge
+    (f[k], f[k+1])), counts (E,) int64 (faces per edge), forward (E,) int64 (how many faces
+    traverse the edge from its lower to its higher vertex).
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    d = np.stack([f, np.roll(f, -1, axis=1)], axis=2).reshape(-1, 2)  # directed (f[k], f[k+1])
+    s = np.sort(d, axis=1)
+    if len(s) == 0:
+        z = np.zeros(0, np.int64)
+        return np.zeros((0, 2), np.int64), np.zeros((0, 3), np.int64), z, z
+    n = int(s.max()) + 1
+    keys, inv, counts = np.unique(s[:, 0] * n + s[:, 1], return_inverse=True, return_counts=True)
+    edges = np.stack([keys // n, keys % n], axis=1)
+    inv = inv.reshape(-1)
+    forward = np.bincount(inv, weights=(d[:, 0] < d[:, 1]), minlength=len(edges)).astype(np.int64)
+    return edges, inv.reshape(-1, 3), counts.astype(np.int64), forward
+
+
+def face_components(faces: np.ndarray, face_edge: np.ndarray | None = None) -> tuple[int, np.ndarray]:
+    """Components of faces connected through shared edges.
+
+    faces : (F, 3) int ; face_edge : (F, 3) int64 from :func:`edge_table` (computed if None)
+
+    Returns (number of components, labels (F,) int64).
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0:
+        return 0, np.zeros(0, np.int64)
+    if face_edge is None:
+        _, face_edge, _, _ = edge_table(f)
+    n_f, n_e = len(f), int(face_edge.max()) + 1
+    # bipartite face–edge graph: faces sharing an edge end up in one component
+    rows = np.repeat(np.arange(n_f), 3)
+    g = coo_matrix((np.ones(3 * n_f, np.int8), (rows, n_f + face_edge.reshape(-1))), shape=(n_f + n_e,) * 2)
+    _, lab = connected_components(g, directed=False)
+    _, labels = np.unique(lab[:n_f], return_inverse=True)
+    return int(labels.max()) + 1, labels.reshape(-1).astype(np.int64)
+
+
+def boundary_components(faces: np.ndarray):
+    """Groups of boundary edges (edges with exactly one face) connected through shared vertices.
+
+    faces : (F, 3) int (merged vertices; duplicate faces should be removed first)
+
+    Returns a list of (k, 2) int64 arrays of directed boundary edges, as the faces traverse them
+    (a simple hole gives one closed loop; holes touching at a vertex form one group).
+    """
+    f = np.asarray(faces, dtype=np.int64)
+    edges, face_edge, counts, _ = edge_table(f)
+    bnd = counts == 1
+    if not bnd.any():
+        return []
+    d = np.stack([f, np.roll(f, -1, axis=1)], axis=2).reshape(-1, 2)
+    bd = d[bnd[face_edge.reshape(-1)]]
+    verts, inv = np.unique(bd, return_inverse=True)
+    inv = inv.reshape(-1, 2)
+    g = coo_matrix((np.ones(len(bd), np.int8), (inv[:, 0], inv[:, 1])), shape=(len(verts),) * 2)
+    _, lab = connected_components(g, directed=False)
+    comp = lab[inv[:, 0]]
+    order = np.argsort(comp, kind="stable")
+    splits = np.flatnonzero(np.diff(comp[order])) + 1
+    return [bd[idx] for idx in np.split(order, splits)]
+
+
+def _vertex_fans(faces: np.ndarray, face_edge: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Fan id per face corner (F, 3): corners of one vertex joined across manifold edges."""
+    f = faces
+    n_f = len(f)
+    corner = np.arange(3 * n_f).reshape(n_f, 3)
+    # each manifold edge (two faces) joins the corners of both its vertices across the two faces
+    e_flat = face_edge.reshape(-1)
+    manifold = counts[e_flat] == 2
+    idx = np.flatnonzero(manifold)
+    order = idx[np.argsort(e_flat[idx], kind="stable")]
+    first, second = order[0::2], order[1::2]
+    assert np.all(e_flat[first] == e_flat[second])
+    fa, ka = np.divmod(first, 3)
+    fb, kb = np.divmod(second, 3)
+    va0, va1 = f[fa, ka], f[fa, (ka + 1) % 3]
+    # corner of face b holding vertex va0 / va1 (edge of corner kb is (f[kb], f[kb+1]))
+    kb0 = np.where(f[fb, kb] == va0, kb, (kb + 1) % 3)
+    kb1 = np.where(f[fb, kb] == va1, kb, (kb + 1) % 3)
+    r = np.concatenate([corner[fa, ka], corner[fa, (ka + 1) % 3]])
+    c = np.concatenate([corner[fb, kb0], corner[fb, kb1]])
+    g = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(3 * n_f,) * 2)
+    _, lab = connected_components(g, directed=False)
+    return lab.reshape(n_f, 3)
+
+
+def _orientable(faces: np.ndarray, face_edge: np.ndarray, counts: np.ndarray, labels: np.ndarray, n_comp: int):
+    """Per-component orientability (n_comp,) bool via the orientation double cover."""
+    f = faces
+    n_f = len(f)
+    e_flat = face_edge.reshape(-1)
+    d0 = f.reshape(-1)
+    idx = np.flatnonzero(counts[e_flat] == 2)
+    order = idx[np.argsort(e_flat[idx], kind="stable")]
+    a, b = order[0::2], order[1::2]
+    # same start vertex on the shared edge = same direction = inconsistent orientation
+    same = d0[a] == d0[b]
+    fa, fb = a // 3, b // 3
+    # node f = face with its orientation, node f + n_f = face flipped
+    r = np.concatenate([fa, fa + n_f])
+    c = np.concatenate([np.where(same, fb + n_f, fb), np.where(same, fb, fb + n_f)])
+    g = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(2 * n_f,) * 2)
+    _, lab = connected_components(g, directed=False)
+    # orientable component: its faces and their flips fall into different cover components
+    bad = lab[:n_f] == lab[n_f:]
+    return np.bincount(labels, weights=bad, minlength=n_comp) == 0
+
+
+def mesh_topology(mesh, *, merge: bool = True, speck_size: float | None = None,
+                  speck_rel: float = DEFAULT_SPECK_REL) -> dict:
+    """Genus, Euler characteristic, components and closedness of a triangle mesh.
+
+    mesh : trimesh.Trimesh (or anything with ``vertices`` (V, 3) and ``faces`` (F, 3)), or a
+        ``(vertices, faces)`` tuple
+    merge : merge vertices with identical coordinates first (raw files repeat them per face)
+    speck_size : absolute bounding-box diagonal below which a component is dropped as a speck
+        (None → ``speck_rel`` × the longest side of the mesh's bounding box; 0 keeps all)
+
+    Returns a dict of python scalars: ``genus`` (total; -1 when not closed or non-orientable),
+    ``num_components`` and ``euler`` (of the kept components), ``num_specks``, ``is_watertight``
+    (every kept edge has exactly two faces), ``is_edge_manifold``, ``is_vertex_manifold``,
+    ``is_winding_consistent``, ``num_boundary_edges``, ``num_nonmanifold_edges``,
+    ``num_vertices``, ``num_faces``, ``component_genus`` (tuple, -1 per open component; sorted).
+    """
+    v, f = _as_arrays(mesh)
+    if speck_size is not None and speck_size < 0:
+        raise ValueError(f"speck_size must be >= 0, got {speck_size}")
+    if merge and len(f):
+        v, f = merge_vertices(v, f)
+    f = drop_degenerate_faces(f)
+    out = dict(genus=-1, num_components=0, euler=0, num_specks=0, is_watertight=False, is_edge_manifold=True,
+               is_vertex_manifold=True, is_winding_consistent=True, num_boundary_edges=0, num_nonmanifold_edges=0,
+               num_vertices=0, num_faces=0, component_genus=())
+    if len(f) == 0:
+        return out
+    n_comp, labels = face_components(f)
+    # bounding-box diagonal per component, vectorised over faces
+    tri = v[f]
+    lo = np.full((n_comp, 3), np.inf)
+    hi = np.full((n_comp, 3), -np.inf)
+    np.minimum.at(lo, labels, tri.min(axis=1))
+    np.maximum.at(hi, labels, tri.max(axis=1))
+    diag = np.linalg.norm(hi - lo, axis=1)
+    if speck_size is None:
+        speck_size = speck_rel * float((v[f].reshape(-1, 3).max(0) - v[f].reshape(-1, 3).min(0)).max())
+    keep_comp = diag >= speck_size
+    out["num_specks"] = int((~keep_comp).sum())
+    if not keep_comp.all():
+        f = f[keep_comp[labels]]
+        _, labels = np.unique(labels[keep_comp[labels]], return_inverse=True)
+        labels = labels.reshape(-1)
+        n_comp = int(keep_comp.sum())
+    if len(f) == 0:
+        return out
+    edges, face_edge, counts, forward = edge_table(f)
+    n_v = len(np.unique(f))
+    out.update(num_vertices=n_v, num_faces=len(f), num_components=n_comp,
+               euler=int(n_v - len(edges) + len(f)),
+               num_boundary_edges=int((counts == 1).sum()), num_nonmanifold_edges=int((counts > 2).sum()))
+    out["is_edge_manifold"] = out["num_nonmanifold_edges"] == 0
+    out["is_watertight"] = bool(np.all(counts == 2))
+    two = counts == 2
+    out["is_winding_consistent"] = bool(np.all(forward[two] == 1))
+    fans = _vertex_fans(f, face_edge, counts)
+    n_fans = len(np.unique(fans))
+    out["is_vertex_manifold"] = bool(n_fans == n_v) and out["is_edge_manifold"]
+    # per-component chi with pinch vertices split: fans - edges + faces
+    comp_faces = np.bincount(labels, minlength=n_comp)
+    edge_comp = np.zeros(len(edges), np.int64)
+    edge_comp[face_edge.reshape(-1)] = np.repeat(labels, 3)
+    comp_edges = np.bincount(edge_comp, minlength=n_comp)
+    fan_ids, fan_first = np.unique(fans.reshape(-1), return_index=True)
+    comp_fans = np.bincount(np.repeat(labels, 3)[fan_first], minlength=n_comp)
+    chi = comp_fans - comp_edges + comp_faces
+    comp_closed = np.bincount(edge_comp, weights=(counts != 2), minlength=n_comp) == 0
+    orientable = _orientable(f, face_edge, counts, labels, n_comp)
+    ok = comp_closed & orientable & (chi % 2 == 0)
+    g = np.where(ok, (2 - chi) // 2, -1)
+    out["component_genus"] = tuple(sorted(int(x) for x in g))
+    out["genus"] = int(g.sum()) if ok.all() else -1
+    return out

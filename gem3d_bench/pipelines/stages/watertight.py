@@ -1,0 +1,165 @@
+"""Stage ``watertight``: replace ``ctx.mesh`` by a solid, closed, manifold, outward-oriented mesh.
+
+``ctx.source_mesh`` keeps the normalised input; the quality figures compare the two:
+
+* ``chamfer_to_input_l1_mean`` — mean *unsquared* distance from ``quality_points`` uniform
+  samples of the watertight surface to the input surface (exact point–triangle distances);
+* ``chamfer_from_input_l1_mean`` — the same from input-surface samples to the watertight surface
+  (large where the input has internal faces that the solid swallows);
+* ``chamfer_l1_sym`` — the halved sum of the two;
+* ``dist_to_input_max`` — the largest of the watertight→input sample distances.
+
+Genus and component count are those of :func:`gem3d_bench.geometry.topology.mesh_topology`
+after dropping specks below ``speck_voxels`` voxels (bounding-box diagonal).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...geometry.sampling import sample_surface
+from ...geometry.topology import merge_vertices, mesh_topology
+from ...geometry.watertight import DEFAULT_RESOLUTION, decimate, make_watertight
+from ...store.schema import Column
+from ..stage import ShapeContext, StageError, StageSpec, register_stage
+
+
+@dataclass(frozen=True)
+class WatertightConfig:
+    resolution: int = DEFAULT_RESOLUTION  # grid cells across the frame's cube side
+    offset_voxels: float = 0.5  # surface offset in voxels; < 0.5 is experimental (see make_watertight)
+    keep_if_closed: bool = False  # keep inputs that are closed, manifold, oriented, self-intersection free
+    max_faces: int = 200_000  # decimate above (GEM3D: <= 200k faces)
+    speck_voxels: float = 2.0  # drop components with a bounding-box diagonal below this many voxels
+    hole_max_edges: int = 16  # patch boundary loops up to this many edges (0 = never) ...
+    hole_max_area_fraction: float = 0.1  # ... whose patch is at most this fraction of their component's area
+    quality_points: int = 10_000  # samples per direction for the distance figures
+
+    def __post_init__(self):
+        if self.resolution < 8:
+            raise ValueError(f"resolution must be >= 8, got {self.resolution}")
+        if not 0.1 <= self.offset_voxels <= 2.0:
+            raise ValueError(f"offset_voxels must be in [0.1, 2], got {self.offset_voxels}")
+        if self.max_faces < 4:
+            raise ValueError(f"max_faces must be >= 4, got {self.max_faces}")
+        if self.speck_voxels < 0:
+            raise ValueError(f"speck_voxels must be >= 0, got {self.speck_voxels}")
+        if self.hole_max_edges < 0 or not 0 <= self.hole_max_area_fraction <= 1:
+            raise ValueError(f"need hole_max_edges >= 0 and 0 <= hole_max_area_fraction <= 1, got "
+                             f"{self.hole_max_edges}, {self.hole_max_area_fraction}")
+        if self.quality_points < 1:
+            raise ValueError(f"quality_points must be >= 1, got {self.quality_points}")
+
+
+def _closed_clean(mesh) -> bool:
+    """Closed, edge/vertex-manifold, consistently oriented, positive volume and no self-intersections."""
+    import pymeshlab
+
+    t = mesh_topology(mesh, speck_size=0.0)
+    if not (t["is_watertight"] and t["is_vertex_manifold"] and t["is_winding_consistent"] and t["genus"] >= 0):
+        return False
+    if mesh.volume <= 0:
+        return False
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int32)))
+    ms.compute_selection_by_self_intersections_per_face()
+    return ms.current_mesh().selected_face_number() == 0
+
+
+def _distances(points: np.ndarray, mesh) -> np.ndarray:
+    import igl
+
+    d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(points, np.float64),
+                                               np.ascontiguousarray(mesh.vertices, np.float64),
+                                               np.ascontiguousarray(mesh.faces, np.int64))
+    return np.sqrt(np.maximum(d2, 0.0))
+
+
+def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
+    import trimesh
+
+    src = ctx.mesh
+    if src is None:
+        raise StageError("no mesh to watertight (load/normalize did not run)")
+    half = float(ctx.data.get("frame_half_extent", 0.5))
+    voxel = 2.0 * half / cfg.resolution
+    t0 = time.perf_counter()
+    kept = False
+    info = {"holes_patched": 0, "faces_marching_cubes": 0, "decimation": "none"}
+    if cfg.keep_if_closed and _closed_clean(src):
+        v, f = np.asarray(src.vertices, np.float64), np.asarray(src.faces, np.int64)
+        v, f = merge_vertices(v, f)
+        if len(f) > cfg.max_faces:
+            v, f, info["decimation"] = decimate(v, f, cfg.max_faces)
+        out = trimesh.Trimesh(v, f, process=False, validate=False)
+        kept = True
+    else:
+        try:
+            out, info = make_watertight(src, resolution=cfg.resolution, half_extent=half,
+                                        offset_voxels=cfg.offset_voxels, hole_max_edges=cfg.hole_max_edges,
+                                        hole_max_area_fraction=cfg.hole_max_area_fraction,
+                                        max_faces=cfg.max_faces, speck_voxels=cfg.speck_voxels)
+        except ValueError as e:
+            raise StageError(f"watertighting failed: {e}") from None
+    seconds = time.perf_counter() - t0
+    topo = mesh_topology(out, merge=False, speck_size=cfg.speck_voxels * voxel)
+    volume = float(out.volume)
+    if not (topo["is_watertight"] and topo["is_winding_consistent"] and volume > 0):
+        raise StageError(f"watertight result is not closed and outward oriented (watertight="
+                         f"{topo['is_watertight']}, consistent={topo['is_winding_consistent']}, volume={volume:.3g})")
+    rng = ctx.rng("watertight")
+    base = ctx.source_mesh if ctx.source_mesh is not None else src
+    try:
+        p_out, _, _ = sample_surface(out, cfg.quality_points, rng)
+        p_in, _, _ = sample_surface(base, cfg.quality_points, rng)
+    except ValueError as e:
+        raise StageError(f"cannot sample for quality figures: {e}") from None
+    d_to = _distances(p_out, base)
+    d_from = _distances(p_in, out)
+    ctx.mesh = out
+    r = ctx.row
+    r["mesh_vertices"] = np.asarray(out.vertices, dtype=np.float32)
+    r["mesh_faces"] = np.asarray(out.faces, dtype=np.int32)
+    r["watertight_genus"] = int(topo["genus"])
+    r["watertight_num_components"] = int(topo["num_components"])
+    r["watertight_num_specks"] = int(topo["num_specks"])
+    r["volume"] = volume
+    r["mesh_area"] = float(out.area)
+    r["chamfer_to_input_l1_mean"] = float(d_to.mean())
+    r["chamfer_from_input_l1_mean"] = float(d_from.mean())
+    r["chamfer_l1_sym"] = 0.5 * float(d_to.mean() + d_from.mean())
+    r["dist_to_input_max"] = float(d_to.max())
+    r["watertight_kept_input"] = kept
+    r["watertight_holes_patched"] = int(info["holes_patched"])
+    r["watertight_mc_faces"] = int(info["faces_marching_cubes"])
+    r["watertight_decimation"] = str(info["decimation"])
+    r["watertight_seconds"] = float(seconds)
+
+
+def columns(cfg: WatertightConfig) -> list[Column]:
+    return [
+        Column("mesh_vertices", "float32", (-1, 3), doc="watertight mesh vertices (normalised frame)"),
+        Column("mesh_faces", "int32", (-1, 3), doc="watertight mesh triangles, outward oriented"),
+        Column("watertight_genus", "int64", doc="total genus of the watertight mesh (specks dropped)"),
+        Column("watertight_num_components", "int64", doc="components of the watertight mesh (specks dropped)"),
+        Column("watertight_num_specks", "int64", doc="components below speck_voxels ignored by the counts"),
+        Column("volume", "float64", doc="enclosed volume of the watertight mesh (frame units³)"),
+        Column("mesh_area", "float64", doc="surface area of the watertight mesh (frame units²)"),
+        Column("chamfer_to_input_l1_mean", "float64",
+               doc="mean unsquared distance, watertight-surface samples → input surface"),
+        Column("chamfer_from_input_l1_mean", "float64",
+               doc="mean unsquared distance, input-surface samples → watertight surface"),
+        Column("chamfer_l1_sym", "float64", doc="(chamfer_to_input_l1_mean + chamfer_from_input_l1_mean) / 2"),
+        Column("dist_to_input_max", "float64", doc="max distance, watertight-surface samples → input surface"),
+        Column("watertight_kept_input", "bool", doc="keep_if_closed kept the input mesh as it was"),
+        Column("watertight_holes_patched", "int64", doc="small boundary loops patched before the distance field"),
+        Column("watertight_mc_faces", "int64", doc="marching-cubes faces before decimation"),
+        Column("watertight_decimation", "string", doc="none | ok | partial | skipped"),
+        Column("watertight_seconds", "float64", doc="wall seconds of the watertighting kernel"),
+    ]
+
+
+register_stage(StageSpec("watertight", WatertightConfig, run, columns,
+                         doc="solid watertight mesh: narrow-band distance, flood fill, marching cubes, decimation"))
