@@ -15,10 +15,19 @@ def naive_fps(p, k, start):
     return np.array(chosen)
 
 
-@pytest.mark.parametrize("n,k,start", [(50, 10, 0), (1000, 128, 17), (3000, 3000, 5)])
+@pytest.mark.parametrize("n,k,start", [(50, 10, 0), (1000, 128, 17), (3000, 3000, 5), (20000, 300, 3)])
 def test_fps_matches_naive(n, k, start):
     p = np.random.default_rng(n).random((n, 3))
     np.testing.assert_array_equal(farthest_point_sample(p, k, start=start), naive_fps(p, k, start))
+
+
+def test_bucket_fps_matches_naive_on_surface_with_ties():
+    # a surface sample (the real use) and a lattice full of exact distance ties
+    pts = sample_surface(trimesh.creation.torus(0.3, 0.08), 12000, np.random.default_rng(1))[0]
+    np.testing.assert_array_equal(farthest_point_sample(pts, 400, start=11), naive_fps(pts, 400, 11))
+    g = np.stack(np.meshgrid(*[np.arange(17.0)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    assert len(g) >= 4096  # takes the bucket path
+    np.testing.assert_array_equal(farthest_point_sample(g, 200, start=0), naive_fps(g, 200, 0))
 
 
 def test_fps_indices_distinct_and_cover():

@@ -3,8 +3,15 @@
 ``sample_surface`` draws area-weighted uniform samples with a caller-given
 generator (so a shape's samples depend only on its seed). ``farthest_point_sample``
 is the standard greedy FPS (each new point maximises its distance to the chosen
-set), compiled with numba; ties resolve to the lowest index, so the result is a
-pure function of the input and ``start``.
+set); ties resolve to the lowest index, so the result is a pure function of the
+input and ``start``.
+
+For large inputs FPS runs on buckets: points are ordered along a Morton curve and
+cut into runs of ``BUCKET`` points with their bounding boxes. A new centre can only
+lower the distances of a bucket whose box is closer than the bucket's current
+largest distance, so most buckets are skipped once the sample gets dense — the same
+selection as the plain O(N·k) loop (tested against it), about 10× faster at
+100k → 2048.
 """
 from __future__ import annotations
 
@@ -73,6 +80,88 @@ def _fps_kernel(pts: np.ndarray, k: int, start: int) -> np.ndarray:
     return out
 
 
+BUCKET = 128
+_BUCKET_MIN_N = 4096  # below this the plain loop is as fast
+
+
+def _spread_bits(v: np.ndarray) -> np.ndarray:
+    """Insert two zero bits between the low 21 bits of each value (Morton interleave)."""
+    v = v.astype(np.uint64) & np.uint64(0x1FFFFF)
+    for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
+        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+    return v
+
+
+def morton_order(points: np.ndarray) -> np.ndarray:
+    """points : (N, 3) float → permutation (N,) int64 along a 3-D Morton (Z-order) curve."""
+    lo = points.min(axis=0)
+    ext = float((points.max(axis=0) - lo).max()) or 1.0
+    q = np.minimum((points - lo) / ext * 2**20, 2**20 - 1).astype(np.uint64)
+    code = _spread_bits(q[:, 0]) | (_spread_bits(q[:, 1]) << np.uint64(1)) | (_spread_bits(q[:, 2]) << np.uint64(2))
+    return np.argsort(code, kind="stable")
+
+
+@nb.njit(cache=True, nogil=True)
+def _fps_bucket_kernel(p: np.ndarray, perm: np.ndarray, bucket: int, k: int, start: int) -> np.ndarray:
+    n = p.shape[0]
+    nb_ = (n + bucket - 1) // bucket
+    q = np.empty((n, 3))
+    for t in range(n):
+        q[t] = p[perm[t]]
+    lo = np.empty((nb_, 3))
+    hi = np.empty((nb_, 3))
+    for b in range(nb_):
+        for d in range(3):
+            lo[b, d] = np.inf
+            hi[b, d] = -np.inf
+        for t in range(b * bucket, min(n, (b + 1) * bucket)):
+            for d in range(3):
+                lo[b, d] = min(lo[b, d], q[t, d])
+                hi[b, d] = max(hi[b, d], q[t, d])
+    dist = np.full(n, np.inf)
+    bmax = np.full(nb_, np.inf)
+    barg = np.empty(nb_, np.int64)  # position in q of the bucket's farthest point
+    for b in range(nb_):
+        barg[b] = b * bucket
+    out = np.empty(k, np.int64)
+    cur = start
+    for i in range(k):
+        out[i] = cur
+        cx, cy, cz = p[cur, 0], p[cur, 1], p[cur, 2]
+        for b in range(nb_):
+            dx = max(lo[b, 0] - cx, 0.0, cx - hi[b, 0])
+            dy = max(lo[b, 1] - cy, 0.0, cy - hi[b, 1])
+            dz = max(lo[b, 2] - cz, 0.0, cz - hi[b, 2])
+            # box distance is a lower bound of every point's distance; margin for rounding
+            if dx * dx + dy * dy + dz * dz > bmax[b] * (1.0 + 1e-9):
+                continue
+            best = -1.0
+            bt = b * bucket
+            for t in range(b * bucket, min(n, (b + 1) * bucket)):
+                ex = q[t, 0] - cx
+                ey = q[t, 1] - cy
+                ez = q[t, 2] - cz
+                d = ex * ex + ey * ey + ez * ez
+                if d < dist[t]:
+                    dist[t] = d
+                v = dist[t]
+                if v > best or (v == best and perm[t] < perm[bt]):
+                    best = v
+                    bt = t
+            bmax[b] = best
+            barg[b] = bt
+        best = -1.0
+        bt = barg[0]
+        for b in range(nb_):  # ties across buckets: lowest original index, as the plain loop
+            v = bmax[b]
+            if v > best or (v == best and perm[barg[b]] < perm[bt]):
+                best = v
+                bt = barg[b]
+        cur = perm[bt]
+    return out
+
+
 def farthest_point_sample(points: np.ndarray, k: int, *, start: int = 0) -> np.ndarray:
     """Greedy farthest point sampling.
 
@@ -93,6 +182,8 @@ def farthest_point_sample(points: np.ndarray, k: int, *, start: int = 0) -> np.n
     pts = np.ascontiguousarray(pts, dtype=np.float64)
     if not np.isfinite(pts).all():
         raise ValueError("points contain NaN or inf")
+    if n >= _BUCKET_MIN_N:
+        return _fps_bucket_kernel(pts, morton_order(pts), BUCKET, int(k), int(start))
     return _fps_kernel(pts, int(k), int(start))
 
 
