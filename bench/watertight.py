@@ -30,7 +30,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from gem3d_bench.geometry.io import MeshLoadError, load_mesh  # noqa: E402
 from gem3d_bench.geometry.normalize import apply, normalization  # noqa: E402
 from gem3d_bench.geometry.topology import mesh_topology  # noqa: E402
-from gem3d_bench.geometry.watertight import damage_mesh, decimate, make_watertight  # noqa: E402
+from gem3d_bench.geometry.decimate import decimate  # noqa: E402
+from gem3d_bench.geometry.distance import points_mesh_distance  # noqa: E402
+from gem3d_bench.geometry.watertight import damage_mesh, make_watertight  # noqa: E402
 
 
 def _load_norm(path):
@@ -59,8 +61,14 @@ def _one(mesh, resolution, seed=0):
     from gem3d_bench.geometry.sampling import sample_surface
 
     pts, _, _ = sample_surface(out, 10_000, rng)
-    cd = float(_dist_to(pts, mesh).mean())
-    return dict(ok=ok, wall=wall, cpu=cpu, faces=len(out.faces), genus=topo["genus"], cd=cd, info=info, out=out)
+    p_in, _, _ = sample_surface(mesh, 10_000, rng)
+    t = time.perf_counter()  # the stage's two distance columns: output→input and input→output
+    d_to = points_mesh_distance(pts, mesh.vertices, mesh.faces)
+    points_mesh_distance(p_in, out.vertices, out.faces)
+    t_cols = time.perf_counter() - t
+    cd = float(d_to.mean())
+    return dict(ok=ok, wall=wall, cpu=cpu, faces=len(out.faces), genus=topo["genus"], cd=cd, info=info, out=out,
+                t_cols=t_cols)
 
 
 def _summary(name, rows):
@@ -75,6 +83,9 @@ def _summary(name, rows):
           f"seconds wall median {np.median(wall):.3f} max {wall.max():.3f} | cpu median {np.median(cpu):.3f} "
           f"max {cpu.max():.3f} | faces median {int(np.median([r['faces'] for r in rows]))} | "
           f"mean dist to input {cd.mean():.3f}/256 (max {cd.max():.3f}/256)")
+    print(f"   distance columns (2 x 10k samples, spatial hash): median {np.median([r['t_cols'] for r in rows]):.3f} s"
+          f" max {np.max([r['t_cols'] for r in rows]):.3f} s; closed inputs (offset 0.25): "
+          f"{np.mean([r['info'].get('input_closed', False) for r in rows]) * 100:.0f}%")
     parts = ["t_prepare", "t_distance", "t_flood", "t_marching_cubes", "t_decimate"]
     print("   median seconds per step: " + ", ".join(
         f"{p[2:]} {np.median([r['info'][p] for r in rows]):.3f}" for p in parts))
@@ -135,6 +146,10 @@ def bench_genus(shared, resolution):
               f"{np.mean([r['ok'] for r in rows]) * 100:.1f}% | mean dist to input "
               f"{np.mean([r['cd'] for r in rows]) * 256:.3f}/256 (max {np.max([r['cd'] for r in rows]) * 256:.3f}/256)"
               f" | cpu s median {np.median([r['cpu'] for r in rows]):.3f}")
+        nb = np.array([not r["name"].startswith("box.") for r in rows])
+        # box.STL: 10 closed parts touching along faces; its surface genus (21) is the sum over
+        # the parts, but their solid union has another genus (13): no solid output can keep 21
+        print(f"    without box.STL: {kept[nb].mean() * 100:.1f}% of {nb.sum()}")
         for k, r in zip(kept, rows):
             if not k:
                 print(f"    {r['name']}: source genus {r['source_genus']} -> {r['genus']}")

@@ -5,8 +5,9 @@ import pytest
 import trimesh
 
 from gem3d_bench.geometry.topology import mesh_topology
-from gem3d_bench.geometry.watertight import (band_distance, damage_mesh, decimate, make_watertight,
-                                             point_triangle_sq, points_triangles_sq)
+from gem3d_bench.geometry.decimate import decimate
+from gem3d_bench.geometry.distance import band_distance, point_triangle_sq, points_mesh_distance, points_triangles_sq
+from gem3d_bench.geometry.watertight import _simple_loops, damage_mesh, make_watertight
 
 RES = 96  # test grids: voxel 1/96 of the unit cube; every feature below is >= 6 voxels
 
@@ -91,6 +92,54 @@ def test_band_distance_matches_brute_force():
     assert inside.sum() > 100
     np.testing.assert_allclose(got[inside], ref[inside], rtol=1e-5, atol=1e-5)
     assert np.all(got[~inside] == np.float32(radius))
+
+
+def test_points_mesh_distance_matches_brute_force():
+    rng = np.random.default_rng(4)
+    m = _normalise(SHAPES["plate3"][0]())
+    big = np.array([[-2.0, -2, 0.3], [2, -2, 0.3], [0, 2, 0.3]])  # one huge triangle over many cells
+    v = np.concatenate([m.vertices, big])
+    f = np.concatenate([m.faces, [[len(m.vertices), len(m.vertices) + 1, len(m.vertices) + 2]]])
+    pts = np.concatenate([m.sample(300), rng.uniform(-1.5, 1.5, size=(300, 3))])  # on, near and far
+    got = points_mesh_distance(pts, v, f)
+    ref = np.sqrt(points_triangles_sq(pts, np.asarray(v, float)[f]))
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match=r"points must have shape \(P, 3\), got \(4,\)"):
+        points_mesh_distance(np.zeros(4), v, f)
+
+
+def test_simple_loops_split_bowtie_and_flipped():
+    # two triangular holes touching at vertex 0, one edge reversed (a flipped face next to it)
+    g = np.array([[1, 2], [0, 2], [0, 3], [3, 4], [4, 0], [0, 1]])
+    loops = _simple_loops(g)
+    assert sorted(sorted(np.unique(lp).tolist()) for lp in loops) == [[0, 1, 2], [0, 3, 4]]
+    assert sum(len(lp) for lp in loops) == len(g)
+
+
+def test_missing_big_triangle_is_patched():
+    # a 6-face bipyramid missing one face: the patch is a sixth of the area (above the area
+    # rule) but a three-edge loop is one missing triangle, so it is closed and genus 0 again
+    v = np.array([[0, 0, 0.4], [0, 0, -0.4], [0.4, 0, 0], [-0.2, 0.35, 0], [-0.2, -0.35, 0]], float)
+    f = np.array([[0, 2, 3], [0, 3, 4], [0, 4, 2], [1, 3, 2], [1, 4, 3], [1, 2, 4]])
+    out, info = make_watertight(trimesh.Trimesh(v, f[1:], process=False), resolution=RES)
+    assert info["holes_patched"] == 1 and info["input_closed"] and info["offset_voxels"] == 0.25
+    assert _check_solid(out)["genus"] == 0
+
+
+def test_auto_offset_by_closedness():
+    m = _normalise(SHAPES["torus"][0]())
+    _, info = make_watertight(m, resolution=RES)
+    assert info["input_closed"] and info["offset_voxels"] == 0.25
+    n = 10
+    u, w = np.meshgrid(np.linspace(-0.4, 0.4, n), np.linspace(-0.3, 0.3, n), indexing="ij")
+    idx = np.arange(n * n).reshape(n, n)
+    q = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+    sheet = trimesh.Trimesh(np.stack([u, w, 0 * u], -1).reshape(-1, 3),
+                            np.concatenate([q[:, [0, 1, 2]], q[:, [0, 2, 3]]]), process=False)
+    _, info = make_watertight(sheet, resolution=RES)
+    assert not info["input_closed"] and info["offset_voxels"] == 0.5 and info["holes_left_open"] == 1
+    with pytest.raises(ValueError, match="offset_voxels must be 'auto' or a number"):
+        make_watertight(m, offset_voxels="thin")
 
 
 def test_decimate_keeps_topology_and_shape():
@@ -279,7 +328,7 @@ def test_stage_writes_declared_columns():
     r = ctx.row
     assert r["watertight_genus"] == 1 and r["watertight_num_components"] == 1 and not r["watertight_kept_input"]
     assert r["mesh_vertices"].dtype == np.float32 and r["mesh_faces"].dtype == np.int32
-    assert 0.2 / RES < r["chamfer_to_input_l1_mean"] < 0.8 / RES  # the half-voxel offset
+    assert 0.1 / RES < r["chamfer_to_input_l1_mean"] < 0.5 / RES  # closed torus: the quarter-voxel offset
     assert r["chamfer_l1_sym"] == pytest.approx(0.5 * (r["chamfer_to_input_l1_mean"]
                                                        + r["chamfer_from_input_l1_mean"]))
     assert r["volume"] == pytest.approx(m.volume, rel=0.1)

@@ -6,14 +6,15 @@ Method (chosen by measurement, see ``bench/watertight.py``):
    (holes of at most ``hole_max_edges`` edges whose fan patch has at most
    ``hole_max_area_fraction`` of the area of the component around it). Patches only feed the
    distance field below; they close holes left by missing faces (Thingi10K defects), which a
-   distance band alone closes only when they are narrower than a voxel.
+   distance band alone closes only when they are narrower than a voxel. Holes touching at a
+   vertex are split into simple loops first (one fan each), and a three-edge loop (one
+   missing triangle) is always patched.
 2. Unsigned distance to the triangles on a grid of voxel size ``2 * half_extent / resolution``,
    cropped to the mesh's bounding box, evaluated exactly (point–triangle) only in a narrow band
    of ``offset + 1`` voxels around the surface (numba kernel, one pass over the triangles; per
    triangle only the grid columns along its dominant normal axis that the band can reach). The
    same pass marks the grid edges that cross a triangle.
-3. Flood fill from the grid border through nodes farther than ``offset`` (half a voxel by
-   default: then no 6-connected path of free nodes can cross a surface between grid points)
+3. Flood fill from the grid border through nodes farther than ``offset`` (at half a voxel: no 6-connected path of free nodes can cross a surface between grid points)
    and through edges that cross no triangle. Everything the fill does not reach is solid:
    closed parts become their volume, thin sheets become solids ``2 * offset`` thick, internal
    faces vanish, real handles stay open (down to about two voxels wide at the default offset).
@@ -25,7 +26,10 @@ Method (chosen by measurement, see ``bench/watertight.py``):
    collapse that keeps the topology (link condition), closedness and orientation (normal test);
    it is 5-10x faster than pymeshlab's filter on these meshes (``bench/watertight.py``).
 
-Offsets below half a voxel are experimental: see :func:`make_watertight`.
+The offset is chosen per shape (``offset_voxels="auto"``): a quarter voxel when the cleaned and
+patched input is closed (inside/outside well defined; keeps handles down to about one voxel),
+half a voxel otherwise (open shells would get spurious handles at thinner offsets). See
+:func:`make_watertight`.
 """
 from __future__ import annotations
 
@@ -35,220 +39,76 @@ import warnings
 import numba as nb
 import numpy as np
 
-from .topology import (boundary_components, drop_degenerate_faces, face_components, merge_vertices,
+from .decimate import decimate  # noqa: F401  (re-exported: the kernel's decimation step)
+from .topology import (boundary_components, drop_degenerate_faces, edge_table, face_components, merge_vertices,
                        unique_faces)
 
 DEFAULT_RESOLUTION = 256
+AUTO_CLOSED_OFFSET = 0.25  # offset (voxels) of "auto" when the patched input is closed ...
+AUTO_OPEN_OFFSET = 0.5  # ... and when it is not (see make_watertight)
 
 
-# ---------------------------------------------------------------------------------------------
-# exact point–triangle distance (numba)
-# ---------------------------------------------------------------------------------------------
-@nb.njit(cache=True, inline="always")
-def _seg_sq(px, py, pz, ax, ay, az, bx, by, bz):
-    """Squared distance from p to segment ab."""
-    ux, uy, uz = bx - ax, by - ay, bz - az
-    wx, wy, wz = px - ax, py - ay, pz - az
-    uu = ux * ux + uy * uy + uz * uz
-    t = 0.0
-    if uu > 0.0:
-        t = (wx * ux + wy * uy + wz * uz) / uu
-        t = min(max(t, 0.0), 1.0)
-    dx, dy, dz = wx - t * ux, wy - t * uy, wz - t * uz
-    return dx * dx + dy * dy + dz * dz
-
-
-@nb.njit(cache=True)
-def point_triangle_sq(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz):
-    """Squared distance from point p to triangle abc (float64 scalars), degenerate triangles included.
-
-    Classifies p by the triangle's Voronoi regions (vertices, edges, face) from the dot products
-    of p - a, p - b, p - c with the edge vectors ab, ac.
-    """
-    abx, aby, abz = bx - ax, by - ay, bz - az
-    acx, acy, acz = cx - ax, cy - ay, cz - az
-    nx = aby * acz - abz * acy
-    ny = abz * acx - abx * acz
-    nz = abx * acy - aby * acx
-    nn = nx * nx + ny * ny + nz * nz
-    ll = abx * abx + aby * aby + abz * abz + acx * acx + acy * acy + acz * acz
-    if nn <= 1e-24 * ll * ll or nn == 0.0:  # (near) zero area: nearest of the three edges
-        d = _seg_sq(px, py, pz, ax, ay, az, bx, by, bz)
-        d = min(d, _seg_sq(px, py, pz, bx, by, bz, cx, cy, cz))
-        return min(d, _seg_sq(px, py, pz, cx, cy, cz, ax, ay, az))
-    apx, apy, apz = px - ax, py - ay, pz - az
-    d1 = abx * apx + aby * apy + abz * apz
-    d2 = acx * apx + acy * apy + acz * apz
-    if d1 <= 0.0 and d2 <= 0.0:
-        qx, qy, qz = ax, ay, az
-    else:
-        bpx, bpy, bpz = px - bx, py - by, pz - bz
-        d3 = abx * bpx + aby * bpy + abz * bpz
-        d4 = acx * bpx + acy * bpy + acz * bpz
-        cpx, cpy, cpz = px - cx, py - cy, pz - cz
-        d5 = abx * cpx + aby * cpy + abz * cpz
-        d6 = acx * cpx + acy * cpy + acz * cpz
-        vc = d1 * d4 - d3 * d2
-        vb = d5 * d2 - d1 * d6
-        va = d3 * d6 - d5 * d4
-        if d3 >= 0.0 and d4 <= d3:
-            qx, qy, qz = bx, by, bz
-        elif d6 >= 0.0 and d5 <= d6:
-            qx, qy, qz = cx, cy, cz
-        elif vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
-            v = d1 / (d1 - d3)
-            qx, qy, qz = ax + v * abx, ay + v * aby, az + v * abz
-        elif vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
-            w = d2 / (d2 - d6)
-            qx, qy, qz = ax + w * acx, ay + w * acy, az + w * acz
-        elif va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
-            w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-            qx, qy, qz = bx + w * (cx - bx), by + w * (cy - by), bz + w * (cz - bz)
-        else:
-            inv = 1.0 / (va + vb + vc)
-            v = vb * inv
-            w = vc * inv
-            qx, qy, qz = ax + v * abx + w * acx, ay + v * aby + w * acy, az + v * abz + w * acz
-    dx, dy, dz = px - qx, py - qy, pz - qz
-    return dx * dx + dy * dy + dz * dz
-
-
-@nb.njit(cache=True)
-def points_triangles_sq(points, tris):
-    """Brute-force squared distance from each point to the nearest triangle.
-
-    points : (P, 3) float64 ; tris : (T, 3, 3) float64 → (P,) float64 (for tests and small inputs)
-    """
-    out = np.empty(points.shape[0])
-    for i in range(points.shape[0]):
-        best = np.inf
-        for t in range(tris.shape[0]):
-            d = point_triangle_sq(points[i, 0], points[i, 1], points[i, 2],
-                                  tris[t, 0, 0], tris[t, 0, 1], tris[t, 0, 2],
-                                  tris[t, 1, 0], tris[t, 1, 1], tris[t, 1, 2],
-                                  tris[t, 2, 0], tris[t, 2, 1], tris[t, 2, 2])
-            best = min(best, d)
-        out[i] = best
-    return out
-
-
-@nb.njit(cache=True, inline="always")
-def _edge_hits(q0, q1, q2, k, a, b, c, nrm):
-    """Whether the grid edge from node q to q + e_k meets triangle abc (boundary inclusive)."""
-    if nrm[k] == 0.0:
-        return False  # edge parallel to the plane: it cannot cross the surface
-    q = (q0, q1, q2)
-    t = (nrm[0] * (a[0] - q0) + nrm[1] * (a[1] - q1) + nrm[2] * (a[2] - q2)) / nrm[k]
-    if t < -1e-9 or t > 1.0 + 1e-9:
-        return False
-    u = (k + 1) % 3
-    v = (k + 2) % 3
-    pu, pv = q[u], q[v]  # the edge's (u, v) are constant
-    # signed areas in the (u, v) projection, all of one sign (or zero) ⇔ inside
-    w0 = (b[u] - a[u]) * (pv - a[v]) - (b[v] - a[v]) * (pu - a[u])
-    w1 = (c[u] - b[u]) * (pv - b[v]) - (c[v] - b[v]) * (pu - b[u])
-    w2 = (a[u] - c[u]) * (pv - c[v]) - (a[v] - c[v]) * (pu - c[u])
-    tol = 1e-9 * (abs(nrm[k]) + 1e-300)
-    return (w0 >= -tol and w1 >= -tol and w2 >= -tol) or (w0 <= tol and w1 <= tol and w2 <= tol)
-
-
-@nb.njit(cache=True)
-def _band_sq_kernel(tris, radius, out, blocked, want_blocked):
-    """Min squared distance (grid units) to the triangles, written where it is below radius².
-
-    tris : (T, 3, 3) float64 in grid-index coordinates; out : (n0, n1, n2) float32, pre-filled
-    with radius² (anything farther stays there); blocked : (n0, n1, n2) uint8, bit k set when
-    the edge from the node to its +k neighbour crosses a triangle.
-    """
-    n = out.shape
-    r2 = radius * radius
-    q = np.empty(3, np.int64)
-    for t in range(tris.shape[0]):
-        a = tris[t, 0]
-        b = tris[t, 1]
-        c = tris[t, 2]
-        lo = np.empty(3, np.int64)
-        hi = np.empty(3, np.int64)
-        for k in range(3):
-            mn = min(a[k], b[k], c[k]) - radius
-            mx = max(a[k], b[k], c[k]) + radius
-            lo[k] = max(0, int(np.ceil(mn)))
-            hi[k] = min(n[k] - 1, int(np.floor(mx)))
-        if lo[0] > hi[0] or lo[1] > hi[1] or lo[2] > hi[2]:
-            continue
-        ex = np.array([b[0] - a[0], b[1] - a[1], b[2] - a[2]])
-        ey = np.array([c[0] - a[0], c[1] - a[1], c[2] - a[2]])
-        nrm = np.array([ex[1] * ey[2] - ex[2] * ey[1], ex[2] * ey[0] - ex[0] * ey[2], ex[0] * ey[1] - ex[1] * ey[0]])
-        nl = np.sqrt(nrm[0] ** 2 + nrm[1] ** 2 + nrm[2] ** 2)
-        # dominant normal axis k: along it the band is a short interval per (u, v) column
-        k = 0
-        if abs(nrm[1]) > abs(nrm[k]):
-            k = 1
-        if abs(nrm[2]) > abs(nrm[k]):
-            k = 2
-        u = (k + 1) % 3
-        v = (k + 2) % 3
-        use_plane = nl > 1e-9 * (ex @ ex + ey @ ey) and nl > 0.0
-        if use_plane:
-            nk = nrm[k] / nl
-            nu = nrm[u] / nl
-            nv = nrm[v] / nl
-            half = radius / abs(nk)
-        for iu in range(lo[u], hi[u] + 1):
-            for iv in range(lo[v], hi[v] + 1):
-                k0, k1 = lo[k], hi[k]
-                if use_plane:
-                    zc = a[k] - (nu * (iu - a[u]) + nv * (iv - a[v])) / nk
-                    k0 = max(k0, int(np.ceil(zc - half)))
-                    k1 = min(k1, int(np.floor(zc + half)))
-                q[u] = iu
-                q[v] = iv
-                for ik in range(k0, k1 + 1):
-                    q[k] = ik
-                    d = point_triangle_sq(q[0] * 1.0, q[1] * 1.0, q[2] * 1.0, a[0], a[1], a[2],
-                                          b[0], b[1], b[2], c[0], c[1], c[2])
-                    if d < r2 and d < out[q[0], q[1], q[2]]:
-                        out[q[0], q[1], q[2]] = d
-                    if want_blocked and d <= 1.0 and use_plane:  # only nodes within an edge length
-                        for e in range(3):
-                            if q[e] + 1 < n[e] and _edge_hits(q[0] * 1.0, q[1] * 1.0, q[2] * 1.0, e, a, b, c, nrm):
-                                blocked[q[0], q[1], q[2]] |= np.uint8(1 << e)
-
-
-def band_distance(tris_grid: np.ndarray, shape: tuple[int, int, int], radius: float, *,
-                  return_blocked: bool = False):
-    """Unsigned distance (grid units) to triangles, exact below ``radius``, ``radius`` elsewhere.
-
-    tris_grid : (T, 3, 3) float64 triangles in grid-index coordinates
-    shape : grid shape (n0, n1, n2); node (i, j, k) sits at index coordinates (i, j, k)
-
-    Returns (n0, n1, n2) float32, and with ``return_blocked`` also (n0, n1, n2) uint8 whose bit k
-    says that the grid edge from the node to its +k neighbour crosses a triangle (zero-area
-    triangles are ignored there).
-    """
-    out = np.full(shape, np.float32(radius * radius), dtype=np.float32)
-    blocked = np.zeros(shape if return_blocked else (1, 1, 1), np.uint8)
-    _band_sq_kernel(np.ascontiguousarray(tris_grid, dtype=np.float64), float(radius), out, blocked,
-                    bool(return_blocked))
-    np.sqrt(out, out=out)
-    return (out, blocked) if return_blocked else out
+from .distance import band_distance, points_mesh_distance  # noqa: F401  (points_mesh_distance re-exported)
 
 
 # ---------------------------------------------------------------------------------------------
 # preprocessing: clean faces, patch small holes
 # ---------------------------------------------------------------------------------------------
+def _simple_loops(g: np.ndarray) -> list[np.ndarray]:
+    """Split a boundary group (k, 2) int64 of edges into simple closed loops.
+
+    Holes that touch at a vertex form one group; a fan over the whole group would span the gap
+    between them (a membrane across the solid or the outside), so each loop gets its own fan.
+    Walks the edges undirected (flipped faces make the directions around a hole disagree) and
+    cuts off a loop whenever the walk revisits a vertex. Every vertex of a boundary has even
+    degree, so every edge ends up in a loop.
+    """
+    inc: dict[int, list[int]] = {}
+    for i, (a, b) in enumerate(g):
+        inc.setdefault(int(a), []).append(i)
+        inc.setdefault(int(b), []).append(i)
+    used = np.zeros(len(g), bool)
+    loops = []
+    for start in range(len(g)):
+        if used[start]:
+            continue
+        cur = int(g[start, 0])
+        path, pos = [], {cur: 0}
+        while True:
+            while inc[cur] and used[inc[cur][-1]]:
+                inc[cur].pop()
+            if not inc[cur]:
+                break
+            e = inc[cur].pop()
+            used[e] = True
+            path.append(e)
+            nxt = int(g[e, 1]) if int(g[e, 0]) == cur else int(g[e, 0])
+            if nxt in pos:  # cycle: the edges walked since nxt was first reached
+                cut = pos[nxt]
+                loops.append(g[path[cut:]])
+                for e2 in path[cut:]:
+                    pos.pop(int(g[e2, 0]), None)
+                    pos.pop(int(g[e2, 1]), None)
+                path = path[:cut]
+            pos[nxt] = len(path)
+            cur = nxt
+    return loops
+
+
 def _hole_patches(v: np.ndarray, f: np.ndarray, max_edges: int, max_area_fraction: float):
-    """Fan patches (centroid + boundary edges) for the small boundary groups of a cleaned mesh.
+    """Fan patches (centroid + boundary edges) for the small boundary loops of a cleaned mesh.
 
     v : (V, 3) float64 ; f : (F, 3) int64 (merged, unique faces)
 
-    Returns patch triangles (P, 3, 3) float64 and the number of patched groups.
+    Returns patch triangles (P, 3, 3) float64, the number of patched loops and the number of
+    boundary loops (patched or not).
     """
-    if max_edges < 3 or len(f) == 0:
-        return np.zeros((0, 3, 3)), 0
-    groups = [g for g in boundary_components(f) if len(g) <= max_edges]
-    if not groups:
-        return np.zeros((0, 3, 3)), 0
+    groups = boundary_components(f) if len(f) else []
+    loops = [lp for g in groups for lp in (_simple_loops(g) if len(g) <= max_edges else [g])]
+    n_loops = len(loops)
+    small = [lp for lp in loops if len(lp) <= max_edges] if max_edges >= 3 else []
+    if not small:
+        return np.zeros((0, 3, 3)), 0, n_loops
     n_comp, labels = face_components(f)
     tri = v[f]
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
@@ -257,19 +117,31 @@ def _hole_patches(v: np.ndarray, f: np.ndarray, max_edges: int, max_area_fractio
     vert_comp = np.full(len(v), -1, np.int64)
     vert_comp[f.reshape(-1)] = np.repeat(labels, 3)
     patches = []
-    for g in groups:
-        c = v[np.unique(g)].mean(axis=0)
+    for g in small:
+        c = v[g[:, 0]].mean(axis=0)
         p = np.empty((len(g), 3, 3))
         p[:, 0] = c
         p[:, 1] = v[g[:, 1]]  # reversed edge direction orients the patch like the surrounding faces
         p[:, 2] = v[g[:, 0]]
         pa = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum()
         ca = comp_area[np.unique(vert_comp[g.reshape(-1)])].sum()
-        if pa <= max_area_fraction * ca:
+        # a three-edge loop is one missing triangle: the patch restores it exactly, whatever its
+        # size (unless it would be the whole component's mirror image)
+        if pa <= max_area_fraction * ca or (len(g) == 3 and pa < 0.999 * ca):
             patches.append(p)
     if not patches:
-        return np.zeros((0, 3, 3)), 0
-    return np.concatenate(patches), len(patches)
+        return np.zeros((0, 3, 3)), 0, n_loops
+    return np.concatenate(patches), len(patches), n_loops
+
+
+def _no_odd_interior_edges(f: np.ndarray) -> bool:
+    """f : (F, 3) int64 → no edge is used by 3, 5, ... faces (boundary edges, used once, are allowed).
+
+    With every boundary loop patched this means every edge of the patched input has an even
+    number of faces: inside and outside are well defined (a closed chain mod 2).
+    """
+    _, _, counts, _ = edge_table(f)
+    return not bool(np.any((counts % 2 == 1) & (counts > 1)))
 
 
 def _clean(vertices: np.ndarray, faces: np.ndarray):
@@ -426,313 +298,6 @@ def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0)
 
 
-def _is_closed_consistent(f: np.ndarray) -> bool:
-    """Closed, edge-manifold and consistently oriented ⇔ each directed edge occurs once, and so does its reverse."""
-    if len(f) == 0:
-        return False
-    f = np.asarray(f, dtype=np.int64)
-    n = int(f.max()) + 1
-    a, b = f.reshape(-1), np.roll(f, -1, axis=1).reshape(-1)
-    key = np.sort(a * n + b)
-    rkey = np.sort(b * n + a)
-    return bool(np.all(key[1:] != key[:-1]) and np.array_equal(key, rkey))
-
-
-# ---------------------------------------------------------------------------------------------
-# decimation: quadric edge collapse for closed manifold meshes (numba)
-# ---------------------------------------------------------------------------------------------
-@nb.njit(cache=True)
-def _collapse_cost(Q, V, u, v, w_len):
-    """Quadric cost and position of collapsing edge (u, v); regularised towards the midpoint.
-
-    ``w_len * length²`` is added so that flat regions (zero quadric error) collapse short edges
-    first instead of piling up fans of high valence.
-    """
-    q = np.empty(10)
-    for i in range(10):
-        q[i] = Q[u, i] + Q[v, i]
-    # q: (10,) upper triangle of the 4x4 quadric: a2 ab ac ad b2 bc bd c2 cd d2
-    mx, my, mz = 0.5 * (V[u, 0] + V[v, 0]), 0.5 * (V[u, 1] + V[v, 1]), 0.5 * (V[u, 2] + V[v, 2])
-    lam = 1e-3 * (q[0] + q[4] + q[7]) / 3.0 + 1e-300
-    a00, a01, a02, a11, a12, a22 = q[0] + lam, q[1], q[2], q[4] + lam, q[5], q[7] + lam
-    r0, r1, r2 = -q[3] + lam * mx, -q[6] + lam * my, -q[8] + lam * mz
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    if det > 0.0:
-        c11 = a00 * a22 - a02 * a02
-        c12 = a01 * a02 - a00 * a12
-        c22 = a00 * a11 - a01 * a01
-        px = (c00 * r0 + c01 * r1 + c02 * r2) / det
-        py = (c01 * r0 + c11 * r1 + c12 * r2) / det
-        pz = (c02 * r0 + c12 * r1 + c22 * r2) / det
-    else:
-        px, py, pz = mx, my, mz
-    cost = (q[0] * px * px + 2 * q[1] * px * py + 2 * q[2] * px * pz + 2 * q[3] * px + q[4] * py * py
-            + 2 * q[5] * py * pz + 2 * q[6] * py + q[7] * pz * pz + 2 * q[8] * pz + q[9])
-    ex, ey, ez = V[u, 0] - V[v, 0], V[u, 1] - V[v, 1], V[u, 2] - V[v, 2]
-    return max(cost, 0.0) + w_len * (ex * ex + ey * ey + ez * ez), px, py, pz
-
-
-@nb.njit(cache=True)
-def _gather(x, vhead, cnext, falive, buf):
-    """Live corners of vertex x into buf (dead ones are unlinked); -1 when buf is too small."""
-    cnt = 0
-    prev = -1
-    c = vhead[x]
-    while c != -1:
-        nxt = cnext[c]
-        if falive[c // 3]:
-            if cnt == buf.shape[0]:
-                return -1
-            buf[cnt] = c
-            cnt += 1
-            prev = c
-        elif prev == -1:
-            vhead[x] = nxt
-        else:
-            cnext[prev] = nxt
-        c = nxt
-    return cnt
-
-
-@nb.njit(cache=True)
-def _normal_ok(V, F, f, k, px, py, pz, min_cos):
-    """Whether moving corner k of face f to p keeps the face's normal within min_cos of the old one."""
-    a = F[f, k]
-    b = F[f, (k + 1) % 3]
-    c = F[f, (k + 2) % 3]
-    bx, by, bz = V[b, 0], V[b, 1], V[b, 2]
-    e2x, e2y, e2z = V[c, 0] - bx, V[c, 1] - by, V[c, 2] - bz
-    e1x, e1y, e1z = V[a, 0] - bx, V[a, 1] - by, V[a, 2] - bz  # old corner, relative to b
-    g1x, g1y, g1z = px - bx, py - by, pz - bz  # new corner
-    n0x, n0y, n0z = e2y * e1z - e2z * e1y, e2z * e1x - e2x * e1z, e2x * e1y - e2y * e1x
-    n1x, n1y, n1z = e2y * g1z - e2z * g1y, e2z * g1x - e2x * g1z, e2x * g1y - e2y * g1x
-    dot = n0x * n1x + n0y * n1y + n0z * n1z
-    return dot > min_cos * np.sqrt((n0x * n0x + n0y * n0y + n0z * n0z) * (n1x * n1x + n1y * n1y + n1z * n1z))
-
-
-@nb.njit(cache=True)
-def _qem_decimate(V, F, target, min_cos):
-    """Collapse edges (cheapest quadric error first) of a closed manifold mesh until target faces.
-
-    V : (n, 3) float64 (modified) ; F : (m, 3) int64 (modified). Returns falive (m,) bool, valive (n,) bool.
-    Topology is kept by the link condition (the two edge endpoints share exactly the two
-    opposite vertices, which must keep valence >= 3) and fold-overs are refused by a normal test.
-    """
-    n, m = V.shape[0], F.shape[0]
-    Q = np.zeros((n, 10))
-    total_area = 0.0
-    for f in range(m):
-        i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
-        e1x, e1y, e1z = V[i1, 0] - V[i0, 0], V[i1, 1] - V[i0, 1], V[i1, 2] - V[i0, 2]
-        e2x, e2y, e2z = V[i2, 0] - V[i0, 0], V[i2, 1] - V[i0, 1], V[i2, 2] - V[i0, 2]
-        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
-        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
-        if ln == 0.0:
-            continue
-        a, b, c = nx / ln, ny / ln, nz / ln
-        d = -(a * V[i0, 0] + b * V[i0, 1] + c * V[i0, 2])
-        w = 0.5 * ln  # area weight
-        total_area += w
-        for k in range(3):
-            x = F[f, k]
-            Q[x, 0] += w * a * a
-            Q[x, 1] += w * a * b
-            Q[x, 2] += w * a * c
-            Q[x, 3] += w * a * d
-            Q[x, 4] += w * b * b
-            Q[x, 5] += w * b * c
-            Q[x, 6] += w * b * d
-            Q[x, 7] += w * c * c
-            Q[x, 8] += w * c * d
-            Q[x, 9] += w * d * d
-    w_len = 0.01 * total_area / max(m, 1)
-    vhead = np.full(n, -1, np.int64)
-    cnext = np.full(3 * m, -1, np.int64)
-    val = np.zeros(n, np.int64)
-    for c in range(3 * m):
-        x = F[c // 3, c % 3]
-        cnext[c] = vhead[x]
-        vhead[x] = c
-        val[x] += 1
-    falive = np.ones(m, np.bool_)
-    valive = val > 0
-    stamp = np.zeros(n, np.int64)
-    mark = np.zeros(n, np.int64)
-    mark2 = np.zeros(n, np.int64)
-    token = 0
-    # heap of (cost, key), key = u << 40 | v << 16 | (stamp[u] + stamp[v]) & 0xFFFF: a stale key
-    # that happens to pass the stamp test only costs a collapse whose cost is recomputed anyway
-    cap = 2 * m + 64
-    hc = np.empty(cap)
-    hi = np.empty(cap, np.int64)
-    nh = 0
-    # initial edges: each directed edge (a, b) with a < b appears once in a closed oriented mesh
-    for f in range(m):
-        for k in range(3):
-            a, b = F[f, k], F[f, (k + 1) % 3]
-            if a < b:
-                cost, _, _, _ = _collapse_cost(Q, V, a, b, w_len)
-                hc[nh], hi[nh] = cost, (a << 40) | (b << 16)
-                nh += 1
-    for i in range(nh // 2 - 1, -1, -1):  # heapify
-        j = i
-        while True:
-            l = 2 * j + 1
-            if l >= nh:
-                break
-            r = l + 1
-            s = r if r < nh and hc[r] < hc[l] else l
-            if hc[s] >= hc[j]:
-                break
-            hc[j], hc[s] = hc[s], hc[j]
-            hi[j], hi[s] = hi[s], hi[j]
-            j = s
-    bufu = np.empty(256, np.int64)
-    bufv = np.empty(256, np.int64)
-    shared = np.empty(2, np.int64)
-    nf = m
-    while nf > target and nh > 0:
-        e = hi[0]
-        nh -= 1
-        hc[0], hi[0] = hc[nh], hi[nh]
-        j = 0
-        while True:  # sift down
-            l = 2 * j + 1
-            if l >= nh:
-                break
-            r = l + 1
-            s = r if r < nh and hc[r] < hc[l] else l
-            if hc[s] >= hc[j]:
-                break
-            hc[j], hc[s] = hc[s], hc[j]
-            hi[j], hi[s] = hi[s], hi[j]
-            j = s
-        u, v = e >> 40, (e >> 16) & 0xFFFFFF
-        if not (valive[u] and valive[v]) or ((stamp[u] + stamp[v]) & 0xFFFF) != (e & 0xFFFF):
-            continue  # stale entry
-        cu = _gather(u, vhead, cnext, falive, bufu)
-        cv = _gather(v, vhead, cnext, falive, bufv)
-        if cu < 0 or cv < 0:
-            continue
-        token += 1
-        for i in range(cu):
-            f = bufu[i] // 3
-            for k in range(3):
-                mark[F[f, k]] = token
-        ns = 0
-        common = 0
-        ok = True
-        for i in range(cv):
-            f = bufv[i] // 3
-            if F[f, 0] == u or F[f, 1] == u or F[f, 2] == u:
-                if ns == 2:
-                    ok = False
-                    break
-                shared[ns] = f
-                ns += 1
-            for k in range(3):
-                w = F[f, k]
-                if w != u and w != v and mark[w] == token and mark2[w] != token:
-                    mark2[w] = token
-                    common += 1
-                    if val[w] <= 3:
-                        ok = False
-        if not ok or ns != 2 or common != 2:
-            continue
-        cost, px, py, pz = _collapse_cost(Q, V, u, v, w_len)
-        for i in range(cu):
-            f = bufu[i] // 3
-            if f != shared[0] and f != shared[1] and not _normal_ok(V, F, f, bufu[i] % 3, px, py, pz, min_cos):
-                ok = False
-                break
-        if ok:
-            for i in range(cv):
-                f = bufv[i] // 3
-                if f != shared[0] and f != shared[1] and not _normal_ok(V, F, f, bufv[i] % 3, px, py, pz, min_cos):
-                    ok = False
-                    break
-        if not ok:
-            continue
-        # collapse v into u at p
-        for s_ in range(2):
-            f = shared[s_]
-            falive[f] = False
-            for k in range(3):
-                val[F[f, k]] -= 1
-        nf -= 2
-        last = -1
-        for i in range(cv):
-            c = bufv[i]
-            F[c // 3, c % 3] = u
-        c = vhead[v]
-        while c != -1:
-            last = c
-            c = cnext[c]
-        if last != -1:
-            cnext[last] = vhead[u]
-            vhead[u] = vhead[v]
-        vhead[v] = -1
-        val[u] += val[v]
-        val[v] = 0
-        valive[v] = False
-        V[u, 0], V[u, 1], V[u, 2] = px, py, pz
-        Q[u] += Q[v]
-        stamp[u] += 1
-        # new costs for the edges around u
-        cu = _gather(u, vhead, cnext, falive, bufu)
-        if cu < 0:
-            continue
-        if nh + cu + 2 > cap:  # grow the heap
-            cap = 2 * cap
-            hc2, hi2 = np.empty(cap), np.empty(cap, np.int64)
-            hc2[:nh], hi2[:nh] = hc[:nh], hi[:nh]
-            hc, hi = hc2, hi2
-        token += 1
-        for i in range(cu):
-            f = bufu[i] // 3
-            w = F[f, (bufu[i] % 3 + 1) % 3]  # each neighbour follows u in exactly one face
-            if mark[w] == token:
-                continue
-            mark[w] = token
-            cost, _, _, _ = _collapse_cost(Q, V, u, w, w_len)
-            j = nh
-            hc[j], hi[j] = cost, (u << 40) | (w << 16) | ((stamp[u] + stamp[w]) & 0xFFFF)
-            nh += 1
-            while j > 0:  # sift up
-                p = (j - 1) // 2
-                if hc[p] <= hc[j]:
-                    break
-                hc[j], hc[p] = hc[p], hc[j]
-                hi[j], hi[p] = hi[p], hi[j]
-                j = p
-    return falive, valive
-
-
-def decimate(v: np.ndarray, f: np.ndarray, max_faces: int, *, min_cos: float = 0.2):
-    """Quadric edge collapse to at most ``max_faces``, keeping topology, closedness and orientation.
-
-    v : (V, 3) float64 ; f : (F, 3) int64, closed, edge-manifold and consistently oriented
-
-    Returns vertices (V', 3) float64, faces (F', 3) int64 and a status: ``ok``, ``partial`` (no
-    more valid collapses before the target) or ``skipped`` (input not closed/consistent).
-    """
-    if not _is_closed_consistent(f) or len(v) >= 2**24:
-        return v, f, "skipped"
-    V = np.array(v, dtype=np.float64, order="C")
-    F = np.array(f, dtype=np.int64, order="C")
-    falive, _ = _qem_decimate(V, F, int(max_faces), float(min_cos))
-    F = F[falive]
-    used = np.zeros(len(V), bool)
-    used[F.reshape(-1)] = True
-    remap = np.cumsum(used) - 1
-    F = remap[F]
-    assert _is_closed_consistent(F)
-    return V[used], F, "ok" if len(F) <= max_faces else "partial"
-
-
 # ---------------------------------------------------------------------------------------------
 # the kernel
 # ---------------------------------------------------------------------------------------------
@@ -754,7 +319,7 @@ def _validate(mesh):
 
 
 def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: float = 0.5,
-                    offset_voxels: float = 0.5, hole_max_edges: int = 16, hole_max_area_fraction: float = 0.1,
+                    offset_voxels: float | str = "auto", hole_max_edges: int = 16, hole_max_area_fraction: float = 0.1,
                     max_faces: int | None = 200_000, speck_voxels: float = 2.0, max_grid_nodes: int = 80_000_000):
     """Solid watertight version of a mesh (see the module docstring for the method).
 
@@ -762,12 +327,15 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     resolution : grid cells across the frame's cube side (voxel = 2 * half_extent / resolution)
     half_extent : half side of the frame's cube (0.5 for [-0.5, 0.5]^3, 1.0 for [-1, 1]^3); only
         fixes the voxel size and grid alignment, the grid itself is cropped to the mesh
-    offset_voxels : surface offset in voxels, in [0.1, 2]. At 0.5 (default) and above every grid
-        edge that crosses the surface has an end inside the band, so the result is the plain
-        flood fill of the band. Below 0.5 (experimental) the fill is also stopped by the edges
-        that cross a triangle: closed parts keep holes down to about one voxel, sheets (both
-        sides outside) keep a half-voxel band; open shells (e.g. a closed mesh with a hole too
-        big to patch) can then get spurious handles — measured in bench/watertight.py.
+    offset_voxels : surface offset in voxels, in [0.1, 2], or ``"auto"`` (default): 0.25 when the
+        cleaned and patched input is closed (no boundary edge left, every edge used by an even
+        number of faces), 0.5 otherwise. At 0.5 and above every grid edge that crosses the
+        surface has an end inside the band, so the result is the plain flood fill of the band.
+        Below 0.5 the fill is also stopped by the grid edges that cross a triangle: closed parts
+        keep holes down to about one voxel wide (two at 0.5), sheets (both sides outside) keep a
+        half-voxel band; but open shells (a hole too big to patch) can get spurious handles
+        where the surface passes between grid nodes, hence the per-shape choice (measured in
+        bench/watertight.py). ``info["offset_voxels"]`` says which offset was used.
     hole_max_edges / hole_max_area_fraction : which boundary loops get patched (0 edges = none)
     max_faces : decimate above this many faces (None = never)
     speck_voxels : drop output components whose bounding-box diagonal is below this many voxels
@@ -779,7 +347,10 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
 
     if int(resolution) < 8:
         raise ValueError(f"resolution must be >= 8, got {resolution}")
-    if not 0.1 <= offset_voxels <= 2.0:
+    auto = isinstance(offset_voxels, str)
+    if auto and offset_voxels != "auto":
+        raise ValueError(f"offset_voxels must be 'auto' or a number in [0.1, 2], got {offset_voxels!r}")
+    if not auto and not 0.1 <= offset_voxels <= 2.0:
         raise ValueError(f"offset_voxels must be in [0.1, 2], got {offset_voxels}")
     if not half_extent > 0:
         raise ValueError(f"half_extent must be > 0, got {half_extent}")
@@ -791,8 +362,13 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     v, f = _clean(v_in, f_in)
     if len(f) == 0:
         raise ValueError("mesh has no non-degenerate faces")
-    patch, n_patched = _hole_patches(v, f, hole_max_edges, hole_max_area_fraction)
+    patch, n_patched, n_holes = _hole_patches(v, f, hole_max_edges, hole_max_area_fraction)
     info["holes_patched"] = n_patched
+    info["holes_left_open"] = n_holes - n_patched
+    if auto:
+        info["input_closed"] = n_holes == n_patched and _no_odd_interior_edges(f)
+        offset_voxels = AUTO_CLOSED_OFFSET if info["input_closed"] else AUTO_OPEN_OFFSET
+    info["offset_voxels"] = float(offset_voxels)
     h = 2.0 * half_extent / int(resolution)
     eps = offset_voxels  # grid units from here on
     radius = eps + 1.0 + 1e-3  # exact distances where a level crossing can involve the voxel

@@ -2,8 +2,10 @@
 
 ``ctx.source_mesh`` keeps the normalised input; the quality figures compare the two:
 
-* ``chamfer_to_input_l1_mean`` — mean *unsquared* distance from ``quality_points`` uniform
-  samples of the watertight surface to the input surface (exact point–triangle distances);
+* ``chamfer_to_input_l1_mean`` — mean *unsquared* distance from ``quality_points`` area-uniform
+  samples of the watertight surface to the input surface (the normalised input's triangles,
+  without the hole patches; exact point–triangle distances through a spatial hash of the
+  triangles, :func:`gem3d_bench.geometry.distance.points_mesh_distance`);
 * ``chamfer_from_input_l1_mean`` — the same from input-surface samples to the watertight surface
   (large where the input has internal faces that the solid swallows);
 * ``chamfer_l1_sym`` — the halved sum of the two;
@@ -21,7 +23,9 @@ import numpy as np
 
 from ...geometry.sampling import sample_surface
 from ...geometry.topology import merge_vertices, mesh_topology
-from ...geometry.watertight import DEFAULT_RESOLUTION, decimate, make_watertight
+from ...geometry.decimate import decimate
+from ...geometry.distance import points_mesh_distance
+from ...geometry.watertight import DEFAULT_RESOLUTION, make_watertight
 from ...store.schema import Column
 from ..stage import ShapeContext, StageError, StageSpec, register_stage
 
@@ -29,7 +33,7 @@ from ..stage import ShapeContext, StageError, StageSpec, register_stage
 @dataclass(frozen=True)
 class WatertightConfig:
     resolution: int = DEFAULT_RESOLUTION  # grid cells across the frame's cube side
-    offset_voxels: float = 0.5  # surface offset in voxels; < 0.5 is experimental (see make_watertight)
+    offset_voxels: float | str = "auto"  # voxels; "auto": 0.25 for closed inputs, else 0.5 (make_watertight)
     keep_if_closed: bool = False  # keep inputs that are closed, manifold, oriented, self-intersection free
     max_faces: int = 200_000  # decimate above (GEM3D: <= 200k faces)
     speck_voxels: float = 2.0  # drop components with a bounding-box diagonal below this many voxels
@@ -40,8 +44,9 @@ class WatertightConfig:
     def __post_init__(self):
         if self.resolution < 8:
             raise ValueError(f"resolution must be >= 8, got {self.resolution}")
-        if not 0.1 <= self.offset_voxels <= 2.0:
-            raise ValueError(f"offset_voxels must be in [0.1, 2], got {self.offset_voxels}")
+        if self.offset_voxels != "auto" and not (isinstance(self.offset_voxels, (int, float))
+                                                 and 0.1 <= self.offset_voxels <= 2.0):
+            raise ValueError(f"offset_voxels must be 'auto' or a number in [0.1, 2], got {self.offset_voxels!r}")
         if self.max_faces < 4:
             raise ValueError(f"max_faces must be >= 4, got {self.max_faces}")
         if self.speck_voxels < 0:
@@ -69,12 +74,8 @@ def _closed_clean(mesh) -> bool:
 
 
 def _distances(points: np.ndarray, mesh) -> np.ndarray:
-    import igl
-
-    d2, _, _ = igl.point_mesh_squared_distance(np.ascontiguousarray(points, np.float64),
-                                               np.ascontiguousarray(mesh.vertices, np.float64),
-                                               np.ascontiguousarray(mesh.faces, np.int64))
-    return np.sqrt(np.maximum(d2, 0.0))
+    """points : (P, 3) → (P,) float64 exact distance to the mesh's triangles (spatial hash, numba)."""
+    return points_mesh_distance(points, mesh.vertices, mesh.faces)
 
 
 def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:

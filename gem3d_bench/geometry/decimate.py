@@ -1,0 +1,320 @@
+"""Quadric edge-collapse decimation of closed, edge-manifold, consistently oriented triangle meshes.
+
+Garland–Heckbert quadrics (area weighted, plus a small edge-length term so that flat regions
+collapse short edges first), a binary heap of edge costs with lazy invalidation, and two
+guards per collapse: the link condition (the endpoints share exactly the two opposite
+vertices, which keep valence >= 3) keeps the topology and closedness, a normal test refuses
+fold-overs (so the orientation stays consistent). numba, single thread; 5-10x faster than
+pymeshlab's quadric filter on marching-cubes meshes (``bench/watertight.py``).
+"""
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+
+def is_closed_consistent(f: np.ndarray) -> bool:
+    """f : (F, 3) int → whether the mesh is closed, edge-manifold and consistently oriented.
+
+    That holds exactly when each directed edge occurs once and so does its reverse.
+    """
+    if len(f) == 0:
+        return False
+    f = np.asarray(f, dtype=np.int64)
+    n = int(f.max()) + 1
+    a, b = f.reshape(-1), np.roll(f, -1, axis=1).reshape(-1)
+    key = np.sort(a * n + b)
+    rkey = np.sort(b * n + a)
+    return bool(np.all(key[1:] != key[:-1]) and np.array_equal(key, rkey))
+
+
+@nb.njit(cache=True)
+def _collapse_cost(Q, V, u, v, w_len):
+    """Quadric cost and position of collapsing edge (u, v); regularised towards the midpoint.
+
+    ``w_len * length²`` is added so that flat regions (zero quadric error) collapse short edges
+    first instead of piling up fans of high valence.
+    """
+    q = np.empty(10)
+    for i in range(10):
+        q[i] = Q[u, i] + Q[v, i]
+    # q: (10,) upper triangle of the 4x4 quadric: a2 ab ac ad b2 bc bd c2 cd d2
+    mx, my, mz = 0.5 * (V[u, 0] + V[v, 0]), 0.5 * (V[u, 1] + V[v, 1]), 0.5 * (V[u, 2] + V[v, 2])
+    lam = 1e-3 * (q[0] + q[4] + q[7]) / 3.0 + 1e-300
+    a00, a01, a02, a11, a12, a22 = q[0] + lam, q[1], q[2], q[4] + lam, q[5], q[7] + lam
+    r0, r1, r2 = -q[3] + lam * mx, -q[6] + lam * my, -q[8] + lam * mz
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    if det > 0.0:
+        c11 = a00 * a22 - a02 * a02
+        c12 = a01 * a02 - a00 * a12
+        c22 = a00 * a11 - a01 * a01
+        px = (c00 * r0 + c01 * r1 + c02 * r2) / det
+        py = (c01 * r0 + c11 * r1 + c12 * r2) / det
+        pz = (c02 * r0 + c12 * r1 + c22 * r2) / det
+    else:
+        px, py, pz = mx, my, mz
+    cost = (q[0] * px * px + 2 * q[1] * px * py + 2 * q[2] * px * pz + 2 * q[3] * px + q[4] * py * py
+            + 2 * q[5] * py * pz + 2 * q[6] * py + q[7] * pz * pz + 2 * q[8] * pz + q[9])
+    ex, ey, ez = V[u, 0] - V[v, 0], V[u, 1] - V[v, 1], V[u, 2] - V[v, 2]
+    return max(cost, 0.0) + w_len * (ex * ex + ey * ey + ez * ez), px, py, pz
+
+
+@nb.njit(cache=True)
+def _gather(x, vhead, cnext, falive, buf):
+    """Live corners of vertex x into buf (dead ones are unlinked); -1 when buf is too small."""
+    cnt = 0
+    prev = -1
+    c = vhead[x]
+    while c != -1:
+        nxt = cnext[c]
+        if falive[c // 3]:
+            if cnt == buf.shape[0]:
+                return -1
+            buf[cnt] = c
+            cnt += 1
+            prev = c
+        elif prev == -1:
+            vhead[x] = nxt
+        else:
+            cnext[prev] = nxt
+        c = nxt
+    return cnt
+
+
+@nb.njit(cache=True)
+def _normal_ok(V, F, f, k, px, py, pz, min_cos):
+    """Whether moving corner k of face f to p keeps the face's normal within min_cos of the old one."""
+    a = F[f, k]
+    b = F[f, (k + 1) % 3]
+    c = F[f, (k + 2) % 3]
+    bx, by, bz = V[b, 0], V[b, 1], V[b, 2]
+    e2x, e2y, e2z = V[c, 0] - bx, V[c, 1] - by, V[c, 2] - bz
+    e1x, e1y, e1z = V[a, 0] - bx, V[a, 1] - by, V[a, 2] - bz  # old corner, relative to b
+    g1x, g1y, g1z = px - bx, py - by, pz - bz  # new corner
+    n0x, n0y, n0z = e2y * e1z - e2z * e1y, e2z * e1x - e2x * e1z, e2x * e1y - e2y * e1x
+    n1x, n1y, n1z = e2y * g1z - e2z * g1y, e2z * g1x - e2x * g1z, e2x * g1y - e2y * g1x
+    dot = n0x * n1x + n0y * n1y + n0z * n1z
+    return dot > min_cos * np.sqrt((n0x * n0x + n0y * n0y + n0z * n0z) * (n1x * n1x + n1y * n1y + n1z * n1z))
+
+
+@nb.njit(cache=True)
+def _qem_decimate(V, F, target, min_cos):
+    """Collapse edges (cheapest quadric error first) of a closed manifold mesh until target faces.
+
+    V : (n, 3) float64 (modified) ; F : (m, 3) int64 (modified). Returns falive (m,) bool, valive (n,) bool.
+    Topology is kept by the link condition (the two edge endpoints share exactly the two
+    opposite vertices, which must keep valence >= 3) and fold-overs are refused by a normal test.
+    """
+    n, m = V.shape[0], F.shape[0]
+    Q = np.zeros((n, 10))
+    total_area = 0.0
+    for f in range(m):
+        i0, i1, i2 = F[f, 0], F[f, 1], F[f, 2]
+        e1x, e1y, e1z = V[i1, 0] - V[i0, 0], V[i1, 1] - V[i0, 1], V[i1, 2] - V[i0, 2]
+        e2x, e2y, e2z = V[i2, 0] - V[i0, 0], V[i2, 1] - V[i0, 1], V[i2, 2] - V[i0, 2]
+        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if ln == 0.0:
+            continue
+        a, b, c = nx / ln, ny / ln, nz / ln
+        d = -(a * V[i0, 0] + b * V[i0, 1] + c * V[i0, 2])
+        w = 0.5 * ln  # area weight
+        total_area += w
+        for k in range(3):
+            x = F[f, k]
+            Q[x, 0] += w * a * a
+            Q[x, 1] += w * a * b
+            Q[x, 2] += w * a * c
+            Q[x, 3] += w * a * d
+            Q[x, 4] += w * b * b
+            Q[x, 5] += w * b * c
+            Q[x, 6] += w * b * d
+            Q[x, 7] += w * c * c
+            Q[x, 8] += w * c * d
+            Q[x, 9] += w * d * d
+    w_len = 0.01 * total_area / max(m, 1)
+    vhead = np.full(n, -1, np.int64)
+    cnext = np.full(3 * m, -1, np.int64)
+    val = np.zeros(n, np.int64)
+    for c in range(3 * m):
+        x = F[c // 3, c % 3]
+        cnext[c] = vhead[x]
+        vhead[x] = c
+        val[x] += 1
+    falive = np.ones(m, np.bool_)
+    valive = val > 0
+    stamp = np.zeros(n, np.int64)
+    mark = np.zeros(n, np.int64)
+    mark2 = np.zeros(n, np.int64)
+    token = 0
+    # heap of (cost, key), key = u << 40 | v << 16 | (stamp[u] + stamp[v]) & 0xFFFF: a stale key
+    # that happens to pass the stamp test only costs a collapse whose cost is recomputed anyway
+    cap = 2 * m + 64
+    hc = np.empty(cap)
+    hi = np.empty(cap, np.int64)
+    nh = 0
+    # initial edges: each directed edge (a, b) with a < b appears once in a closed oriented mesh
+    for f in range(m):
+        for k in range(3):
+            a, b = F[f, k], F[f, (k + 1) % 3]
+            if a < b:
+                cost, _, _, _ = _collapse_cost(Q, V, a, b, w_len)
+                hc[nh], hi[nh] = cost, (a << 40) | (b << 16)
+                nh += 1
+    for i in range(nh // 2 - 1, -1, -1):  # heapify
+        j = i
+        while True:
+            l = 2 * j + 1
+            if l >= nh:
+                break
+            r = l + 1
+            s = r if r < nh and hc[r] < hc[l] else l
+            if hc[s] >= hc[j]:
+                break
+            hc[j], hc[s] = hc[s], hc[j]
+            hi[j], hi[s] = hi[s], hi[j]
+            j = s
+    bufu = np.empty(256, np.int64)
+    bufv = np.empty(256, np.int64)
+    shared = np.empty(2, np.int64)
+    nf = m
+    while nf > target and nh > 0:
+        e = hi[0]
+        nh -= 1
+        hc[0], hi[0] = hc[nh], hi[nh]
+        j = 0
+        while True:  # sift down
+            l = 2 * j + 1
+            if l >= nh:
+                break
+            r = l + 1
+            s = r if r < nh and hc[r] < hc[l] else l
+            if hc[s] >= hc[j]:
+                break
+            hc[j], hc[s] = hc[s], hc[j]
+            hi[j], hi[s] = hi[s], hi[j]
+            j = s
+        u, v = e >> 40, (e >> 16) & 0xFFFFFF
+        if not (valive[u] and valive[v]) or ((stamp[u] + stamp[v]) & 0xFFFF) != (e & 0xFFFF):
+            continue  # stale entry
+        cu = _gather(u, vhead, cnext, falive, bufu)
+        cv = _gather(v, vhead, cnext, falive, bufv)
+        if cu < 0 or cv < 0:
+            continue
+        token += 1
+        for i in range(cu):
+            f = bufu[i] // 3
+            for k in range(3):
+                mark[F[f, k]] = token
+        ns = 0
+        common = 0
+        ok = True
+        for i in range(cv):
+            f = bufv[i] // 3
+            if F[f, 0] == u or F[f, 1] == u or F[f, 2] == u:
+                if ns == 2:
+                    ok = False
+                    break
+                shared[ns] = f
+                ns += 1
+            for k in range(3):
+                w = F[f, k]
+                if w != u and w != v and mark[w] == token and mark2[w] != token:
+                    mark2[w] = token
+                    common += 1
+                    if val[w] <= 3:
+                        ok = False
+        if not ok or ns != 2 or common != 2:
+            continue
+        cost, px, py, pz = _collapse_cost(Q, V, u, v, w_len)
+        for i in range(cu):
+            f = bufu[i] // 3
+            if f != shared[0] and f != shared[1] and not _normal_ok(V, F, f, bufu[i] % 3, px, py, pz, min_cos):
+                ok = False
+                break
+        if ok:
+            for i in range(cv):
+                f = bufv[i] // 3
+                if f != shared[0] and f != shared[1] and not _normal_ok(V, F, f, bufv[i] % 3, px, py, pz, min_cos):
+                    ok = False
+                    break
+        if not ok:
+            continue
+        # collapse v into u at p
+        for s_ in range(2):
+            f = shared[s_]
+            falive[f] = False
+            for k in range(3):
+                val[F[f, k]] -= 1
+        nf -= 2
+        last = -1
+        for i in range(cv):
+            c = bufv[i]
+            F[c // 3, c % 3] = u
+        c = vhead[v]
+        while c != -1:
+            last = c
+            c = cnext[c]
+        if last != -1:
+            cnext[last] = vhead[u]
+            vhead[u] = vhead[v]
+        vhead[v] = -1
+        val[u] += val[v]
+        val[v] = 0
+        valive[v] = False
+        V[u, 0], V[u, 1], V[u, 2] = px, py, pz
+        Q[u] += Q[v]
+        stamp[u] += 1
+        # new costs for the edges around u
+        cu = _gather(u, vhead, cnext, falive, bufu)
+        if cu < 0:
+            continue
+        if nh + cu + 2 > cap:  # grow the heap
+            cap = 2 * cap
+            hc2, hi2 = np.empty(cap), np.empty(cap, np.int64)
+            hc2[:nh], hi2[:nh] = hc[:nh], hi[:nh]
+            hc, hi = hc2, hi2
+        token += 1
+        for i in range(cu):
+            f = bufu[i] // 3
+            w = F[f, (bufu[i] % 3 + 1) % 3]  # each neighbour follows u in exactly one face
+            if mark[w] == token:
+                continue
+            mark[w] = token
+            cost, _, _, _ = _collapse_cost(Q, V, u, w, w_len)
+            j = nh
+            hc[j], hi[j] = cost, (u << 40) | (w << 16) | ((stamp[u] + stamp[w]) & 0xFFFF)
+            nh += 1
+            while j > 0:  # sift up
+                p = (j - 1) // 2
+                if hc[p] <= hc[j]:
+                    break
+                hc[j], hc[p] = hc[p], hc[j]
+                hi[j], hi[p] = hi[p], hi[j]
+                j = p
+    return falive, valive
+
+
+def decimate(v: np.ndarray, f: np.ndarray, max_faces: int, *, min_cos: float = 0.2):
+    """Quadric edge collapse to at most ``max_faces``, keeping topology, closedness and orientation.
+
+    v : (V, 3) float64 ; f : (F, 3) int64, closed, edge-manifold and consistently oriented
+
+    Returns vertices (V', 3) float64, faces (F', 3) int64 and a status: ``ok``, ``partial`` (no
+    more valid collapses before the target) or ``skipped`` (input not closed/consistent).
+    """
+    if not is_closed_consistent(f) or len(v) >= 2**24:
+        return v, f, "skipped"
+    V = np.array(v, dtype=np.float64, order="C")
+    F = np.array(f, dtype=np.int64, order="C")
+    falive, _ = _qem_decimate(V, F, int(max_faces), float(min_cos))
+    F = F[falive]
+    used = np.zeros(len(V), bool)
+    used[F.reshape(-1)] = True
+    remap = np.cumsum(used) - 1
+    F = remap[F]
+    assert is_closed_consistent(F)
+    return V[used], F, "ok" if len(F) <= max_faces else "partial"
