@@ -190,7 +190,7 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
 # Columns every shapes table has, whatever stages ran (the #2 contract).
 BASE_COLUMNS = [
     Column("shape_id", "string", doc="dataset-unique id (ShapeNet: <synset>/<model_id>)"),
-    Column("dataset", "string", doc="shapenet | thingi10k | folder | procedural"),
+    Column("dataset", "string", doc="shapenet | thingi10k | folder"),
     Column("category", "string", doc="category name (ShapeNet name, folder level, …)"),
     Column("synset", "string", doc="ShapeNet synset id, else null"),
     Column("split", "string", doc="train | val | test | null"),
