@@ -59,6 +59,7 @@ def clouds(meshes, count: int, n: int = 2048) -> np.ndarray:
 
 
 CPU_LOG: list[str] = []
+LAST_CPU = [0.0]  # process CPU seconds per call of the latest timed() run
 
 
 def timed(fn, reps: int = 1, label: str = ""):
@@ -69,6 +70,7 @@ def timed(fn, reps: int = 1, label: str = ""):
     for _ in range(reps):
         out = fn()
     wall = (time.perf_counter() - t) / reps
+    LAST_CPU[0] = (time.process_time() - c) / reps
     if label:
         CPU_LOG.append(f"{label}: wall {wall:.4f} s, process CPU {(time.process_time() - c) / reps:.4f} s")
     return wall, out
@@ -107,8 +109,10 @@ def bench_chamfer(meshes):
     t_pykd, _ = timed(pykd_loop, label="pykdtree prebuilt, 64 pairs")
     t_ours, mat = timed(lambda: pairwise_chamfer(S, R, convention="3ds2vs"), reps=2, label=f"ours, {k * k} pairs")
     ours_pps = k * k / t_ours
+    ours_cpu = k * k / LAST_CPU[0]
     err = max(abs(mat[i, j] - v) for (i, j), v in zip(pairs, ref))
-    print(f"[pairwise CD, 2048 pts] ours {ours_pps:,.0f} pairs/s (|S|=|R|={k}, index builds included)")
+    print(f"[pairwise CD, 2048 pts] ours {ours_pps:,.0f} pairs/s (|S|=|R|={k}, index builds included; "
+          f"{ours_cpu:,.0f} pairs per CPU-second, {t_ours:.3f} s wall, {LAST_CPU[0]:.3f} CPU-s)")
     print(f"    scipy cKDTree loop {len(pairs) / t_scipy:,.0f} pairs/s  "
           f"-> ratio {ours_pps * t_scipy / len(pairs):.1f}x")
     print(f"    pykdtree prebuilt  {len(pairs) / t_pykd:,.0f} pairs/s  -> ratio {ours_pps * t_pykd / len(pairs):.1f}x")

@@ -46,13 +46,17 @@ def _clouds(rng, kind, n):
         p = rng.random((n, 3))
         p[:, 2] = 0.25
         return p
+    if kind == "line":  # boxes of zero width in two axes; many leaves tie on their bounds
+        p = np.zeros((n, 3))
+        p[:, 0] = rng.random(n)
+        return p
     # grid with exact duplicates and ties
     g = np.round(rng.random((n, 3)) * 4) / 4
     return g
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("kind", ["uniform", "clustered", "plane", "grid"])
+@pytest.mark.parametrize("kind", ["uniform", "clustered", "plane", "line", "grid"])
 @pytest.mark.parametrize("n,m", [(1, 1), (5, 300), (300, 7), (257, 513), (1000, 1000)])
 def test_against_brute_force(backend, kind, n, m):
     rng = np.random.default_rng(n * 31 + m)

@@ -28,6 +28,40 @@ def test_pairwise_chamfer_matches_pairs_across_tiles(convention):
     np.testing.assert_array_equal(D, D1)
 
 
+def _surface(rng, kind, n):
+    u, v = rng.random(n) * 2 * np.pi, rng.random(n) * 2 * np.pi
+    if kind == "torus":
+        return np.stack([(0.3 + 0.1 * np.cos(v)) * np.cos(u), (0.3 + 0.1 * np.cos(v)) * np.sin(u), 0.1 * np.sin(v)], 1)
+    p = rng.standard_normal((n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    if kind == "ellipsoid":
+        return p * np.array([0.45, 0.2, 0.1])
+    return np.round(p * 0.4, 2)  # quantised sphere: duplicate points and exact ties
+
+
+def _brute_nn_d2(x, y):
+    d2 = np.concatenate([((x[s:s + 512, None] - y[None]) ** 2).sum(-1).min(1) for s in range(0, len(x), 512)])
+    return d2
+
+
+def test_pairwise_chamfer_exact_on_surface_clouds():
+    # the regime the kernel is tuned for: 2048-point surface samples of different shapes, one far away
+    rng = np.random.default_rng(5)
+    S = np.stack([_surface(rng, k, 2048) for k in ("torus", "ellipsoid", "sphere")])
+    R = np.stack([_surface(rng, k, 2048) for k in ("sphere", "torus")] + [_surface(rng, "ellipsoid", 2048) + 3.0])
+    sl = np.array([2048, 1500, 2048])
+    rl = np.array([2048, 2048, 999])
+    for conv in CONVENTIONS:
+        D = pairwise_chamfer(S, R, convention=conv, S_lengths=sl, R_lengths=rl)
+        for i in range(3):
+            for j in range(3):
+                x, y = S[i, :sl[i]], R[j, :rl[j]]
+                a, b = _brute_nn_d2(x, y), _brute_nn_d2(y, x)
+                ref = {"pointflow": a.mean() + b.mean(), "onet_l1": 0.5 * (np.sqrt(a).mean() + np.sqrt(b).mean()),
+                       "3ds2vs": np.sqrt(a).mean() + np.sqrt(b).mean()}[conv]
+                assert D[i, j] == pytest.approx(ref, rel=1e-12)
+
+
 def test_pairwise_chamfer_torch_device():
     torch = pytest.importorskip("torch")
     rng = np.random.default_rng(1)

@@ -15,12 +15,17 @@ There is deliberately no default: callers name the convention.
 
 Nearest-neighbour kernel (backend ``"numba"``): each cloud is reordered into the leaves of a
 balanced kd-tree (median splits on the widest axis, ≤ ``LEAF_SIZE`` points per leaf, coordinates
-stored axis-major). Queries run leaf by leaf: a query leaf first scans the reference leaf whose
-box centre is closest, which gives every query point a tight initial bound; the other reference
-leaves are visited only when their box-to-box distance is below the largest current bound, and
-a point scans a leaf only when its point-to-box distance is below its own bound. All arithmetic
-is float64 with the same formula as the brute force, so results are exact (ties between equally
-near points resolve to either; the distance is the same). Backend ``"torch"`` computes blocked
+stored axis-major). Queries run leaf by leaf: a query leaf A first takes its box-to-box lower
+bounds to every reference leaf (one vectorised pass) and compares all its points with the
+reference leaf whose box centre is nearest, which gives every point a tight initial bound; any
+other leaf is visited only when its box-to-box bound is below A's largest current distance and
+some point of A is nearer to its box than to its current neighbour. A visit compares all points
+of A with all points of the leaf, query points innermost, so the element-wise min vectorises and
+has no branches (this, the point-to-box filter and breaking the latency chains of the small
+reductions made it about 2.2x faster than per-point scans). All arithmetic is float64 with the
+same formula as the brute force and without fast-math, and the box bounds round the same way
+as the distances they bound, so results are exact (ties between equally near points resolve to
+either; the distance is the same). Backend ``"torch"`` computes blocked
 brute-force distances in float64 on any torch device.
 """
 from __future__ import annotations
@@ -60,6 +65,7 @@ class CloudIndex(NamedTuple):
     nleaf : (B,) int64
     box : (B, L, 6) float64 — leaf bounds (min xyz, max xyz)
     lengths : (B,) int64
+    boxt : (B, 6, L) float64 — ``box`` bound-major, so loops over leaves vectorise
     """
 
     pts: np.ndarray
@@ -68,6 +74,7 @@ class CloudIndex(NamedTuple):
     nleaf: np.ndarray
     box: np.ndarray
     lengths: np.ndarray
+    boxt: np.ndarray
 
 
 def max_leaves(n: int, leaf: int = LEAF_SIZE) -> int:
@@ -183,32 +190,120 @@ def build_index(points: np.ndarray, lengths: np.ndarray, leaf: int = LEAF_SIZE) 
     nleaf = np.zeros(b, np.int64)
     box = np.zeros((b, nl, 6))
     _build_batch(np.ascontiguousarray(points), lengths.astype(np.int64), leaf, pts, perm, start, nleaf, box)
-    return CloudIndex(pts, perm, start, nleaf, box, lengths.astype(np.int64))
+    return CloudIndex(pts, perm, start, nleaf, box, lengths.astype(np.int64),
+                      np.ascontiguousarray(box.transpose(0, 2, 1)))
 
 
 # ----------------------------------------------------------------------------------------
 # nearest-neighbour query between two indexed clouds
 # ----------------------------------------------------------------------------------------
 @nb.njit(cache=True, nogil=True, inline="always")
-def _scan(qx, qy, qz, yp, j0, j1, best, bj):
-    for j in range(j0, j1):
-        dx = yp[0, j] - qx
-        dy = yp[1, j] - qy
-        dz = yp[2, j] - qz
-        d = dx * dx + dy * dy + dz * dz
-        if d < best:
-            best = d
-            bj = j
-    return best, bj
+def _max4(v, n):
+    # four independent chains: one compare-and-select chain is latency-bound
+    m0 = 0.0
+    m1 = 0.0
+    m2 = 0.0
+    m3 = 0.0
+    k = 0
+    while k + 3 < n:
+        m0 = max(m0, v[k])
+        m1 = max(m1, v[k + 1])
+        m2 = max(m2, v[k + 2])
+        m3 = max(m3, v[k + 3])
+        k += 4
+    while k < n:
+        m0 = max(m0, v[k])
+        k += 1
+    return max(max(m0, m1), max(m2, m3))
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _argmin4(v, n):
+    # as _max4: four chains, merged at the end (which of equal minima wins does not matter)
+    i0 = 0
+    i1 = 0
+    i2 = 0
+    i3 = 0
+    m0 = np.inf
+    m1 = np.inf
+    m2 = np.inf
+    m3 = np.inf
+    k = 0
+    while k + 3 < n:
+        if v[k] < m0:
+            m0 = v[k]
+            i0 = k
+        if v[k + 1] < m1:
+            m1 = v[k + 1]
+            i1 = k + 1
+        if v[k + 2] < m2:
+            m2 = v[k + 2]
+            i2 = k + 2
+        if v[k + 3] < m3:
+            m3 = v[k + 3]
+            i3 = k + 3
+        k += 4
+    while k < n:
+        if v[k] < m0:
+            m0 = v[k]
+            i0 = k
+        k += 1
+    if m1 < m0:
+        m0 = m1
+        i0 = i1
+    if m3 < m2:
+        m2 = m3
+        i2 = i3
+    return i0 if m0 <= m2 else i2
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _leaf_block(x0, x1, x2, na, yp, b0, b1, od):
+    """od[q] = min(od[q], min_j |x_q - y_j|^2) for the na query points against y[b0:b1].
+
+    Query points innermost: an element-wise min vectorises (a min reduction does not in numba).
+    """
+    for j in range(b0, b1):
+        yx = yp[0, j]
+        yy = yp[1, j]
+        yz = yp[2, j]
+        for q in range(na):
+            ex = x0[q] - yx
+            ey = x1[q] - yy
+            ez = x2[q] - yz
+            od[q] = min(od[q], ex * ex + ey * ey + ez * ez)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _leaf_block_idx(x0, x1, x2, na, yp, b0, b1, od, oj):
+    """As :func:`_leaf_block`, also keeping in oj[q] the (leaf-ordered) index of the minimum."""
+    for j in range(b0, b1):
+        yx = yp[0, j]
+        yy = yp[1, j]
+        yz = yp[2, j]
+        for q in range(na):
+            ex = x0[q] - yx
+            ey = x1[q] - yy
+            ez = x2[q] - yz
+            d = ex * ex + ey * ey + ez * ez
+            better = d < od[q]
+            od[q] = d if better else od[q]
+            oj[q] = j if better else oj[q]
 
 
 @nb.njit(cache=True, nogil=True)
-def nn_pair(xp, xstart, xnl, xbox, yp, ystart, ynl, ybox, out_d2, out_j, lb):
-    """Exact nearest neighbours of every point of X in Y (both leaf-ordered).
+def nn_pair(xp, xstart, xnl, xbox, yp, ystart, ynl, yboxt, out_d2, out_j, lb, cd):
+    """Exact squared nearest-neighbour distances of every point of X in Y (both leaf-ordered).
 
-    xp : (3, Nx) float64, yp : (3, Ny) float64 leaf-ordered points; *start, *nl, *box as in CloudIndex;
-    out_d2 : (>= nx,) float64 squared distances, out_j : (>= nx,) int64 leaf-ordered index into Y,
-    both in X's leaf order; lb : (>= ynl,) float64 scratch.
+    xp : (3, Nx), yp : (3, Ny) float64 leaf-ordered points; xstart, xnl, xbox, ystart, ynl as in
+    CloudIndex, yboxt : (6, Ly) float64 (CloudIndex.boxt); out_d2 : (>= nx,) float64 and out_j :
+    (>= nx,) int64 leaf-ordered index into Y (or None: distances only, a tighter loop), both in
+    X's leaf order; lb, cd : (>= ynl,) float64 scratch.
+
+    Per query leaf A: box-to-box lower bounds to every leaf of Y (a vectorised pass), a full
+    A x B block against the leaf B whose centre is nearest, then every other leaf with a bound
+    below A's current worst distance: a vectorised point-to-box test skips it unless some point
+    of A can still improve, otherwise one more block. Blocks are branch-free and vectorised.
     """
     for a in range(xnl):
         a0 = xstart[a]
@@ -219,148 +314,71 @@ def nn_pair(xp, xstart, xnl, xbox, yp, ystart, ynl, ybox, out_d2, out_j, lb):
         amx0 = xbox[a, 3]
         amx1 = xbox[a, 4]
         amx2 = xbox[a, 5]
-        c0 = 0.5 * (amn0 + amx0)
-        c1 = 0.5 * (amn1 + amx1)
-        c2 = 0.5 * (amn2 + amx2)
-        first = 0
-        first_c = np.inf
+        c0 = amn0 + amx0  # doubled centres: only their order matters
+        c1 = amn1 + amx1
+        c2 = amn2 + amx2
         for bl in range(ynl):
-            g0 = max(ybox[bl, 0] - amx0, amn0 - ybox[bl, 3], 0.0)
-            g1 = max(ybox[bl, 1] - amx1, amn1 - ybox[bl, 4], 0.0)
-            g2 = max(ybox[bl, 2] - amx2, amn2 - ybox[bl, 5], 0.0)
+            g0 = max(yboxt[0, bl] - amx0, amn0 - yboxt[3, bl], 0.0)
+            g1 = max(yboxt[1, bl] - amx1, amn1 - yboxt[4, bl], 0.0)
+            g2 = max(yboxt[2, bl] - amx2, amn2 - yboxt[5, bl], 0.0)
             lb[bl] = g0 * g0 + g1 * g1 + g2 * g2
-            e0 = 0.5 * (ybox[bl, 0] + ybox[bl, 3]) - c0
-            e1 = 0.5 * (ybox[bl, 1] + ybox[bl, 4]) - c1
-            e2 = 0.5 * (ybox[bl, 2] + ybox[bl, 5]) - c2
-            cd = e0 * e0 + e1 * e1 + e2 * e2
-            if cd < first_c:
-                first_c = cd
-                first = bl
-        worst = 0.0
-        f0 = ystart[first]
-        f1 = ystart[first + 1]
-        for q in range(a0, a1):
-            best, bj = _scan(xp[0, q], xp[1, q], xp[2, q], yp, f0, f1, np.inf, -1)
-            out_d2[q] = best
-            out_j[q] = bj
-            worst = max(worst, best)
+            e0 = yboxt[0, bl] + yboxt[3, bl] - c0
+            e1 = yboxt[1, bl] + yboxt[4, bl] - c1
+            e2 = yboxt[2, bl] + yboxt[5, bl] - c2
+            cd[bl] = e0 * e0 + e1 * e1 + e2 * e2
+        first = _argmin4(cd, ynl)
+        na = a1 - a0
+        od = out_d2[a0:a1]
+        x0 = xp[0, a0:a1]
+        x1 = xp[1, a0:a1]
+        x2 = xp[2, a0:a1]
+        for q in range(na):
+            od[q] = np.inf
+        if out_j is None:
+            _leaf_block(x0, x1, x2, na, yp, ystart[first], ystart[first + 1], od)
+        else:
+            _leaf_block_idx(x0, x1, x2, na, yp, ystart[first], ystart[first + 1], od, out_j[a0:a1])
+        worst = _max4(od, na)
         for bl in range(ynl):
             if bl == first or lb[bl] >= worst:
                 continue
-            b0 = ystart[bl]
-            b1 = ystart[bl + 1]
-            bmn0 = ybox[bl, 0]
-            bmn1 = ybox[bl, 1]
-            bmn2 = ybox[bl, 2]
-            bmx0 = ybox[bl, 3]
-            bmx1 = ybox[bl, 4]
-            bmx2 = ybox[bl, 5]
-            changed = False
-            for q in range(a0, a1):
-                qx = xp[0, q]
-                qy = xp[1, q]
-                qz = xp[2, q]
-                g0 = max(bmn0 - qx, qx - bmx0, 0.0)
-                g1 = max(bmn1 - qy, qy - bmx1, 0.0)
-                g2 = max(bmn2 - qz, qz - bmx2, 0.0)
-                if g0 * g0 + g1 * g1 + g2 * g2 < out_d2[q]:
-                    best, bj = _scan(qx, qy, qz, yp, b0, b1, out_d2[q], out_j[q])
-                    if best < out_d2[q]:
-                        out_d2[q] = best
-                        out_j[q] = bj
-                        changed = True
-            if changed:
-                worst = 0.0
-                for q in range(a0, a1):
-                    worst = max(worst, out_d2[q])
-
-
-@nb.njit(cache=True, nogil=True, inline="always")
-def _scan_min(qx, qy, qz, yp, j0, j1, best):
-    for j in range(j0, j1):
-        dx = yp[0, j] - qx
-        dy = yp[1, j] - qy
-        dz = yp[2, j] - qz
-        best = min(best, dx * dx + dy * dy + dz * dz)
-    return best
-
-
-@nb.njit(cache=True, nogil=True)
-def nn_pair_d2(xp, xstart, xnl, xbox, yp, ystart, ynl, ybox, out_d2, lb):
-    """As :func:`nn_pair` without the indices (a plain min, which compiles to tighter code)."""
-    for a in range(xnl):
-        a0 = xstart[a]
-        a1 = xstart[a + 1]
-        amn0 = xbox[a, 0]
-        amn1 = xbox[a, 1]
-        amn2 = xbox[a, 2]
-        amx0 = xbox[a, 3]
-        amx1 = xbox[a, 4]
-        amx2 = xbox[a, 5]
-        c0 = 0.5 * (amn0 + amx0)
-        c1 = 0.5 * (amn1 + amx1)
-        c2 = 0.5 * (amn2 + amx2)
-        first = 0
-        first_c = np.inf
-        for bl in range(ynl):
-            g0 = max(ybox[bl, 0] - amx0, amn0 - ybox[bl, 3], 0.0)
-            g1 = max(ybox[bl, 1] - amx1, amn1 - ybox[bl, 4], 0.0)
-            g2 = max(ybox[bl, 2] - amx2, amn2 - ybox[bl, 5], 0.0)
-            lb[bl] = g0 * g0 + g1 * g1 + g2 * g2
-            e0 = 0.5 * (ybox[bl, 0] + ybox[bl, 3]) - c0
-            e1 = 0.5 * (ybox[bl, 1] + ybox[bl, 4]) - c1
-            e2 = 0.5 * (ybox[bl, 2] + ybox[bl, 5]) - c2
-            cd = e0 * e0 + e1 * e1 + e2 * e2
-            if cd < first_c:
-                first_c = cd
-                first = bl
-        worst = 0.0
-        f0 = ystart[first]
-        f1 = ystart[first + 1]
-        for q in range(a0, a1):
-            best = _scan_min(xp[0, q], xp[1, q], xp[2, q], yp, f0, f1, np.inf)
-            out_d2[q] = best
-            worst = max(worst, best)
-        for bl in range(ynl):
-            if bl == first or lb[bl] >= worst:
+            bmn0 = yboxt[0, bl]
+            bmn1 = yboxt[1, bl]
+            bmn2 = yboxt[2, bl]
+            bmx0 = yboxt[3, bl]
+            bmx1 = yboxt[4, bl]
+            bmx2 = yboxt[5, bl]
+            # most leaves that pass the box-to-box bound cannot improve any single point
+            hit = 0
+            for q in range(na):
+                g0 = max(bmn0 - x0[q], x0[q] - bmx0, 0.0)
+                g1 = max(bmn1 - x1[q], x1[q] - bmx1, 0.0)
+                g2 = max(bmn2 - x2[q], x2[q] - bmx2, 0.0)
+                hit += (g0 * g0 + g1 * g1 + g2 * g2) < od[q]
+            if hit == 0:
                 continue
-            b0 = ystart[bl]
-            b1 = ystart[bl + 1]
-            bmn0 = ybox[bl, 0]
-            bmn1 = ybox[bl, 1]
-            bmn2 = ybox[bl, 2]
-            bmx0 = ybox[bl, 3]
-            bmx1 = ybox[bl, 4]
-            bmx2 = ybox[bl, 5]
-            changed = False
-            for q in range(a0, a1):
-                qx = xp[0, q]
-                qy = xp[1, q]
-                qz = xp[2, q]
-                g0 = max(bmn0 - qx, qx - bmx0, 0.0)
-                g1 = max(bmn1 - qy, qy - bmx1, 0.0)
-                g2 = max(bmn2 - qz, qz - bmx2, 0.0)
-                if g0 * g0 + g1 * g1 + g2 * g2 < out_d2[q]:
-                    best = _scan_min(qx, qy, qz, yp, b0, b1, out_d2[q])
-                    if best < out_d2[q]:
-                        out_d2[q] = best
-                        changed = True
-            if changed:
-                worst = 0.0
-                for q in range(a0, a1):
-                    worst = max(worst, out_d2[q])
+            if out_j is None:
+                _leaf_block(x0, x1, x2, na, yp, ystart[bl], ystart[bl + 1], od)
+            else:
+                _leaf_block_idx(x0, x1, x2, na, yp, ystart[bl], ystart[bl + 1], od, out_j[a0:a1])
+            worst = _max4(od, na)
 
 
 @nb.njit(cache=True, nogil=True)
-def pair_sums(xi_pts, xi_start, xi_nl, xi_box, xn, yi_pts, yi_start, yi_nl, yi_box, yn, d2buf, lb):
-    """Both directions of one pair → (sum d^2 x→y, sum d x→y, sum d^2 y→x, sum d y→x)."""
-    nn_pair_d2(xi_pts, xi_start, xi_nl, xi_box, yi_pts, yi_start, yi_nl, yi_box, d2buf, lb)
+def pair_sums(xi_pts, xi_start, xi_nl, xi_box, xi_boxt, xn, yi_pts, yi_start, yi_nl, yi_box, yi_boxt, yn,
+              d2buf, lb, cd):
+    """Both directions of one pair → (sum d^2 x→y, sum d x→y, sum d^2 y→x, sum d y→x).
+
+    Arguments are one cloud's slices of two CloudIndex (``*_boxt`` = CloudIndex.boxt) and the
+    valid sizes xn, yn; d2buf : (>= max(xn, yn),), lb, cd : (>= max leaves,) float64 scratch.
+    """
+    nn_pair(xi_pts, xi_start, xi_nl, xi_box, yi_pts, yi_start, yi_nl, yi_boxt, d2buf, None, lb, cd)
     s2xy = 0.0
     s1xy = 0.0
     for i in range(xn):
         s2xy += d2buf[i]
         s1xy += np.sqrt(d2buf[i])
-    nn_pair_d2(yi_pts, yi_start, yi_nl, yi_box, xi_pts, xi_start, xi_nl, xi_box, d2buf, lb)
+    nn_pair(yi_pts, yi_start, yi_nl, yi_box, xi_pts, xi_start, xi_nl, xi_boxt, d2buf, None, lb, cd)
     s2yx = 0.0
     s1yx = 0.0
     for i in range(yn):
@@ -370,14 +388,16 @@ def pair_sums(xi_pts, xi_start, xi_nl, xi_box, xn, yi_pts, yi_start, yi_nl, yi_b
 
 
 @nb.njit(cache=True, parallel=True)
-def _batch_sums(xp, xs, xnl, xb, xl, yp, ys, ynl, yb, yl, out):
+def _batch_sums(xp, xs, xnl, xb, xbt, xl, yp, ys, ynl, yb, ybt, yl, out):
     nb_ = xp.shape[0]
     nmax = max(xp.shape[2], yp.shape[2])
     lmax = max(xb.shape[1], yb.shape[1])
     for b in nb.prange(nb_):
         d2buf = np.empty(nmax)
         lb = np.empty(lmax)
-        r = pair_sums(xp[b], xs[b], xnl[b], xb[b], xl[b], yp[b], ys[b], ynl[b], yb[b], yl[b], d2buf, lb)
+        cd = np.empty(lmax)
+        r = pair_sums(xp[b], xs[b], xnl[b], xb[b], xbt[b], xl[b], yp[b], ys[b], ynl[b], yb[b], ybt[b], yl[b],
+                      d2buf, lb, cd)
         out[b, 0] = r[0]
         out[b, 1] = r[1]
         out[b, 2] = r[2]
@@ -385,14 +405,15 @@ def _batch_sums(xp, xs, xnl, xb, xl, yp, ys, ynl, yb, yl, out):
 
 
 @nb.njit(cache=True, parallel=True)
-def _batch_nn(xp, xs, xnl, xb, xl, xperm, yp, ys, ynl, yb, yperm, out_d2, out_idx):
-    lmax = yb.shape[1]
+def _batch_nn(xp, xs, xnl, xb, xl, xperm, yp, ys, ynl, ybt, yperm, out_d2, out_idx):
+    lmax = ybt.shape[2]
     for b in nb.prange(xp.shape[0]):
         n = xl[b]
         d2buf = np.empty(n)
         jbuf = np.empty(n, np.int64)
         lb = np.empty(lmax)
-        nn_pair(xp[b], xs[b], xnl[b], xb[b], yp[b], ys[b], ynl[b], yb[b], d2buf, jbuf, lb)
+        cd = np.empty(lmax)
+        nn_pair(xp[b], xs[b], xnl[b], xb[b], yp[b], ys[b], ynl[b], ybt[b], d2buf, jbuf, lb, cd)
         for i in range(n):
             out_d2[b, xperm[b, i]] = d2buf[i]
             out_idx[b, xperm[b, i]] = yperm[b, jbuf[i]]
@@ -481,7 +502,7 @@ def nearest_neighbor(x, y, *, x_lengths=None, y_lengths=None, backend: str | Non
         d2 = np.full(xa.shape[:2], np.nan)
         idx = np.full(xa.shape[:2], -1, np.int64)
         _batch_nn(xi.pts, xi.start, xi.nleaf, xi.box, xi.lengths, xi.perm,
-                  yi.pts, yi.start, yi.nleaf, yi.box, yi.perm, d2, idx)
+                  yi.pts, yi.start, yi.nleaf, yi.boxt, yi.perm, d2, idx)
     if not batched:
         return d2[0], idx[0]
     return d2, idx
@@ -512,7 +533,7 @@ def chamfer_distance(x, y, *, convention: str, x_lengths=None, y_lengths=None,
         xi = build_index(xa, xl)
         yi = build_index(ya, yl)
         sums = np.zeros((xa.shape[0], 4))
-        _batch_sums(xi.pts, xi.start, xi.nleaf, xi.box, xi.lengths,
-                    yi.pts, yi.start, yi.nleaf, yi.box, yi.lengths, sums)
+        _batch_sums(xi.pts, xi.start, xi.nleaf, xi.box, xi.boxt, xi.lengths,
+                    yi.pts, yi.start, yi.nleaf, yi.box, yi.boxt, yi.lengths, sums)
         s2xy, s1xy, s2yx, s1yx = sums.T
     return finish(combine(s2xy, s1xy, s2yx, s1yx, xl, yl, convention), batched)

@@ -27,7 +27,7 @@ TILE = 64  # clouds per tile side: a tile's indices stay in the L2/L3 caches
 
 
 @nb.njit(cache=True, parallel=True)
-def _tile_sums(si, sp, ss, snl, sb, sl, ri, rp, rs, rnl, rb, rl, out):
+def _tile_sums(si, sp, ss, snl, sb, sbt, sl, ri, rp, rs, rnl, rb, rbt, rl, out):
     """out[a, b, :] = per-direction sums for S cloud si[a] vs R cloud ri[b]."""
     na = si.shape[0]
     nb_ = ri.shape[0]
@@ -40,7 +40,9 @@ def _tile_sums(si, sp, ss, snl, sb, sl, ri, rp, rs, rnl, rb, rl, out):
         j = ri[b]
         d2buf = np.empty(nmax)
         lb = np.empty(lmax)
-        r = pair_sums(sp[i], ss[i], snl[i], sb[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rl[j], d2buf, lb)
+        cd = np.empty(lmax)
+        r = pair_sums(sp[i], ss[i], snl[i], sb[i], sbt[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rbt[j], rl[j],
+                      d2buf, lb, cd)
         out[a, b, 0] = r[0]
         out[a, b, 1] = r[1]
         out[a, b, 2] = r[2]
@@ -142,8 +144,8 @@ def pairwise_chamfer(S, R, *, convention: str, S_lengths=None, R_lengths=None, d
                 ia = np.arange(a0, min(a0 + TILE, len(sa)))
                 ib = np.arange(b0, min(b0 + TILE, len(ra)))
                 sums = np.empty((len(ia), len(ib), 4))
-                _tile_sums(ia, si.pts, si.start, si.nleaf, si.box, si.lengths,
-                           ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.lengths, sums)
+                _tile_sums(ia, si.pts, si.start, si.nleaf, si.box, si.boxt, si.lengths,
+                           ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.boxt, ri.lengths, sums)
                 out[a0:a0 + len(ia), b0:b0 + len(ib)] = combine(
                     sums[..., 0], sums[..., 1], sums[..., 2], sums[..., 3],
                     sl[ia][:, None], rl[ib][None, :], convention)
