@@ -42,10 +42,11 @@ def shapes_columns(cfg: RunConfig) -> list[Column]:
     return cols
 
 
-def mesh_summary(mesh) -> dict:
+def mesh_summary(mesh, known: tuple | None = None) -> dict:
+    """Size and topology of the processed mesh; ``known`` = (mesh, topology) a stage already computed."""
     from ..geometry.topology import mesh_topology
 
-    topo = mesh_topology(mesh)
+    topo = known[1] if known is not None and known[0] is mesh else mesh_topology(mesh)
     return {
         "num_vertices": int(len(mesh.vertices)),
         "num_faces": int(len(mesh.faces)),
@@ -84,7 +85,7 @@ class ShapePipeline:
                         raise MemoryLimitError(f"worker memory {rss:.0f} MB over the cap of "
                                                f"{self.max_memory_mb:g} MB after stage {stage}")
             stage = "finalize"
-            ctx.row.update(mesh_summary(ctx.mesh))
+            ctx.row.update(mesh_summary(ctx.mesh, ctx.data.get("topology")))
         except Exception as e:  # one bad shape never kills a batch
             msg = str(e) if isinstance(e, (StageError, MemoryLimitError)) else f"{e}\n{_short_tb()}"
             if isinstance(e, MemoryLimitError):

@@ -120,6 +120,7 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
     d_to = _distances(p_out, base)
     d_from = _distances(p_in, out)
     ctx.mesh = out
+    ctx.data["topology"] = (out, topo)  # finalize reuses it while ctx.mesh is this mesh (saves ~0.5 s)
     r = ctx.row
     r["mesh_vertices"] = np.asarray(out.vertices, dtype=np.float32)
     r["mesh_faces"] = np.asarray(out.faces, dtype=np.int32)
