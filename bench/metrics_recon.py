@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gem3d_bench.metrics import occupancy as occ  # noqa: E402
 from gem3d_bench.metrics.chamfer import chamfer_distance  # noqa: E402
+from gem3d_bench.metrics.reference import numpy_approxmatch  # noqa: E402
 from gem3d_bench.metrics.pairwise import pairwise_chamfer, pairwise_emd  # noqa: E402
 
 SHARED = Path(os.environ.get("GEM3D_SHARED", Path(__file__).resolve().parents[2] / "shared")) / "data"
@@ -163,30 +164,11 @@ def bench_occupancy(meshes):
     print(f"    goal <= 0.15 s: {'met' if t_ours <= 0.15 else 'NOT met'}")
 
 
-def numpy_approx_emd(x, y):
-    """Direct numpy port of the approximate matcher (dense, float64): the baseline."""
-    n, m = len(x), len(y)
-    d2 = ((x[:, None] - y[None]) ** 2).sum(-1)
-    d = np.sqrt(d2)
-    big = max(n, m)
-    rl, rr, cost = np.full(n, big / n), np.full(m, big / m), 0.0
-    for j in range(7, -2, -1):
-        w = np.exp(-(4.0 ** j) * d2)
-        ratio_l = rl / (1e-9 + w @ rr)
-        sumr = rr * (ratio_l @ w)
-        ratio_r = np.minimum(rr / (sumr + 1e-9), 1.0) * rr
-        rr = np.maximum(0.0, rr - sumr)
-        plan = w * ratio_l[:, None] * ratio_r[None]
-        rl = np.maximum(0.0, rl - plan.sum(1))
-        cost += (plan * d).sum()
-    return cost / big
-
-
 def bench_emd(meshes):
     k = 4 if QUICK else 8
     S = clouds(meshes, k)
     R = clouds(meshes[::-1], 4)
-    t_np, ref = timed(lambda: [numpy_approx_emd(S[i], R[i]) for i in range(2)], label="numpy approx EMD, 2 pairs")
+    t_np, ref = timed(lambda: [numpy_approxmatch(S[i], R[i]) for i in range(2)], label="numpy approx EMD, 2 pairs")
     t_ours, mat = timed(lambda: pairwise_emd(S, R, method="approx"), label=f"ours approx EMD, {k * 4} pairs")
     pps = k * 4 / t_ours
     err = max(abs(mat[i, i] - ref[i]) / ref[i] for i in range(2))

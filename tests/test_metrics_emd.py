@@ -5,24 +5,7 @@ import pytest
 
 from gem3d_bench.metrics import earth_movers_distance, emd_approx_pair, emd_exact_pair
 from gem3d_bench.metrics.emd import _exp_array, approx_transported_mass
-
-
-def numpy_approxmatch(x, y):
-    """Dense float64 numpy transcription of Fan et al.'s approxmatch + matchcost, / max(n, m)."""
-    n, m = len(x), len(y)
-    d2 = ((x[:, None] - y[None]) ** 2).sum(-1)
-    big = max(n, m)
-    rl, rr, cost = np.full(n, big / n), np.full(m, big / m), 0.0
-    for j in range(7, -2, -1):
-        w = np.exp(-(4.0 ** j) * d2)
-        ratio_l = rl / (1e-9 + w @ rr)
-        sumr = rr * (ratio_l @ w)
-        ratio_r = np.minimum(rr / (sumr + 1e-9), 1.0) * rr
-        rr = np.maximum(0.0, rr - sumr)
-        plan = w * ratio_l[:, None] * ratio_r[None]
-        rl = np.maximum(0.0, rl - plan.sum(1))
-        cost += (plan * np.sqrt(d2)).sum()
-    return cost / big
+from gem3d_bench.metrics.reference import numpy_approxmatch
 
 
 def brute_exact(x, y):

@@ -78,6 +78,13 @@ class _Threads:
             nb.set_num_threads(self.old)
 
 
+def _tiles(na: int, nb: int):
+    """Index blocks (ia, ib) covering an (na, nb) matrix in TILE x TILE tiles."""
+    for a0 in range(0, na, TILE):
+        for b0 in range(0, nb, TILE):
+            yield np.arange(a0, min(a0 + TILE, na)), np.arange(b0, min(b0 + TILE, nb))
+
+
 def _sets(S, R, S_lengths, R_lengths):
     sa, sl, sbat = as_batched_points(S, "S", S_lengths, "S_lengths")
     ra, rl, rbat = as_batched_points(R, "R", R_lengths, "R_lengths")
@@ -139,16 +146,13 @@ def pairwise_chamfer(S, R, *, convention: str, S_lengths=None, R_lengths=None, d
         si = build_index(sa, sl)
         ri = build_index(ra, rl)
         out = np.empty((len(sa), len(ra)))
-        for a0 in range(0, len(sa), TILE):
-            for b0 in range(0, len(ra), TILE):
-                ia = np.arange(a0, min(a0 + TILE, len(sa)))
-                ib = np.arange(b0, min(b0 + TILE, len(ra)))
-                sums = np.empty((len(ia), len(ib), 4))
-                _tile_sums(ia, si.pts, si.start, si.nleaf, si.box, si.boxt, si.lengths,
-                           ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.boxt, ri.lengths, sums)
-                out[a0:a0 + len(ia), b0:b0 + len(ib)] = combine(
-                    sums[..., 0], sums[..., 1], sums[..., 2], sums[..., 3],
-                    sl[ia][:, None], rl[ib][None, :], convention)
+        for ia, ib in _tiles(len(sa), len(ra)):
+            sums = np.empty((len(ia), len(ib), 4))
+            _tile_sums(ia, si.pts, si.start, si.nleaf, si.box, si.boxt, si.lengths,
+                       ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.boxt, ri.lengths, sums)
+            out[np.ix_(ia, ib)] = combine(
+                sums[..., 0], sums[..., 1], sums[..., 2], sums[..., 3],
+                sl[ia][:, None], rl[ib][None, :], convention)
     return out
 
 
@@ -183,12 +187,9 @@ def pairwise_emd(S, R, *, method: str, S_lengths=None, R_lengths=None, n_threads
         si = build_index(sa, sl)
         ri = build_index(ra, rl)
         out = np.empty((len(sa), len(ra)))
-        for a0 in range(0, len(sa), TILE):
-            for b0 in range(0, len(ra), TILE):
-                ia = np.arange(a0, min(a0 + TILE, len(sa)))
-                ib = np.arange(b0, min(b0 + TILE, len(ra)))
-                block = np.empty((len(ia), len(ib)))
-                _tile_emd(ia, si.pts, si.start, si.nleaf, si.box, si.lengths,
-                          ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.lengths, block)
-                out[a0:a0 + len(ia), b0:b0 + len(ib)] = block
+        for ia, ib in _tiles(len(sa), len(ra)):
+            block = np.empty((len(ia), len(ib)))
+            _tile_emd(ia, si.pts, si.start, si.nleaf, si.box, si.lengths,
+                      ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.lengths, block)
+            out[np.ix_(ia, ib)] = block
     return out
