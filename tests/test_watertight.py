@@ -359,3 +359,23 @@ def test_real_fixtures_come_out_solid(shared_data):
         out, _ = make_watertight(m, resolution=128)
         assert out.is_watertight and out.is_winding_consistent and out.volume > 0, p
         assert len(out.faces) <= 200_000
+
+
+@pytest.mark.parametrize("offset", [0.25, 0.5])
+def test_thin_closed_part_grows_by_the_offset_not_shrinks(offset):
+    """A closed plate 3.5 voxels thick: the output is the input grown outward by the offset.
+
+    Regression: enclosed solid nodes used to be clamped to ~0 in the marching-cubes field, which
+    pulled the surface up to a voxel inward (volume -31% at a quarter-voxel offset).
+    """
+    from gem3d_bench.datasets.procedural import plate_with_holes
+    from gem3d_bench.geometry.normalize import apply, normalization
+
+    m = plate_with_holes(5)
+    c, s = normalization(m.vertices)
+    m = trimesh.Trimesh(apply(m.vertices, c, s), m.faces, process=False)
+    out, _ = make_watertight(m, resolution=256, offset_voxels=offset)
+    thickness = m.extents[2]
+    expected = m.volume * (1 + 2 * offset / 256 / thickness)  # slab grown by the offset on both faces
+    assert m.volume < out.volume < expected * 1.1
+    assert abs(out.volume / expected - 1) < 0.06

@@ -407,6 +407,11 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     phi = udf - np.float32(eps)
     if thin:  # around sheets the offset is half a voxel: a closed layer of solid nodes on both sides
         phi[zone] = udf[zone] - np.float32(0.5)
+    # solid nodes farther than the offset are enclosed by the surface: their signed distance is
+    # -udf, so "distance - offset" is -udf - eps (clamping them to ~0 instead pulled the surface
+    # up to one voxel inward on thin closed parts); nodes within the offset keep udf - eps
+    deep = ~outside & (udf >= np.float32(eps))
+    phi[deep] = -udf[deep] - np.float32(eps)
     np.minimum(phi, np.float32(-1e-3), out=phi, where=~outside)
     info["t_flood"] = time.perf_counter() - t
     info["grid_shape"] = shape
