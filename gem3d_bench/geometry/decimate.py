@@ -84,6 +84,22 @@ def _gather(x, vhead, cnext, falive, buf):
     return cnt
 
 
+@nb.njit(cache=True, inline="always")
+def _sift_down(hc, hi, j, nh):
+    """Restore the min-heap (costs hc, payloads hi, size nh) below position j."""
+    while True:
+        l = 2 * j + 1
+        if l >= nh:
+            break
+        r = l + 1
+        s = r if r < nh and hc[r] < hc[l] else l
+        if hc[s] >= hc[j]:
+            break
+        hc[j], hc[s] = hc[s], hc[j]
+        hi[j], hi[s] = hi[s], hi[j]
+        j = s
+
+
 @nb.njit(cache=True)
 def _normal_ok(V, F, f, k, px, py, pz, min_cos):
     """Whether moving corner k of face f to p keeps the face's normal within min_cos of the old one."""
@@ -165,18 +181,7 @@ def _qem_decimate(V, F, target, min_cos):
                 hc[nh], hi[nh] = cost, (a << 40) | (b << 16)
                 nh += 1
     for i in range(nh // 2 - 1, -1, -1):  # heapify
-        j = i
-        while True:
-            l = 2 * j + 1
-            if l >= nh:
-                break
-            r = l + 1
-            s = r if r < nh and hc[r] < hc[l] else l
-            if hc[s] >= hc[j]:
-                break
-            hc[j], hc[s] = hc[s], hc[j]
-            hi[j], hi[s] = hi[s], hi[j]
-            j = s
+        _sift_down(hc, hi, i, nh)
     bufu = np.empty(256, np.int64)
     bufv = np.empty(256, np.int64)
     shared = np.empty(2, np.int64)
@@ -185,18 +190,7 @@ def _qem_decimate(V, F, target, min_cos):
         e = hi[0]
         nh -= 1
         hc[0], hi[0] = hc[nh], hi[nh]
-        j = 0
-        while True:  # sift down
-            l = 2 * j + 1
-            if l >= nh:
-                break
-            r = l + 1
-            s = r if r < nh and hc[r] < hc[l] else l
-            if hc[s] >= hc[j]:
-                break
-            hc[j], hc[s] = hc[s], hc[j]
-            hi[j], hi[s] = hi[s], hi[j]
-            j = s
+        _sift_down(hc, hi, 0, nh)
         u, v = e >> 40, (e >> 16) & 0xFFFFFF
         if not (valive[u] and valive[v]) or ((stamp[u] + stamp[v]) & 0xFFFF) != (e & 0xFFFF):
             continue  # stale entry
