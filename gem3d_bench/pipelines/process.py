@@ -164,7 +164,7 @@ def worker_process(state: dict, task: dict) -> dict:
             "stage": None if ok else failure["stage"], "message": None if ok else failure["message"]}
 
 
-def lost_task_failure(pipe_failure_schema_cfg: RunConfig, out: Path, task: dict, stage: str, message: str,
+def lost_task_failure(out: Path, task: dict, stage: str, message: str,
                       seconds: float) -> dict:
     """Record a shape whose worker was killed (timeout, memory) or crashed, from the parent."""
     src = task["source"]

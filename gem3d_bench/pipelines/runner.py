@@ -178,7 +178,7 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
                 "dataset_arrays": {k: encode_array(v) for k, v in arrays.items()}}
 
     def on_lost(task, stage, message, seconds):
-        return lost_task_failure(cfg, out, task, stage, message, seconds)
+        return lost_task_failure(out, task, stage, message, seconds)
 
     if tasks:
         if cfg.runner.executor == "inline":
