@@ -1,0 +1,12 @@
+"""The toolkit's user-facing error classes.
+
+``UserError`` marks a mistake of the user's (a bad path, an unknown category, a dataset that lacks a stage,
+a checkpoint of another config): the CLI prints its message on one line and exits with code 2. It subclasses
+``ValueError`` so that the public Python API still raises a ``ValueError`` for user mistakes. Any other
+exception that reaches the CLI is a bug and keeps its traceback.
+"""
+from __future__ import annotations
+
+
+class UserError(ValueError):
+    """A mistake of the user's: one line, exit code 2 in the CLI."""
