@@ -37,6 +37,12 @@ def register(app: typer.Typer) -> None:
         gallery: int = typer.Option(6, "--gallery", help="shapes in the HTML gallery (0: none)"),
         title: Optional[str] = typer.Option(None, "--title", help="prefix of the table titles"),
         quiet: bool = typer.Option(False, "--quiet", help="do not print the Markdown tables"),
+        published: Optional[str] = typer.Option(None, "--published",
+                                                help="add a paper's published values as '(paper)' columns where "
+                                                     "metric, convention and frame match: gem3d (main tables), "
+                                                     "gem3d:latents=512, gem3d:protocol=3ds2vs, gem3d:ablation"),
+        open_: bool = typer.Option(False, "--open", help="print the HTML report's file:// URL and open it in a "
+                                                         "browser where one exists"),
     ) -> None:
         """Build tables comparing methods (best per row in bold) in Markdown, CSV, LaTeX, HTML and JSON."""
         from gem3d_bench.cli import UserError
@@ -55,9 +61,18 @@ def register(app: typer.Typer) -> None:
             files, out, names=parse_list(names, "--names"), by=by_list, bins=parse_bins(bins), bin_mode=bin_mode,
             genus_column=genus_column, metrics=parse_list(metrics, "--metrics"),
             formats_=parse_list(fmt, "--format") or [], layout=layout, dataset=dataset, gallery=gallery,
-            title=title, rows=rows)
+            title=title, rows=rows, published=published)
         if not quiet:
             for t in tables:
                 typer.echo(formats.to_markdown(t, None if layout == "auto" else layout))
         for f, p in written.items():
             typer.echo(f"wrote {f}: {p}")
+        if open_:
+            if "html" not in written:
+                raise UserError("--open needs the html format (add html to --format)")
+            from gem3d_bench.reports.browser import open_in_browser
+
+            url, opened = open_in_browser(written["html"])
+            typer.echo(url)
+            if not opened:
+                typer.echo("(no browser found to open it; open the URL above)", err=True)

@@ -34,10 +34,13 @@ def make_report(files: list[str | Path], out: str | Path, *, names: list[str] | 
                 by: list[str] = ("category",), bins: tuple[int, ...] = DEFAULT_BINS, bin_mode: str = "cumulative",
                 genus_column: str = "source_genus", metrics: list[str] | None = None,
                 formats_: list[str] = FORMATS, layout: str | None = None, dataset=None, gallery: int = 6,
-                title: str | None = None, rows: str = "all") -> tuple[list[Table], dict[str, Path]]:
+                title: str | None = None, rows: str = "all",
+                published: str | None = None) -> tuple[list[Table], dict[str, Path]]:
     """Load, align, build the tables and write every requested format into ``out``.
 
     rows : ``all``, ``summary`` (only the means: the paper's Tables 1-2) or ``items``
+    published : e.g. ``gem3d`` — add the paper's values as "(paper)" columns where metric,
+        convention and frame match (:func:`gem3d_bench.reports.published.add_published`)
     Returns the tables and ``{format: path}`` (csv/tex: the first table's file; one file per table).
     """
     bad = [f for f in formats_ if f not in FORMATS]
@@ -46,6 +49,10 @@ def make_report(files: list[str | Path], out: str | Path, *, names: list[str] | 
     if layout not in (None, "auto", *formats.LAYOUTS):
         raise ValueError(f"--layout must be auto, wide or stacked, got {layout!r}")
     layout = None if layout == "auto" else layout
+    if published is not None:
+        from gem3d_bench.reports.published import load_published
+
+        load_published(published)  # an unknown source fails before anything is read or written
     by = list(dict.fromkeys(by))
     if dataset is not None and "html" in formats_ and gallery > 0:
         from gem3d_bench.reports.html import open_gallery_dataset
@@ -56,6 +63,10 @@ def make_report(files: list[str | Path], out: str | Path, *, names: list[str] | 
     tables = build_tables(results, chosen, by, bins=bins, bin_mode=bin_mode, genus_column=genus_column,
                           extra_notes=notes)
     tables = [t.select_rows(rows) for t in tables]
+    if published is not None:
+        from gem3d_bench.reports.published import add_published
+
+        tables = [add_published(t, results, published) for t in tables]
     if title:
         for t in tables:
             t.title = f"{title}: {t.title}"
@@ -65,6 +76,8 @@ def make_report(files: list[str | Path], out: str | Path, *, names: list[str] | 
     out.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     inputs = [{"path": str(r.path), "method": r.method, "kind": r.kind, "meta": r.meta} for r in results]
+    if published is not None:
+        inputs.append({"published": published})
     if "md" in formats_:
         p = out / "report.md"
         p.write_text("\n".join(formats.to_markdown(t, layout) for t in tables))

@@ -128,6 +128,7 @@ class Table:
     layout: str = "wide"
     decimals: list[int] | None = None
     best: np.ndarray | None = None
+    paper_methods: list[str] = field(default_factory=list)  # published columns: shown, never bold
 
     def __post_init__(self):
         R, K, M = len(self.rows), len(self.metrics), len(self.methods)
@@ -149,20 +150,19 @@ class Table:
     def is_best(self, r: int, k: int, m: int) -> bool:
         return bool(self.best[r, k, m])
 
-    def row_count(self, r: int) -> int | None:
-        return self.rows[r].n
-
     def _best(self) -> np.ndarray:
         """Best per (row, metric) on the rounded display values, so ties are all bold (paper style);
-        nothing is bold when fewer than two methods have a value."""
+        nothing is bold when fewer than two methods have a value. Published (paper) columns are
+        references, not competitors: they are never bold and never compared."""
         best = np.zeros(self.values.shape, bool)
+        run = np.array([m not in self.paper_methods for m in self.methods], bool)
         for k, spec in enumerate(self.metrics):
             # compare what is printed (string rounding), so equal printed values tie
             shown = np.array([[float(self.text(r, k, m)) if self.text(r, k, m) != "–" else np.nan
                                for m in range(len(self.methods))] for r in range(len(self.rows))])
             for r in range(len(self.rows)):
                 v = shown[r]
-                ok = np.isfinite(v)
+                ok = np.isfinite(v) & run
                 if ok.sum() < 2:
                     continue
                 target = v[ok].max() if spec.higher_is_better else v[ok].min()
@@ -181,7 +181,7 @@ class Table:
             raise ValueError(f"table {self.title!r} has no {which} rows")
         return Table(self.title, self.by, self.row_header, self.count_header, list(self.methods),
                      list(self.metrics), [self.rows[i] for i in keep], self.values[keep], self.counts[keep],
-                     list(self.notes), self.layout, list(self.decimals), self.best[keep])
+                     list(self.notes), self.layout, list(self.decimals), self.best[keep], list(self.paper_methods))
 
     def to_dict(self) -> dict:
         """Plain-JSON form (raw values, display strings, best flags, counts)."""
@@ -198,7 +198,7 @@ class Table:
                          "cells": cells})
         return {
             "title": self.title, "by": self.by, "row_header": self.row_header, "count_header": self.count_header,
-            "methods": list(self.methods),
+            "methods": list(self.methods), "paper_methods": list(self.paper_methods),
             "metrics": [{"column": s.column, "label": s.label, "higher_is_better": s.higher_is_better,
                          "display_scale": s.scale, "decimals": d} for s, d in zip(self.metrics, self.decimals)],
             "rows": rows, "notes": list(self.notes),
