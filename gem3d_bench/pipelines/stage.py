@@ -83,7 +83,7 @@ class StageSpec:
 STAGES: dict[str, StageSpec] = {}
 
 # Fixed execution order; a stage not in the config's ``stages`` list is skipped.
-STAGE_ORDER = ["load", "normalize", "watertight", "surface", "dense", "medial", "raycast"]
+STAGE_ORDER = ["load", "normalize", "watertight", "surface", "dense", "medial", "raycast", "raypairs"]
 
 
 def register_stage(spec: StageSpec) -> StageSpec:
