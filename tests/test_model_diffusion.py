@@ -22,18 +22,14 @@ SIGMA = A @ A.T  # eigenvalues ~0.1..1.7: an anisotropic, correlated Gaussian
 
 def gaussian_denoiser(mu=MU, cov=SIGMA):
     mu_t = torch.as_tensor(mu, dtype=torch.float64)
-    cov_t = torch.as_tensor(cov, dtype=torch.float64)
-    eye = torch.eye(len(mu), dtype=torch.float64)
+    lam, vec = torch.linalg.eigh(torch.as_tensor(cov, dtype=torch.float64))
 
     def d(x, sigma):
         assert x.dtype == torch.float32 and sigma.dtype == torch.float32 and sigma.shape == (x.shape[0],)
-        x64 = x.double()
-        out = torch.empty_like(x64)
-        for s in torch.unique(sigma):  # one linear map per noise level
-            m = sigma == s
-            gain = cov_t @ torch.linalg.inv(cov_t + float(s) ** 2 * eye)
-            out[m] = mu_t + (x64[m] - mu_t) @ gain.T
-        return out.float()
+        # Σ(Σ + σ²I)⁻¹ = V diag(λ/(λ + σ²)) Vᵀ, one gain per sample
+        y = (x.double() - mu_t) @ vec
+        gain = lam / (lam + sigma.double()[:, None] ** 2)
+        return (mu_t + (y * gain) @ vec.T).float()
     return d
 
 
