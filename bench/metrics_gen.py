@@ -94,8 +94,7 @@ def main() -> None:
     from gem3d_bench.metrics.emd import emd_approx_pair, emd_exact_pair
     from gem3d_bench.metrics.features import get_extractor
     from gem3d_bench.metrics.fid import fid, kid
-    from gem3d_bench.metrics.generative import (chamfer_matrix, chamfer_self_matrix, emd_exact_pair_local,
-                                                emd_set_minima)
+    from gem3d_bench.metrics.generative import chamfer_matrix, chamfer_self_matrix, emd_set_minima
     from gem3d_bench.metrics.pairwise import pairwise_emd
     from gem3d_bench.metrics.prd import improved_precision_recall, prd
     from gem3d_bench.metrics.sets import coverage, mmd, one_nna
@@ -157,7 +156,7 @@ def main() -> None:
     blk, t = timed(pairwise_emd, S[:8], R[:6], method="approx")
     approx_block_pps = blk.size / t
     k = 2
-    _, t = timed(lambda: [emd_exact_pair_local(S[i], R[i]) for i in range(k)])
+    _, t = timed(lambda: [emd_exact_pair(S[i], R[i]) for i in range(k)])
     exact_pps = k / t
     log(f"approx EMD: {approx_pps:.1f} pairs/s per pair call, {approx_block_pps:.1f} pairs/s pairwise_emd "
           f"(threads); exact assignment {exact_pps:.2f} pairs/s (approx/exact {approx_pps / exact_pps:.0f}x)")

@@ -8,7 +8,9 @@ import pytest
 import trimesh
 
 from gem3d_bench.metrics.registry import lookup
-from gem3d_bench.scoring.gen import GenConfig, find_sample_files, score_generation
+from gem3d_bench.errors import UserError
+from gem3d_bench.scoring.gen import GenConfig, score_generation
+from gem3d_bench.scoring.predictions import find_gen_samples as find_sample_files
 
 N = 64
 ALL = {"mmd_cd", "cov_cd", "1nna_cd", "mmd_emd", "cov_emd", "1nna_emd", "fid", "kid", "kid_std",
@@ -69,7 +71,7 @@ def test_two_categories_by_prefix(fake):
     ds, samples = fake
     c, logs = cfg(samples, ["chair", "04379243"], emd="exact")
     res = score_generation(c, dataset=ds)
-    assert res["kind"] == "gen_results" and res["schema_version"] == 1 and res["method"] == "gen"
+    assert res["kind"] == "gen_results" and res["schema_version"] == 2 and res["method"] == "gen"
     assert set(res["categories"]) == {"chair", "table"}
     chair, table = res["categories"]["chair"], res["categories"]["table"]
     assert chair["synset"] == "03001627" and table["synset"] == "04379243"
@@ -84,7 +86,7 @@ def test_two_categories_by_prefix(fake):
         assert 0 < c_["details"]["emd"]["fraction_solved"] <= 1
     assert res["features"]["name"] == "default" and len(res["features"]["hash"]) == 16
     assert res["conventions"]["chamfer"] == "pointflow" and res["conventions"]["emd"] == "exact"
-    assert res["seeds"]["seed"] == 0 and res["timing"]["total_s"] > 0
+    assert res["seeds"]["seed"] == 0 and res["timing"]["seconds_total"] > 0
     assert any("3x the references" in w for w in res["warnings"])
     json.dumps(res)  # serialisable
 
@@ -121,7 +123,7 @@ def test_errors(fake):
     np.save(samples / "03001627-7-0.npy", np.zeros((N // 2, 3)) + np.arange(N // 2)[:, None] * 0.01)
     with pytest.raises(ValueError, match="EMD needs every cloud to have the references' 64 points.*03001627-7-0.npy"):
         score_generation(cfg(samples, ["chair"], emd="exact")[0], dataset=ds)
-    with pytest.raises(ValueError, match="--normalize must be one of"):
+    with pytest.raises(UserError, match="--normalize must be one of"):
         score_generation(cfg(samples, ["chair"], normalize="cube")[0], dataset=ds)
 
 

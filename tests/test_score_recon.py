@@ -7,7 +7,9 @@ import pyarrow.parquet as pq
 import pytest
 import trimesh
 
-from gem3d_bench.scoring.recon import ReconConfig, match_predictions, score_recon
+from gem3d_bench.errors import UserError
+from gem3d_bench.scoring.predictions import match_recon_predictions as match_predictions
+from gem3d_bench.scoring.recon import ReconConfig, score_recon
 
 
 class FakeDataset:
@@ -144,7 +146,7 @@ def test_pred_frames(tmp_path):
         runs[frame] = df.iloc[0]
     assert runs["unit_cube"]["chamfer_3ds2vs"] == pytest.approx(runs["sym_unit_cube"]["chamfer_3ds2vs"], rel=1e-9)
     assert runs["unit_cube"]["iou@32"] == pytest.approx(runs["sym_unit_cube"]["iou@32"])
-    with pytest.raises(ValueError, match="--pred-frame must be one of"):
+    with pytest.raises(UserError, match="--pred-frame must be one of"):
         score_recon(ReconConfig(pred=str(tmp_path), ref="x", pred_frame="cm"), ds)
 
 
@@ -176,7 +178,7 @@ def test_cli_end_to_end_on_shapenet_fixtures(mug_dataset, tmp_path, capsys):
         m.export(pred / (r.shape_id.replace("/", "_") + ".ply"))
     out = tmp_path / "recon.parquet"
     rc = main(["score", "recon", "--pred", str(pred), "--ref", str(mug_dataset), "--points", "5000",
-               "--out", str(out), "--json", "--emd"])
+               "--out", str(out), "--json", "--emd", "approx"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["counts"] == {"ok": len(refs)} and summary["unmatched_predictions"] == []
@@ -216,7 +218,8 @@ def test_cli_user_errors(tmp_path, capsys):
 
     assert main(["score", "recon", "--pred", str(tmp_path / "nope"), "--ref", str(tmp_path)]) == 2
     assert "not a folder" in capsys.readouterr().err
-    assert main(["score", "recon", "--pred", str(tmp_path), "--ref", str(tmp_path), "--emd-method", "x"]) == 2
+    assert main(["score", "recon", "--pred", str(tmp_path), "--ref", str(tmp_path), "--emd", "x"]) == 2
+    assert "--emd must be one of none, approx, exact, got 'x'" in capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,13 @@
 """The ``gem3d-bench`` command line (also ``python -m gem3d_bench``).
 
-Each sub-command lives in its own module with a ``register(app)`` function.
-User mistakes raise :class:`UserError` (or ``ValueError`` from a public API):
-the command prints one line and exits with code 2, never a traceback.
+Each sub-command lives in its own module with a ``register(app)`` function, listed once in
+:data:`SUBCOMMANDS`. Error handling, in one place (:func:`main`):
+
+* a user mistake raises :class:`UserError` (``gem3d_bench.errors.UserError``; ``ConfigError`` and
+  ``DatasetError`` are subclasses): one ``error: ...`` line on stderr, exit code 2;
+* a usage mistake (unknown option or command, missing option, bad value, no arguments) is click's:
+  the usage line and the error, exit code 2;
+* anything else is a bug and keeps its traceback.
 """
 from __future__ import annotations
 
@@ -10,61 +15,65 @@ import sys
 
 import typer
 
+from ..errors import UserError
+
+__all__ = ["SUBCOMMANDS", "UserError", "app", "main", "run"]
+
+# (module under gem3d_bench.cli, group): "" = the top-level app, "score" = ``gem3d-bench score ...``
+SUBCOMMANDS: list[tuple[str, str]] = [
+    ("preprocess", ""),
+    ("inspect_cmd", ""),
+    ("demo", ""),
+    ("score_recon", "score"),
+    ("score_gen", "score"),
+    ("report", ""),
+]
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Preprocess 3D shape datasets, score generators, build report tables.")
 score_app = typer.Typer(no_args_is_help=True, help="Score a method's outputs against a dataset.")
 app.add_typer(score_app, name="score")
+_GROUPS = {"": app, "score": score_app}
+_registered = False
 
 
-class UserError(Exception):
-    """A mistake of the user's (bad path, unknown category, …): one line, exit code 2."""
+def _version(value: bool) -> None:
+    if value:
+        from .. import __version__
+
+        typer.echo(f"gem3d-bench {__version__}")
+        raise typer.Exit()
 
 
-def _register_all() -> None:
-    import importlib
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="print the toolkit's version and exit")) -> None:
+    """Preprocess 3D shape datasets, score generators, build report tables."""
 
-    for mod, target in [
-        ("preprocess", app), ("inspect_cmd", app), ("demo", app),
-        ("score_recon", score_app), ("score_gen", score_app), ("report", app),
-    ]:
-        try:
-            m = importlib.import_module(f"{__name__}.{mod}")
-        except ModuleNotFoundError as e:  # a sub-command not built yet
-            if e.name != f"{__name__}.{mod}":
-                raise
-            continue
-        m.register(target)
+
+def register_all() -> typer.Typer:
+    """Register every sub-command of :data:`SUBCOMMANDS` once; returns the app."""
+    global _registered
+    if not _registered:
+        import importlib
+
+        for mod, group in SUBCOMMANDS:
+            importlib.import_module(f"{__name__}.{mod}").register(_GROUPS[group])
+        _registered = True
+    return app
 
 
 def main(argv: list[str] | None = None) -> int:
-    _register_all()
+    """Run the command line on ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
+    register_all()
     try:
-        app(args=argv, standalone_mode=False)
+        # standalone mode: click prints usage errors itself (usage line + error, exit 2) and exits
+        app(args=argv, prog_name="gem3d-bench", standalone_mode=True)
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except FileNotFoundError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
-    except SystemExit as e:
-        return int(e.code or 0)
-    except Exception as e:  # click usage errors
-        import click
-
-        if isinstance(e, click.exceptions.ClickException):
-            e.show()
-            return e.exit_code
-        if isinstance(e, click.exceptions.Exit):
-            return e.exit_code
-        if isinstance(e, click.exceptions.Abort):
-            return 1
-        raise
     return 0
 
 

@@ -41,7 +41,8 @@ def run_demo(out: str, workers: int | None = None, progress: bool = True) -> dic
 def score_and_report(out_p: Path, meshes: Path) -> dict:
     """The raw procedural meshes scored as 'predictions' of the processed dataset, then a report."""
     from ..reports import make_report
-    from ..scoring.recon import ReconConfig, metadata, score_recon, write_results
+    from ..scoring.recon import ReconConfig, score_recon
+    from ..scoring.results import metadata, write_results
 
     cfg = ReconConfig(pred=str(meshes), ref=str(out_p / "dataset"), points=20_000, pred_frame="raw",
                       method="inputs-vs-watertight")

@@ -45,7 +45,7 @@ def register(app: typer.Typer) -> None:
                                                          "browser where one exists"),
     ) -> None:
         """Build tables comparing methods (best per row in bold) in Markdown, CSV, LaTeX, HTML and JSON."""
-        from gem3d_bench.cli import UserError
+        from gem3d_bench.errors import UserError
         from gem3d_bench.reports import formats
         from gem3d_bench.reports.build import make_report, parse_bins, parse_list
 

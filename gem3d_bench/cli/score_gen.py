@@ -1,4 +1,7 @@
-"""``gem3d-bench score gen``: MMD / COV / 1-NNA, FID / KID, precision / recall of generated shapes."""
+"""``gem3d-bench score gen``: MMD / COV / 1-NNA, FID / KID, precision / recall of generated shapes.
+
+Option defaults and checks are :class:`~gem3d_bench.scoring.config.GenConfig`'s (one definition).
+"""
 from __future__ import annotations
 
 import json
@@ -9,7 +12,7 @@ from typing import Optional
 
 import typer
 
-from . import UserError
+from ..scoring.config import CHAMFER_CHOICES, EMD_CHOICES, NORMALIZE_MODES, GenConfig, default
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -21,6 +24,8 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def register(score_app: typer.Typer) -> None:
+    D = GenConfig
+
     @score_app.command("gen")
     def gen(
         samples: Path = typer.Option(..., "--samples", help="folder of generated meshes / point clouds "
@@ -28,39 +33,38 @@ def register(score_app: typer.Typer) -> None:
         ref: Path = typer.Option(..., "--ref", help="preprocessed dataset folder (gem3d-bench preprocess)"),
         category: str = typer.Option(..., "--category", help="category name(s) or synset id(s), comma-separated; "
                                      "'all' pools every sample against every reference of the split"),
-        split: str = typer.Option("test", "--split", help="reference split ('all' for every split)"),
-        emd: str = typer.Option("approx", "--emd", help="approx | exact | none"),
-        chamfer: str = typer.Option("pointflow", "--chamfer", help="Chamfer convention: pointflow | onet_l1 | 3ds2vs"),
-        features: str = typer.Option("default", "--features", help="default | pointbert"),
+        split: str = typer.Option(default(D, "split"), "--split", help="reference split ('all' for every split)"),
+        emd: str = typer.Option(default(D, "emd"), "--emd", help=" | ".join(EMD_CHOICES)),
+        chamfer: str = typer.Option(default(D, "chamfer"), "--chamfer",
+                                    help="Chamfer convention: " + " | ".join(CHAMFER_CHOICES)),
+        features: str = typer.Option(default(D, "features"), "--features", help="default | pointbert"),
         pointbert_ckpt: Optional[str] = typer.Option(None, "--pointbert-ckpt", help="local Point-BERT checkpoint"),
-        normalize: str = typer.Option("unit-cube", "--normalize",
-                                      help="none | unit-cube | unit-sphere, applied per cloud to both sides "
-                                           "(default unit-cube: bbox centred, longest side 1)"),
+        normalize: str = typer.Option(default(D, "normalize"), "--normalize",
+                                      help=" | ".join(NORMALIZE_MODES) + ", applied per cloud to both sides "
+                                           "(default unit_cube: bbox centred, longest side 1)"),
         method: Optional[str] = typer.Option(None, "--method", help="method name for the results (default: "
                                              "the samples folder's name)"),
-        seed: int = typer.Option(0, "--seed", help="seed of mesh sampling, KID subsets and PRD k-means"),
-        dense_points: Optional[int] = typer.Option(None, "--dense-points",
+        seed: int = typer.Option(default(D, "seed"), "--seed", help="seed of mesh sampling, KID subsets and PRD"),
+        dense_points: Optional[int] = typer.Option(default(D, "dense_points"), "--dense-points",
                                                    help="dense surface sample size before FPS (default: the "
                                                         "dataset's surface stage setting)"),
         feature_cache: Optional[Path] = typer.Option(None, "--feature-cache", help="folder caching features"),
         no_1nna: bool = typer.Option(False, "--no-1nna", help="skip 1-NNA (needs the sample-sample matrices)"),
+        device: Optional[str] = typer.Option(default(D, "device"), "--device",
+                                             help="torch device for the pairwise Chamfer matrices, e.g. cuda "
+                                                  "(default: CPU kernels; EMD always runs on the CPU)"),
         as_json: bool = typer.Option(False, "--json", help="print the result JSON to stdout"),
         out: Optional[Path] = typer.Option(None, "--out", help="write the result JSON here"),
     ) -> None:
         """Score generated shapes of one or more categories against a dataset's references."""
-        from ..scoring.gen import EMD_MODES, NORMALIZE_MODES, GenConfig, score_generation
+        from ..scoring.gen import score_generation
 
-        if emd not in EMD_MODES:
-            raise UserError(f"--emd must be one of {', '.join(EMD_MODES)}, got {emd!r}")
-        if normalize not in NORMALIZE_MODES:
-            raise UserError(f"--normalize must be one of {', '.join(NORMALIZE_MODES)}, got {normalize!r}")
-        if features == "pointbert" and not pointbert_ckpt:
-            raise UserError("--features pointbert needs --pointbert-ckpt PATH (weights are never downloaded)")
         cats = [c.strip() for c in category.split(",") if c.strip()]
         cfg = GenConfig(samples=samples, ref=ref, categories=cats, split=split, chamfer=chamfer, emd=emd,
                         features=features, pointbert_ckpt=pointbert_ckpt, normalize=normalize, method=method,
-                        seed=seed, dense_points=dense_points, feature_cache=feature_cache, with_1nna=not no_1nna)
-        result = score_generation(cfg)
+                        seed=seed, dense_points=dense_points, feature_cache=feature_cache, with_1nna=not no_1nna,
+                        device=device)
+        result = score_generation(cfg)  # validates cfg (UserError) before any work
         text = json.dumps(result, indent=2, sort_keys=False)
         if out is not None:
             _write_atomic(out, text + "\n")

@@ -1,4 +1,7 @@
-"""``gem3d-bench score recon``: CD / F1 / IoU (/ EMD) of reconstructions against a dataset."""
+"""``gem3d-bench score recon``: CD / F1 / IoU (/ EMD) of reconstructions against a dataset.
+
+Option defaults and checks are :class:`~gem3d_bench.scoring.config.ReconConfig`'s (one definition).
+"""
 from __future__ import annotations
 
 import json
@@ -8,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from . import UserError
+from ..scoring.config import EMD_CHOICES, PRED_FRAMES, ReconConfig, default
 
 
 def _print_table(summary: dict, names: list[str], console) -> None:
@@ -45,26 +48,35 @@ def _print_table(summary: dict, names: list[str], console) -> None:
         console.print(f"ignored duplicate predictions: {', '.join(summary['duplicate_predictions'][:20])}")
 
 
+def _csv(text: str | None) -> list[str] | None:
+    return [c.strip() for c in text.split(",") if c.strip()] if text else None
+
+
 def register(score_app: typer.Typer) -> None:
+    D = ReconConfig
+
     @score_app.command("recon")
     def recon(
         pred: Path = typer.Option(..., "--pred", help="folder of reconstructions: meshes (ply/obj/off/stl/glb) or "
-                                  "point clouds (npy/npz/ply), named by shape_id (see docs of scoring.recon)"),
+                                  "point clouds (npy/npz/xyz/ply), named by shape_id (see scoring.predictions)"),
         ref: Path = typer.Option(..., "--ref", help="preprocessed reference dataset (gem3d-bench preprocess)"),
-        points: int = typer.Option(100_000, "--points", help="surface samples per shape and side"),
+        points: int = typer.Option(default(D, "points"), "--points", help="surface samples per shape and side"),
         out: Path = typer.Option(Path("results/recon.parquet"), "--out", help="per-shape results (.parquet or .csv)"),
-        pred_frame: Optional[str] = typer.Option(None, "--pred-frame",
-                                                 help="frame of the predictions: unit_cube | sym_unit_cube | raw "
+        pred_frame: Optional[str] = typer.Option(default(D, "pred_frame"), "--pred-frame",
+                                                 help=f"frame of the predictions: {' | '.join(PRED_FRAMES)} "
                                                       "(default: the dataset's frame)"),
-        eval_frame: str = typer.Option("sym_unit_cube", "--eval-frame",
+        eval_frame: str = typer.Option(default(D, "eval_frame"), "--eval-frame",
                                        help="frame metrics are computed in (default [-1,1]^3 as GEM3D Tables 2-3)"),
         threshold: Optional[float] = typer.Option(
-            None, "--fscore-threshold", help="F-score threshold in the eval frame (default 0.02 x half extent)"),
-        iou_resolution: int = typer.Option(256, "--iou-resolution", help="IoU grid resolution"),
-        emd: bool = typer.Option(False, "--emd", help="also compute EMD on FPS-2048 samples"),
-        emd_method: str = typer.Option("approx", "--emd-method", help="approx (Fan et al., as PointFlow) | exact"),
+            default(D, "fscore_threshold"), "--fscore-threshold",
+            help="F-score threshold in the eval frame (default: the paper's 0.02 x half extent)"),
+        iou_resolution: int = typer.Option(default(D, "iou_resolution"), "--iou-resolution",
+                                           help="IoU grid resolution"),
+        emd: str = typer.Option(default(D, "emd"), "--emd",
+                                help=f"EMD on FPS-2048 samples: {' | '.join(EMD_CHOICES)} "
+                                     "(approx = Fan et al., as PointFlow)"),
         method: Optional[str] = typer.Option(None, "--method", help="method name (default: the --pred folder name)"),
-        seed: int = typer.Option(0, "--seed", help="seed of surface sampling"),
+        seed: int = typer.Option(default(D, "seed"), "--seed", help="seed of surface sampling"),
         category: Optional[str] = typer.Option(None, "--category", help="only these categories (comma-separated)"),
         split: Optional[str] = typer.Option(None, "--split", help="only these splits (comma-separated)"),
         as_json: bool = typer.Option(False, "--json", help="print a machine-readable summary on stdout"),
@@ -72,31 +84,21 @@ def register(score_app: typer.Typer) -> None:
         """Score a method's reconstructions shape by shape against a dataset (CD, F1, IoU, EMD)."""
         from rich.console import Console
 
-        from ..scoring.recon import ReconConfig, metadata, score_recon, write_results
-
-        if emd_method not in ("approx", "exact"):
-            raise UserError(f"--emd-method must be approx or exact, got {emd_method!r}")
-        if not pred.is_dir():
-            raise UserError(f"--pred {pred}: not a folder")
-        if not ref.exists():
-            raise UserError(f"--ref {ref}: no such dataset folder")
-        cfg = ReconConfig(pred=str(pred), ref=str(ref), points=points, eval_frame=eval_frame, pred_frame=pred_frame,
-                          fscore_threshold=threshold, iou_resolution=iou_resolution,
-                          emd=emd_method if emd else None, seed=seed, method=method,
-                          categories=[c.strip() for c in category.split(",")] if category else None,
-                          splits=[s.strip() for s in split.split(",")] if split else None)
-        cfg.validate()
-        console = Console(stderr=True) if as_json else Console()
         from .. import open_dataset
+        from ..scoring.recon import BASE, score_recon
+        from ..scoring.results import metadata, write_results
 
+        cfg = ReconConfig(pred=str(pred), ref=str(ref), points=points, eval_frame=eval_frame, pred_frame=pred_frame,
+                          fscore_threshold=threshold, iou_resolution=iou_resolution, emd=emd, seed=seed,
+                          method=method, categories=_csv(category), splits=_csv(split))
+        cfg.validate()  # before opening the dataset: option mistakes first
+        console = Console(stderr=True) if as_json else Console()
         ds = open_dataset(ref)
         with console.status("scoring…"):
             df, summary = score_recon(cfg, ds)
-        meta = metadata(cfg, summary)
-        written = write_results(df, out, meta)
+        written = write_results(df, out, metadata(cfg, summary))
         summary["out"] = str(written)
-        names = [c for c in df.columns if c not in ("pred_file", "seconds") and c not in
-                 ("shape_id", "dataset", "category", "synset", "split", "genus", "source_genus", "status", "reason")]
+        names = [c for c in df.columns if c not in ("pred_file", "seconds_total") and c not in BASE]
         _print_table(summary, names, console)
         console.print(f"per-shape results written to [bold]{written}[/bold]")
         if as_json:

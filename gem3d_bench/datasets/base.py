@@ -4,10 +4,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..errors import UserError
 from ..pipelines.stage import ShapeSource
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError):
     """The dataset cannot be listed (missing root, unknown category, nothing found): a user error."""
 
 

@@ -1,6 +1,8 @@
 """ShapeNetCore v2 synset ids and the category names used by 3DILG/3DShape2VecSet/GEM3D."""
 from __future__ import annotations
 
+from ..errors import UserError
+
 SYNSETS: dict[str, str] = {
     "02691156": "airplane", "02747177": "trash bin", "02773838": "bag", "02801938": "basket",
     "02808440": "bathtub", "02818832": "bed", "02828884": "bench", "02843684": "birdhouse",
@@ -34,7 +36,7 @@ LARGEST_10 = ["table", "car", "chair", "airplane", "sofa", "rifle", "lamp", "wat
 def resolve_category(name_or_id: str) -> tuple[str, str]:
     """Return (synset, name) for a synset id or a category name (case-insensitive).
 
-    Raises ValueError listing the known names for an unknown category.
+    Raises UserError (a ValueError) listing the known names for an unknown category.
     """
     key = name_or_id.strip()
     if key in SYNSETS:
@@ -42,5 +44,5 @@ def resolve_category(name_or_id: str) -> tuple[str, str]:
     low = key.lower()
     syn = NAME_TO_SYNSET.get(low) or ALIASES.get(low) or NAME_TO_SYNSET.get(low.replace("_", " "))
     if syn is None:
-        raise ValueError(f"unknown ShapeNet category {name_or_id!r}; known: {', '.join(sorted(NAME_TO_SYNSET))}")
+        raise UserError(f"unknown ShapeNet category {name_or_id!r}; known: {', '.join(sorted(NAME_TO_SYNSET))}")
     return syn, SYNSETS[syn]

@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .emd import emd_approx_pair, emd_exact_pair
+from .pairwise import pairwise_chamfer
 from .sets import coverage, mmd, nearest_reference, one_nna, one_nna_from_minima
 
 CHAMFER_CONVENTIONS = ("pointflow", "onet_l1", "3ds2vs")
@@ -66,78 +68,35 @@ def _check_clouds(name: str, x, min_count: int = 2) -> np.ndarray:
     return a
 
 
-# --- pair kernels: the metrics helper's when present, else small local ones ---------------
+# --- pair kernels -------------------------------------------------------------------------------
 
-def _chamfer_backend():
-    try:
-        from .pairwise import pairwise_chamfer
-    except ImportError:
-        return None
-    return pairwise_chamfer
+def chamfer_matrix(s: np.ndarray, r: np.ndarray, convention: str, device=None) -> np.ndarray:
+    """s : (|S|, N, 3), r : (|R|, M, 3) float64 → (|S|, |R|) float64 Chamfer matrix (``pairwise_chamfer``).
 
-
-def _pairwise_chamfer_local(s: np.ndarray, r: np.ndarray, convention: str) -> np.ndarray:
-    """KD-tree fallback, (|S|, |R|) float64 in the named convention."""
-    trees_r = [cKDTree(c) for c in r]
-    trees_s = [cKDTree(c) for c in s]
-    out = np.empty((len(s), len(r)))
-    for i, si in enumerate(s):
-        for j, rj in enumerate(r):
-            a = trees_r[j].query(si)[0]
-            b = trees_s[i].query(rj)[0]
-            if convention == "pointflow":
-                out[i, j] = (a * a).mean() + (b * b).mean()
-            elif convention == "3ds2vs":
-                out[i, j] = a.mean() + b.mean()
-            else:
-                out[i, j] = 0.5 * (a.mean() + b.mean())
-    return out
+    device : None for the CPU kd-leaf kernels, else a torch device (float64 brute force there)
+    """
+    return np.asarray(pairwise_chamfer(s, r, convention=convention, device=device), dtype=np.float64)
 
 
-def chamfer_matrix(s: np.ndarray, r: np.ndarray, convention: str) -> np.ndarray:
-    fn = _chamfer_backend()
-    if fn is None:
-        return _pairwise_chamfer_local(s, r, convention)
-    return np.asarray(fn(s, r, convention=convention), dtype=np.float64)
-
-
-def chamfer_self_matrix(x: np.ndarray, convention: str, block: int = 128) -> np.ndarray:
+def chamfer_self_matrix(x: np.ndarray, convention: str, block: int = 128, device=None) -> np.ndarray:
     """(B, B) symmetric Chamfer matrix from the upper block triangle only (zero diagonal)."""
     n = len(x)
     out = np.zeros((n, n))
     for i in range(0, n, block):
         for j in range(i, n, block):
-            m = chamfer_matrix(x[i:i + block], x[j:j + block], convention)
+            m = chamfer_matrix(x[i:i + block], x[j:j + block], convention, device)
             out[i:i + block, j:j + block] = m
             out[j:j + block, i:i + block] = m.T
     np.fill_diagonal(out, 0.0)
     return out
 
 
-def emd_exact_pair_local(x: np.ndarray, y: np.ndarray) -> float:
-    """Exact W₁ of two equal-size clouds (N, 3): mean distance of the optimal bijection."""
-    from scipy.optimize import linear_sum_assignment
-    from scipy.spatial.distance import cdist
-
-    c = cdist(x, y)
-    ri, ci = linear_sum_assignment(c)
-    return float(c[ri, ci].mean())
-
-
 def emd_pair_function(method: str):
     """Pair function (x (N,3), y (N,3)) → float for "exact" or "approx", and its backend name."""
-    try:
-        from . import emd as _emd
-    except ImportError:
-        _emd = None
     if method == "exact":
-        if _emd is not None and hasattr(_emd, "emd_exact_pair"):
-            return (lambda a, b: float(_emd.emd_exact_pair(a, b))), "metrics.emd.emd_exact_pair"
-        return emd_exact_pair_local, "scipy.linear_sum_assignment"
+        return (lambda a, b: float(emd_exact_pair(a, b))), "metrics.emd.emd_exact_pair"
     if method == "approx":
-        if _emd is not None and hasattr(_emd, "emd_approx_pair"):
-            return (lambda a, b: float(_emd.emd_approx_pair(a, b))), "metrics.emd.emd_approx_pair"
-        raise ValueError("emd='approx' needs gem3d_bench.metrics.emd.emd_approx_pair, which is not available")
+        return (lambda a, b: float(emd_approx_pair(a, b))), "metrics.emd.emd_approx_pair"
     raise ValueError(f"emd must be 'exact', 'approx' or None, got {method!r}")
 
 
@@ -169,7 +128,7 @@ class EMDSearchStats:
     def as_dict(self) -> dict:
         return {"pairs_total": self.pairs_total, "pairs_solved": self.pairs_solved,
                 "fraction_solved": self.fraction_solved, "pairs_nn_bound": self.pairs_mid_bound,
-                "seconds": self.seconds}
+                "seconds_search": self.seconds}
 
 
 class EMDNearestNeighbours:
@@ -334,8 +293,11 @@ class GenPointResult:
 
 def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "pointflow",
                                       emd: str | None = "approx", with_1nna: bool = True,
-                                      emd_search: str = "pruned") -> GenPointResult:
-    """As :func:`generative_point_metrics`, plus details (1-NNA sides, EMD search stats, timing, backends)."""
+                                      emd_search: str = "pruned", device=None) -> GenPointResult:
+    """As :func:`generative_point_metrics`, plus details (1-NNA sides, EMD search stats, timing, backends).
+
+    device : torch device for the Chamfer matrices (None: CPU kernels); EMD always runs on the CPU
+    """
     s = _check_clouds("samples", samples)
     r = _check_clouds("refs", refs)
     if chamfer is not None and chamfer not in CHAMFER_CONVENTIONS:
@@ -351,16 +313,17 @@ def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "p
     details: dict = {"timing": {}, "counts": {"samples": len(s), "references": len(r), "points": s.shape[1]}}
     if chamfer is not None:
         t0 = time.perf_counter()
-        d_sr = chamfer_matrix(s, r, chamfer)
+        d_sr = chamfer_matrix(s, r, chamfer, device)
         metrics["mmd_cd"] = mmd(d_sr)
         metrics["cov_cd"] = coverage(d_sr)
         if with_1nna:
-            res = one_nna(chamfer_self_matrix(s, chamfer), chamfer_self_matrix(r, chamfer), d_sr)
+            res = one_nna(chamfer_self_matrix(s, chamfer, device=device),
+                          chamfer_self_matrix(r, chamfer, device=device), d_sr)
             metrics["1nna_cd"] = res.accuracy
             details["1nna_cd_sides"] = {"samples": res.accuracy_samples, "refs": res.accuracy_refs}
         details["chamfer"] = {"convention": chamfer,
-                              "backend": "metrics.pairwise" if _chamfer_backend() else "local-kdtree"}
-        details["timing"]["chamfer_s"] = time.perf_counter() - t0
+                              "backend": "metrics.pairwise", "device": str(device or "cpu")}
+        details["timing"]["seconds_chamfer"] = time.perf_counter() - t0
     if emd is not None:
         t0 = time.perf_counter()
         pair_fn, backend = emd_pair_function(emd)
@@ -391,17 +354,18 @@ def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "p
             metrics["1nna_emd"] = res.accuracy
             details["1nna_emd_sides"] = {"samples": res.accuracy_samples, "refs": res.accuracy_refs}
         details["emd"] = info
-        details["timing"]["emd_s"] = time.perf_counter() - t0
+        details["timing"]["seconds_emd"] = time.perf_counter() - t0
     return GenPointResult(metrics, details)
 
 
 def generative_point_metrics(samples, refs, *, chamfer: str | None = "pointflow", emd: str | None = "approx",
-                             with_1nna: bool = True) -> dict[str, float]:
+                             with_1nna: bool = True, device=None) -> dict[str, float]:
     """MMD, COV and 1-NNA of generated clouds against references, under Chamfer and EMD.
 
     samples : (|S|, N, 3) float, refs : (|R|, M, 3) float, |S|, |R| >= 2 (M == N for EMD)
     chamfer : Chamfer convention ("pointflow", "onet_l1", "3ds2vs") or None to skip
     emd : "approx" (Fan et al. matcher), "exact" (optimal bijection) or None to skip
+    device : torch device for the Chamfer matrices (None: CPU kernels)
 
     Returns {"mmd_cd", "cov_cd", "1nna_cd", "mmd_emd", "cov_emd", "1nna_emd"} (floats; the
     1-NNA entries only with ``with_1nna``). MMD is the mean over references of the
@@ -409,7 +373,7 @@ def generative_point_metrics(samples, refs, *, chamfer: str | None = "pointflow"
     nearest; 1-NNA the leave-one-out 1-NN accuracy (ideal 0.5).
     """
     return generative_point_metrics_detailed(samples, refs, chamfer=chamfer, emd=emd,
-                                             with_1nna=with_1nna).metrics
+                                             with_1nna=with_1nna, device=device).metrics
 
 
 __all__ = ["CHAMFER_CONVENTIONS", "EMDNearestNeighbours", "EMDSearchStats", "GenPointResult",

@@ -19,11 +19,12 @@ import json
 import typing
 from dataclasses import dataclass, field
 
+from ..errors import UserError
 from .stage import STAGE_ORDER, STAGES
 
 
-class ConfigError(ValueError):
-    """Invalid configuration (unknown key, wrong type, bad value)."""
+class ConfigError(UserError):
+    """Invalid configuration (unknown key, wrong type, bad value): a user mistake."""
 
 
 @dataclass(frozen=True)

@@ -91,7 +91,7 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
     out : output folder (created)
     overwrite : replace an existing dataset made with a different config
 
-    Raises ConfigError / DatasetError (ValueErrors) for user mistakes.
+    Raises ConfigError / DatasetError (UserErrors) for user mistakes.
     """
     t_start = time.monotonic()
     cfg = config if isinstance(config, RunConfig) else resolve_config(config)

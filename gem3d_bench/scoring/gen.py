@@ -1,62 +1,40 @@
 """``score gen``: generated shapes of a category against a preprocessed dataset's references.
 
-References are the dataset's ``surface_points`` (FPS of a dense surface sample) of
-one category and split. Samples are meshes (sampled the same way: a dense uniform
-surface sample, then FPS to the references' point count) or point clouds
-(.npy / .npz / .ply without faces; larger clouds are reduced by FPS).
+References are the dataset's ``surface_points`` (FPS of a dense surface sample) of one category and
+split. Samples are found by the naming rules of :mod:`gem3d_bench.scoring.predictions` and loaded by its
+:func:`~gem3d_bench.scoring.predictions.load_prediction`: meshes are sampled the same way as the
+references (a dense uniform surface sample, then FPS to the references' point count); point clouds
+(.npy / .npz / .xyz / .ply without faces) are reduced by FPS when larger.
 
-Frames: ``normalize="unit-cube"`` (default) puts every cloud of both sides into the
-unit cube (bounding box centred, longest side 1), so generators that work in
-[-1, 1]³ (GEM3D's outputs) and datasets in [-0.5, 0.5]³ are compared in one frame;
-``unit-sphere`` centres at the centroid with max radius 1; ``none`` keeps both as
-they are (the samples must already be in the dataset's frame).
+Frames: ``normalize="unit_cube"`` (default) puts every cloud of both sides into the unit cube
+(bounding box centred, longest side 1), so generators that work in [-1, 1]³ (GEM3D's outputs) and
+datasets in [-0.5, 0.5]³ are compared in one frame; ``unit_sphere`` centres at the centroid with max
+radius 1; ``none`` keeps both as they are (the samples must already be in the dataset's frame).
 
-Result: the ``gen_results`` JSON of docs/CONTRACTS.md.
+``device`` (a torch device such as ``cuda``) moves the pairwise Chamfer matrices there (float64 brute
+force); EMD always runs on the CPU kernels. Settings: :class:`~gem3d_bench.scoring.config.GenConfig`.
+
+Result: the ``gen_results`` JSON of docs/CONTRACTS.md (``schema_version`` :data:`GEN_SCHEMA_VERSION`).
 """
 from __future__ import annotations
 
-import re
 import sys
 import time
 import warnings
-import zlib
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ..errors import UserError
 from ..metrics.features import get_extractor
 from ..metrics.features.cache import FeatureCache
 from ..metrics.fid import fid, kid
 from ..metrics.generative import generative_point_metrics_detailed
 from ..metrics.prd import improved_precision_recall, prd
+from .config import GenConfig
+from .predictions import PredictionError, find_gen_samples, load_prediction, prediction_rng
 
-MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
-CLOUD_SUFFIXES = (".npy", ".npz", ".ply", ".xyz")
-NORMALIZE_MODES = ("none", "unit-cube", "unit-sphere")
-EMD_MODES = ("approx", "exact", "none")
-_SYNSET_PREFIX = re.compile(r"^(\d{8})[-_]")
-
-
-@dataclass
-class GenConfig:
-    samples: Path
-    ref: Path | None
-    categories: list[str]
-    split: str | None = "test"
-    chamfer: str = "pointflow"
-    emd: str = "approx"
-    features: str = "default"
-    pointbert_ckpt: str | None = None
-    normalize: str = "unit-cube"
-    method: str | None = None
-    seed: int = 0
-    dense_points: int | None = None  # None: the dataset's surface stage setting, else 100k
-    feature_cache: Path | None = None
-    with_1nna: bool = True
-    kid_subsets: int = 100
-    kid_subset_size: int = 1000
-    log: object = field(default=None, repr=False)
+GEN_SCHEMA_VERSION = 2  # 2: timing keys named seconds_<what>, normalize spelled unit_cube / unit_sphere
 
 
 # --- categories and files ----------------------------------------------------------------------
@@ -67,114 +45,49 @@ def resolve(cat: str) -> tuple[str | None, str]:
 
     try:
         return resolve_category(cat)
-    except ValueError:
+    except ValueError:  # not a ShapeNet category: a folder/Thingi10K category name
         return None, cat
 
 
-def _is_sample_file(p: Path) -> bool:
-    return p.is_file() and p.suffix.lower() in set(MESH_SUFFIXES) | set(CLOUD_SUFFIXES) and not p.name.startswith(".")
+def load_sample(path: Path, n_points: int, dense: int, seed: int) -> np.ndarray:
+    """One generated shape → (n_points, 3) float64 (or fewer points for a small point cloud).
 
-
-def find_sample_files(root: Path, synset: str | None, name: str, *, several: bool) -> list[Path]:
-    """Sample files of one category: ``root/<name or synset>/`` if present, else files of ``root``
-    whose name starts with ``<synset>-``/``<name>-`` (GEM3D's ``<synset>-<seed>-<k>.ply``), else
-    (one category only) every sample file of ``root``. Skeleton arrays (``*_skel*``) are ignored."""
-    if not root.is_dir():
-        raise ValueError(f"--samples folder does not exist: {root}")
-    keys = [k for k in (name, name.replace(" ", "_"), synset) if k]
-    for k in keys:
-        sub = root / k
-        if sub.is_dir():
-            files = sorted(p for p in sub.rglob("*") if _is_sample_file(p) and "_skel" not in p.name)
-            if not files:
-                raise ValueError(f"no sample files in {sub}")
-            return files
-    files = sorted(p for p in root.iterdir() if _is_sample_file(p) and "_skel" not in p.name)
-    prefixed = [p for p in files if _SYNSET_PREFIX.match(p.name)
-                or any(p.name.lower().startswith(f"{k.lower()}-") or p.name.lower().startswith(f"{k.lower()}_")
-                       for k in keys)]
-    if prefixed:
-        mine = [p for p in prefixed if any(p.name.lower().startswith(f"{k.lower()}{sep}")
-                                           for k in keys for sep in "-_")]
-        if not mine:
-            raise ValueError(f"no sample files for category {name!r} in {root} (expected a subfolder "
-                             f"{name!r}/{synset!r} or files named '{synset or name}-*')")
-        return mine
-    if several:
-        raise ValueError(f"several categories requested but {root} has neither per-category subfolders nor "
-                         f"category-prefixed file names")
-    if not files:
-        raise ValueError(f"no sample files (meshes or point clouds) in {root}")
-    return files
-
-
-def _rng_for(path: Path, seed: int) -> np.random.Generator:
-    # per-file stream: a sample's points depend only on the seed and its file name, not on the order
-    return np.random.default_rng([int(seed), zlib.crc32(path.name.encode())])
-
-
-def _fps_to(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    Raises UserError naming the file when it cannot be used (set metrics need every sample).
+    """
     from ..geometry.sampling import farthest_point_sample
 
-    if len(points) == k:
-        return points
-    return points[farthest_point_sample(points, k, start=int(rng.integers(len(points))))]
+    try:
+        pred = load_prediction(path)
+    except PredictionError as e:
+        raise UserError(f"sample {path}: {e.reason}") from None
+    rng = prediction_rng(seed, path.name, "score_gen")
+    if pred.is_mesh:
+        import trimesh
 
-
-def load_sample(path: Path, n_points: int, dense: int, seed: int) -> np.ndarray:
-    """One generated shape → (n_points, 3) float64 (or fewer points for a small point cloud)."""
-    suffix = path.suffix.lower()
-    rng = _rng_for(path, seed)
-    pts = None
-    if suffix == ".npy":
-        pts = np.load(path, allow_pickle=False)
-    elif suffix == ".npz":
-        with np.load(path, allow_pickle=False) as z:
-            key = "points" if "points" in z.files else next((k for k in z.files if z[k].ndim == 2
-                                                             and z[k].shape[1] >= 3), None)
-            if key is None:
-                raise ValueError(f"{path}: no (N, 3) array in the .npz (keys {z.files})")
-            pts = z[key]
-    elif suffix == ".xyz":
-        pts = np.loadtxt(path, ndmin=2)
-    else:
-        from ..geometry.io import MeshLoadError, load_mesh
         from ..geometry.sampling import fps_surface
 
-        try:
-            mesh = load_mesh(path)
-        except MeshLoadError as e:
-            if suffix == ".ply" and "no faces" in str(e):
-                import trimesh
-
-                pts = np.asarray(trimesh.load(str(path), process=False).vertices)
-            else:
-                raise ValueError(f"sample {path}: {e}") from None
-        if pts is None:
-            p, _, _, _ = fps_surface(mesh, n_points, max(dense, n_points), rng)
-            return np.asarray(p, dtype=np.float64)
-    pts = np.asarray(pts)
-    if pts.ndim != 2 or pts.shape[1] < 3 or len(pts) == 0:
-        raise ValueError(f"sample {path}: expected an (N, 3) point array, got shape {pts.shape}")
-    pts = np.asarray(pts[:, :3], dtype=np.float64)
-    if not np.isfinite(pts).all():
-        raise ValueError(f"sample {path}: contains NaN or inf")
-    return _fps_to(pts, n_points, rng) if len(pts) > n_points else pts
+        mesh = trimesh.Trimesh(pred.vertices, pred.faces, process=False)
+        p, _, _, _ = fps_surface(mesh, n_points, max(dense, n_points), rng)
+        return np.asarray(p, dtype=np.float64)
+    pts = pred.points
+    if len(pts) <= n_points:
+        return pts
+    return pts[farthest_point_sample(pts, n_points, start=int(rng.integers(len(pts))))]
 
 
 def normalize_clouds(clouds: np.ndarray, mode: str) -> np.ndarray:
-    """(B, N, 3) → the same per cloud in ``mode`` ("none", "unit-cube", "unit-sphere")."""
+    """clouds : (B, N, 3) float64 → the same, each cloud put into ``mode`` ("none", "unit_cube", "unit_sphere")."""
     if mode == "none":
         return clouds
-    if mode == "unit-cube":
+    if mode == "unit_cube":
         lo, hi = clouds.min(axis=1, keepdims=True), clouds.max(axis=1, keepdims=True)
         ext = (hi - lo).max(axis=2, keepdims=True)
         return (clouds - (lo + hi) / 2) / np.where(ext > 0, ext, 1.0)
-    if mode == "unit-sphere":
+    if mode == "unit_sphere":
         c = clouds - clouds.mean(axis=1, keepdims=True)
         r = np.sqrt((c * c).sum(axis=2)).max(axis=1)[:, None, None]
         return c / np.where(r > 0, r, 1.0)
-    raise ValueError(f"normalize must be one of {NORMALIZE_MODES}, got {mode!r}")
+    raise AssertionError(mode)  # GenConfig.validate admits only the modes above
 
 
 # --- references ---------------------------------------------------------------------------------
@@ -183,7 +96,7 @@ def load_references(ds, synset: str | None, name: str, split: str | None) -> tup
     """(clouds (m, N, 3) float64, shape ids) of one category (``name == "all"``: every shape)."""
     cols = ds.columns
     if "surface_points" not in cols:
-        raise ValueError(f"dataset {ds.path} has no surface_points column (run the surface stage)")
+        raise UserError(f"dataset {ds.path} has no surface_points column (run the surface stage)")
     meta_cols = [c for c in ("shape_id", "category", "synset", "split") if c in cols]
     splits = None if split in (None, "all") else [split]
     meta = ds.shapes(columns=meta_cols, splits=splits)
@@ -196,11 +109,11 @@ def load_references(ds, synset: str | None, name: str, split: str | None) -> tup
         cats = sorted(set(meta.loc[hit, "category"].astype(str)))
         if not cats:
             have = sorted(set(meta["category"].astype(str)))
-            raise ValueError(f"no references for category {name!r} (split {split!r}) in {ds.path}; "
+            raise UserError(f"no references for category {name!r} (split {split!r}) in {ds.path}; "
                              f"the dataset has {have or 'no shapes in that split'}")
     df = ds.shapes(columns=["shape_id", "surface_points"], categories=cats, splits=splits)
     if len(df) == 0:
-        raise ValueError(f"no references for category {name!r} (split {split!r}) in {ds.path}")
+        raise UserError(f"no references for category {name!r} (split {split!r}) in {ds.path}")
     clouds = np.stack([np.asarray(p, dtype=np.float64) for p in df["surface_points"]])
     return clouds, [str(s) for s in df["shape_id"]]
 
@@ -236,21 +149,16 @@ def _feature_metrics(fs: np.ndarray, fr: np.ndarray, cfg: GenConfig) -> tuple[di
 def score_generation(cfg: GenConfig, dataset=None) -> dict:
     """Score every category of ``cfg``; ``dataset`` overrides opening ``cfg.ref`` (tests).
 
-    Returns the ``gen_results`` dict. Raises ValueError for user mistakes.
+    Returns the ``gen_results`` dict. Raises UserError for user mistakes.
     """
+    cfg.validate()
     log = cfg.log or (lambda msg: print(msg, file=sys.stderr))
     t_all = time.perf_counter()
-    if cfg.normalize not in NORMALIZE_MODES:
-        raise ValueError(f"--normalize must be one of {NORMALIZE_MODES}, got {cfg.normalize!r}")
-    if cfg.emd not in EMD_MODES:
-        raise ValueError(f"--emd must be one of {EMD_MODES}, got {cfg.emd!r}")
-    if not cfg.categories:
-        raise ValueError("no category given (--category chair[,table] or 'all')")
     if dataset is None:
         from .. import open_dataset
 
         if cfg.ref is None:
-            raise ValueError("--ref DATASET_DIR is required")
+            raise UserError("--ref DATASET_DIR is required")
         dataset = open_dataset(cfg.ref)
     ext_kw = {"checkpoint": cfg.pointbert_ckpt} if cfg.features == "pointbert" else {}
     extractor = get_extractor(cfg.features, **ext_kw)
@@ -272,22 +180,21 @@ def score_generation(cfg: GenConfig, dataset=None) -> dict:
         synset, name = (None, "all") if cat == "all" else resolve(cat)
         refs, ref_ids = load_references(dataset, synset, name, cfg.split)
         if len(refs) < 2:
-            raise ValueError(f"category {name!r} has {len(refs)} reference(s); at least 2 are needed")
-        files = (sorted(p for p in cfg.samples.iterdir() if _is_sample_file(p) and "_skel" not in p.name)
-                 if name == "all" else find_sample_files(cfg.samples, synset, name, several=several))
+            raise UserError(f"category {name!r} has {len(refs)} reference(s); at least 2 are needed")
+        files = find_gen_samples(cfg.samples, synset, name, several=several)
         npts = refs.shape[1]
         samples = [load_sample(p, npts, dense, cfg.seed) for p in files]
         counts = sorted({len(s) for s in samples})
         if len(counts) > 1 or counts[0] != npts:
             bad = [f"{p.name} ({len(s)})" for p, s in zip(files, samples) if len(s) != npts][:3]
             if emd is not None:
-                raise ValueError(f"EMD needs every cloud to have the references' {npts} points; samples with "
+                raise UserError(f"EMD needs every cloud to have the references' {npts} points; samples with "
                                  f"other counts: {', '.join(bad)} (use --emd none or resample them)")
             if len(counts) > 1:
-                raise ValueError(f"samples have different point counts {counts}: {', '.join(bad)}")
+                raise UserError(f"samples have different point counts {counts}: {', '.join(bad)}")
         S = np.stack(samples)
         if len(S) < 2:
-            raise ValueError(f"category {name!r}: {len(S)} sample(s) in {cfg.samples}; at least 2 are needed")
+            raise UserError(f"category {name!r}: {len(S)} sample(s) in {cfg.samples}; at least 2 are needed")
         if len(S) != 3 * len(refs):
             warn(f"{name}: {len(S)} samples for {len(refs)} references; the paper's protocol generates "
                  f"3x the references ({3 * len(refs)})")
@@ -300,7 +207,8 @@ def score_generation(cfg: GenConfig, dataset=None) -> dict:
         R = normalize_clouds(refs, cfg.normalize)
         t_load = time.perf_counter() - t0
         log(f"{name}: {len(S)} samples, {len(R)} references, {npts} points")
-        res = generative_point_metrics_detailed(S, R, chamfer=cfg.chamfer, emd=emd, with_1nna=cfg.with_1nna)
+        res = generative_point_metrics_detailed(S, R, chamfer=cfg.chamfer, emd=emd, with_1nna=cfg.with_1nna,
+                                                device=cfg.device)
         t1 = time.perf_counter()
         fs = cache.extract(extractor, S) if cache else extractor.extract(S)
         fr = cache.extract(extractor, R) if cache else extractor.extract(R)
@@ -318,12 +226,12 @@ def score_generation(cfg: GenConfig, dataset=None) -> dict:
             "details": {**{k: v for k, v in res.details.items() if k not in ("timing", "counts")}, **fdet},
             "sample_files": [str(p.relative_to(cfg.samples)) for p in files],
             "reference_ids": ref_ids,
-            "timing": {"load_s": t_load, **res.details["timing"], "features_s": t_feat,
-                       "feature_metrics_s": time.perf_counter() - t2},
+            "timing": {"seconds_load": t_load, **res.details["timing"], "seconds_features": t_feat,
+                       "seconds_feature_metrics": time.perf_counter() - t2},
         }
     return {
         "kind": "gen_results",
-        "schema_version": 1,
+        "schema_version": GEN_SCHEMA_VERSION,
         "method": cfg.method or cfg.samples.name,
         "samples": str(cfg.samples),
         "ref": str(getattr(dataset, "path", cfg.ref)),
@@ -341,9 +249,11 @@ def score_generation(cfg: GenConfig, dataset=None) -> dict:
             "features": extractor.input_normalization,
         },
         "features": extractor.info(),
-        "seeds": {"seed": cfg.seed, "sampling": "default_rng([seed, crc32(file name)])", "kid": cfg.seed,
+        "seeds": {"seed": cfg.seed, "sampling": "default_rng(derive_seed(seed, file name, 'score_gen'))",
+                  "kid": cfg.seed,
                   "prd": cfg.seed},
-        "timing": {"total_s": time.perf_counter() - t_all},
+        "device": cfg.device or "cpu",
+        "timing": {"seconds_total": time.perf_counter() - t_all},
         "warnings": warn_list,
         "versions": _versions(),
     }

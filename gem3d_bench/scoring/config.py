@@ -1,0 +1,137 @@
+"""Settings of ``score recon`` and ``score gen``: one definition of every default and every check.
+
+The CLI reads its option defaults from these dataclasses and calls ``validate()`` once; the scoring
+functions call it too (for Python callers), so a check is written here only. Mistakes raise
+:class:`~gem3d_bench.errors.UserError` naming the option and the value received.
+
+Kept free of heavy imports: the CLI imports it to build its options.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import UserError
+from ..geometry.normalize import FRAMES
+
+PRED_FRAMES = (*FRAMES, "raw")
+EMD_CHOICES = ("none", "approx", "exact")
+CHAMFER_CHOICES = ("pointflow", "onet_l1", "3ds2vs")  # the same tuple as metrics.chamfer.CONVENTIONS
+NORMALIZE_MODES = ("none", "unit_cube", "unit_sphere")
+FEATURE_CHOICES = ("default", "pointbert")
+EMD_POINTS = 2048  # FPS points per side for EMD in score recon
+
+
+def default(cls, name: str):
+    """The default of field ``name`` of dataclass ``cls`` (for CLI option defaults)."""
+    f = cls.__dataclass_fields__[name]
+    assert f.default is not dataclasses.MISSING, name
+    return f.default
+
+
+def _choice(value, option: str, choices) -> None:
+    if value not in choices:
+        raise UserError(f"{option} must be one of {', '.join(choices)}, got {value!r}")
+
+
+def _device(value) -> None:
+    if value is None or value == "cpu":
+        return
+    import torch
+
+    try:
+        dev = torch.device(value)
+    except (RuntimeError, TypeError) as e:
+        raise UserError(f"--device: not a torch device: {value!r} ({e})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"--device {value}: CUDA is not available in this environment (torch {torch.__version__})")
+
+
+@dataclass
+class ReconConfig:
+    """``score recon`` settings; see :mod:`gem3d_bench.scoring.recon` for the protocol."""
+
+    pred: str
+    ref: str
+    points: int = 100_000
+    eval_frame: str = "sym_unit_cube"
+    pred_frame: str | None = None  # None = the dataset's frame
+    fscore_threshold: float | None = None  # None = metrics.fscore.PAPER_THRESHOLD x eval half extent
+    iou_resolution: int = 256
+    emd: str = "none"
+    seed: int = 0
+    method: str | None = None
+    categories: list[str] | None = None
+    splits: list[str] | None = None
+
+    def validate(self) -> None:
+        if self.emd is None:  # Python callers may say None for "none"
+            self.emd = "none"
+        _choice(self.eval_frame, "--eval-frame", tuple(FRAMES))
+        if self.pred_frame is not None:
+            _choice(self.pred_frame, "--pred-frame", PRED_FRAMES)
+        if isinstance(self.points, bool) or not isinstance(self.points, int) or self.points < 1:
+            raise UserError(f"--points must be a positive integer, got {self.points!r}")
+        _choice(self.emd, "--emd", EMD_CHOICES)
+        if self.fscore_threshold is not None and not self.fscore_threshold > 0:
+            raise UserError(f"--fscore-threshold must be positive, got {self.fscore_threshold!r}")
+        if not 1 <= int(self.iou_resolution) <= 1024:
+            raise UserError(f"--iou-resolution must be in [1, 1024], got {self.iou_resolution!r}")
+        if not Path(self.pred).is_dir():
+            raise UserError(f"--pred must be a folder of predictions, got {str(self.pred)!r} (not a folder)")
+
+    @property
+    def eval_half_extent(self) -> float:
+        return FRAMES[self.eval_frame]
+
+    @property
+    def paper_threshold(self) -> float:
+        """The paper's F-score threshold expressed in the evaluation frame."""
+        from ..metrics.fscore import PAPER_THRESHOLD
+
+        return PAPER_THRESHOLD * self.eval_half_extent  # PAPER_THRESHOLD is given for half extent 1
+
+    @property
+    def threshold(self) -> float:
+        return self.fscore_threshold if self.fscore_threshold is not None else self.paper_threshold
+
+
+@dataclass
+class GenConfig:
+    """``score gen`` settings; see :mod:`gem3d_bench.scoring.gen` for the protocol."""
+
+    samples: Path
+    ref: Path | None
+    categories: list[str]
+    split: str | None = "test"
+    chamfer: str = "pointflow"
+    emd: str = "approx"
+    features: str = "default"
+    pointbert_ckpt: str | None = None
+    normalize: str = "unit_cube"
+    method: str | None = None
+    seed: int = 0
+    dense_points: int | None = None  # None: the dataset's surface stage setting, else 100k
+    feature_cache: Path | None = None
+    with_1nna: bool = True
+    kid_subsets: int = 100
+    kid_subset_size: int = 1000
+    device: str | None = None  # torch device for the pairwise Chamfer matrices; None = CPU kernels
+    log: object = field(default=None, repr=False)
+
+    def validate(self) -> None:
+        self.samples = Path(self.samples)
+        # the hyphenated spelling of earlier versions is accepted; results always say unit_cube
+        self.normalize = str(self.normalize).replace("-", "_")
+        _choice(self.normalize, "--normalize", NORMALIZE_MODES)
+        _choice(self.emd, "--emd", EMD_CHOICES)
+        _choice(self.chamfer, "--chamfer", CHAMFER_CHOICES)
+        _choice(self.features, "--features", FEATURE_CHOICES)
+        if self.features == "pointbert" and not self.pointbert_ckpt:
+            raise UserError("--features pointbert needs --pointbert-ckpt PATH (weights are never downloaded)")
+        if not self.categories:
+            raise UserError("no category given (--category chair[,table] or 'all')")
+        if self.dense_points is not None and self.dense_points < 1:
+            raise UserError(f"--dense-points must be a positive integer, got {self.dense_points!r}")
+        _device(self.device)
