@@ -301,12 +301,13 @@ class ShapeDataset(torch.utils.data.Dataset):
         self._loc = np.asarray(loc, dtype=np.int64)
         self._num_full = np.asarray(num_full, dtype=np.int64)
         self._keys = keys
+        self._all_categories = sorted(c or "" for c in seen_cats)  # the whole dataset's: same for every split
         self.row_groups = groups  # positions of the selected shapes, one array per (file, row group)
 
     def _set_vocabulary(self, vocabulary) -> None:
         shapenet = _is_shapenet(self.ds)
-        if vocabulary is None:
-            vocabulary = category_vocabulary(self.ds) if not shapenet else _vocabulary_from((), True, None)
+        if vocabulary is None:  # category_vocabulary(self.ds), from the index scan instead of a second one
+            vocabulary = _vocabulary_from(self._all_categories, shapenet, None)
         self.vocabulary = list(vocabulary)
         pos = {k: i for i, k in enumerate(self.vocabulary)}
         missing = sorted(set(self._keys) - set(pos))
