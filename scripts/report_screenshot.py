@@ -71,7 +71,7 @@ class ProceduralDataset:
 def _write(path: Path, df: pd.DataFrame, method: str) -> None:
     t = pa.Table.from_pandas(df, preserve_index=False)
     meta = {b"gem3d_bench.kind": b"recon_results",
-            b"gem3d_bench.meta": json.dumps({"method": method, "frame": "sym_unit_cube",
+            b"gem3d_bench.meta": json.dumps({"method": method, "eval_frame": "sym_unit_cube",
                                              "conventions": {"chamfer": "3ds2vs"},
                                              "thresholds": {"fscore": 0.02}}).encode()}
     pq.write_table(t.replace_schema_metadata(meta), path)
@@ -109,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--width", type=int, default=1400)
     ap.add_argument("--height", type=int, default=3000)
+    ap.add_argument("--width-small", type=int, default=800, help="second screenshot width")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     if browser.find_chromium() is None:
@@ -117,15 +118,22 @@ def main(argv: list[str] | None = None) -> int:
     html = a.html
     if html is None:
         files, _, ds = example_inputs(a.out)
-        _, written = make_report(files, a.out / "report", by=["category", "genus"], dataset=ds, gallery=8)
+        _, written = make_report(files, a.out / "report", by=["category", "genus"], dataset=ds, gallery=8,
+                                 published="gem3d")
         html = written["html"]
         print(f"report: {html}")
-    check = browser.render_check(html)
-    png = browser.screenshot(html, a.out / "screenshot.png", width=a.width, height=a.height)
-    stats = browser.png_stats(png)
-    print(f"render check: {json.dumps(check)}")
-    print(f"screenshot: {png} {json.dumps(stats)}")
-    ok = check["broken"] == 0 and check["images"] > 0 and check["tables"] > 0 and stats["std"] > 0.02
+    ok = True
+    for width in sorted({a.width, a.width_small}, reverse=True):
+        check = browser.render_check(html, width=width)
+        png = browser.screenshot(html, a.out / f"screenshot_{width}.png", width=width, height=a.height)
+        stats = browser.png_stats(png)
+        print(f"render check at {width} px: {json.dumps(check)}")
+        print(f"screenshot: {png} {json.dumps(stats)}")
+        ok &= (check["broken"] == 0 and check["images"] > 0 and check["tables"] > 0 and stats["std"] > 0.02
+               and not check["body_overflow"] and not check["errors"])
+    if check["shapes"]:
+        png = browser.screenshot(html, a.out / "viewer.png", width=1000, height=800, fragment="view-0")
+        print(f"3D view: {png} {json.dumps(browser.png_stats(png))}")
     print("ok" if ok else "FAILED")
     return 0 if ok else 1
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from gem3d_bench.reports import plots
+from gem3d_bench.reports import plots, viewer
 from gem3d_bench.reports.formats import metric_header
 from gem3d_bench.reports.load import GenResults, ReconResults
 from gem3d_bench.reports.tables import Table, align_recon, canonical_category
@@ -30,8 +30,12 @@ h1 { font-size: 24px; margin: 0 0 4px; } h2 { font-size: 19px; margin: 36px 0 10
 var(--line); padding-bottom: 4px; } h3 { font-size: 15px; margin: 20px 0 8px; color: var(--muted); }
 .sub { color: var(--muted); margin: 0 0 16px; }
 nav a { color: var(--acc); margin-right: 14px; text-decoration: none; } nav a:hover { text-decoration: underline; }
-.scroll { display: inline-block; max-width: 100%; vertical-align: top; overflow-x: auto; background: #fff;
+.scroll { display: block; width: fit-content; max-width: 100%; overflow-x: auto; background: #fff;
           border: 1px solid var(--line); border-radius: 6px; }
+table.results .stick { position: sticky; left: 0; z-index: 1; background: #fff; box-shadow: 1px 0 0 var(--line); }
+table.results thead th.stick { background: var(--head); z-index: 2; }
+table.results tr.summary td.stick { background: #f7f8fa; }
+table.results th.paper, table.results td.paper { color: #4a5566; background: #f6f3ea; }
 table.results { border-collapse: collapse; font-variant-numeric: tabular-nums; white-space: nowrap; width: auto; }
 table.results th, table.results td { padding: 5px 11px; border-bottom: 1px solid var(--line); }
 table.results thead th { background: var(--head); font-weight: 600; text-align: center;
@@ -48,6 +52,7 @@ table.results tr.block td { border-top: 2px solid #b9c1cc; }
 table.results td.metric { font-weight: 600; vertical-align: top; background: #fff; }
 ul.notes { color: var(--muted); font-size: 12.5px; margin: 8px 0 0; padding-left: 18px; }
 .plots { display: flex; flex-wrap: wrap; gap: 14px; margin-top: 14px; }
+.plots figure { max-width: 100%; }
 figure { margin: 0; background: #fff; border: 1px solid var(--line); border-radius: 6px; padding: 8px; }
 figure img { display: block; max-width: 100%; height: auto; }
 figcaption { color: var(--muted); font-size: 12px; margin-top: 4px; }
@@ -57,6 +62,8 @@ table.inputs { border-collapse: collapse; font-size: 12.5px; background: #fff; }
 table.inputs td, table.inputs th { border: 1px solid var(--line); padding: 4px 8px; text-align: left;
                                    vertical-align: top; }
 table.inputs code { font-size: 11.5px; word-break: break-all; }
+table.inputs { max-width: 100%; } details pre { white-space: pre-wrap; word-break: break-all; max-height: 320px;
+overflow: auto; font-size: 11.5px; background: #f7f8fa; padding: 6px; margin: 4px 0 0; }
 footer { color: var(--muted); font-size: 12px; margin-top: 40px; }
 """
 
@@ -70,8 +77,13 @@ def _img(png: bytes, alt: str) -> str:
 
 
 def _cell(table: Table, r: int, k: int, m: int, first: bool) -> str:
-    cls = ["num"] + (["first"] if first else []) + (["best"] if table.is_best(r, k, m) else [])
+    cls = (["num"] + (["first"] if first else []) + (["best"] if table.is_best(r, k, m) else [])
+           + (["paper"] if table.methods[m] in table.paper_methods else []))
     return f'<td class="{" ".join(cls)}">{_e(table.text(r, k, m))}</td>'
+
+
+def _th_cls(table: Table, m: int) -> str:
+    return " ".join((["grp"] if m == 0 else []) + (["paper"] if table.methods[m] in table.paper_methods else []))
 
 
 def table_html(table: Table, layout: str | None = None) -> str:
@@ -80,10 +92,10 @@ def table_html(table: Table, layout: str | None = None) -> str:
     K, M = len(table.metrics), len(table.methods)
     out = ['<div class="scroll"><table class="results">', "<thead>"]
     if lay == "wide":
-        out.append(f'<tr><th rowspan="2">{_e(table.row_header)}</th><th rowspan="2">{_e(table.count_header)}</th>'
+        out.append(f'<tr><th class="stick" rowspan="2">{_e(table.row_header)}</th><th rowspan="2">{_e(table.count_header)}</th>'
                    + "".join(f'<th class="grp" colspan="{M}">{_e(metric_header(table, k))}</th>' for k in range(K))
                    + "</tr>")
-        out.append("<tr>" + "".join(f'<th{" class=grp" if m == 0 else ""}>{_e(meth)}</th>'
+        out.append("<tr>" + "".join(f'<th class="{_th_cls(table, m)}">{_e(meth)}</th>'
                                     for _ in range(K) for m, meth in enumerate(table.methods)) + "</tr>")
         out.append("</thead><tbody>")
         prev = None
@@ -96,16 +108,17 @@ def table_html(table: Table, layout: str | None = None) -> str:
             prev = row.kind
             cnt = "" if row.n is None else str(row.n)
             cells = "".join(_cell(table, r, k, m, m == 0) for k in range(K) for m in range(M))
-            out.append(f'<tr class="{" ".join(cls)}"><td class="lab">{_e(row.label)}</td>'
+            out.append(f'<tr class="{" ".join(cls)}"><td class="lab stick">{_e(row.label)}</td>'
                        f'<td class="cnt">{cnt}</td>{cells}</tr>')
     else:
-        out.append(f"<tr><th>Metric</th><th>{_e(table.row_header)}</th><th>{_e(table.count_header)}</th>"
-                   + "".join(f"<th>{_e(m)}</th>" for m in table.methods) + "</tr>")
+        out.append(f'<tr><th class="stick">Metric</th><th>{_e(table.row_header)}</th><th>{_e(table.count_header)}</th>'
+                   + "".join(f'<th class="{_th_cls(table, m)}">{_e(meth)}</th>' for m, meth in enumerate(table.methods))
+                   + "</tr>")
         out.append("</thead><tbody>")
         R = len(table.rows)
         for k in range(K):
             for r, row in enumerate(table.rows):
-                head = (f'<td class="metric" rowspan="{R}">{_e(metric_header(table, k))}</td>' if r == 0 else "")
+                head = (f'<td class="metric stick" rowspan="{R}">{_e(metric_header(table, k))}</td>' if r == 0 else "")
                 cells = "".join(_cell(table, r, k, m, False) for m in range(M))
                 cls = " ".join((["block"] if r == 0 and k > 0 else []) + (["summary"] if row.kind == "summary" else [])
                                + (["top"] if row.kind == "summary" and table.rows[r - 1].kind != "summary" else []))
@@ -117,17 +130,36 @@ def table_html(table: Table, layout: str | None = None) -> str:
     return "\n".join(out)
 
 
+def _short(v: object, limit: int = 160) -> str:
+    text = v if isinstance(v, str) else json.dumps(v, ensure_ascii=False, default=str, sort_keys=True)
+    return text if len(text) <= limit else text[:limit] + " …"
+
+
 def _inputs_html(results: list) -> str:
+    """One row per results file with its fields (method, file, kind, frame, conventions, counts);
+    the full metadata JSON behind a ``<details>`` toggle."""
+    from gem3d_bench.reports.published import run_frame
+
     rows = []
     for r in results:
         meta = {k: v for k, v in r.meta.items() if k not in ("method", "kind")}
-        summary = json.dumps(meta, ensure_ascii=False, default=str, sort_keys=True)
-        if len(summary) > 600:
-            summary = summary[:600] + " …"
+        frame = run_frame([r])
+        conv = meta.get("conventions") or {}
+        conv_text = "; ".join(f"{k}: {_short(v, 80)}" for k, v in conv.items()) if isinstance(conv, dict) else \
+            _short(conv)
+        if isinstance(r, ReconResults):
+            st = r.frame["status"].astype(str).value_counts()
+            counts = f"{len(r.frame)} shapes ({int(st.get('ok', 0))} ok); {len(r.metrics)} metrics"
+        else:
+            counts = f"{len(r.categories)} categories; {len(r.metrics)} metrics"
+        full = json.dumps(meta, ensure_ascii=False, default=str, sort_keys=True, indent=1)
+        details = (f"<details><summary>metadata JSON ({len(full)} chars)</summary><pre>{_e(full)}</pre></details>"
+                   if meta else "—")
         rows.append(f"<tr><td><b>{_e(r.method)}</b></td><td><code>{_e(r.path)}</code></td><td>{_e(r.kind)}</td>"
-                    f"<td><code>{_e(summary)}</code></td></tr>")
-    return ('<table class="inputs"><tr><th>method</th><th>file</th><th>kind</th><th>metadata</th></tr>'
-            + "".join(rows) + "</table>")
+                    f"<td>{_e(frame if frame is not None else 'not recorded')}</td><td>{_e(conv_text or '—')}</td>"
+                    f"<td>{_e(counts)}</td><td>{details}</td></tr>")
+    return ('<div class="scroll"><table class="inputs"><tr><th>method</th><th>file</th><th>kind</th><th>frame</th>'
+            '<th>conventions</th><th>counts</th><th>metadata</th></tr>' + "".join(rows) + "</table></div>")
 
 
 # -- gallery -------------------------------------------------------------------------
@@ -228,9 +260,11 @@ def gallery_html(dataset, tables: list[Table], results: list, n: int = 6, genus_
             rec = rec.iloc[0]
         get = lambda c: None if c not in rec.index or rec[c] is None else np.asarray(rec[c])  # noqa: E731
         up = "y" if str(meta.loc[sid].get("dataset", "")).startswith("shapenet") else "z"
+        arrays = dict(vertices=get("mesh_vertices"), faces=get("mesh_faces"), surface=get("surface_points"),
+                      medial=get("medial_points"), up=up)
         try:
-            png = plots.render_shape(vertices=get("mesh_vertices"), faces=get("mesh_faces"),
-                                     surface=get("surface_points"), medial=get("medial_points"), up=up)
+            png = plots.render_shape(**arrays)
+            payload = viewer.shape_payload(sid, **arrays)
         except ValueError:
             continue
         m = meta.loc[sid]
@@ -244,7 +278,10 @@ def gallery_html(dataset, tables: list[Table], results: list, n: int = 6, genus_
             line2 = f"<br>{_e(spec.label)} {spec.info.arrow}: {vals}"
         else:
             line2 = ""
-        figs.append(f"<figure>{_img(png, f'shape {sid}')}<figcaption>{' · '.join(bits)}{line2}</figcaption></figure>")
+        i = len(figs)
+        figs.append(f'<figure class="shape" data-shape="{i}" tabindex="0" role="button" '
+                    f'title="click for an interactive 3D view">{_img(png, f"shape {sid}")}'
+                    f"<figcaption>{' · '.join(bits)}{line2}</figcaption>{viewer.payload_script(i, payload)}</figure>")
     if not figs:
         return '<p class="sub">No shape of the dataset could be rendered.</p>'
     drawn = ", ".join(c for c in draw)
@@ -258,7 +295,8 @@ def gallery_html(dataset, tables: list[Table], results: list, n: int = 6, genus_
         what.append("the medial points over a faint surface" if what else "the medial points")
     sides = ("left: " + what[0] + "; right: " + what[1]) if len(what) == 2 else what[0] if what else ""
     return (f'<p class="sub">{len(figs)} shapes from the dataset (columns drawn: {_e(drawn)}); {_e(sides)}.'
-            f'{_e(note)}</p><div class="gallery">{"".join(figs)}</div>')
+            f'{_e(note)} Click a shape for an interactive 3D view of its (decimated) mesh and medial points.</p>'
+            f'<div class="gallery">{"".join(figs)}</div>{viewer.DIALOG}')
 
 
 def to_html(tables: list[Table], results: list, *, dataset=None, gallery: int = 6, layout: str | None = None,
@@ -272,6 +310,9 @@ def to_html(tables: list[Table], results: list, *, dataset=None, gallery: int = 
         nav.append(f'<a href="#{sid}">{_e(t.title)}</a>')
         plot_html = "".join(f"<figure>{_img(png, cap)}<figcaption>{_e(cap)}</figcaption></figure>"
                             for cap, png in plots.table_plots(t))
+        if t.paper_methods:
+            plot_html += ('<p class="sub">Published (paper) values: hollow markers, hatched bars, dashed lines; '
+                          'never bold in the table.</p>')
         sections.append(f'<section id="{sid}"><h2>{_e(t.title)}</h2>{table_html(t, layout)}'
                         f'<h3>Plots</h3><div class="plots">{plot_html}</div></section>')
     if dataset is not None and gallery > 0:
@@ -282,11 +323,20 @@ def to_html(tables: list[Table], results: list, *, dataset=None, gallery: int = 
     sections.append(f'<section id="inputs"><h2>Inputs</h2>{_inputs_html(results)}</section>')
     methods = ", ".join(r.method for r in results)
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+    body = "\n".join(sections)
+    has_viewer = 'id="viewer"' in body
+    page = ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\"><title>{_e(title)}</title>"
-            f"<style>{_CSS}</style></head><body><main>"
+            f"<style>{_CSS}{viewer.CSS if has_viewer else ''}</style></head><body><main>"
             f"<h1>{_e(title)}</h1><p class=\"sub\">Methods: {_e(methods)}. Best value per row in bold "
             f"(ties all bold); ↓ lower is better, ↑ higher is better; values at the display scale in each "
-            f"header.</p><nav>{''.join(nav)}</nav>"
-            + "\n".join(sections)
-            + f"<footer>gem3d-bench {__version__} · {stamp}</footer></main></body></html>\n")
+            f"header.</p><nav>{''.join(nav)}</nav>" + body
+            + f"<footer>gem3d-bench {__version__} · {stamp} · this file: @SIZE@ (self-contained: inline CSS, "
+              f"images{', WebGL viewer and decimated shape data' if has_viewer else ''}; no network)</footer>"
+              f"</main>{'<script>' + viewer.JS + '</script>' if has_viewer else ''}</body></html>\n")
+    return page.replace("@SIZE@", _size_text(len(page.encode("utf-8"))))
+
+
+def _size_text(n: int) -> str:
+    """Size for the footer; the placeholder's few bytes do not change the rounded figure."""
+    return f"{n / 1e6:.1f} MB" if n >= 1e6 else f"{n / 1e3:.0f} kB"

@@ -29,76 +29,134 @@ def method_color(i: int) -> str:
     return PALETTE[i % len(PALETTE)]
 
 
+def plain(text: object) -> str:
+    """A user string as matplotlib plain text: ``$`` escaped so it never starts mathtext."""
+    return str(text).replace("\\", "\\\\").replace("$", r"\$").replace("\n", " ")
+
+
 def _short_row(label: str) -> str:
     if label == MEAN_ALL:
         return "mean (all)"
     if label.startswith("mean ("):
-        return "mean (10 largest)" if "10 largest" in label and "of the" not in label else "mean (10, partial)"
+        return "mean (10 largest)" if "10 largest" in label and "of the" not in label else \
+            "mean (" + label[6:].split(" of the")[0] + " of 10)"
     return label
 
 
+def _style(table: Table, m: int) -> dict:
+    """Run methods: filled markers; published (paper) columns: hollow markers, dashed lines."""
+    paper = table.methods[m] in table.paper_methods
+    c = method_color(m)
+    return {"color": c, "mfc": "white" if paper else c, "ls": "--" if paper else "-"}
+
+
 def genus_plot(table: Table) -> bytes:
-    """One panel per metric: the metric (display scale) across the table's rows, a line per method."""
+    """Small multiples, one panel per metric (display scale) across the table's rows, a line per
+    method, at most 3 panels a row and one legend for all."""
     K, M = len(table.metrics), len(table.methods)
-    fig = Figure(figsize=(max(4.2 * K, 5.0), 3.4), layout="constrained")
+    ncols = 1 if K == 1 else 2 if K in (2, 4) else 3
+    nrows = int(np.ceil(K / ncols))
+    fig = Figure(figsize=(4.4 * ncols, 3.3 * nrows + 0.5), layout="constrained")
     labels = [r.label.replace("genus ", "") for r in table.rows]
     x = np.arange(len(labels))
     for k, spec in enumerate(table.metrics):
-        ax = fig.add_subplot(1, K, k + 1)
+        ax = fig.add_subplot(nrows, ncols, k + 1)
         for m, meth in enumerate(table.methods):
             y = table.values[:, k, m] * spec.scale
-            ax.plot(x, y, marker="o", lw=2, ms=5, color=method_color(m), label=meth)
-        ax.set_xticks(x, [f"{lab}\nn={table.counts[r, k]}" for r, lab in enumerate(labels)], fontsize=8.5)
-        ax.set_xlabel(table.row_header if table.row_header != "genus" else "genus bin")
-        ax.set_title(f"{spec.label} {spec.info.arrow}", fontsize=11)
+            if not np.isfinite(y).any():
+                continue
+            st = _style(table, m)
+            ax.plot(x, y, marker="o", lw=2, ms=5, color=st["color"], mfc=st["mfc"], ls=st["ls"], label=plain(meth))
+        ax.set_xticks(x, [plain(lab) + f"\nn={table.counts[r, k]}" for r, lab in enumerate(labels)], fontsize=9)
+        ax.set_xlabel(plain(table.row_header if table.row_header != "genus" else "genus bin"), fontsize=9.5)
+        ax.set_title(plain(f"{spec.label} {spec.info.arrow}"), fontsize=11)
+        ax.tick_params(axis="y", labelsize=9)
         ax.grid(alpha=0.3)
         ax.spines[["top", "right"]].set_visible(False)
-    handles, names = fig.axes[0].get_legend_handles_labels()
-    fig.legend(handles, names, loc="outside upper center", ncols=min(M, 6), frameon=False, fontsize=9.5)
+    handles, names = [], []
+    for ax in fig.axes:  # one legend: every method that has a line somewhere
+        for h, n in zip(*ax.get_legend_handles_labels()):
+            if n not in names:
+                handles.append(h)
+                names.append(n)
+    fig.legend(handles, names, loc="outside upper center", ncols=min(len(names), 6), frameon=False, fontsize=10)
     return _png(fig)
 
 
-def category_plot(table: Table, k: int) -> bytes:
-    """Grouped bars of metric ``k`` (display scale) per category, one colour per method; the
-    summary rows at the right, after a gap."""
+def use_dots(scaled: np.ndarray) -> bool:
+    """Dots (axis range stated) instead of bars from zero when the spread of the values is small
+    next to their size, so bars would all look the same height."""
+    v = np.asarray(scaled, np.float64)
+    v = v[np.isfinite(v)]
+    if v.size < 2:
+        return False
+    lo, hi = float(v.min()), float(v.max())
+    if lo < 0:
+        return False
+    return hi > 0 and (hi - lo) / hi < 0.25
+
+
+def category_plot(table: Table, k: int) -> tuple[bytes, str]:
+    """Metric ``k`` (display scale) per category, one colour per method, the summary rows at the
+    right after a gap: bars from zero, or a dot plot when :func:`use_dots` (the axis range is
+    then in the returned note). Returns (PNG, note on the axis)."""
     spec = table.metrics[k]
     M = len(table.methods)
     rows = list(range(len(table.rows)))
     items = [r for r in rows if table.rows[r].kind != "summary"]
     summ = [r for r in rows if table.rows[r].kind == "summary"]
-    pos = list(np.arange(len(items), dtype=float)) + [len(items) + 0.6 + i for i in range(len(summ))]
+    pos = np.array(list(np.arange(len(items), dtype=float)) + [len(items) + 0.6 + i for i in range(len(summ))])
     order = items + summ
+    vals = table.values[order, k, :] * spec.scale
+    dots = use_dots(vals)
     width = 0.8 / M
-    fig = Figure(figsize=(min(max(6.0, 0.55 * len(order) * max(M, 2) / 2 + 2), 16), 3.6), layout="constrained")
+    fig = Figure(figsize=(min(max(6.5, 0.5 * len(order) * max(M, 2) / 2 + 2.5), 12.5), 4.0), layout="constrained")
     ax = fig.add_subplot(1, 1, 1)
     for m, meth in enumerate(table.methods):
-        y = table.values[order, k, m] * spec.scale
-        xs = np.array(pos) + (m - (M - 1) / 2) * width
-        ax.bar(xs, np.nan_to_num(y), width * 0.92, color=method_color(m), label=meth)
-    ax.set_xticks(pos, [_short_row(table.rows[r].label) for r in order], rotation=30 if len(order) > 6 else 0,
-                  ha="right" if len(order) > 6 else "center")
-    vals = table.values[order, k, :] * spec.scale
+        y = vals[:, m]
+        ok = np.isfinite(y)  # no value: nothing drawn (never a zero-height bar)
+        if not ok.any():
+            continue
+        st = _style(table, m)
+        xs = pos + (m - (M - 1) / 2) * width
+        if dots:
+            ax.plot(xs[ok], y[ok], ls="none", marker="D" if st["mfc"] == "white" else "o", ms=6.5, color=st["color"],
+                    mfc=st["mfc"], mew=1.5, label=plain(meth))
+        else:
+            ax.bar(xs[ok], y[ok], width * 0.92, color=st["mfc"] if st["mfc"] == "white" else st["color"],
+                   edgecolor=st["color"], hatch="//" if st["mfc"] == "white" else None, label=plain(meth))
+    ax.set_xticks(pos, [plain(_short_row(table.rows[r].label)) for r in order], rotation=35, ha="right",
+                  rotation_mode="anchor", fontsize=9)
     fin = vals[np.isfinite(vals)]
-    if fin.size:  # zoom in: differences between methods are small next to the values
+    note = "bars start at zero"
+    if dots:
         lo, hi = float(fin.min()), float(fin.max())
-        pad = max((hi - lo) * 0.25, abs(hi) * 0.02, 1e-12)
-        ax.set_ylim(max(lo - pad, 0.0) if lo >= 0 else lo - pad, hi + pad)
-    ax.set_ylabel(f"{spec.label} {spec.info.arrow}")
+        pad = max((hi - lo) * 0.15, abs(hi) * 0.01, 1e-12)
+        ax.set_ylim(lo - pad, hi + pad)
+        for x in pos[:-1] + 0.5:
+            ax.axvline(x, color="#eee", lw=0.8, zorder=0)
+        y0, y1 = ax.get_ylim()
+        note = f"dot plot: the axis spans {y0:.3g} to {y1:.3g}, not from zero (differences are small next to the values)"
+    else:
+        ax.set_ylim(0, None)
+    ax.set_ylabel(plain(f"{spec.label} {spec.info.arrow}"))
     ax.grid(axis="y", alpha=0.3)
     ax.spines[["top", "right"]].set_visible(False)
     if summ:
         ax.axvline(len(items) - 0.5 + 0.3, color="#999", lw=0.8, ls=":")
     ax.legend(frameon=False, fontsize=9, ncols=min(M, 6), loc="lower left", bbox_to_anchor=(0, 1.0))
-    ax.set_title(f"{spec.label} {spec.info.arrow} by category", fontsize=11, loc="right")
-    return _png(fig)
+    return _png(fig), note
 
 
 def table_plots(table: Table) -> list[tuple[str, bytes]]:
-    """(caption, PNG) for every plot of a table: one genus figure, or one bar chart per metric."""
+    """(caption, PNG) for every plot of a table: one genus figure, or one chart per metric."""
     if table.by == "genus":
         return [(f"{table.title}: each metric across genus bins", genus_plot(table))]
-    return [(f"{table.title}: {s.label} {s.info.arrow} across categories", category_plot(table, k))
-            for k, s in enumerate(table.metrics)]
+    out = []
+    for k, s in enumerate(table.metrics):
+        png, note = category_plot(table, k)
+        out.append((f"{table.title}: {s.label} {s.info.arrow} across categories ({note})", png))
+    return out
 
 
 # -- shape renders -----------------------------------------------------------------------

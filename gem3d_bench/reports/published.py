@@ -161,7 +161,8 @@ def add_published(table: Table, results: list, spec: str = "gem3d") -> Table:
     for k, spec_k in enumerate(table.metrics):
         sub = pub[pub["metric"] == spec_k.column]
         if sub.empty:
-            notes.append(f"{spec_k.label}: no published value for this metric{_where(spec)}.")
+            what = "genus-binned value" if table.by == "genus" else "value"
+            notes.append(f"{spec_k.label}: no published {what} of this metric{_where(spec)}.")
             continue
         ok, why = _check(sub, spec_k.column, frame, features, dataset, table.by)
         srcs = ", ".join(dict.fromkeys(sub["source_table"]))
