@@ -63,6 +63,7 @@ def test_paper_structure_matches_released_widths():
     assert len(ae.decoder.transformer.blocks) == 6
     assert tuple(block.attn.qkv.weight.shape) == (756, 256) and tuple(block.attn.q_bias.shape) == (252,)
     assert tuple(ae.decoder.fc.l4.weight.shape) == (205, 512)
+    assert block.attn.heads == 6 and block.norm1.eps == 1e-6  # released decoder: 6 heads of 42 channels
     assert len(ae.encoder.cross_attend_blocks) == 2
     sk = build("skeleton", device="meta")
     assert len(sk.model.transformer_blocks) == 24
@@ -221,7 +222,7 @@ def test_ada_layer_norm_matches_hand_computation():
     torch.manual_seed(3)
     norm = AdaLayerNorm(6)
     x, emb = torch.randn(2, 4, 6), torch.randn(2, 6)
-    scale_shift = torch.nn.functional.silu(emb) @ norm.linear.weight.T + norm.linear.bias
+    scale_shift = emb @ norm.linear.weight.T + norm.linear.bias  # released: no SiLU inside AdaLN
     scale, shift = scale_shift[:, None, :6], scale_shift[:, None, 6:]
     xn = (x - x.mean(-1, keepdim=True)) / torch.sqrt(x.var(-1, unbiased=False, keepdim=True) + 1e-5)
     torch.testing.assert_close(norm(x, emb), xn * (1 + scale) + shift, rtol=1e-4, atol=1e-5)
@@ -299,11 +300,14 @@ def test_ray_losses_match_hand_computation():
     pairs = torch.tensor([[[0, 1], [2, 5]], [[3, 4], [1, 1]]])
     ends = ray_end_points(medial, ray_index, dirs, r)
     torch.testing.assert_close(ends[1, 2], medial[1, ray_index[1, 2]] + r[1, 2] * dirs[1, 2])
-    sq = [((ends[b, i] - ends[b, j]) ** 2).sum() for b in range(2) for i, j in pairs[b].tolist()]
-    want = min(200.0 * sum(sq).item() / 4, 0.005)
-    assert ray_pair_loss(medial, ray_index, dirs, r, pairs).item() == pytest.approx(want, rel=1e-5)
-    assert ray_pair_loss(medial, ray_index, dirs, r, pairs, weight=1e-3, cap=10).item() == pytest.approx(
-        1e-3 * sum(sq).item() / 4, rel=1e-5)
+    per_shape = [sum(((ends[b, i] - ends[b, j]) ** 2).sum().item() for i, j in pairs[b].tolist()) / 2
+                 for b in range(2)]
+    mid = 200.0 * sum(per_shape) / 2  # caps one shape and not the other
+    assert min(per_shape) * 200 < mid < max(per_shape) * 200
+    for weight, cap in ((200.0, 0.005), (1e-3, 10.0), (200.0, mid)):
+        want = sum(min(weight * s, cap) for s in per_shape) / 2  # capped per shape, as released
+        got = ray_pair_loss(medial, ray_index, dirs, r, pairs, weight=weight, cap=cap).item()
+        assert got == pytest.approx(want, rel=1e-5)
     assert ray_pair_loss(medial, ray_index, dirs, r, torch.zeros(2, 0, 2, dtype=torch.int64)).item() == 0.0
 
 
@@ -352,6 +356,32 @@ def test_latent_denoiser_preconditioning_and_skeleton_condition():
     moved = skel.clone()
     moved[:, 0] += 0.3
     assert not torch.allclose(net(z, sigma, cat, moved), out)
+
+
+def test_latent_trunk_adds_the_skeleton_once_or_every_block():
+    torch.manual_seed(0)
+    released = build("latent", "tiny")
+    _randomize_proj_out(released)
+    paper = build("latent", {"preset": "tiny", "skel_every_block": True})
+    paper.load_state_dict(released.state_dict())
+    g = _gen(12)
+    z, skel = torch.randn(2, 6, 64, generator=g), torch.rand(2, 6, 3, generator=g)
+    c_noise, ctx = torch.tensor([0.1, -0.4]), released.category_emb(torch.tensor([0, 1]))[:, None]
+    trunk = released.model
+    tokens = trunk.skel_proj(released.point_embed(skel))
+    emb = trunk.noise_embedding(c_noise)
+    h_once = trunk.proj_in(z) + tokens
+    h_every = trunk.proj_in(z)
+    for block in trunk.transformer_blocks:
+        h_once = block(h_once, emb, ctx)
+        h_every = block(h_every + tokens, emb, ctx)
+    want_once = trunk.proj_out(trunk.norm(h_once))
+    want_every = trunk.proj_out(trunk.norm(h_every))
+    torch.testing.assert_close(trunk(z, c_noise, ctx, skel=released.point_embed(skel)), want_once)
+    torch.testing.assert_close(paper.model(z, c_noise, ctx, skel=paper.point_embed(skel)), want_every)
+    assert not torch.allclose(want_once, want_every)
+    with pytest.raises(ValueError, match="skel_every_block must be a bool, got 1"):
+        LatentConfig(skel_every_block=1)
 
 
 def test_zero_init_output_gives_c_skip_x():

@@ -110,7 +110,8 @@ def test_released_autoencoder_file_loads_and_matches_hand_folded_reference(tmp_p
     ray_index = torch.tensor([[0, 4, 2, 2, 1, 3]])
     dirs = torch.nn.functional.normalize(torch.randn(1, 6, 3, generator=g), dim=-1)
     proj = dirs.double() @ state["decoder.fc.basis"].double()
-    inp = torch.cat([feats[0, ray_index[0]].double(), proj.sin()[0], proj.cos()[0], dirs[0].double()], dim=-1)
+    # released input order: raw direction, its sin and cos features, then the medial point's features
+    inp = torch.cat([dirs[0].double(), proj.sin()[0], proj.cos()[0], feats[0, ray_index[0]].double()], dim=-1)
     x = inp
     for layer in RAY_LAYERS[:4]:
         x = lin(x, layer).relu()

@@ -71,12 +71,13 @@ class MedialEncoder(nn.Module):
 
 
 class DecoderTransformer(nn.Module):
-    """x (B, N, width) -> (B, N, width): ``blocks`` (ViT) then the final LayerNorm ``norm``."""
+    """x (B, N, width) -> (B, N, width): ``blocks`` (ViT) then the final LayerNorm ``norm`` (eps 1e-6 as
+    released; the released training also used stochastic depth 0..0.1, a no-op at inference, not built)."""
 
     def __init__(self, width: int, depth: int, heads: int, mlp_ratio: int):
         super().__init__()
-        self.blocks = nn.ModuleList([ViTBlock(width, heads, mlp_ratio) for _ in range(depth)])
-        self.norm = nn.LayerNorm(width)
+        self.blocks = nn.ModuleList([ViTBlock(width, heads, mlp_ratio, eps=1e-6) for _ in range(depth)])
+        self.norm = nn.LayerNorm(width, eps=1e-6)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for block in self.blocks:
@@ -85,9 +86,9 @@ class DecoderTransformer(nn.Module):
 
 
 class RayMLP(nn.Module):
-    """feats (..., width), dirs (..., 3) -> logits (...,): DeepSDF-style MLP on cat(feat, Fourier(dir)).
+    """feats (..., width), dirs (..., 3) -> logits (...,): DeepSDF-style MLP.
 
-    l1..l3 (ray_width), l4 (ray_width - ray_in), skip concat of the ray_in-wide input, l5..l7, l_out (1);
+    Input (released order) ``cat(dir, sin(dir B), cos(dir B), feat)`` of width ray_in; l1..l3 (ray_width), l4 (ray_width - ray_in), skip concat of the ray_in-wide input, l5..l7, l_out (1);
     ReLU between layers. The released layers use weight norm; here they are plain Linear (folded at load).
     """
 
@@ -105,7 +106,7 @@ class RayMLP(nn.Module):
         self.l_out = nn.Linear(h, 1)
 
     def forward(self, feats: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
-        inp = torch.cat([feats, fourier_features(dirs, self.basis)], dim=-1)
+        inp = torch.cat([fourier_features(dirs, self.basis, raw_first=True), feats], dim=-1)
         x = inp
         for layer in (self.l1, self.l2, self.l3, self.l4):
             x = F.relu(layer(x))
@@ -132,7 +133,7 @@ class EnvelopeDecoder(nn.Module):
         if latents.dim() != 3 or latents.shape[:2] != medial.shape[:2] or latents.shape[2] != self.width:
             raise ValueError(f"latents must be (B, N, {self.width}) matching medial {tuple(medial.shape)}, "
                              f"got {tuple(latents.shape)}")
-        x = latents + self.embed(fourier_features(medial, self.basis))
+        x = latents + self.embed(fourier_features(medial, self.basis, raw_first=True))
         return self.transformer(x)
 
     def radius(self, feats: torch.Tensor, ray_index: torch.Tensor, ray_dirs: torch.Tensor) -> torch.Tensor:
@@ -194,10 +195,11 @@ def ray_end_points(medial: torch.Tensor, ray_index: torch.Tensor, ray_dirs: torc
 
 def ray_pair_loss(medial: torch.Tensor, ray_index: torch.Tensor, ray_dirs: torch.Tensor, r: torch.Tensor,
                   pair_rays: torch.Tensor, weight: float = 200.0, cap: float = 0.005) -> torch.Tensor:
-    """Released pair term: min(weight * mean ||p1 - p2||^2, cap) over ray pairs reaching one surface point.
+    """Released pair term: per shape min(weight * mean_pairs ||p1 - p2||^2, cap), averaged over the batch.
 
     medial (B, M, 3), ray_index (B, R) int64, ray_dirs (B, R, 3), r (B, R) predicted distances,
-    pair_rays (B, P, 2) int64 positions in the ray list. P == 0 gives 0.
+    pair_rays (B, P, 2) int64 positions in the ray list, pairs of rays that reach one surface point from two
+    medial points. P == 0 gives 0.
     """
     if pair_rays.dim() != 3 or pair_rays.shape[-1] != 2 or pair_rays.dtype != torch.int64:
         raise ValueError(f"pair_rays must be a (B, P, 2) int64 tensor, got shape {tuple(pair_rays.shape)} "
@@ -209,4 +211,5 @@ def ray_pair_loss(medial: torch.Tensor, ray_index: torch.Tensor, ray_dirs: torch
     ends = ray_end_points(medial, ray_index, ray_dirs, r)
     p1 = torch.gather(ends, 1, pair_rays[..., 0:1].expand(-1, -1, 3))
     p2 = torch.gather(ends, 1, pair_rays[..., 1:2].expand(-1, -1, 3))
-    return torch.clamp(weight * ((p1 - p2) ** 2).sum(-1).mean(), max=cap)
+    per_shape = weight * ((p1 - p2) ** 2).sum(-1).mean(dim=1)
+    return torch.clamp(per_shape, max=cap).mean()

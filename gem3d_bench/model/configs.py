@@ -7,6 +7,9 @@ released checkpoints load into ``paper``) and the paper's value is reachable thr
   (``{"width": 256}``).
 * autoencoder encoder: the paper describes cross-attention blocks; the released class also builds 24
   self-attention layers that its forward pass never calls: they are not built here at all.
+* latent diffusion skeleton conditioning: the paper (section 3.3) adds the projected positional embedding
+  of the medial points at the input of every block; the released code adds it once, before the first block
+  (``{"skel_every_block": True}`` gives the paper's variant, same parameters).
 
 This module imports no torch, so ``gem3d_bench.model`` stays cheap to import.
 """
@@ -50,8 +53,9 @@ class AutoencoderConfig(_ConfigMixin):
     enc_depth : cross-attention + feed-forward pairs of the encoder (paper and released: 1).
     enc_heads, enc_dim_head : encoder cross-attention heads and per-head width (8 x 256 as released).
     enc_ff_mult : GEGLU hidden width = enc_ff_mult * width.
-    dec_depth, dec_heads, dec_mlp_ratio : ViT blocks of the decoder (6 blocks, 12 heads of
-        width // 12 = 21 channels, MLP 4x).
+    dec_depth, dec_heads, dec_mlp_ratio : ViT blocks of the decoder (6 blocks, MLP 4x). Heads: the
+        released decoder class builds 6 heads of width // 6 = 42 channels (252 in all; 12 heads of 21 give
+        the same tensor shapes, so the checkpoint cannot tell them apart: the released code decides).
     ray_width : hidden width of the per-ray MLP (512; its 4th layer outputs ray_width - (width + 6F + 3)).
     """
 
@@ -62,7 +66,7 @@ class AutoencoderConfig(_ConfigMixin):
     enc_dim_head: int = 256
     enc_ff_mult: int = 4
     dec_depth: int = 6
-    dec_heads: int = 12
+    dec_heads: int = 6
     dec_mlp_ratio: int = 4
     ray_width: int = 512
 
@@ -126,14 +130,19 @@ class LatentConfig(SkeletonConfig):
     latent_dim : width Cz of the diffused latents = the autoencoder's latent width (256); the latent VAE
         (mean_fc, logvar_fc, proj_back) is latent_dim -> latent_dim.
     vae_kl_weight : weight of the KL term of the latent VAE's loss (released 0.01).
+    skel_every_block : add ``skel_proj(point_embed(skeleton))`` before every block (paper) instead of once
+        before the first (released, default).
     """
 
     latent_dim: int = 256
     vae_kl_weight: float = 0.01
+    skel_every_block: bool = False
 
     def __post_init__(self):
         super().__post_init__()
         _check_int(self, "latent_dim")
+        if not isinstance(self.skel_every_block, bool):
+            raise UserError(f"LatentConfig.skel_every_block must be a bool, got {self.skel_every_block!r}")
         _check_positive_float(self, "vae_kl_weight")
 
 

@@ -2,8 +2,9 @@
 
 ``SkeletonDiffusion``: D(x; sigma, category) over skeleton points (B, N, 3). ``LatentDiffusion``:
 D(z; sigma, category, skeleton) over per-medial-point VAE samples (B, N, Cz), conditioned on the skeleton
-through a Fourier embedding (top-level ``point_embed``) and ``model.skel_proj`` added to the tokens at the
-input of every block (paper section 3.3). Both wrap a ``DenoiserTrunk`` (``model.*``: ``proj_in``, 24
+through a Fourier embedding (top-level ``point_embed``) and ``model.skel_proj`` added to the tokens once
+before the first block as released (before every block, as paper section 3.3 says, with
+``skel_every_block``). Both wrap a ``DenoiserTrunk`` (``model.*``: ``proj_in``, 24
 ``transformer_blocks``, ``norm``, ``proj_out``, noise mapping ``map_layer0``/``map_layer1``) and apply the EDM
 preconditioning inside ``forward``: D = c_skip * x + c_out * F(c_in * x, c_noise, ...).
 
@@ -24,11 +25,14 @@ class DenoiserTrunk(nn.Module):
     """x (B, N, in_dim), c_noise (B,), context (B, M, width)[, skel (B, N, width)] -> (B, N, out_dim).
 
     ``embed_points``: the input goes through ``point_embed`` (Fourier, for 3-D points) before ``proj_in``.
-    ``skeleton_cond``: ``skel_proj(skel)`` is added to the tokens at the input of every block.
+    ``skeleton_cond``: ``skel_proj(skel)`` is added to the tokens before the first block, or before every
+    block with ``every_block``.
     """
 
-    def __init__(self, cfg: SkeletonConfig, in_dim: int, out_dim: int, embed_points: bool, skeleton_cond: bool):
+    def __init__(self, cfg: SkeletonConfig, in_dim: int, out_dim: int, embed_points: bool, skeleton_cond: bool,
+                 every_block: bool = False):
         super().__init__()
+        self.every_block = every_block
         w = cfg.width
         if embed_points:
             self.point_embed = FourierEmbed(cfg.fourier_freqs, w)
@@ -57,9 +61,9 @@ class DenoiserTrunk(nn.Module):
         skel_tokens = None
         if self.skel_proj is not None:
             assert skel is not None, "a skeleton-conditioned trunk needs skel features"
-            skel_tokens = self.skel_proj(skel)  # one projection, added before every block
-        for block in self.transformer_blocks:
-            if skel_tokens is not None:
+            skel_tokens = self.skel_proj(skel)  # one projection, shared by every block that adds it
+        for i, block in enumerate(self.transformer_blocks):
+            if skel_tokens is not None and (i == 0 or self.every_block):
                 h = h + skel_tokens
             h = block(h, emb, context)
         return self.proj_out(self.norm(h))
@@ -168,7 +172,8 @@ class LatentDiffusion(nn.Module):
         self.num_categories = cfg.num_categories
         self.latent_dim = cfg.latent_dim
         self.point_embed = FourierEmbed(cfg.fourier_freqs, cfg.width)
-        self.model = DenoiserTrunk(cfg, cfg.latent_dim, cfg.latent_dim, embed_points=False, skeleton_cond=True)
+        self.model = DenoiserTrunk(cfg, cfg.latent_dim, cfg.latent_dim, embed_points=False, skeleton_cond=True,
+                                   every_block=cfg.skel_every_block)
         self.category_emb = nn.Embedding(cfg.num_categories, cfg.width)
         self.latent_encoder = LatentVAE(cfg.latent_dim, cfg.vae_kl_weight)
 

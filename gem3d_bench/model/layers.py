@@ -28,9 +28,15 @@ def fourier_basis(freqs: int) -> torch.Tensor:
     return basis.float()
 
 
-def fourier_features(x: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
-    """x : (..., 3) float32, basis : (3, E) -> (..., 2E + 3) float32 ``cat(sin(xB), cos(xB), x)``."""
+def fourier_features(x: torch.Tensor, basis: torch.Tensor, raw_first: bool = False) -> torch.Tensor:
+    """x : (..., 3) float32, basis : (3, E) -> (..., 2E + 3) float32 ``cat(sin(xB), cos(xB), x)``.
+
+    ``raw_first`` gives ``cat(x, sin(xB), cos(xB))``, the order of the released envelope decoder (its
+    position embedding and its ray MLP), unlike the 3DShape2VecSet point embedding.
+    """
     proj = x @ basis
+    if raw_first:
+        return torch.cat([x, proj.sin(), proj.cos()], dim=-1)
     return torch.cat([proj.sin(), proj.cos(), x], dim=-1)
 
 
@@ -158,13 +164,16 @@ class ViTMlp(nn.Module):
 
 
 class ViTBlock(nn.Module):
-    """Pre-norm transformer block: x (B, N, dim) -> (B, N, dim); x += attn(norm1 x); x += mlp(norm2 x)."""
+    """Pre-norm transformer block: x (B, N, dim) -> (B, N, dim); x += attn(norm1 x); x += mlp(norm2 x).
 
-    def __init__(self, dim: int, heads: int, mlp_ratio: int = 4):
+    ``eps`` of the LayerNorms: the released decoder uses 1e-6.
+    """
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: int = 4, eps: float = 1e-6):
         super().__init__()
-        self.norm1 = nn.LayerNorm(dim)
+        self.norm1 = nn.LayerNorm(dim, eps=eps)
         self.attn = ViTAttention(dim, heads)
-        self.norm2 = nn.LayerNorm(dim)
+        self.norm2 = nn.LayerNorm(dim, eps=eps)
         self.mlp = ViTMlp(dim, mlp_ratio * dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -219,7 +228,8 @@ class GEGLUFeedForward(nn.Module):
 class AdaLayerNorm(nn.Module):
     """x (B, N, dim), emb (B, dim) -> (B, N, dim): LayerNorm(x) * (1 + scale) + shift.
 
-    ``scale, shift = linear(SiLU(emb)).chunk(2)``; the LayerNorm has no affine parameters.
+    ``scale, shift = linear(emb).chunk(2)``; the LayerNorm has no affine parameters. As released, no
+    further SiLU here: ``emb`` already ends in the SiLU of the noise mapping.
     """
 
     def __init__(self, dim: int):
@@ -228,7 +238,7 @@ class AdaLayerNorm(nn.Module):
         self.norm = nn.LayerNorm(dim, elementwise_affine=False)
 
     def forward(self, x: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
-        scale, shift = self.linear(F.silu(emb)).unsqueeze(1).chunk(2, dim=-1)
+        scale, shift = self.linear(emb).unsqueeze(1).chunk(2, dim=-1)
         return self.norm(x) * (1 + scale) + shift
 
 
