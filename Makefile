@@ -4,13 +4,14 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench clean browser
 
 $(STAMP): pyproject.toml
 	@if [ "$$(id -u)" = "0" ] && ! ldconfig -p | grep -q libusb-1.0; then \
 		echo "installing Debian package libusb-1.0-0 (needed by open3d)"; \
 		(apt-get update -qq && apt-get install -y -qq libusb-1.0-0) || echo "warning: could not install libusb-1.0-0"; \
 	fi
+	@$(MAKE) --no-print-directory browser
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) on PATH"; exit 2; }
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
@@ -20,10 +21,18 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
+# Headless Chromium renders the HTML report in the tests (screenshots, WebGL viewer). Installed as
+# root like libusb-1.0-0; with CI=true the browser tests fail, not skip, when it is still missing.
+browser:
+	@if [ "$$(id -u)" = "0" ] && ! command -v chromium >/dev/null 2>&1; then \
+		echo "installing Debian package chromium (headless report tests)"; \
+		(apt-get update -qq && apt-get install -y -qq chromium) || echo "warning: could not install chromium"; \
+	fi
+
 demo: $(STAMP)
 	$(BIN)/gem3d-bench demo --out demo_out
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(BIN)/python -m pytest -q -p no:cacheprovider tests
 
 bench: $(STAMP)

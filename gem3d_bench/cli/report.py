@@ -57,11 +57,16 @@ def register(app: typer.Typer) -> None:
             raise UserError(f"--gallery must be >= 0, got {gallery}")
         if dataset is not None and not dataset.exists():
             raise UserError(f"--dataset {dataset}: not found")
-        tables, written = make_report(
-            files, out, names=parse_list(names, "--names"), by=by_list, bins=parse_bins(bins), bin_mode=bin_mode,
-            genus_column=genus_column, metrics=parse_list(metrics, "--metrics"),
-            formats_=parse_list(fmt, "--format") or [], layout=layout, dataset=dataset, gallery=gallery,
-            title=title, rows=rows, published=published)
+        try:  # the report layer raises ValueError only for the user's mistakes (invariants assert)
+            tables, written = make_report(
+                files, out, names=parse_list(names, "--names"), by=by_list, bins=parse_bins(bins),
+                bin_mode=bin_mode, genus_column=genus_column, metrics=parse_list(metrics, "--metrics"),
+                formats_=parse_list(fmt, "--format") or [], layout=layout, dataset=dataset, gallery=gallery,
+                title=title, rows=rows, published=published)
+        except UserError:
+            raise
+        except ValueError as e:
+            raise UserError(str(e)) from None
         if not quiet:
             for t in tables:
                 typer.echo(formats.to_markdown(t, None if layout == "auto" else layout))

@@ -34,8 +34,17 @@ def metric_header(table: Table, k: int) -> str:
 
 
 # -- Markdown ------------------------------------------------------------------------
-def _md_escape(s: str) -> str:
-    return s.replace("|", "\\|")
+_MD_SPECIAL = set("\\`*_[]<>|$~")
+
+
+def md_escape(s: object) -> str:
+    """A user string as literal Markdown table text: line breaks become spaces and the characters
+    that start emphasis, code, links, HTML, math or a cell border get a backslash (CommonMark)."""
+    text = " ".join(str(s).splitlines())
+    return "".join("\\" + c if c in _MD_SPECIAL else c for c in text)
+
+
+_md_escape = md_escape
 
 
 def _md_cell(table: Table, r: int, k: int, m: int) -> str:
@@ -55,7 +64,7 @@ def _count(n) -> str:
 def to_markdown(table: Table, layout: str | None = None, *, heading_level: int = 3) -> str:
     """A GitHub-flavoured Markdown table with the title as a heading and the notes below."""
     lay = _layout(table, layout)
-    lines = [f"{'#' * heading_level} {table.title}", ""]
+    lines = [f"{'#' * heading_level} {md_escape(table.title)}", ""]
     if lay == "wide":
         head = [table.row_header, table.count_header] + [
             f"{metric_header(table, k)} · {meth}" for k in range(len(table.metrics)) for meth in table.methods]
@@ -77,7 +86,7 @@ def to_markdown(table: Table, layout: str | None = None, *, heading_level: int =
                 lines.append("| " + " | ".join(cells) + " |")
     if table.notes:
         lines.append("")
-        lines += [f"- {n}" for n in table.notes]
+        lines += [f"- {md_escape(n)}" for n in table.notes]
     return "\n".join(lines) + "\n"
 
 
@@ -108,7 +117,8 @@ _SUP = str.maketrans("⁰¹²³⁴⁵⁶⁷⁸⁹⁻", "0123456789-")
 _TEX_CHARS = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
               "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
               "≥": r"$\geq$", "≤": r"$\leq$", "–": "--", "—": "---", "×": r"$\times$", "·": r"$\cdot$",
-              "↓": r"$\downarrow$", "↑": r"$\uparrow$", "²": r"$^{2}$", "³": r"$^{3}$"}
+              "↓": r"$\downarrow$", "↑": r"$\uparrow$", "²": r"$^{2}$", "³": r"$^{3}$",
+              "<": r"\textless{}", ">": r"\textgreater{}", "|": r"\textbar{}", "\n": " ", "\r": " "}
 
 
 def tex_escape(s: str) -> str:
@@ -140,7 +150,9 @@ def to_latex(table: Table, layout: str | None = None) -> str:
     """A booktabs ``tabular`` fragment (needs ``\\usepackage{booktabs}``), best cells in ``\\textbf``."""
     lay = _layout(table, layout)
     K, M = len(table.metrics), len(table.methods)
-    out = [f"% {table.title} (gem3d-bench report)"] + [f"% {n}" for n in table.notes]
+    # comment lines: a newline in a title or note would end the comment and leak into the table
+    out = [f"% {' '.join(table.title.splitlines())} (gem3d-bench report)"] + [
+        f"% {' '.join(n.splitlines())}" for n in table.notes]
     if lay == "wide":
         out.append("\\begin{tabular}{lr" + "".join("|" + "c" * M if k else "c" * M for k in range(K)) + "}")
         out.append("\\toprule")

@@ -55,11 +55,11 @@ def canonical_category(category: object, synset: object = None) -> str:
         return _SYNSET_NAME[str(synset).zfill(8)]
     if category is None or _isna(category):
         return "(none)"
-    names = [s.strip().lower() for s in str(category).split(",") if s.strip()]
-    for n in names:
-        n = _ALIASES.get(n, n)
-        if n in _SYNSET_NAME.values():
-            return n
+    names = [s.strip() for s in str(category).split(",") if s.strip()]
+    for n in names:  # case-insensitive only for the known ShapeNet names; others keep their case
+        key = _ALIASES.get(n.lower(), n.lower())
+        if key in _SYNSET_NAME.values():
+            return key
     return names[0] if names else "(none)"
 
 

@@ -69,9 +69,9 @@ def shape_payload(shape_id: str, *, vertices=None, faces=None, surface=None, med
 
 
 def payload_script(index: int, payload: dict) -> str:
-    """The shape's data as an inert ``<script type="application/json">`` ("</" escaped so no
-    string in it can end the element)."""
-    text = json.dumps(payload, separators=(",", ":"), ensure_ascii=True).replace("</", "<\\/")
+    """The shape's data as an inert ``<script type="application/json">`` (every ``<`` written as
+    ``\\u003c`` so no string in it, e.g. a shape id, can end or comment out the element)."""
+    text = json.dumps(payload, separators=(",", ":"), ensure_ascii=True).replace("<", "\\u003c")
     return f'<script type="application/json" id="shape-data-{index}">{text}</script>'
 
 
