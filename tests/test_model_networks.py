@@ -436,6 +436,13 @@ def test_latent_vae_sample_kl_and_loss():
     vae = LatentVAE(8)
     lat = torch.randn(2, 3, 8, generator=_gen(6))
     mean, logvar = vae.encode(lat)
+    torch.testing.assert_close(logvar, vae.logvar_fc(lat))
+    with torch.no_grad():
+        vae.logvar_fc.bias.fill_(100.0)
+    assert vae.encode(lat)[1].max().item() == 20.0
+    with torch.no_grad():
+        vae.logvar_fc.bias.zero_()
+    mean, logvar = vae.encode(lat)
     z1 = vae.sample(mean, logvar, _gen(7))
     torch.testing.assert_close(z1, vae.sample(mean, logvar, _gen(7)))
     eps = torch.randn(mean.shape, generator=_gen(7))

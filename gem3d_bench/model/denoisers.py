@@ -133,8 +133,9 @@ class LatentVAE(nn.Module):
         self.proj_back = nn.Linear(dim, dim)
 
     def encode(self, latents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """latents (B, N, C) float32 -> (mean, logvar), each (B, N, C) float32."""
-        return self.mean_fc(latents), self.logvar_fc(latents)
+        """latents (B, N, C) float32 -> (mean, logvar), each (B, N, C) float32; logvar clamped to [-30, 20]
+        as released (keeps exp(logvar) finite)."""
+        return self.mean_fc(latents), self.logvar_fc(latents).clamp(-30.0, 20.0)
 
     @staticmethod
     def sample(mean: torch.Tensor, logvar: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
