@@ -177,3 +177,90 @@ def test_cli_user_errors(tmp_path, capsys):
     assert "--emd must be one of" in capsys.readouterr().err
     assert main(base) == 2
     assert "dataset folder does not exist" in capsys.readouterr().err
+
+
+def test_numbers_equal_the_metrics_package_on_the_same_arrays(fake):
+    """score gen's numbers are generative_point_metrics / FID / KID / PRD of the loaded, normalised arrays."""
+    from gem3d_bench.metrics.features import get_extractor
+    from gem3d_bench.metrics.fid import fid, kid
+    from gem3d_bench.metrics.generative import generative_point_metrics
+    from gem3d_bench.metrics.prd import improved_precision_recall, prd
+    from gem3d_bench.scoring.gen import load_sample, normalize_clouds
+
+    ds, samples = fake
+    c, _ = cfg(samples, ["table"], emd="exact")
+    got = score_generation(c, dataset=ds)["categories"]["table"]["metrics"]
+    files = sorted(samples.glob("04379243-*"))
+    S = normalize_clouds(np.stack([load_sample(p, N, 3000, 0) for p in files]), "unit_cube")
+    R = ds.df[(ds.df["category"] == "table") & (ds.df["split"] == "test")]["surface_points"]
+    R = normalize_clouds(np.stack([np.asarray(r, np.float64) for r in R]), "unit_cube")
+    want = generative_point_metrics(S, R, chamfer="pointflow", emd="exact")
+    for k, v in want.items():
+        assert got[k] == pytest.approx(v, rel=1e-12, abs=1e-15), k
+    ext = get_extractor("default")
+    fs, fr = ext.extract(S), ext.extract(R)
+    with pytest.warns(RuntimeWarning, match="rank-deficient"):  # 4 and 3 clouds: reported, not hidden
+        f = fid(fs, fr)
+    assert got["fid"] == pytest.approx(f, rel=1e-9, abs=1e-12)
+    k = kid(fs, fr, subsets=5, subset_size=1000, seed=0)
+    assert got["kid"] == pytest.approx(k.mean, rel=1e-9, abs=1e-15) and got["kid_std"] == pytest.approx(k.std, abs=1e-15)
+    p = prd(fs, fr, seed=0)
+    assert (got["prd_precision"], got["prd_recall"]) == pytest.approx((p.precision, p.recall))
+    ipr = improved_precision_recall(fs, fr, k=min(3, len(fs) - 1, len(fr) - 1))
+    assert (got["ipr_precision"], got["ipr_recall"]) == pytest.approx((ipr.precision, ipr.recall))
+
+
+def test_npz_xyz_and_unit_sphere_inputs(fake, tmp_path):
+    from gem3d_bench.scoring.gen import normalize_clouds
+
+    ds, _ = fake
+    rng = np.random.default_rng(4)
+    d = tmp_path / "mixed"
+    d.mkdir()
+    clouds = [cloud(rng, "chair") for _ in range(3)]
+    np.savez(d / "a.npz", points=clouds[0])
+    np.savetxt(d / "b.xyz", clouds[1])
+    np.save(d / "c.npy", clouds[2])
+    c, _ = cfg(d, ["chair"], emd="none", normalize="unit_sphere")
+    res = score_generation(c, dataset=ds)
+    assert res["conventions"]["normalize"] == "unit_sphere"
+    assert res["categories"]["chair"]["sample_files"] == ["a.npz", "b.xyz", "c.npy"]
+    from gem3d_bench.metrics.generative import generative_point_metrics
+
+    R = np.stack([np.asarray(r, np.float64) for r in ds.df[(ds.df["category"] == "chair")
+                                                           & (ds.df["split"] == "test")]["surface_points"]])
+    want = generative_point_metrics(normalize_clouds(np.stack(clouds), "unit_sphere"),
+                                    normalize_clouds(R, "unit_sphere"), emd=None)
+    for k, v in want.items():
+        assert res["categories"]["chair"]["metrics"][k] == pytest.approx(v, rel=1e-6), k
+    # unit_sphere: centroid at 0, farthest point at radius 1
+    u = normalize_clouds(np.stack(clouds), "unit_sphere")
+    np.testing.assert_allclose(u.mean(axis=1), 0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(u, axis=2).max(axis=1), 1.0)
+    # the hyphenated spelling of earlier versions still works and is reported canonically
+    c2, _ = cfg(d, ["chair"], emd="none", normalize="unit-sphere")
+    assert score_generation(c2, dataset=ds)["conventions"]["normalize"] == "unit_sphere"
+
+
+def test_device_option(fake):
+    import torch
+
+    ds, samples = fake
+    c, _ = cfg(samples, ["table"], emd="none", device="cpu")
+    res = score_generation(c, dataset=ds)
+    base = score_generation(cfg(samples, ["table"], emd="none")[0], dataset=ds)
+    assert res["device"] == "cpu"
+    for k in ("mmd_cd", "cov_cd", "1nna_cd"):
+        assert res["categories"]["table"]["metrics"][k] == pytest.approx(base["categories"]["table"]["metrics"][k],
+                                                                          rel=1e-9)
+    with pytest.raises(UserError, match="--device: not a torch device: 'gpu0'"):
+        score_generation(cfg(samples, ["table"], device="gpu0")[0], dataset=ds)
+    if not torch.cuda.is_available():
+        with pytest.raises(UserError, match="--device cuda: CUDA is not available"):
+            score_generation(cfg(samples, ["table"], device="cuda")[0], dataset=ds)
+        pytest.skip("no CUDA device here: the cuda path of the pairwise Chamfer matrices was not run")
+    c, _ = cfg(samples, ["table"], emd="none", device="cuda")
+    res = score_generation(c, dataset=ds)
+    for k in ("mmd_cd", "cov_cd", "1nna_cd"):
+        assert res["categories"]["table"]["metrics"][k] == pytest.approx(base["categories"]["table"]["metrics"][k],
+                                                                          rel=1e-9)

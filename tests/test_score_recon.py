@@ -110,9 +110,7 @@ def test_score_fake_dataset(fake_case):
     iou_sphere = df.loc["03001627/sphere", "iou@64"]
     assert iou_sphere == pytest.approx(1 / 1.05 ** 3, abs=0.03)
     assert df.loc["03001627/box", "iou@64"] == pytest.approx(1.0)
-    # a perfect reconstruction scores only sampling noise: 4000 points on the box (area 9.44 in the
-    # eval frame) lie ~0.05 apart, so each one-sided mean is ~0.025
-    assert 0.03 < df.loc["03001627/box", "chamfer_3ds2vs"] < 0.07
+    # (the exact value of a perfect reconstruction: test_perfect_reconstruction_equals_a_brute_force_run...)
     # the 5% larger sphere (offset 0.04 in the eval frame) scores clearly worse
     assert df.loc["03001627/sphere", "chamfer_3ds2vs"] > df.loc["03001627/box", "chamfer_3ds2vs"] + 0.02
     assert df.loc["03001627/sphere", "fscore"] < df.loc["03001627/box", "fscore"]
@@ -272,3 +270,109 @@ def test_watertight_reconstructions_score_finite(mug_watertight_dataset, mug_dat
     assert summary2["counts"] == {"ok": 7}
     assert np.isfinite(df2["chamfer_3ds2vs"]).all() and np.isfinite(df2["fscore"]).all()
     assert df2["iou"].isna().all() and df2["reason"].str.contains("iou n/a").all()
+
+
+def _brute_sqdist(a, b):
+    d = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+    return d.min(axis=1)
+
+
+def test_perfect_reconstruction_equals_a_brute_force_run_on_the_same_samples(tmp_path):
+    """CD of a mesh against itself: the pipeline's number equals brute-force NN on its own samples."""
+    from gem3d_bench.scoring.predictions import prediction_rng
+    from gem3d_bench.scoring.surfaces import sample_points
+    from gem3d_bench.scoring.predictions import Prediction, load_prediction
+
+    box = trimesh.creation.box((0.6, 0.8, 0.5))
+    ds = FakeDataset(pd.DataFrame([_ref_row("03001627/box", box)]))
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    box.export(pred / "03001627_box.obj")
+    df, _ = score_recon(ReconConfig(pred=str(pred), ref="x", points=1500, iou_resolution=32), ds)
+    got = df.iloc[0]
+    # the same draws as score_recon: reference first, then prediction, in the [-1, 1]^3 eval frame (x2)
+    rng = prediction_rng(0, "03001627/box", "score_recon")
+    ref = Prediction(vertices=np.asarray(box.vertices, np.float32).astype(np.float64) * 2.0,
+                     faces=np.asarray(box.faces))  # the dataset stores float32 vertices
+    rp, _ = sample_points(ref, 1500, rng)
+    pp, _ = sample_points(load_prediction(pred / "03001627_box.obj").transformed(lambda x: x * 2.0), 1500, rng)
+    d_pr, d_rp = _brute_sqdist(pp, rp), _brute_sqdist(rp, pp)
+    assert got["chamfer_3ds2vs"] == pytest.approx(np.sqrt(d_pr).mean() + np.sqrt(d_rp).mean(), rel=1e-9)
+    assert got["chamfer_pointflow"] == pytest.approx(d_pr.mean() + d_rp.mean(), rel=1e-9)
+    assert got["fscore"] == pytest.approx(2 * np.mean(d_pr < 0.02 ** 2) * np.mean(d_rp < 0.02 ** 2)
+                                          / (np.mean(d_pr < 0.02 ** 2) + np.mean(d_rp < 0.02 ** 2)))
+    assert got["iou@32"] == 1.0
+
+
+def test_point_cloud_predictions_npz_with_non_unit_normals_and_ply(tmp_path):
+    """Regression: normals scaled by 3 scored NC = 2.89; NC must equal metrics.normal_consistency."""
+    from gem3d_bench.metrics.normals import normal_consistency
+    from gem3d_bench.scoring.predictions import Prediction, prediction_rng
+    from gem3d_bench.scoring.surfaces import sample_points
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.4)
+    ds = FakeDataset(pd.DataFrame([_ref_row("03001627/a", sphere), _ref_row("03001627/b", sphere)]))
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    rng = np.random.default_rng(5)
+    pts, fi = trimesh.sample.sample_surface(sphere, 800, seed=3)
+    nrm = 3.0 * np.asarray(sphere.face_normals)[fi] + 0.3 * rng.normal(size=(800, 3))  # not unit length
+    np.savez(pred / "03001627_a.npz", points=pts, normals=nrm)
+    trimesh.PointCloud(pts).export(pred / "03001627_b.ply")  # a cloud without normals
+    df, summary = score_recon(ReconConfig(pred=str(pred), ref="x", points=1000, iou_resolution=16), ds)
+    assert summary["counts"] == {"ok": 2}
+    a, b = df.iloc[0], df.iloc[1]
+    r_rng = prediction_rng(0, "03001627/a", "score_recon")
+    ref = Prediction(vertices=np.asarray(sphere.vertices, np.float32).astype(np.float64) * 2,
+                     faces=np.asarray(sphere.faces))
+    rp, rn = sample_points(ref, 1000, r_rng)
+    want = float(normal_consistency(pts * 2, nrm, rp, rn))
+    assert 0.5 < want <= 1.0
+    assert a["normal_consistency"] == pytest.approx(want, rel=1e-12)
+    assert np.isfinite(a["chamfer_3ds2vs"]) and np.isnan(a["iou@16"]) and "point cloud" in a["reason"]
+    assert np.isnan(b["normal_consistency"]) and "no normals" in b["reason"]
+    assert b["chamfer_3ds2vs"] == pytest.approx(a["chamfer_3ds2vs"], rel=0.1)  # same points, other ref draws
+
+
+def test_unusable_reference_is_not_blamed_on_the_prediction(tmp_path):
+    box = trimesh.creation.box((0.6, 0.8, 0.5))
+    row = _ref_row("03001627/box", box)
+    row["mesh_vertices"] = row["mesh_faces"] = None  # no watertight mesh, and the source file is missing
+    ds = FakeDataset(pd.DataFrame([row]))
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    box.export(pred / "03001627_box.obj")
+    df, summary = score_recon(ReconConfig(pred=str(pred), ref="x", points=500), ds)
+    assert df.iloc[0]["status"] == "ref_unreadable" and "/nonexistent/03001627/box.obj" in df.iloc[0]["reason"]
+    assert summary["counts"] == {"ref_unreadable": 1} and summary["means"]["chamfer_3ds2vs"] is None
+
+
+def test_a_bug_inside_scoring_raises_instead_of_becoming_a_status(tmp_path, monkeypatch):
+    import gem3d_bench.scoring.recon as recon
+
+    box = trimesh.creation.box((0.6, 0.8, 0.5))
+    ds = FakeDataset(pd.DataFrame([_ref_row("03001627/box", box)]))
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    box.export(pred / "03001627_box.obj")
+
+    def broken(*a, **k):
+        raise ValueError("an internal bug")
+
+    monkeypatch.setattr(recon, "score_pair", broken)
+    with pytest.raises(ValueError, match="an internal bug") as e:
+        score_recon(ReconConfig(pred=str(pred), ref="x", points=500), ds)
+    assert not isinstance(e.value, UserError)
+
+
+def test_config_checks_name_the_option(tmp_path):
+    for kw, msg in [({"points": 0}, "--points must be a positive integer, got 0"),
+                    ({"emd": "fast"}, "--emd must be one of none, approx, exact, got 'fast'"),
+                    ({"eval_frame": "cube"}, "--eval-frame must be one of unit_cube, sym_unit_cube, got 'cube'"),
+                    ({"fscore_threshold": -1.0}, "--fscore-threshold must be positive, got -1.0"),
+                    ({"iou_resolution": 0}, "--iou-resolution must be in [1, 1024], got 0")]:
+        with pytest.raises(UserError) as e:
+            ReconConfig(pred=str(tmp_path), ref="x", **kw).validate()
+        assert str(e.value) == msg
+    cfg = ReconConfig(pred=str(tmp_path), ref="x", eval_frame="unit_cube")
+    assert cfg.threshold == pytest.approx(0.01)  # the paper's 0.02 in [-1, 1]^3 is 0.01 in [-0.5, 0.5]^3
