@@ -183,7 +183,19 @@ def test_autoencoder_item_layout_and_targets(synth):
         clamped = it["ray_hit"][:r].numpy() & ~surf
         assert clamped.any() and (tgt[clamped] <= exact[clamped] + 5e-4).all()  # clamped hits are shorter
         assert it["ray_l1"][:r].all() and not it["ray_l1"][r:].any()
+        # the fast path (clamps of the chosen rows, rule on the sampled rays) = the public rule on whole rows
+        full = ds.ds.shapes(columns=["shape_id", "ray_distances", "ray_hit", "medial_radii", "medial_points"])
+        row = full.set_index("shape_id").loc[ds.shape_ids[i]]
+        want_t, want_m = D.released_ray_targets(row.ray_distances, row.ray_hit, 0.99, fallback=row.medial_radii)
+        srow = np.abs(it["medial"].numpy()[idx][:, None, :] - row.medial_points[None]).sum(-1).argmin(1)
+        sdir = np.abs(dirs[:, None, :] - DIRS[None]).sum(-1).argmin(1)
+        np.testing.assert_array_equal(tgt, want_t[srow, sdir])
+        np.testing.assert_array_equal(surf, want_m[srow, sdir])
+        np.testing.assert_array_equal(it["ray_hit"][:r].numpy(), row.ray_hit[srow, sdir])
         assert ((0 < it["ray_target"]) & (it["ray_target"] < 1)).all()
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))  # fixed shapes: the default collate works
+    assert batch["ray_index"].shape == (4, 3024) and batch["pair_rays"].shape == (4, 12, 2)
+    assert len(batch["shape_id"]) == 4 and batch["category_index"].shape == (4,)
 
 
 def test_padded_repeats_never_sampled_as_distinct(synth):

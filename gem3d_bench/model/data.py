@@ -83,13 +83,24 @@ def released_ray_targets(distances, hit, quantile: float = 0.99, *, fallback=Non
         raise UserError(f"ray targets need the GEM3D frame [-0.5, 0.5]^3 (half extent 0.5), got half extent "
                         f"{frame_half_extent}: preprocess with --set stages.normalize.frame=unit_cube")
     d32 = d.astype(np.float32)
-    finite = h & np.isfinite(d32)
-    srt = np.sort(np.where(finite, d32, np.inf), axis=1)  # finite values first, in order
+    clamp = ray_clamps(d32, h, quantile, fallback)
+    return apply_clamp(d32, h, clamp[:, None], eps)
+
+
+def ray_clamps(distances, hit, quantile: float, fallback=None) -> np.ndarray:
+    """The clamp of each medial point: the ``quantile`` of its finite hit distances (numpy's "linear" rule).
+
+    distances : (N, D) float32; hit : (N, D) bool; fallback : as in :func:`released_ray_targets`
+
+    Returns (N,) float64.
+    """
+    finite = hit & np.isfinite(distances)
+    srt = np.sort(np.where(finite, distances, np.inf), axis=1)  # finite values first, in order
     k = finite.sum(axis=1)
     pos = quantile * (k - 1).astype(np.float64)
-    lo = np.clip(np.floor(pos).astype(np.int64), 0, None)
+    lo = np.maximum(np.floor(pos).astype(np.int64), 0)
     hi = np.minimum(lo + 1, np.maximum(k - 1, 0))
-    rows = np.arange(len(d32))
+    rows = np.arange(len(srt))
     a, b = srt[rows, lo].astype(np.float64), srt[rows, hi].astype(np.float64)
     with np.errstate(invalid="ignore"):  # rows without finite values give inf - inf; replaced below
         clamp = a + (b - a) * (pos - lo)
@@ -98,15 +109,22 @@ def released_ray_targets(distances, hit, quantile: float = 0.99, *, fallback=Non
         if fallback is None:
             if empty.all():
                 raise ValueError("no medial point has a finite hit distance: pass fallback")
-            fb = np.full(len(d32), np.median(clamp[~empty]))
+            fb = np.full(len(srt), np.median(clamp[~empty]))
         else:
-            fb = np.broadcast_to(np.asarray(fallback, dtype=np.float64), (len(d32),))
+            fb = np.broadcast_to(np.asarray(fallback, dtype=np.float64), (len(srt),))
         clamp = np.where(empty, fb, clamp)
-    keep = finite & (d32 <= clamp[:, None])
-    target = np.where(keep, d32, clamp[:, None])
+    return clamp
+
+
+def apply_clamp(distances, hit, clamp, eps: float = TARGET_EPS):
+    """The released rule on any set of rays: (target float32 in [eps, 1 − eps], surface_mask bool).
+
+    distances : float32 array; hit : bool, same shape; clamp : float64, broadcastable to it
+    """
+    keep = hit & np.isfinite(distances) & (distances <= clamp)
+    target = np.where(keep, distances, clamp)
     inside = (target >= eps) & (target <= 1.0 - eps)
-    target = np.clip(target, eps, 1.0 - eps).astype(np.float32)
-    return target, keep & inside
+    return np.clip(target, eps, 1.0 - eps).astype(np.float32), keep & inside
 
 
 # ---- dataset checks -----------------------------------------------------------------------------------
@@ -249,6 +267,7 @@ class ShapeDataset(torch.utils.data.Dataset):
             d = _column_shape(self.ds, "ray_distances")[1]
             assert dirs.shape == (d, 3), (dirs.shape, d)
             self.ray_directions = np.ascontiguousarray(dirs, dtype=np.float32)
+            self._num_dirs = d
         self._files = [str(f) for f in _shard_files(self.ds)]
         self._build_index(_as_list(split), _as_list(categories))
         self._set_vocabulary(vocabulary)
@@ -357,7 +376,11 @@ class ShapeDataset(torch.utils.data.Dataset):
         for name in self.columns:
             field = table.schema.field(name)
             col = table.column(name).slice(r, 1)
-            if field.metadata and b"gem3d.shape" in field.metadata:
+            if name == "ray_hit":  # stays packed: the item unpacks only the chosen medial points' rows
+                assert col.null_count == 0, f"column {name} has a null in row {r}"
+                packed = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+                out[name] = packed.reshape(-1, -(-self._num_dirs // 8))
+            elif field.metadata and b"gem3d.shape" in field.metadata:
                 dec = decode_array_column(col, field)
                 assert not isinstance(dec, list), f"column {name} has a null in row {r}"
                 out[name] = dec[0]
@@ -381,15 +404,16 @@ class ShapeDataset(torch.utils.data.Dataset):
         mp = row["medial_points"]
         vpos = np.flatnonzero(valid)  # positions of distinct valid points in the chosen M
         vidx = sel[vpos]
-        dist, hit = row["ray_distances"][vidx], row["ray_hit"][vidx]
-        target, surf = released_ray_targets(dist, hit, float(o["ray_quantile"]),
-                                            fallback=row["medial_radii"][vidx])
+        dist = row["ray_distances"][vidx].astype(np.float32)
+        hit = unpack_rows(row["ray_hit"], vidx, dist.shape[1])
+        clamp = ray_clamps(dist, hit, float(o["ray_quantile"]), fallback=row["medial_radii"][vidx])
         flat = sample_rays(hit, r_dir, rng)
         nd = hit.shape[1]
         ray_row, ray_dir = flat // nd, flat % nd
-        rays = {"ray_index": vpos[ray_row], "ray_dirs": self.ray_directions[ray_dir],
-                "ray_target": target[ray_row, ray_dir], "ray_hit": hit[ray_row, ray_dir],
-                "ray_surface": surf[ray_row, ray_dir], "ray_l1": np.ones(r_dir, bool)}
+        ray_hit = hit[ray_row, ray_dir]
+        target, surf = apply_clamp(dist[ray_row, ray_dir], ray_hit, clamp[ray_row])  # only the sampled rays
+        rays = {"ray_index": vpos[ray_row], "ray_dirs": self.ray_directions[ray_dir], "ray_target": target,
+                "ray_hit": ray_hit, "ray_surface": surf, "ray_l1": np.ones(r_dir, bool)}
         item = {"surface": surface, "medial": mp[sel].astype(np.float32), "medial_valid": valid}
         if n_pairs > 0:
             pairs = pair_rays(row, sel, vpos, n_pairs, rng)
@@ -456,11 +480,26 @@ def choose_medial(n_valid: int, m: int, rng: np.random.Generator) -> tuple[np.nd
 
 
 def sample_rays(hit: np.ndarray, r: int, rng: np.random.Generator) -> np.ndarray:
-    """r flat indices into hit (N, D) bool, drawn with replacement ∝ 1 for hits and MISS_WEIGHT for misses."""
-    w = np.where(hit.reshape(-1), 1.0, MISS_WEIGHT)
-    cum = np.cumsum(w)  # float64: exact enough for 2048·1000 weights
-    u = rng.random(r) * cum[-1]
-    return np.minimum(np.searchsorted(cum, u, side="right"), len(w) - 1).astype(np.int64)
+    """r flat indices into hit (N, D) bool, drawn i.i.d. ∝ 1 for hits and MISS_WEIGHT for misses.
+
+    With only two weights this is: the number of hit draws ~ Binomial(r, W_hit / W), each draw uniform
+    within its class, then a random order — the same distribution as r weighted draws, without a cumulative
+    sum and a search over all N·D rays.
+    """
+    flat = hit.reshape(-1)
+    hits, misses = np.flatnonzero(flat), np.flatnonzero(~flat)
+    w_hit, w_miss = float(len(hits)), MISS_WEIGHT * len(misses)
+    assert w_hit + w_miss > 0
+    k = int(rng.binomial(r, w_hit / (w_hit + w_miss)))
+    parts = [cls[rng.integers(len(cls), size=n)] for cls, n in ((hits, k), (misses, r - k)) if n]
+    return rng.permutation(np.concatenate(parts)).astype(np.int64)
+
+
+def unpack_rows(bits: np.ndarray, rows: np.ndarray, d: int) -> np.ndarray:
+    """Rows of a packed-bit column: bits (N, ceil(D/8)) uint8 (or (N, D) bool) → (len(rows), D) bool."""
+    if bits.dtype == bool:
+        return bits[rows]
+    return np.unpackbits(bits[rows], axis=-1, count=d).view(bool)
 
 
 def pair_rays(row, sel, vpos, p: int, rng: np.random.Generator):
