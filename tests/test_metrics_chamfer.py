@@ -100,7 +100,7 @@ def test_batch_size_independence_and_padding():
 
 
 def test_torch_inputs_and_backends_agree():
-    torch = pytest.importorskip("torch")
+    import torch
     rng = np.random.default_rng(3)
     x = rng.random((3, 400, 3)).astype(np.float32)
     y = rng.random((3, 300, 3)).astype(np.float32)

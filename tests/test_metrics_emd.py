@@ -93,7 +93,7 @@ def test_batched_padded_torch():
     np.testing.assert_allclose(got, single, rtol=1e-12)
     ex = earth_movers_distance(Xp, Yp, method="exact", x_lengths=lens, y_lengths=lens)
     np.testing.assert_allclose(ex, [emd_exact_pair(X[i, :lens[i]], Y[i, :lens[i]]) for i in range(3)], rtol=1e-12)
-    torch = pytest.importorskip("torch")
+    import torch
     got_t = earth_movers_distance(torch.from_numpy(X), torch.from_numpy(Y), method="approx")
     np.testing.assert_allclose(got_t, earth_movers_distance(X, Y, method="approx"), rtol=1e-14)
 

@@ -63,7 +63,7 @@ def test_pairwise_chamfer_exact_on_surface_clouds():
 
 
 def test_pairwise_chamfer_torch_device():
-    torch = pytest.importorskip("torch")
+    import torch
     rng = np.random.default_rng(1)
     S, R = _sets(rng, 4, 6, 300, 200)
     rl = np.array([200, 10, 150, 1, 200, 77])
@@ -101,9 +101,10 @@ def test_bad_input():
 
 
 def test_cuda_device_agrees_when_available():
-    torch = pytest.importorskip("torch")
+    import torch
+
     if not torch.cuda.is_available():
-        pytest.skip("no CUDA device")
+        pytest.skip(f"no CUDA device (torch {torch.__version__}): the cuda path needs a GPU machine")
     rng = np.random.default_rng(4)
     S, R = _sets(rng, 5, 3, 500, 400)
     for conv in CONVENTIONS:
