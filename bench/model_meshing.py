@@ -1,0 +1,133 @@
+"""Envelope meshing on CPU: accelerated field vs the naive all-points minimum, seconds per shape.
+
+Usage: python bench/model_meshing.py [--threads 2] [--medial 2048] [--naive-points 16384] [--json]
+
+A chair-like skeleton (a seat sheet, a back sheet, four legs: 2048 points) and a decoder-like random MLP
+radius function (per-point latent + Fourier features of the direction → 2 hidden layers of 64 → radius
+0.02..0.06) stand in for a trained autoencoder. Timed in the same run:
+
+* naive: ``envelope_field_naive`` (every grid point against every medial point). Its cost is exactly
+  linear in the number of points (each point makes N radius queries), so by default it is timed on
+  ``--naive-points`` random grid points and scaled to 128³; ``--naive-points 0`` times the whole grid.
+* accelerated, all points: ``envelope_field`` on all 128³ cell centres (no coarse pass).
+* accelerated, coarse to fine: ``envelope_grid`` at 128³ (the meshing path), and whole ``mesh_envelope``
+  (bound radii + field + marching cubes) at 128³ and 256³: seconds per shape.
+
+Prints ratios naive / accelerated; ``--json`` adds one JSON object per measurement.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from gem3d_bench.model.meshing import (bound_radii, envelope_field, envelope_field_naive,  # noqa: E402
+                                       envelope_grid, grid_coordinates, mesh_envelope)
+
+
+def chair_skeleton(n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) float32 medial points: a seat and a back (sheets) and four legs (segments)."""
+    legs = [(-0.22, -0.22), (-0.22, 0.22), (0.22, -0.22), (0.22, 0.22)]
+    n_seat, n_back = int(0.35 * n), int(0.3 * n)
+    n_leg = (n - n_seat - n_back) // 4
+    out = [np.stack([rng.uniform(-0.25, 0.25, n_seat), np.zeros(n_seat), rng.uniform(-0.25, 0.25, n_seat)], 1),
+           np.stack([rng.uniform(-0.25, 0.25, n_back), rng.uniform(0.0, 0.4, n_back), np.full(n_back, -0.25)], 1)]
+    for x, z in legs:
+        out.append(np.stack([np.full(n_leg, x), rng.uniform(-0.4, 0.0, n_leg), np.full(n_leg, z)], 1))
+    pts = np.concatenate(out)
+    if len(pts) < n:
+        pts = np.concatenate([pts, pts[rng.integers(0, len(pts), n - len(pts))]])
+    return (pts + rng.normal(0, 0.005, pts.shape)).astype(np.float32)
+
+
+class RandomRadiusMLP:
+    """A decoder-like radius function: r = 0.02 + 0.04·sigmoid(MLP(z_i, fourier(d)))."""
+
+    def __init__(self, num_medial: int, seed: int = 0, latent: int = 32, hidden: int = 64, freqs: int = 4):
+        g = torch.Generator().manual_seed(seed)
+        self.z = torch.randn(num_medial, latent, generator=g)
+        self.basis = torch.randn(3, freqs, generator=g) * 2.0
+        width = latent + 3 + 2 * freqs
+        self.l1 = torch.nn.Linear(width, hidden)
+        self.l2 = torch.nn.Linear(hidden, hidden)
+        self.l3 = torch.nn.Linear(hidden, 1)
+        with torch.no_grad():
+            for lin in (self.l1, self.l2, self.l3):
+                lin.weight.copy_(torch.randn(lin.weight.shape, generator=g) / math.sqrt(lin.in_features))
+                lin.bias.zero_()
+
+    @torch.no_grad()
+    def __call__(self, index: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        proj = dirs @ self.basis
+        h = torch.cat([self.z[index], dirs, proj.sin(), proj.cos()], 1)
+        h = torch.relu(self.l2(torch.relu(self.l1(h))))
+        return 0.02 + 0.04 * torch.sigmoid(self.l3(h)[:, 0])
+
+
+def timed(fn, *args, **kw):
+    t = time.perf_counter()
+    out = fn(*args, **kw)
+    return time.perf_counter() - t, out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--medial", type=int, default=2048)
+    ap.add_argument("--naive-points", type=int, default=16384, help="0: the whole 128^3 grid")
+    ap.add_argument("--no-256", action="store_true", help="skip the 256^3 mesh")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    rng = np.random.default_rng(0)
+    medial = torch.from_numpy(chair_skeleton(a.medial, rng))
+    fn = RandomRadiusMLP(a.medial, seed=0)
+    rows = []
+
+    def report(name, seconds, **extra):
+        rows.append({"name": name, "seconds": seconds, **extra})
+        print(f"{name:40s} {seconds:9.3f} s " + " ".join(f"{k}={v}" for k, v in extra.items()))
+
+    t_b, bounds = timed(bound_radii, fn, a.medial)
+    report("bound_radii (1000 dirs)", t_b, medial=a.medial)
+    xs = grid_coordinates(128, 0.5)
+    pts = torch.stack(torch.meshgrid(xs, xs, xs, indexing="ij"), -1).reshape(-1, 3)
+    if a.naive_points and a.naive_points < len(pts):
+        sub = pts[torch.from_numpy(rng.choice(len(pts), a.naive_points, replace=False))]
+        t_sub, f_sub = timed(envelope_field_naive, fn, medial, sub)
+        t_naive = t_sub * len(pts) / len(sub)
+        report("naive field 128^3 (extrapolated)", t_naive, timed_points=len(sub), timed_seconds=round(t_sub, 3))
+    else:
+        sub = pts
+        t_naive, f_sub = timed(envelope_field_naive, fn, medial, pts)
+        report("naive field 128^3", t_naive)
+    t_all, f_all = timed(envelope_field, fn, medial, pts, bounds)
+    report("accelerated field, all 128^3 points", t_all, ratio=round(t_naive / t_all, 1))
+    t_grid, grid = timed(envelope_grid, fn, medial, 128, bounds=bounds)
+    report("accelerated field, coarse-to-fine 128^3", t_grid, ratio=round(t_naive / t_grid, 1))
+    # agreement on the naive-timed points (band points only: elsewhere the field holds a lower bound)
+    f_acc = envelope_field(fn, medial, sub, bounds)
+    band = f_sub.abs() <= 0.02
+    dev = (f_acc - f_sub)[band].abs()
+    report("check: |acc - naive| on band points", 0.0, band_points=int(band.sum()),
+           max_abs=float(dev.max()) if band.any() else 0.0,
+           frac_equal=round(float((dev < 1e-5).double().mean()) if band.any() else 1.0, 4),
+           sign_agree=round(float(((f_acc < 0) == (f_sub < 0)).double().mean()), 5))
+    for res in (128,) + (() if a.no_256 else (256,)):
+        t_m, mesh = timed(mesh_envelope, fn, medial, res)
+        report(f"mesh_envelope {res}^3 (s per shape)", t_m, faces=len(mesh.faces), watertight=bool(mesh.is_watertight))
+    if a.json:
+        for r in rows:
+            print(json.dumps({"bench": "model_meshing", "threads": a.threads, **r}))
+
+
+if __name__ == "__main__":
+    main()
