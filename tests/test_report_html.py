@@ -1,10 +1,13 @@
-"""The HTML report: self-contained (inline CSS, base64 PNGs), tables with best cells, plots, gallery;
-rendered in headless Chromium when /usr/bin/chromium (or GEM3D_CHROMIUM) exists."""
+"""The HTML report: self-contained (inline CSS, base64 PNGs, inline viewer script), tables with best
+cells, plots, gallery with a WebGL view; rendered in headless Chromium (``make test`` installs
+Debian's chromium as root; with ``CI=true`` a missing chromium fails the browser tests)."""
 from __future__ import annotations
 
 import base64
 import io
 import json
+import os
+import re
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -76,10 +79,13 @@ class _Refs(HTMLParser):
     def __init__(self):
         super().__init__()
         self.imgs, self.refs, self.tags, self.best_cells, self.ids = [], [], [], 0, set()
+        self.scripts = []
 
     def handle_starttag(self, tag, attrs):
         a = dict(attrs)
         self.tags.append(tag)
+        if tag == "script":
+            self.scripts.append(a)
         if "id" in a:
             self.ids.add(a["id"])
         if tag == "img":
@@ -113,7 +119,11 @@ def test_html_is_self_contained_with_valid_images(report):
     text = path.read_text()
     p = _Refs()
     p.feed(text)
-    assert "<script" not in text and "<link" not in text and "@import" not in text and "url(" not in text
+    assert "<link" not in text and "@import" not in text and "url(" not in text and "http" not in text
+    # scripts: inline only — the viewer and its shapes' JSON data; nothing loaded from anywhere
+    assert all("src" not in a for a in p.scripts)
+    assert sum(a.get("type") == "application/json" for a in p.scripts) == 4
+    assert sum("type" not in a for a in p.scripts) == 1
     # every non-image reference is an in-page anchor that exists
     assert p.refs and all(r.startswith("#") and r[1:] in p.ids for r in p.refs), p.refs
     n_plots = len(tables[0].metrics) + 1  # one bar chart per metric (category) + one genus figure
@@ -137,7 +147,7 @@ def test_html_shows_table_values_and_gallery_captions(report):
             for m in range(len(t.methods)):
                 assert f">{t.text(r, k, m)}</td>" in text
     assert "mean (all categories)" in text and "genus ≥ 20" in text
-    assert text.count("<figure><img alt=\"shape ") == 4
+    assert text.count('<figure class="shape" data-shape=') == 4
     assert "s0</b> · chair · genus 1" in text and "CD (3DS2VS) ×10² ↓: Base" in text
 
 
@@ -148,7 +158,7 @@ def test_gallery_picks_compared_shapes_and_skips_missing_columns(report):
     ds = fake_dataset(["s0", "zz"], ["chair", "chair"], columns=("surface_points",), with_columns_attr=False)
     results = load_many(sorted((Path(report[1]).parents[1]).glob("*.parquet")))
     out = gallery_html(ds, tables, results, n=5)
-    assert out.count("<figure>") == 1  # only s0 is among the compared shapes
+    assert out.count('<figure class="shape"') == 1  # only s0 is among the compared shapes
     assert "columns drawn: surface_points" in out
     none = fake_dataset(["s0"], ["chair"], columns=())
     assert "no gallery" in gallery_html(none, tables, results, n=5)
@@ -185,20 +195,76 @@ def test_gen_report_html_without_dataset(tmp_path):
     assert "Generation by category" in text and "MMD-CD ×10³ ↓" in text and 'id="gallery"' not in text
 
 
-needs_chromium = pytest.mark.skipif(browser.find_chromium() is None, reason="chromium not installed")
+def need_chromium() -> None:
+    """Skip where chromium is missing, except in CI (``CI=true``), where that is a failure:
+    ``make test`` installs it, so a missing browser there means the browser tests never ran."""
+    if browser.find_chromium() is not None:
+        return
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail("CI=true but chromium is not installed (make test installs Debian's chromium as root)")
+    pytest.skip("chromium not installed (apt-get install -y chromium, or run make test as root)")
 
 
-@needs_chromium
-def test_chromium_renders_tables_and_images(report, tmp_path):
+def test_need_chromium_fails_in_ci(monkeypatch):
+    monkeypatch.setattr(browser, "find_chromium", lambda: None)
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match="CI=true but chromium is not installed"):
+        need_chromium()
+    monkeypatch.setenv("CI", "false")
+    with pytest.raises(pytest.skip.Exception, match="chromium not installed"):
+        need_chromium()
+
+
+@pytest.mark.parametrize("width", [1400, 800])
+def test_chromium_renders_at_desktop_and_narrow_widths(report, tmp_path, width):
+    """What a user sees: every image decodes, no horizontal overflow of the page body (wide tables
+    scroll inside their box), no script errors, the 3D view draws, the screenshot is not blank."""
+    need_chromium()
     tables, path, _ = report
-    check = browser.render_check(path)
+    check = browser.render_check(path, width=width)
     assert check["broken"] == 0 and check["images"] == len(tables[0].metrics) + 1 + 4
     assert check["tables"] == 3
     assert check["rows"] == sum(len(t.rows) * (1 if t.layout == "wide" else len(t.metrics)) for t in tables)
-    png = browser.screenshot(path, tmp_path / "shot.png", width=1400, height=3000)
+    assert not check["body_overflow"] and check["width"] <= width, check
+    assert check["errors"] == []
+    assert check["shapes"] == 4 and check["viewer"]["opened"] and check["viewer"]["webgl"]
+    assert check["viewer"]["ink"] > 2000  # the torus and its medial circle, not a blank canvas
+    png = browser.screenshot(path, tmp_path / "shot.png", width=width, height=2400)
     stats = browser.png_stats(png)
-    assert stats["width"] == 1400 and stats["height"] == 3000
+    assert stats["width"] == width and stats["height"] == 2400
     assert stats["std"] > 0.05 and stats["rows_with_ink"] > 500  # text, tables and plots, not a blank page
+
+
+def test_chromium_viewer_screenshot_shows_the_shape(report, tmp_path):
+    """The 3D view opened from the URL fragment: the dialog's canvas holds mesh-blue and
+    medial-red pixels."""
+    need_chromium()
+    png = browser.screenshot(report[1], tmp_path / "view.png", width=1000, height=800, fragment="view-0")
+    a = mpimg.imread(str(png))[..., :3]
+    blue = (a[..., 2] > a[..., 0] + 0.12) & (a[..., 2] > 0.4)
+    red = (a[..., 0] > 0.6) & (a[..., 1] < 0.4) & (a[..., 2] < 0.35)
+    assert blue.sum() > 2000 and red.sum() > 100, (int(blue.sum()), int(red.sum()))
+
+
+def test_user_strings_are_escaped_in_html(tmp_path):
+    """Category and method names with markup stay text: no element, no mathtext, case kept."""
+    ids = [f"s{i}" for i in range(4)]
+    cats = ["<script>alert(1)</script>", "$x$ | y", "Mug", "mug"]
+    files = [write_recon(tmp_path / f"{m}.parquet", m, ids, cats, [0.01, 0.02, 0.03, 0.04], [0.9] * 4, [0] * 4)
+             for m in ("A<b>", "B")]
+    ds = fake_dataset(["s0"], [cats[0]])
+    _, written = make_report(files, tmp_path / "o", formats_=["html", "md", "tex"], dataset=ds, gallery=1)
+    text = written["html"].read_text()
+    assert "<script>alert" not in text and "&lt;script&gt;alert(1)&lt;/script&gt;" in text
+    assert "A<b>" not in text and text.count("A&lt;b&gt;") >= 3  # table header, caption, inputs
+    assert ">Mug</td>" in text and ">mug</td>" in text  # case-distinct names are two rows
+    md = written["md"].read_text()
+    assert "\\<script\\>alert(1)\\</script\\>" in md and "\\$x\\$ \\| y" in md
+    tex = (tmp_path / "o" / "category.tex").read_text()
+    assert "\\textless{}script\\textgreater{}" in tex and "\\$x\\$ \\textbar{} y" in tex
+    p = _Refs()
+    p.feed(text)
+    assert sum("type" not in a for a in p.scripts) == 1  # only the viewer
 
 
 # -- end to end on a real preprocessed dataset -------------------------------------------
@@ -246,7 +312,7 @@ def test_report_from_a_preprocessed_dataset(demo_dataset, tmp_path):
                "--bins", "0,1,3", "--dataset", str(demo_dataset), "--gallery", "3", "--out", str(out), "--quiet"])
     assert rc == 0
     text = (out / "report.html").read_text()
-    assert text.count('<figure><img alt="shape ') == 3
+    assert text.count('<figure class="shape" data-shape=') == 3
     assert "columns drawn: surface_points" in text or "columns drawn: mesh_vertices" in text
     if "medial_points" in open_dataset(demo_dataset).columns:
         assert "medial_points" in text and text.count("medial points") >= 1

@@ -31,7 +31,8 @@ def method_color(i: int) -> str:
 
 def plain(text: object) -> str:
     """A user string as matplotlib plain text: ``$`` escaped so it never starts mathtext."""
-    return str(text).replace("\\", "\\\\").replace("$", r"\$").replace("\n", " ")
+    # outside mathtext matplotlib reads only "\\$" specially; other backslashes print as they are
+    return " ".join(str(text).splitlines()).replace("$", r"\$")
 
 
 def _short_row(label: str) -> str:
@@ -51,6 +52,11 @@ def _style(table: Table, m: int) -> dict:
 
 
 def genus_plot(table: Table) -> bytes:
+    """PNG of :func:`genus_figure`."""
+    return _png(genus_figure(table))
+
+
+def genus_figure(table: Table) -> Figure:
     """Small multiples, one panel per metric (display scale) across the table's rows, a line per
     method, at most 3 panels a row and one legend for all."""
     K, M = len(table.metrics), len(table.methods)
@@ -79,8 +85,9 @@ def genus_plot(table: Table) -> bytes:
             if n not in names:
                 handles.append(h)
                 names.append(n)
-    fig.legend(handles, names, loc="outside upper center", ncols=min(len(names), 6), frameon=False, fontsize=10)
-    return _png(fig)
+    if handles:
+        fig.legend(handles, names, loc="outside upper center", ncols=min(len(names), 6), frameon=False, fontsize=10)
+    return fig
 
 
 def use_dots(scaled: np.ndarray) -> bool:
@@ -97,9 +104,15 @@ def use_dots(scaled: np.ndarray) -> bool:
 
 
 def category_plot(table: Table, k: int) -> tuple[bytes, str]:
+    """(PNG, axis note) of :func:`category_figure`."""
+    fig, note = category_figure(table, k)
+    return _png(fig), note
+
+
+def category_figure(table: Table, k: int) -> tuple[Figure, str]:
     """Metric ``k`` (display scale) per category, one colour per method, the summary rows at the
     right after a gap: bars from zero, or a dot plot when :func:`use_dots` (the axis range is
-    then in the returned note). Returns (PNG, note on the axis)."""
+    then in the returned note). Returns (figure, note on the axis)."""
     spec = table.metrics[k]
     M = len(table.methods)
     rows = list(range(len(table.rows)))
@@ -144,8 +157,12 @@ def category_plot(table: Table, k: int) -> tuple[bytes, str]:
     ax.spines[["top", "right"]].set_visible(False)
     if summ:
         ax.axvline(len(items) - 0.5 + 0.3, color="#999", lw=0.8, ls=":")
-    ax.legend(frameon=False, fontsize=9, ncols=min(M, 6), loc="lower left", bbox_to_anchor=(0, 1.0))
-    return _png(fig), note
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(frameon=False, fontsize=9, ncols=min(M, 6), loc="lower left", bbox_to_anchor=(0, 1.0))
+    else:
+        ax.text(0.5, 0.5, "no finite value to plot", transform=ax.transAxes, ha="center", color="#777")
+        note = "no finite value"
+    return fig, note
 
 
 def table_plots(table: Table) -> list[tuple[str, bytes]]:
