@@ -32,7 +32,10 @@ from gem3d_bench.geometry.normalize import apply, normalization  # noqa: E402
 from gem3d_bench.geometry.topology import mesh_topology  # noqa: E402
 from gem3d_bench.geometry.decimate import decimate  # noqa: E402
 from gem3d_bench.geometry.distance import points_mesh_distance  # noqa: E402
-from gem3d_bench.geometry.watertight import damage_mesh, make_watertight  # noqa: E402
+from gem3d_bench.geometry.watertight import make_watertight  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from mesh_damage import damage_mesh  # noqa: E402  (test-side helper, shared with the bench)
 
 
 def _load_norm(path):
@@ -86,9 +89,9 @@ def _summary(name, rows):
     print(f"   distance columns (2 x 10k samples, spatial hash): median {np.median([r['t_cols'] for r in rows]):.3f} s"
           f" max {np.max([r['t_cols'] for r in rows]):.3f} s; closed inputs (offset 0.25): "
           f"{np.mean([r['info'].get('input_closed', False) for r in rows]) * 100:.0f}%")
-    parts = ["t_prepare", "t_distance", "t_flood", "t_marching_cubes", "t_decimate"]
+    parts = ["seconds_prepare", "seconds_distance", "seconds_flood", "seconds_marching_cubes", "seconds_decimate"]
     print("   median seconds per step: " + ", ".join(
-        f"{p[2:]} {np.median([r['info'][p] for r in rows]):.3f}" for p in parts))
+        f"{p[len("seconds_"):]} {np.median([r['info'][p] for r in rows]):.3f}" for p in parts))
     bad = [r["name"] for r in rows if not r["ok"]]
     if bad:
         print("   not solid:", bad)

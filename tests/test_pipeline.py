@@ -15,6 +15,7 @@ import gem3d_bench
 from gem3d_bench.datasets.procedural import make_demo_shapes
 from gem3d_bench.pipelines import run_preprocess
 from gem3d_bench.pipelines.config import ConfigError, resolve_config
+from gem3d_bench.store.schema import SCHEMA_VERSION
 from pipeline_helpers import CHEAP_STAGES, cli, read_all
 
 
@@ -96,12 +97,12 @@ def test_reader_api(demo_meshes, tmp_path):
     with pytest.raises(ValueError, match="not a gem3d-bench dataset"):
         gem3d_bench.open_dataset(tmp_path)
     # plain Parquet: DuckDB reads it directly
-    duckdb = pytest.importorskip("duckdb")
+    import duckdb  # a declared test dependency (pyproject [test]): missing is a failure, not a skip
     n = duckdb.connect().execute(f"select count(*) from read_parquet('{out}/shapes/*.parquet')").fetchall()[0][0]
     assert n == 13
     # the manifest carries versions, config and hash
     m = json.loads((out / "manifest.json").read_text())
-    assert m["schema_version"] == 1 and m["dependencies"]["trimesh"] and m["status"] == "complete"
+    assert m["schema_version"] == SCHEMA_VERSION and m["dependencies"]["trimesh"] and m["status"] == "complete"
 
 
 def test_changed_config_refused_unless_overwrite(demo_meshes, tmp_path):

@@ -7,7 +7,8 @@ import trimesh
 from gem3d_bench.geometry.topology import mesh_topology
 from gem3d_bench.geometry.decimate import decimate
 from gem3d_bench.geometry.distance import band_distance, point_triangle_sq, points_mesh_distance, points_triangles_sq
-from gem3d_bench.geometry.watertight import _simple_loops, damage_mesh, make_watertight
+from gem3d_bench.geometry.watertight import _simple_loops, make_watertight
+from mesh_damage import damage_mesh
 
 RES = 96  # test grids: voxel 1/96 of the unit cube; every feature below is >= 6 voxels
 
@@ -326,7 +327,7 @@ def test_stage_writes_declared_columns():
         c.encode([ctx.row[c.name]])  # dtype/shape contract
     assert ctx.mesh is not m and ctx.source_mesh is m
     r = ctx.row
-    assert r["watertight_genus"] == 1 and r["watertight_num_components"] == 1 and not r["watertight_kept_input"]
+    assert ctx.data["topology"][1]["genus"] == 1 and r["watertight_num_components"] == 1 and not r["watertight_kept_input"]
     assert r["mesh_vertices"].dtype == np.float32 and r["mesh_faces"].dtype == np.int32
     assert 0.1 / RES < r["chamfer_to_input_l1_mean"] < 0.5 / RES  # closed torus: the quarter-voxel offset
     assert r["chamfer_l1_sym"] == pytest.approx(0.5 * (r["chamfer_to_input_l1_mean"]

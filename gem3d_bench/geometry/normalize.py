@@ -30,6 +30,3 @@ def normalization(vertices: np.ndarray, frame: str = "unit_cube", padding: float
 def apply(vertices: np.ndarray, center: np.ndarray, scale: float) -> np.ndarray:
     return (np.asarray(vertices, dtype=np.float64) - center) * scale
 
-
-def invert(vertices: np.ndarray, center: np.ndarray, scale: float) -> np.ndarray:
-    return np.asarray(vertices, dtype=np.float64) / scale + center

@@ -267,14 +267,14 @@ def mesh_topology(mesh, *, merge: bool = True, speck_size: float | None = None,
     two = counts == 2
     out["is_winding_consistent"] = bool(np.all(forward[two] == 1))
     fans = _vertex_fans(f, face_edge, counts)
-    n_fans = len(np.unique(fans))
+    fan_ids, fan_first = np.unique(fans.reshape(-1), return_index=True)
+    n_fans = len(fan_ids)
     out["is_vertex_manifold"] = bool(n_fans == n_v) and out["is_edge_manifold"]
     # per-component chi with pinch vertices split: fans - edges + faces
     comp_faces = np.bincount(labels, minlength=n_comp)
     edge_comp = np.zeros(len(edges), np.int64)
     edge_comp[face_edge.reshape(-1)] = np.repeat(labels, 3)
     comp_edges = np.bincount(edge_comp, minlength=n_comp)
-    fan_ids, fan_first = np.unique(fans.reshape(-1), return_index=True)
     comp_fans = np.bincount(np.repeat(labels, 3)[fan_first], minlength=n_comp)
     chi = comp_fans - comp_edges + comp_faces
     comp_closed = np.bincount(edge_comp, weights=(counts != 2), minlength=n_comp) == 0

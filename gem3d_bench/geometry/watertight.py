@@ -385,14 +385,14 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     if len(patch):
         tris = np.concatenate([tris, patch])
     tris_grid = (tris - origin) / h
-    info["t_prepare"] = time.perf_counter() - t0
+    info["seconds_prepare"] = time.perf_counter() - t0
 
     t = time.perf_counter()
     # at offsets >= 0.5 voxel every crossed edge has an end in the band: the edge marks change nothing
     thin = eps < 0.5
     udf, blocked = band_distance(tris_grid, shape, radius, return_blocked=True) if thin else (
         band_distance(tris_grid, shape, radius), None)
-    info["t_distance"] = time.perf_counter() - t
+    info["seconds_distance"] = time.perf_counter() - t
 
     t = time.perf_counter()
     info["sheet_nodes"] = 0
@@ -413,7 +413,7 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     deep = ~outside & (udf >= np.float32(eps))
     phi[deep] = -udf[deep] - np.float32(eps)
     np.minimum(phi, np.float32(-1e-3), out=phi, where=~outside)
-    info["t_flood"] = time.perf_counter() - t
+    info["seconds_flood"] = time.perf_counter() - t
     info["grid_shape"] = shape
 
     t = time.perf_counter()
@@ -425,40 +425,16 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     info["specks_dropped"] = n_specks
     if _signed_volume(mv, mf) < 0:
         mf = mf[:, ::-1].copy()
-    info["t_marching_cubes"] = time.perf_counter() - t
+    info["seconds_marching_cubes"] = time.perf_counter() - t
     info["faces_marching_cubes"] = int(len(mf))
 
     t = time.perf_counter()
     info["decimation"] = "none"
     if max_faces is not None and len(mf) > max_faces:
         mv, mf, info["decimation"] = decimate(mv, mf, max_faces)
-    info["t_decimate"] = time.perf_counter() - t
-    info["t_total"] = time.perf_counter() - t0
+    info["seconds_decimate"] = time.perf_counter() - t
+    info["seconds_total"] = time.perf_counter() - t0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         out = trimesh.Trimesh(mv, mf, process=False, validate=False)
     return out, info
-
-
-def damage_mesh(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator, *, delete: float = 0.03,
-                flip: float = 0.03, duplicate: float = 0.03):
-    """Typical Thingi10K defects, for evaluating watertighting: holes, flipped and duplicated faces.
-
-    vertices : (V, 3) float ; faces : (F, 3) int ; delete / flip / duplicate : fractions of the
-    faces (each at least one face when > 0), chosen at random with ``rng``.
-
-    Returns vertices (V, 3) float64 (unchanged), faces (F', 3) int64.
-    """
-    f = np.array(faces, dtype=np.int64)
-    n = len(f)
-
-    def count(frac):
-        return 0 if frac <= 0 else min(n - 1, max(1, int(round(frac * n))))
-
-    keep = np.ones(n, bool)
-    keep[rng.choice(n, count(delete), replace=False)] = False
-    f = f[keep]
-    fl = rng.choice(len(f), count(flip), replace=False)
-    f[fl] = f[fl][:, ::-1]
-    dup = f[rng.choice(len(f), count(duplicate), replace=False)]
-    return np.asarray(vertices, dtype=np.float64), np.concatenate([f, dup])

@@ -94,7 +94,7 @@ class ShapePipeline:
                 "shape_id": source.shape_id, "dataset": source.dataset, "category": source.category,
                 "split": source.split, "source_path": source.source_path, "stage": stage,
                 "error_type": {StageError: "StageError", MemoryLimitError: "MemoryLimit"}.get(type(e), type(e).__name__),
-                "message": msg.strip() or type(e).__name__, "seconds": time.perf_counter() - t_all,
+                "message": msg.strip() or type(e).__name__, "seconds_total": time.perf_counter() - t_all,
             }
             return None, failure, seconds
         row = {k: v for k, v in asdict(source).items()}
@@ -171,7 +171,7 @@ def lost_task_failure(out: Path, task: dict, stage: str, message: str,
     failure = {"shape_id": src["shape_id"], "dataset": src["dataset"], "category": src.get("category"),
                "split": src.get("split"), "source_path": src["source_path"], "stage": stage,
                "error_type": {"timeout": "Timeout", "memory": "MemoryLimit"}.get(stage, "WorkerCrash"),
-               "message": message, "seconds": seconds}
+               "message": message, "seconds_total": seconds}
     arrays = [c.encode([failure.get(c.name)]) for c in FAILURE_COLUMNS]
     write_ipc_atomic(pa.Table.from_arrays(arrays, schema=arrow_schema(FAILURE_COLUMNS)),
                      work_file(out, task["shard"], task["index"], False))

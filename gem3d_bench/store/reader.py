@@ -20,8 +20,15 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..errors import UserError
+from ..geometry.normalize import FRAMES
 from .manifest import MANIFEST, decode_array, read_manifest
-from .schema import decode_array_column
+from .schema import SCHEMA_VERSION, decode_array_column
+
+# What a dataset of an older schema version stores differently; the reader shows every version as the
+# current one. shapes_dropped: duplicate columns no longer written; failures_renamed: old → new name.
+LEGACY = {1: {"shapes_dropped": ("watertight_genus", "watertight_seconds"),
+              "failures_renamed": {"seconds": "seconds_total"}}}
 
 
 class Dataset:
@@ -30,11 +37,16 @@ class Dataset:
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         if not self.path.is_dir():
-            raise ValueError(f"dataset folder does not exist: {self.path}")
+            raise UserError(f"dataset folder does not exist: {self.path}")
         m = read_manifest(self.path)
         if m is None:
-            raise ValueError(f"not a gem3d-bench dataset (no {MANIFEST}): {self.path}")
+            raise UserError(f"not a gem3d-bench dataset (no {MANIFEST}): {self.path}")
         self.manifest: dict = m
+        self.schema_version = int(m.get("schema_version", 1))
+        if self.schema_version > SCHEMA_VERSION:
+            raise UserError(f"{self.path}: dataset schema version {self.schema_version} is newer than this "
+                            f"gem3d-bench reads ({SCHEMA_VERSION}); upgrade gem3d-bench")
+        self._legacy = LEGACY.get(self.schema_version, {})
         self._shape_files = sorted((self.path / "shapes").glob("part-*.parquet"))
         self._failure_files = sorted((self.path / "failures").glob("part-*.parquet"))
 
@@ -55,11 +67,12 @@ class Dataset:
 
     @property
     def frame_half_extent(self) -> float:
-        return {"unit_cube": 0.5, "sym_unit_cube": 1.0}[self.frame]
+        return FRAMES[self.frame]
 
     @property
     def columns(self) -> list[str]:
-        return [c["name"] for c in self.manifest["columns"]]
+        dropped = self._legacy.get("shapes_dropped", ())
+        return [c["name"] for c in self.manifest["columns"] if c["name"] not in dropped]
 
     @property
     def complete(self) -> bool:
@@ -89,14 +102,16 @@ class Dataset:
         columns = list(columns)
         unknown = [c for c in columns if c not in self.columns]
         if unknown:
-            raise ValueError(f"unknown column(s) {unknown}; this dataset has {self.columns}")
+            raise UserError(f"unknown column(s) {unknown}; this dataset has {self.columns}")
         return columns
 
     def table(self, columns=None, categories=None, splits=None) -> pa.Table:
         """The shapes table as Arrow (array columns still encoded)."""
         columns = self._check_columns(columns)
         if not self._shape_files:
-            raise ValueError(f"dataset {self.path} has no finished shards yet")
+            raise UserError(f"dataset {self.path} has no finished shards yet")
+        if columns is None:
+            columns = self.columns  # (for old datasets: without the retired columns)
         tables = [pq.read_table(f, columns=columns, filters=self._filters(categories, splits))
                   for f in self._shape_files]
         return pa.concat_tables(tables)
@@ -123,7 +138,7 @@ class Dataset:
         filt = self._filters(categories, splits)
         # filter columns are read too (and dropped again) when the caller did not ask for them
         extra = [c for c, _, _ in (filt or []) if columns is not None and c not in columns]
-        read_cols = None if columns is None else columns + extra
+        read_cols = (columns or self.columns) + extra
         for f in self._shape_files:
             pf = pq.ParquetFile(f)
             for batch in pf.iter_batches(batch_size=batch_size, columns=read_cols):
@@ -140,10 +155,13 @@ class Dataset:
                 yield from df.to_dict("records")
 
     def failures(self) -> pd.DataFrame:
+        """One row per failed shape (``store.schema.FAILURE_COLUMNS``), whatever the schema version."""
+        from .schema import FAILURE_COLUMNS
+
         if not self._failure_files:
-            return pd.DataFrame(columns=["shape_id", "dataset", "category", "split", "source_path", "stage",
-                                         "error_type", "message", "seconds"])
-        return pa.concat_tables([pq.read_table(f) for f in self._failure_files]).to_pandas()
+            return pd.DataFrame(columns=[c.name for c in FAILURE_COLUMNS])
+        df = pa.concat_tables([pq.read_table(f) for f in self._failure_files]).to_pandas()
+        return df.rename(columns=self._legacy.get("failures_renamed", {}))
 
     def provenance(self) -> dict:
         md = pq.ParquetFile(self._shape_files[0]).schema_arrow.metadata or {}
@@ -164,5 +182,5 @@ def table_to_frame(t: pa.Table) -> pd.DataFrame:
 
 
 def open_dataset(path: str | os.PathLike) -> Dataset:
-    """Open a preprocessed dataset folder. Raises ValueError naming the path when it is not one."""
+    """Open a preprocessed dataset folder. Raises UserError (a ValueError) naming the path when it is not one."""
     return Dataset(path)

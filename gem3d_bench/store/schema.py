@@ -21,7 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-SCHEMA_VERSION = 1
+# 2: durations named seconds_<what> (failures.seconds → seconds_total); watertight_genus and
+#    watertight_seconds dropped (duplicates of genus and seconds_watertight). Readers of version 1: reader.py.
+SCHEMA_VERSION = 2
 
 _SCALARS = {
     "string": pa.string(),
@@ -65,10 +67,6 @@ class Column:
             assert self.dtype in _ARRAY_DTYPES, (self.name, self.dtype)
             assert all(s > 0 for s in self.shape[1:]), self.shape
             assert self.shape[0] == -1 or self.shape[0] > 0, self.shape
-
-    @property
-    def is_array(self) -> bool:
-        return self.shape is not None
 
     @property
     def fixed(self) -> bool:
@@ -209,7 +207,7 @@ FAILURE_COLUMNS = [
     Column("stage", "string", doc="stage that failed (load, normalize, …, timeout, memory, worker)"),
     Column("error_type", "string"),
     Column("message", "string"),
-    Column("seconds", "float64"),
+    Column("seconds_total", "float64", doc="wall time until the failure"),
 ]
 
 

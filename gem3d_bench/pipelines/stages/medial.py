@@ -73,7 +73,6 @@ def run(ctx: ShapeContext, cfg: MedialConfig) -> None:
         extra = rng.integers(len(pts), size=cfg.num_points - len(pts))
         pts, radii = np.concatenate([pts, pts[extra]]), np.concatenate([radii, radii[extra]])
     ctx.data["medial_points"] = pts
-    ctx.data["medial_info"] = res.info
     ctx.data["raycaster"] = (mesh, rc)
     ctx.row["medial_points"] = pts.astype(np.float32)
     ctx.row["medial_radii"] = radii.astype(np.float32)

@@ -16,7 +16,6 @@ after dropping specks below ``speck_voxels`` voxels (bounding-box diagonal).
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,7 +85,6 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
         raise StageError("no mesh to watertight (load/normalize did not run)")
     half = float(ctx.data.get("frame_half_extent", 0.5))
     voxel = 2.0 * half / cfg.resolution
-    t0 = time.perf_counter()
     kept = False
     info = {"holes_patched": 0, "faces_marching_cubes": 0, "decimation": "none"}
     if cfg.keep_if_closed and _closed_clean(src):
@@ -104,7 +102,6 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
                                         max_faces=cfg.max_faces, speck_voxels=cfg.speck_voxels)
         except ValueError as e:
             raise StageError(f"watertighting failed: {e}") from None
-    seconds = time.perf_counter() - t0
     topo = mesh_topology(out, merge=False, speck_size=cfg.speck_voxels * voxel)
     volume = float(out.volume)
     if not (topo["is_watertight"] and topo["is_winding_consistent"] and volume > 0):
@@ -124,7 +121,6 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
     r = ctx.row
     r["mesh_vertices"] = np.asarray(out.vertices, dtype=np.float32)
     r["mesh_faces"] = np.asarray(out.faces, dtype=np.int32)
-    r["watertight_genus"] = int(topo["genus"])
     r["watertight_num_components"] = int(topo["num_components"])
     r["watertight_num_specks"] = int(topo["num_specks"])
     r["volume"] = volume
@@ -137,14 +133,12 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
     r["watertight_holes_patched"] = int(info["holes_patched"])
     r["watertight_mc_faces"] = int(info["faces_marching_cubes"])
     r["watertight_decimation"] = str(info["decimation"])
-    r["watertight_seconds"] = float(seconds)
 
 
 def columns(cfg: WatertightConfig) -> list[Column]:
     return [
         Column("mesh_vertices", "float32", (-1, 3), doc="watertight mesh vertices (normalised frame)"),
         Column("mesh_faces", "int32", (-1, 3), doc="watertight mesh triangles, outward oriented"),
-        Column("watertight_genus", "int64", doc="total genus of the watertight mesh (specks dropped)"),
         Column("watertight_num_components", "int64", doc="components of the watertight mesh (specks dropped)"),
         Column("watertight_num_specks", "int64", doc="components below speck_voxels ignored by the counts"),
         Column("volume", "float64", doc="enclosed volume of the watertight mesh (frame units³)"),
@@ -159,7 +153,6 @@ def columns(cfg: WatertightConfig) -> list[Column]:
         Column("watertight_holes_patched", "int64", doc="small boundary loops patched before the distance field"),
         Column("watertight_mc_faces", "int64", doc="marching-cubes faces before decimation"),
         Column("watertight_decimation", "string", doc="none | ok | partial | skipped"),
-        Column("watertight_seconds", "float64", doc="wall seconds of the watertighting kernel"),
     ]
 
 
