@@ -374,3 +374,45 @@ def test_report_from_real_score_outputs(demo_dataset, tmp_path):
     assert gdoc["tables"][0]["rows"][0]["label"] == "plate"
     mmd = gdoc["tables"][0]["rows"][0]["cells"]["mmd_cd"]["methods"]
     assert mmd["Small"]["best"] and not mmd["Large"]["best"]
+
+
+def test_viewer_payload_is_decimated_normalised_and_inert():
+    from gem3d_bench.reports import viewer
+
+    v, f, med = torus(nu=240, nv=100)  # 48k faces
+    med = np.concatenate([med] * 2)
+    d = viewer.shape_payload("s/1", vertices=v, faces=f, medial=med, up="z")
+    nf = len(d["f"]) // 3
+    assert 0 < nf <= viewer.VIEW_FACES and len(d["f"]) % 3 == 0 and max(d["f"]) < len(d["v"]) // 3
+    xyz = np.array(d["v"]).reshape(-1, 3)
+    assert np.abs(xyz).max() <= 0.5 + 1e-9 and np.ptp(xyz, axis=0).max() == pytest.approx(1.0, abs=2e-3)
+    assert len(d["m"]) // 3 == viewer.VIEW_MEDIAL and d["p"] == [] and d["up"] == "z"
+    assert viewer.shape_payload("s/1", vertices=v, faces=f, medial=med)["m"] == \
+        viewer.shape_payload("s/1", vertices=v, faces=f, medial=med)["m"]  # seeded by the shape id
+    pts = viewer.shape_payload("p", surface=v[:500])
+    assert pts["f"] == [] and len(pts["p"]) == 1500
+    with pytest.raises(ValueError, match=r"viewer: medial must be \(N, 3\), got shape \(4, 2\)"):
+        viewer.shape_payload("x", medial=np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="viewer: shape 'x' has nothing to show"):
+        viewer.shape_payload("x")
+    tag = viewer.payload_script(3, {"id": "</script><!--", "v": []})
+    assert tag.count("<") == 2 and json.loads(tag[tag.index(">") + 1:tag.rindex("<")])["id"] == "</script><!--"
+
+
+def test_footer_states_the_file_size(report):
+    text = report[1].read_text()
+    m = re.search(r"this file: ([\d.]+) (kB|MB)", text)
+    size = len(text.encode("utf-8"))
+    assert m, "no size in the footer"
+    stated = float(m.group(1)) * (1e3 if m.group(2) == "kB" else 1e6)
+    assert abs(stated - size) <= (500 if m.group(2) == "kB" else 5e4)
+    assert size < 3e6  # decimated meshes, subsampled points: a few hundred kB, not tens of MB
+
+
+def test_inputs_show_fields_and_hide_json(report):
+    text = report[1].read_text()
+    i = text.index('id="inputs"')
+    inputs = text[i:]
+    assert "<th>frame</th><th>conventions</th><th>counts</th>" in inputs
+    assert "<td>unit_cube</td>" in inputs and "8 shapes (8 ok); 2 metrics" in inputs
+    assert inputs.count("<details><summary>metadata JSON") == 2

@@ -320,7 +320,8 @@ def test_markdown_wide_and_stacked(two_method_table):
     md = formats.to_markdown(t)
     lines = [ln for ln in md.splitlines() if ln.startswith("|")]
     head = [c.strip() for c in lines[0].strip("|").split("|")]
-    assert head[:2] == ["category", "# shapes"] and head[2] == "CD (3DS2VS) ×10² ↓ · A\\_1" and len(head) == 6  # "_" escaped
+    assert head[:2] == ["category", "# shapes"] and len(head) == 6
+    assert head[2] == "CD (3DS2VS) ×10² ↓ · A\\_1"  # "_" escaped in Markdown
     body = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip("|").split("|")] for ln in lines[2:]}
     # airplane CD: A 2.10, B 1.90 -> B bold; F1 tie 95.5 both bold
     assert body["airplane"][2:] == ["2.10", "**1.90**", "**95.5**", "**95.5**"]
