@@ -58,6 +58,7 @@ figure img { display: block; max-width: 100%; height: auto; }
 figcaption { color: var(--muted); font-size: 12px; margin-top: 4px; }
 .gallery { display: grid; grid-template-columns: repeat(auto-fill, minmax(380px, 1fr)); gap: 14px; }
 .gallery figcaption b { color: var(--fg); }
+.gallery figure img { margin: 0 auto; }
 table.inputs { border-collapse: collapse; font-size: 12.5px; background: #fff; }
 table.inputs td, table.inputs th { border: 1px solid var(--line); padding: 4px 8px; text-align: left;
                                    vertical-align: top; }
