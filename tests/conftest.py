@@ -11,3 +11,28 @@ def shared_data() -> Path:
     if not SHARED.is_dir():
         pytest.skip(f"shared data not found at {SHARED}")
     return SHARED
+
+
+@pytest.fixture(scope="session")
+def model_dataset(tmp_path_factory) -> Path:
+    """A preprocessed dataset (4 train + 2 test procedural shapes, raypairs included) for the model tests."""
+    from model_helpers import build_dataset
+
+    return build_dataset(tmp_path_factory.mktemp("model_data"))
+
+
+@pytest.fixture(scope="session")
+def tiny_runs(model_dataset, tmp_path_factory) -> dict:
+    """The three tiny networks trained (300 steps each, CPU) on ``model_dataset``: {kind: (run, summary)}."""
+    import torch
+
+    from gem3d_bench.model.training import train
+
+    torch.set_num_threads(2)
+    root = tmp_path_factory.mktemp("tiny_runs")
+    runs = {}
+    for kind in ("autoencoder", "skeleton", "latent"):
+        ae = runs["autoencoder"][0] if kind == "latent" else None
+        runs[kind] = (root / kind, train(kind, model_dataset, root / kind, config="tiny", device="cpu",
+                                         progress=False, autoencoder=ae))
+    return runs

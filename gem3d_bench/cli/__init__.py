@@ -27,6 +27,8 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("score_recon", "score"),
     ("score_gen", "score"),
     ("report", ""),
+    ("train", ""),
+    ("generate", ""),
 ]
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,

@@ -3,7 +3,9 @@
 Generates procedural shapes of known genus, preprocesses them through every stage,
 prints a per-shape table (genus kept?), scores the inputs against the processed
 (watertight) meshes with ``score recon`` — a measure of how much the watertighting moved
-the surface — and builds a genus-binned report (Markdown, LaTeX, CSV, HTML).
+the surface —, trains the tiny GEM3D autoencoder on the train split, reconstructs the test
+split with it and scores that too ("GEM3D-tiny"), and builds a genus-binned report
+(Markdown, LaTeX, CSV, HTML) with both rows.
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ from pathlib import Path
 import typer
 
 
-def run_demo(out: str, workers: int | None = None, progress: bool = True) -> dict:
+def run_demo(out: str, workers: int | None = None, progress: bool = True, model: bool = True) -> dict:
     from ..datasets.procedural import make_demo_shapes
     from ..pipelines import run_preprocess
     from .. import open_dataset
@@ -34,12 +36,34 @@ def run_demo(out: str, workers: int | None = None, progress: bool = True) -> dic
         kept = (df["genus"] == df["source_genus"]) & (df["source_genus"] >= 0)
         result["genus_kept"] = int(kept.sum())
         result["genus_known"] = int((df["source_genus"] >= 0).sum())
-    result.update(score_and_report(out_p, meshes))
+    if model:
+        result["model"] = train_and_reconstruct(out_p, progress=progress)
+    result.update(score_and_report(out_p, meshes, recon=out_p / "recon" if model else None))
     return result
 
 
-def score_and_report(out_p: Path, meshes: Path) -> dict:
-    """The raw procedural meshes scored as 'predictions' of the processed dataset, then a report."""
+def train_and_reconstruct(out_p: Path, progress: bool = True) -> dict:
+    """The tiny GEM3D autoencoder trained on the demo's train split, then the test split reconstructed."""
+    import torch
+
+    from ..model.generate import reconstruct
+    from ..model.training import train
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, min(2, threads)))
+    try:
+        summary = train("autoencoder", out_p / "dataset", out_p / "runs" / "ae", config="tiny", overwrite=True,
+                        device="cpu", progress=progress)
+        rec = reconstruct(out_p / "runs" / "ae", out_p / "dataset", out_p / "recon", split="test",
+                          resolution=128, device="cpu", progress=progress)
+    finally:
+        torch.set_num_threads(threads)
+    return {"train": {k: summary[k] for k in ("steps", "seconds", "first", "last", "num_parameters")},
+            "reconstruct": rec}
+
+
+def score_and_report(out_p: Path, meshes: Path, recon: Path | None = None) -> dict:
+    """The raw procedural meshes (and the GEM3D-tiny reconstructions) scored against the dataset, a report."""
     from ..reports import make_report
     from ..scoring.recon import ReconConfig, score_recon
     from ..scoring.results import metadata, write_results
@@ -48,11 +72,21 @@ def score_and_report(out_p: Path, meshes: Path) -> dict:
                       method="inputs-vs-watertight")
     df, summary = score_recon(cfg)
     results = write_results(df, out_p / "results" / "recon.parquet", metadata(cfg, summary))
-    _, files = make_report([results], out_p / "report", names=["inputs-vs-watertight"], by=["genus", "category"],
+    inputs, names = [results], ["inputs-vs-watertight"]
+    out = {}
+    if recon is not None:
+        mcfg = ReconConfig(pred=str(recon), ref=str(out_p / "dataset"), points=20_000, splits=["test"],
+                           method="GEM3D-tiny")
+        mdf, msummary = score_recon(mcfg)
+        inputs.append(write_results(mdf, out_p / "results" / "recon_gem3d_tiny.parquet", metadata(mcfg, msummary)))
+        names.append("GEM3D-tiny")
+        out["gem3d_tiny_results"] = str(inputs[-1])
+        out["gem3d_tiny_summary"] = msummary
+    _, files = make_report(inputs, out_p / "report", names=names, by=["genus", "category"],
                            bins=(0, 1, 2, 3, 5), genus_column="source_genus", dataset=out_p / "dataset",
                            formats_=["md", "csv", "tex", "html", "json"], title="gem3d-bench demo")
     return {"results": str(results), "report": {k: str(v) for k, v in files.items()},
-            "recon_summary": summary}
+            "recon_summary": summary, **out}
 
 
 def register(app: typer.Typer) -> None:

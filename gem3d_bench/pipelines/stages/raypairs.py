@@ -31,7 +31,7 @@ from ..stage import ShapeContext, StageError, StageSpec, register_stage
 class RaypairsConfig:
     num_samples: int = 2048  # surface points x
     k: int = 8  # nearest medial points tried per x
-    num_pairs: int = 8192  # stored pairs P (fixed per config)
+    num_pairs: int = 16384  # stored pairs P (fixed per config): ~1000 usable when 512 of 2048 medial points are drawn
     # visibility tolerance as a fraction of the mesh's longest side: 1/256 = one voxel of a 256³ grid over
     # the shape, whatever the frame
     tolerance: float = 1.0 / 256
