@@ -99,6 +99,12 @@ def _call_radius(radius_fn: RadiusFn, index: torch.Tensor, dirs: torch.Tensor, c
     return out
 
 
+def _distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(A, 3), (B, 3) → (A, B) Euclidean distances from coordinate differences: the matmul expansion
+    ‖a‖² + ‖b‖² − 2a·b loses ~1e-4 near zero distance in float32, too much for bound comparisons."""
+    return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
+
+
 def _unit(diff: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """diff (..., 3) → (distance (...), unit direction (..., 3)); (0, 0, 1) where the distance is 0."""
     dist = diff.norm(dim=-1)
@@ -214,7 +220,7 @@ def smallest_bounds(medial: torch.Tensor, points: torch.Tensor, bounds: torch.Te
     per_cells = max(1, _PAIR_BUDGET // n)
     for c0 in range(0, uniq.shape[0], per_cells):
         c1 = min(c0 + per_cells, uniq.shape[0])
-        bc = torch.cdist(centres[c0:c1], medial) - bounds            # (C, N)
+        bc = _distances(centres[c0:c1], medial) - bounds           # (C, N)
         kth = torch.topk(bc, k, dim=1, largest=False).values[:, -1:]
         mask = bc <= kth + slack
         ncand = mask.sum(1)
@@ -291,7 +297,7 @@ def _exact_pass(radius_fn, medial, points, bounds, act, out, chunk) -> None:
     for a in range(0, act.shape[0], per):
         sel = act[a:a + per]
         p = points[sel]
-        b = torch.cdist(p, medial) - bounds                          # (p, N)
+        b = _distances(p, medial) - bounds                         # (p, N)
         rows, cols = torch.nonzero(b < out[sel][:, None], as_tuple=True)
         if rows.numel() == 0:
             continue
