@@ -47,6 +47,8 @@ class RunnerConfig:
     timeout: float = 1800.0  # seconds per shape
     max_memory_mb: int = 8192  # per worker resident memory; over it the shape fails with stage 'memory'
     progress: bool = True
+    address: str | None = None  # ray: cluster address (None = RAY_ADDRESS, else a local cluster)
+    ship_inputs: bool = False  # ray: send source file bytes with each task (no shared input folder)
 
 
 @dataclass
@@ -211,7 +213,21 @@ def resolve_config(raw: dict) -> RunConfig:
         raise ConfigError(f"runner.workers: must be >= 0, got {runner.workers}")
     if runner.executor not in ("local", "inline", "ray"):
         raise ConfigError(f"runner.executor: expected local, inline or ray, got {runner.executor!r}")
+    _check_executor(runner)
     return RunConfig(dataset=ds, stages=stages, seed=seed, shard_size=shard_size, runner=runner)
+
+
+def _check_executor(runner: RunnerConfig) -> None:
+    """Refuse an executor that cannot run here, before any output is written."""
+    from .executors import available_executors
+
+    if runner.executor != "ray" and (runner.address is not None or runner.ship_inputs):
+        given = "runner.address" if runner.address is not None else "runner.ship_inputs"
+        raise ConfigError(f"{given} is a setting of the ray executor, but runner.executor is "
+                          f"{runner.executor!r} (use --executor ray)")
+    if runner.executor not in available_executors():
+        raise ConfigError(f"runner.executor: {runner.executor!r} is not available in this environment "
+                          f"(available: {', '.join(available_executors())}); for ray: pip install 'gem3d-bench[ray]'")
 
 
 def set_by_path(raw: dict, dotted: str, value) -> None:

@@ -12,11 +12,14 @@ the worker is replaced; the batch goes on.
   single-threaded (BLAS/OpenMP/numba = 1 thread): the pool is the parallelism, and
   results do not depend on the number of workers.
 * ``InlineExecutor`` — in this process, no timeout (debugging, tiny runs).
-* ``RayExecutor`` — one Ray task per shape on an existing cluster (``ray`` optional).
+* ``RayExecutor`` — persistent Ray actors (one CPU each) on a cluster, with the same per-task
+  timeout (clock started when the shape starts on a worker, not when it is queued), memory cap
+  and dead-worker handling; workers return rows as Arrow IPC bytes (:mod:`.ray_backend`).
 """
 from __future__ import annotations
 
 import collections
+import dataclasses
 import multiprocessing as mp
 import os
 import time
@@ -40,13 +43,12 @@ class Executor(ABC):
 
 
 def available_executors() -> list[str]:
-    out = ["local", "inline"]
-    try:
-        import ray  # noqa: F401
+    """Executor names usable in this environment (``ray`` only where the package is installed)."""
+    import importlib.util
 
+    out = ["local", "inline"]
+    if importlib.util.find_spec("ray") is not None:  # find_spec: no slow import of ray just to check
         out.append("ray")
-    except ImportError:
-        pass
     return out
 
 
@@ -217,42 +219,152 @@ class LocalProcessExecutor(Executor):
         self.workers = []
 
 
+@dataclasses.dataclass
+class _Slot:
+    """One Ray actor as the driver sees it."""
+
+    actor: object
+    ready_ref: object
+    ready: bool = False
+    node: str = ""
+    task: dict | None = None
+    ref: object = None
+    started: float = 0.0
+    rss_ref: object = None
+    rss_asked: float = 0.0
+
+
+def _ray_death_reason(e: BaseException) -> str:
+    """A short reason from a Ray actor-death error (its text is many lines)."""
+    text = str(e)
+    for marker in ("Worker exit detail:", "The actor died because", "The actor is dead because"):
+        if marker in text:
+            text = text[text.index(marker) + len(marker):]
+            break
+    text = " ".join(text.split())
+    return (text[:200] + "...") if len(text) > 200 else text
+
+
 class RayExecutor(Executor):
-    """One Ray task per shape; the cluster's own scheduling, ``timeout`` enforced by cancelling."""
+    """Persistent Ray actors, one shape at a time each, with timeout, memory cap and death handling.
 
-    def __init__(self, init_fn, init_arg, task_fn, on_lost: LostFn, *, timeout: float, address: str | None = None):
-        import ray
+    workers : actors to start (0 = the cluster's CPUs); each reserves one CPU, so the cluster spreads them
+    timeout : seconds a shape may run once it started on a worker (queued shapes do not count)
+    max_memory_mb : cap on a worker's resident memory, polled through the actor (0 = none)
+    address : Ray cluster address (None: RAY_ADDRESS, else a local cluster started for this run)
+    ship_inputs : send each source file's bytes with its task (workers need not see the input folder)
+    on_result : ``(task, result) -> result`` called on the driver for each result (writes the IPC bytes)
+    """
 
-        if not ray.is_initialized():
-            ray.init(address=address or os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True)
-        self.ray = ray
+    def __init__(self, init_fn, init_arg, task_fn, on_lost: LostFn, *, timeout: float, max_memory_mb: float = 0,
+                 workers: int = 0, address: str | None = None, ship_inputs: bool = False, on_result=None,
+                 poll_seconds: float = 0.25):
+        from . import ray_backend
 
-        @ray.remote(num_cpus=1, max_retries=0)
-        def _run(init_arg, task):
-            return task_fn(init_fn(init_arg), task)
-
-        self._remote = _run
-        self.init_ref = ray.put(init_arg)
-        self.timeout = timeout
+        self.rb = ray_backend
+        self.started_ray = ray_backend.connect(address)
+        self.ray = ray_backend.ray_module()
+        self.actor_cls = ray_backend.worker_actor_class(THREAD_ENV)
+        self.init = (init_fn, self.ray.put(init_arg), task_fn)
         self.on_lost = on_lost
+        self.on_result = on_result or (lambda task, res: res)
+        self.timeout = timeout
+        self.max_memory_mb = max_memory_mb
+        self.n = workers or ray_backend.cluster_cpus()
+        self.ship_inputs = ship_inputs
+        self.poll = poll_seconds
+        self.slots: list[_Slot] = []
+        self.nodes: collections.Counter = collections.Counter()  # node id -> shapes finished there
+
+    def _spawn(self) -> _Slot:
+        actor = self.actor_cls.remote(*self.init)
+        return _Slot(actor, actor.ready.remote())
+
+    def _kill(self, slot: _Slot) -> None:
+        try:
+            self.ray.kill(slot.actor, no_restart=True)
+        except Exception:  # already dead
+            pass
 
     def run(self, tasks):
         ray = self.ray
-        refs = {}
-        for t in tasks:
-            refs[self._remote.remote(self.init_ref, t)] = (t, time.monotonic())
-        while refs:
-            done, _ = ray.wait(list(refs), num_returns=1, timeout=1.0)
-            for ref in done:
-                t, t0 = refs.pop(ref)
-                try:
-                    yield ray.get(ref)
-                except Exception as e:  # task crashed on the cluster
-                    yield self.on_lost(t, "worker", f"{type(e).__name__}: {e}", time.monotonic() - t0)
-            now = time.monotonic()
-            for ref, (t, t0) in list(refs.items()):
-                if now - t0 > self.timeout:
-                    ray.cancel(ref, force=True)
-                    refs.pop(ref)
-                    yield self.on_lost(t, "timeout", f"exceeded the per-shape timeout of {self.timeout:g} s",
-                                       now - t0)
+        pending = collections.deque(tasks)
+        if not pending:
+            return
+        self.slots = [self._spawn() for _ in range(min(self.n, len(pending)))]
+        init_failures = 0
+        while pending or any(s.task is not None for s in self.slots):
+            for s in self.slots:
+                if s.ready and s.task is None and pending:
+                    s.task = pending.popleft()
+                    payload = self.rb.read_source(s.task) if self.ship_inputs else s.task
+                    s.ref = s.actor.process.remote(payload)
+                    s.started = time.monotonic()  # the actor is idle: the shape starts now
+                    s.rss_ref, s.rss_asked = None, s.started
+            waitables = [r for s in self.slots for r in (s.ref, s.rss_ref, None if s.ready else s.ready_ref)
+                         if r is not None]
+            done, _ = ray.wait(waitables, num_returns=1, timeout=self.poll)
+            done = set(done)
+            for i, s in enumerate(list(self.slots)):
+                lost = None
+                if not s.ready:
+                    if s.ready_ref in done:
+                        try:
+                            s.node = ray.get(s.ready_ref)["node_id"]
+                            s.ready = True
+                        except Exception as e:  # the state could not be built on the worker
+                            init_failures += 1
+                            if init_failures >= 3:
+                                self.close()
+                                raise RuntimeError(f"worker failed to start: {_ray_death_reason(e)}") from None
+                            self._kill(s)
+                            self.slots[i] = self._spawn()
+                    continue
+                if s.task is None:
+                    continue
+                now = time.monotonic()
+                if s.ref in done:
+                    task, ref = s.task, s.ref
+                    s.task, s.ref, s.rss_ref = None, None, None
+                    try:
+                        res = ray.get(ref)
+                    except (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError) as e:
+                        s.task = task  # killed and replaced below, like a dead local worker
+                        lost = ("worker", f"worker process died ({_ray_death_reason(e)})")
+                    except ray.exceptions.RayTaskError as e:  # a BaseException (SystemExit) in the task
+                        res = {"key": task["key"], "lost": _ray_death_reason(e)}
+                    if lost is None:
+                        if "lost" in res:
+                            yield self.on_lost(task, "worker", res["lost"], now - s.started)
+                        else:
+                            self.nodes[s.node] += 1
+                            res["node_id"] = s.node
+                            yield self.on_result(task, res)
+                        continue
+                elif now - s.started > self.timeout:
+                    lost = ("timeout", f"exceeded the per-shape timeout of {self.timeout:g} s (worker killed)")
+                elif self.max_memory_mb:
+                    if s.rss_ref is not None and s.rss_ref in done:
+                        try:
+                            rss = ray.get(s.rss_ref)
+                        except Exception:  # the actor died meanwhile: its process ref reports it
+                            rss = 0.0
+                        s.rss_ref = None
+                        if rss > self.max_memory_mb:
+                            lost = ("memory", f"worker memory over {self.max_memory_mb:g} MB (worker killed)")
+                    if lost is None and s.rss_ref is None and now - s.rss_asked >= 2 * self.poll:
+                        s.rss_ref, s.rss_asked = s.actor.rss_mb.remote(), now
+                if lost is not None:
+                    task = s.task
+                    self._kill(s)
+                    self.slots[i] = self._spawn()
+                    yield self.on_lost(task, lost[0], lost[1], now - s.started)
+        self.close()
+
+    def close(self):
+        for s in self.slots:
+            self._kill(s)
+        self.slots = []
+        if self.started_ray:
+            self.ray.shutdown()
+            self.started_ray = False

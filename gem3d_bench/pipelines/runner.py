@@ -49,6 +49,7 @@ class RunSummary:
     shapes_per_second: float = 0.0
     workers: int = 1
     peak_worker_rss_mb: float = 0.0  # high-water mark of a worker's resident memory
+    nodes: dict[str, int] = field(default_factory=dict)  # ray: shapes finished per cluster node id
     missing_from_disk: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
@@ -117,6 +118,21 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
         old = None
 
     arrays = dataset_arrays_for(cfg)
+    ray_started = False
+    if cfg.runner.executor == "ray":  # connect before the manifest says "running": a bad address is a UserError
+        from .ray_backend import connect
+
+        ray_started = connect(cfg.runner.address)
+    try:
+        return _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_start)
+    finally:
+        if ray_started:
+            import ray
+
+            ray.shutdown()
+
+
+def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_start) -> RunSummary:
     n_shards = max(1, -(-len(sources) // cfg.shard_size))
     manifest = {
         "schema_version": SCHEMA_VERSION,
@@ -184,7 +200,13 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
         if cfg.runner.executor == "inline":
             ex = InlineExecutor(worker_init, init_arg, worker_process, on_lost)
         elif cfg.runner.executor == "ray":
-            ex = RayExecutor(worker_init, init_arg, worker_process, on_lost, timeout=cfg.runner.timeout)
+            from . import ray_backend
+
+            ex = RayExecutor(worker_init, init_arg, ray_backend.process_task, on_lost, timeout=cfg.runner.timeout,
+                             max_memory_mb=cfg.runner.max_memory_mb, workers=cfg.runner.workers,
+                             address=cfg.runner.address, ship_inputs=cfg.runner.ship_inputs,
+                             on_result=lambda task, res: ray_backend.store_result(out, task, res))
+            summary.workers = ex.n
         else:
             ex = LocalProcessExecutor(worker_init, init_arg, worker_process, on_lost, workers=workers,
                                       timeout=cfg.runner.timeout, max_memory_mb=cfg.runner.max_memory_mb)
@@ -200,6 +222,8 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
                     summary.failed += 1
                     summary.failed_by_stage[res["stage"]] = summary.failed_by_stage.get(res["stage"], 0) + 1
                 summary.peak_worker_rss_mb = max(summary.peak_worker_rss_mb, res.get("peak_rss_mb", 0.0))
+                if res.get("node_id"):
+                    summary.nodes[res["node_id"]] = summary.nodes.get(res["node_id"], 0) + 1
                 for s, sec in res["seconds"].items():
                     stage_times.setdefault(s, []).append(sec)
                 remaining[i] -= 1
