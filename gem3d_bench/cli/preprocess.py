@@ -17,7 +17,8 @@ def _split_list(s: str | None) -> list[str] | None:
 
 def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, split=None, metadata=None,
                      category=None, stages=None, config_file=None, sets=(), seed=None, shard_size=None,
-                     workers=None, timeout=None, max_memory_mb=None, executor=None) -> dict:
+                     workers=None, timeout=None, max_memory_mb=None, executor=None, ray_address=None,
+                     ship_inputs=None) -> dict:
     from ..pipelines.config import set_by_path
 
     raw: dict = {}
@@ -47,8 +48,10 @@ def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, s
     if shard_size is not None:
         raw["shard_size"] = shard_size
     runner = raw.setdefault("runner", {})
+    if ray_address is not None and executor is None and runner.get("executor", "ray") == "ray":
+        executor = "ray"  # an address only makes sense for the ray executor
     for k, v in [("workers", workers), ("timeout", timeout), ("max_memory_mb", max_memory_mb),
-                 ("executor", executor)]:
+                 ("executor", executor), ("address", ray_address), ("ship_inputs", ship_inputs)]:
         if v is not None:
             runner[k] = v
     for s in sets:
@@ -76,6 +79,8 @@ def print_summary(summary, console, manifest) -> None:
     t.add_row("in dataset: shapes / failures",
               f"{manifest['counts'].get('shapes', 0)} / {manifest['counts'].get('failures', 0)}")
     t.add_row("workers", str(summary.workers))
+    if summary.nodes:
+        t.add_row("ray nodes (shapes each)", ", ".join(f"{k[:8]}: {v}" for k, v in sorted(summary.nodes.items())))
     t.add_row("wall time", f"{summary.wall_seconds:.1f} s ({summary.shapes_per_second:.2f} shapes/s)")
     console.print(t)
     if summary.failed_by_stage:
@@ -116,6 +121,12 @@ def register(app: typer.Typer) -> None:
         timeout: Optional[float] = typer.Option(None, help="seconds per shape before it fails"),
         max_memory_mb: Optional[int] = typer.Option(None, help="per-worker memory cap (MB)"),
         executor: Optional[str] = typer.Option(None, help="local | inline | ray"),
+        ray_address: Optional[str] = typer.Option(None, "--ray-address",
+                                                  help="Ray cluster address host:port or auto (implies "
+                                                       "--executor ray; default: RAY_ADDRESS, else a local cluster)"),
+        ship_inputs: Optional[bool] = typer.Option(None, "--ship-inputs/--no-ship-inputs",
+                                                   help="ray: send each source file's bytes with its task "
+                                                        "(workers cannot see the input folder)"),
         overwrite: bool = typer.Option(False, help="replace a dataset made with another config"),
         dry_run: bool = typer.Option(False, help="print the resolved config and the shape count, then stop"),
         json_out: bool = typer.Option(False, "--json", help="machine-readable summary on stdout"),
@@ -131,7 +142,8 @@ def register(app: typer.Typer) -> None:
         raw = build_raw_config(dataset=dataset, root=root, splits=splits, categories=categories, split=split,
                                metadata=metadata, category=category, stages=stages, config_file=config,
                                sets=set_, seed=seed, shard_size=shard_size, workers=workers, timeout=timeout,
-                               max_memory_mb=max_memory_mb, executor=executor)
+                               max_memory_mb=max_memory_mb, executor=executor, ray_address=ray_address,
+                               ship_inputs=ship_inputs)
         cfg = resolve_config(raw)
         err.print("[bold]resolved config[/bold] (hash " + cfg.hash() + ")")
         err.print_json(json.dumps(cfg.to_dict()))

@@ -51,6 +51,8 @@ def connect(address: str | None) -> bool:
     if ray.is_initialized():
         return False
     addr = address or os.environ.get("RAY_ADDRESS") or None
+    if addr is not None:
+        _probe(addr)
     try:
         ray.init(address=addr, log_to_driver=False, include_dashboard=False if addr is None else None,
                  configure_logging=False)
@@ -61,6 +63,22 @@ def connect(address: str | None) -> bool:
             raise
         raise UserError(f"cannot connect to a Ray cluster at {addr!r}: {type(e).__name__}: {e}") from None
     return True
+
+
+def _probe(addr: str, seconds: float = 5.0) -> None:
+    """Fail fast on an address nothing listens at (ray.init would retry for minutes)."""
+    import socket
+
+    hostport = addr.split("://", 1)[-1]
+    if hostport == "auto" or ":" not in hostport:
+        return  # "auto" and bare names are resolved by ray itself
+    host, _, port = hostport.rpartition(":")
+    try:
+        with socket.create_connection((host, int(port)), timeout=seconds):
+            pass
+    except (OSError, ValueError) as e:
+        raise UserError(f"cannot connect to a Ray cluster at {addr!r}: nothing answers there "
+                        f"({type(e).__name__}: {e})") from None
 
 
 def ipc_bytes(table: pa.Table) -> bytes:
