@@ -105,6 +105,14 @@ def _distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")
 
 
+def _distances_batched(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(G, A, 3), (G, B, 3) → (G, A, B) distances, coordinate by coordinate (no matmul expansion)."""
+    d2 = (a[:, :, None, 0] - b[:, None, :, 0]).square()
+    d2 += (a[:, :, None, 1] - b[:, None, :, 1]).square()
+    d2 += (a[:, :, None, 2] - b[:, None, :, 2]).square()
+    return d2.sqrt_()
+
+
 def _unit(diff: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """diff (..., 3) → (distance (...), unit direction (..., 3)); (0, 0, 1) where the distance is 0."""
     dist = diff.norm(dim=-1)
@@ -229,25 +237,29 @@ def smallest_bounds(medial: torch.Tensor, points: torch.Tensor, bounds: torch.Te
         by_len = torch.argsort(ncand)
         g = 0
         while g < by_len.shape[0]:
-            # grow the group while (points × longest list) stays within the budget
+            # a group of cells, padded to (G, most points, longest list) within the pair budget
             lens = ncand[by_len[g:]]
             pts = counts[c0 + by_len[g:]]
-            cost = torch.cumsum(pts, 0) * lens
+            num = torch.arange(1, lens.shape[0] + 1, device=dev)
+            cost = num * torch.cummax(pts, 0).values * lens
             take = max(1, int((cost <= _PAIR_BUDGET).sum()))
             cells = by_len[g:g + take]
             lmax = int(ncand[cells].max())
-            cand = cand_sorted[cells, :lmax]                         # (G, L)
-            valid = torch.arange(lmax, device=dev)[None] < ncand[cells][:, None]
             pc = counts[c0 + cells]
-            local = torch.repeat_interleave(torch.arange(cells.shape[0], device=dev), pc)
-            offs = torch.arange(int(pc.sum()), device=dev) - torch.repeat_interleave(torch.cumsum(pc, 0) - pc, pc)
-            pid = order[starts[c0 + cells][local] + offs]            # the group's points
-            ci = cand[local]                                         # (Pg, L)
-            b = (points[pid][:, None, :] - medial[ci]).norm(dim=-1) - bounds[ci]
-            b = b.masked_fill(~valid[local], float("inf"))
-            top = torch.topk(b, k, dim=1, largest=False)
-            values[pid] = top.values
-            index[pid] = torch.gather(ci, 1, top.indices)
+            pmax = int(pc.max())
+            cand = cand_sorted[cells, :lmax]                         # (G, L)
+            # padding entries get R = −inf, so their bounds are +inf and never among the k smallest
+            rad = bounds[cand].masked_fill(torch.arange(lmax, device=dev)[None] >= ncand[cells][:, None],
+                                           float("-inf"))
+            slot = torch.arange(pmax, device=dev)[None]
+            has = slot < pc[:, None]                                 # (G, pmax) real points
+            pid = order[(starts[c0 + cells][:, None] + slot).clamp_max(p_num - 1)]
+            # broadcasting per cell instead of gathering per point: (G, pmax, L) bounds
+            b = _distances_batched(points[pid], medial[cand]).sub_(rad[:, None, :])
+            top = torch.topk(b, k, dim=2, largest=False)
+            sel = pid[has]
+            values[sel] = top.values[has]
+            index[sel] = torch.gather(cand[:, None, :].expand(-1, pmax, -1), 2, top.indices)[has]
             g += take
     return values, index
 
@@ -375,7 +387,9 @@ def envelope_grid(radius_fn: RadiusFn, medial: torch.Tensor, resolution: int = 1
     ijk = torch.nonzero(act_fine)
     if ijk.shape[0]:
         pts = xs[ijk]                                                # (A, 3)
-        vals = envelope_field(radius_fn, medial, pts, bounds, num_candidates, band, exact, chunk)
+        # the refined samples are a thin shell: size the candidate cells by the voxel (3 voxels measured
+        # fastest at 128^3), not by the shell's bounding box
+        vals = envelope_field(radius_fn, medial, pts, bounds, num_candidates, band, exact, chunk, cell=3 * step)
         field[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = vals
     return field
 
