@@ -54,8 +54,9 @@ def train_and_reconstruct(out_p: Path, progress: bool = True) -> dict:
     try:
         summary = train("autoencoder", out_p / "dataset", out_p / "runs" / "ae", config="tiny", overwrite=True,
                         device="cpu", progress=progress)
+        # CPU-sized decoding: 512 of the 2048 medial points, 250 bound directions, a 96³ grid
         rec = reconstruct(out_p / "runs" / "ae", out_p / "dataset", out_p / "recon", split="test",
-                          resolution=128, device="cpu", progress=progress)
+                          resolution=96, num_medial=512, bound_dirs=250, device="cpu", progress=progress)
     finally:
         torch.set_num_threads(threads)
     return {"train": {k: summary[k] for k in ("steps", "seconds", "first", "last", "num_parameters")},

@@ -25,6 +25,7 @@ def register(app: typer.Typer) -> None:
         skeleton_steps: int = typer.Option(100, "--skeleton-steps", help="Heun steps of the skeleton sampler"),
         latent_steps: int = typer.Option(50, "--latent-steps", help="Heun steps of the latent sampler"),
         resolution: int = typer.Option(128, "--resolution", help="marching-cubes grid (128 or 256)"),
+        bound_dirs: int = typer.Option(1000, "--bound-dirs", help="directions per medial point for the bound radii"),
         batch_size: int = typer.Option(8, "--batch-size", help="skeletons sampled together"),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
         as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
@@ -40,7 +41,7 @@ def register(app: typer.Typer) -> None:
             raise UserError("--resolution must be >= 8 and --batch-size, --per-skeleton, --num-points >= 1")
         s = run_sample(skeleton, latent, category, num, out, seed=seed, seeds=seed_list, per_skeleton=per_skeleton,
                        num_points=num_points, skeleton_steps=skeleton_steps, latent_steps=latent_steps,
-                       resolution=resolution, batch_size=batch_size, device=device)
+                       resolution=resolution, bound_dirs=bound_dirs, batch_size=batch_size, device=device)
         print(json.dumps(s, indent=2, default=str) if as_json else
               f"{s['meshes']} meshes of {s['category']} in {s['folder']} ({len(s['failures'])} failed, "
               f"{s['seconds']:.1f} s)")
@@ -54,17 +55,22 @@ def register(app: typer.Typer) -> None:
         category: Optional[str] = typer.Option(None, "--category", help="comma-separated categories"),
         resolution: int = typer.Option(128, "--resolution", help="marching-cubes grid (128 or 256)"),
         limit: Optional[int] = typer.Option(None, "--limit", help="at most this many shapes"),
+        num_medial: Optional[int] = typer.Option(None, "--num-medial", help="first N stored medial points "
+                                                 "(an FPS prefix; default all, 2048 as in the paper)"),
+        bound_dirs: int = typer.Option(1000, "--bound-dirs", help="directions per medial point for the bound radii"),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
         as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
     ) -> None:
         """Auto-encode each shape (surface points + its medial points) and mesh the envelope."""
         from ..model.generate import reconstruct as run_reconstruct
 
-        if resolution < 8:
-            raise UserError(f"--resolution must be >= 8, got {resolution}")
+        if resolution < 8 or bound_dirs < 1 or (num_medial is not None and num_medial < 1):
+            raise UserError(f"--resolution must be >= 8, --bound-dirs and --num-medial >= 1, got {resolution}, "
+                            f"{bound_dirs}, {num_medial}")
         cats = [c.strip() for c in category.split(",") if c.strip()] if category else None
         s = run_reconstruct(autoencoder, data, out, split=None if split == "all" else split, categories=cats,
-                            resolution=resolution, device=device, limit=limit)
+                            resolution=resolution, num_medial=num_medial, bound_dirs=bound_dirs, device=device,
+                            limit=limit)
         print(json.dumps(s, indent=2, default=str) if as_json else
               f"{s['written']} reconstructions in {out} ({s['kept_existing']} kept, {len(s['failures'])} failed, "
               f"{s['seconds']:.1f} s)")

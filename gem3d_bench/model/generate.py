@@ -90,8 +90,8 @@ def _resolve_category(name: str, vocabulary: list[str]) -> tuple[int, str, str]:
 
 def sample(skeleton_run, latent_run, category: str, num: int, out, *, seed: int = 0, seeds=None,
            per_skeleton: int = 1, num_points: int = 2048, skeleton_steps: int = 100, latent_steps: int = 50,
-           resolution: int = 128, batch_size: int = 8, device: str = "auto", progress: bool = True,
-           log=None) -> dict:
+           resolution: int = 128, bound_dirs: int = 1000, batch_size: int = 8, device: str = "auto",
+           progress: bool = True, log=None) -> dict:
     """Generate ``num`` shapes of ``category``: skeleton diffusion, latent diffusion, envelope meshing.
 
     seeds : explicit skeleton seeds (default ``seed, seed+1, …, seed+num-1``). Returns a summary dict.
@@ -142,7 +142,8 @@ def sample(skeleton_run, latent_run, category: str, num: int, out, *, seed: int 
             for j, s in enumerate(chunk):
                 path = folder / f"{file_key}-{s}-{k}.ply"
                 try:
-                    mesh = decode_mesh(ae.decoder, skels[j], z[j], resolution=resolution, half_extent=half)
+                    mesh = decode_mesh(ae.decoder, skels[j], z[j], resolution=resolution, half_extent=half,
+                                       num_dirs=bound_dirs)
                     _export(mesh, path)
                     written.append(path.name)
                 except ValueError as e:  # no surface in the field: record, go on
@@ -155,7 +156,8 @@ def sample(skeleton_run, latent_run, category: str, num: int, out, *, seed: int 
             log(f"[sample] {done}/{len(seed_list)} skeletons, {rate:.2f}/s, ETA {(len(seed_list) - done) / rate:.0f}s")
     summary = {"category": cat_name, "synset": file_key, "category_index": cat_idx, "seeds": seed_list,
                "per_skeleton": per_skeleton, "num_points": num_points, "skeleton_steps": skeleton_steps,
-               "latent_steps": latent_steps, "resolution": resolution, "batch_size": batch_size,
+               "latent_steps": latent_steps, "resolution": resolution, "bound_dirs": bound_dirs,
+               "batch_size": batch_size,
                "device": str(dev), "skeleton_run": str(Path(skeleton_run).resolve()),
                "latent_run": str(Path(latent_run).resolve()), "meshes": len(written), "failures": failures,
                "seconds": time.monotonic() - t0, "folder": str(folder)}
@@ -164,9 +166,14 @@ def sample(skeleton_run, latent_run, category: str, num: int, out, *, seed: int 
 
 
 def reconstruct(autoencoder_run, data, out, *, split: str | None = "test", categories=None, resolution: int = 128,
-                num_surface: int = 2048, device: str = "auto", limit: int | None = None, progress: bool = True,
-                log=None) -> dict:
-    """Encode each shape's surface points with its stored medial points, decode and mesh it."""
+                num_surface: int = 2048, num_medial: int | None = None, bound_dirs: int = 1000,
+                device: str = "auto", limit: int | None = None, progress: bool = True, log=None) -> dict:
+    """Encode each shape's surface points with its stored medial points, decode and mesh it.
+
+    num_medial : use the first ``num_medial`` stored medial points (an FPS prefix; None = every distinct one,
+        2048 as in the paper's evaluation); bound_dirs : Fibonacci directions per medial point for the bound
+        radii (released 1000). Both trade accuracy for speed on CPU.
+    """
     from .. import open_dataset
     from .data import ShapeDataset, require_columns
     from .training import pick_device
@@ -195,12 +202,14 @@ def reconstruct(autoencoder_run, data, out, *, split: str | None = "test", categ
             skipped += 1
             continue
         valid = item["medial_valid"]
-        medial = item["medial"][valid].to(dev)
+        medial = item["medial"][valid]
+        medial = (medial if num_medial is None else medial[:num_medial]).to(dev)
         surface = item["surface"].to(dev)
         try:
             with torch.no_grad():
                 z = ae.encode(surface[None], medial[None])[0]
-            mesh = decode_mesh(ae.decoder, medial, z, resolution=resolution, half_extent=ds.frame_half_extent)
+            mesh = decode_mesh(ae.decoder, medial, z, resolution=resolution, half_extent=ds.frame_half_extent,
+                               num_dirs=bound_dirs)
             _export(mesh, path)
             written.append(sid)
         except ValueError as e:
@@ -210,6 +219,7 @@ def reconstruct(autoencoder_run, data, out, *, split: str | None = "test", categ
             log(f"[reconstruct] {i + 1}/{n} shapes, {rate:.2f}/s, ETA {(n - i - 1) / rate:.0f}s")
     summary = {"autoencoder_run": str(Path(autoencoder_run).resolve()), "dataset": str(Path(ds.path).resolve()),
                "split": split, "categories": cats, "resolution": resolution, "shapes": n,
+               "num_medial": num_medial, "bound_dirs": bound_dirs,
                "written": len(written), "kept_existing": skipped, "failures": failures,
                "frame": ds.frame, "seconds": time.monotonic() - t0, "device": str(dev)}
     ck.atomic_write_json(out / "reconstruct.json", summary)
