@@ -10,8 +10,8 @@ radius function (per-point latent + Fourier features of the direction → 2 hidd
   linear in the number of points (each point makes N radius queries), so by default it is timed on
   ``--naive-points`` random grid points and scaled to 128³; ``--naive-points 0`` times the whole grid.
 * accelerated, all points: ``envelope_field`` on all 128³ cell centres (no coarse pass).
-* accelerated, coarse to fine: ``envelope_grid`` at 128³ (the meshing path), and whole ``mesh_envelope``
-  (bound radii + field + marching cubes) at 128³ and 256³: seconds per shape.
+* accelerated, coarse to fine: ``envelope_grid`` at 128³ (the meshing path), and the steps of
+  ``mesh_envelope`` (bound radii + field + marching cubes) at 128³ and 256³: seconds per shape.
 
 Prints ratios naive / accelerated; ``--json`` adds one JSON object per measurement.
 """
@@ -30,7 +30,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gem3d_bench.model.meshing import (bound_radii, envelope_field, envelope_field_naive,  # noqa: E402
-                                       envelope_grid, grid_coordinates, mesh_envelope)
+                                       envelope_grid, grid_coordinates, mesh_from_field)
 
 
 def chair_skeleton(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -121,9 +121,19 @@ def main() -> None:
            max_abs=float(dev.max()) if band.any() else 0.0,
            frac_equal=round(float((dev < 1e-5).double().mean()) if band.any() else 1.0, 4),
            sign_agree=round(float(((f_acc < 0) == (f_sub < 0)).double().mean()), 5))
+    import skimage.measure  # noqa: F401  (imports out of the timings)
+    import trimesh  # noqa: F401
     for res in (128,) + (() if a.no_256 else (256,)):
-        t_m, mesh = timed(mesh_envelope, fn, medial, res)
-        report(f"mesh_envelope {res}^3 (s per shape)", t_m, faces=len(mesh.faces), watertight=bool(mesh.is_watertight))
+        t0 = time.perf_counter()
+        b = bound_radii(fn, a.medial)
+        t1 = time.perf_counter()
+        grid = envelope_grid(fn, medial, res, bounds=b)
+        t2 = time.perf_counter()
+        mesh = mesh_from_field(grid)
+        t3 = time.perf_counter()
+        report(f"mesh_envelope {res}^3 (s per shape)", t3 - t0, bounds_s=round(t1 - t0, 2),
+               field_s=round(t2 - t1, 2), marching_cubes_s=round(t3 - t2, 2), faces=len(mesh.faces),
+               watertight=bool(mesh.is_watertight))
     if a.json:
         for r in rows:
             print(json.dumps({"bench": "model_meshing", "threads": a.threads, **r}))

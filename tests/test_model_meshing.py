@@ -111,6 +111,8 @@ def test_smallest_bounds_match_brute_force(cell):
     assert torch.allclose(again, vals, atol=1e-6)
     one, _ = smallest_bounds(medial[:2], pts, bounds[:2], 5)
     assert one.shape == (6000, 2)  # k capped at N
+    with pytest.raises(ValueError, match="cell must be a positive number, got 0.0"):
+        smallest_bounds(medial, pts, bounds, 3, cell=0.0)
 
 
 def _band_setup(seed):

@@ -193,7 +193,7 @@ def smallest_bounds(medial: torch.Tensor, points: torch.Tensor, bounds: torch.Te
     ``index`` (P, k) int64 (k is capped at N).
 
     Points are bucketed into cubic cells of side ``cell`` (default: about 64 points per cell over the
-    points' bounding box). For a cell with centre c and circumradius ρ, |b_i(x) − b_i(c)| ≤ ρ, so the k
+    points' bounding box; at least 2⁻²⁰ of it). For a cell with centre c and circumradius ρ, |b_i(x) − b_i(c)| ≤ ρ, so the k
     smallest bounds of any x in the cell are among {i : b_i(c) ≤ b_(k)(c) + 2ρ}; each point is compared
     with its cell's candidates only (cells are grouped by candidate count to keep padding small).
     """
@@ -212,6 +212,9 @@ def smallest_bounds(medial: torch.Tensor, points: torch.Tensor, bounds: torch.Te
     if cell is None:
         cell = max(extent / max(1.0, (p_num / 64.0) ** (1.0 / 3.0)), 1e-6)
     cell = float(cell)
+    if not (math.isfinite(cell) and cell > 0):
+        raise ValueError(f"cell must be a positive number, got {cell}")
+    cell = max(cell, extent / 2.0 ** 20)  # ≤ 2^20 + 1 cells per axis keeps the int64 cell keys exact
     dims = (torch.floor((points - lo) / cell).long().clamp_min(0))
     span = dims.amax(0) + 1
     key = (dims[:, 0] * span[1] + dims[:, 1]) * span[2] + dims[:, 2]
