@@ -201,3 +201,55 @@ def test_cli_ray_address_implies_executor_and_unreachable_address(demo_meshes, t
     assert r.returncode == 2, r.stderr[-2000:]
     assert "cannot connect to a Ray cluster at '127.0.0.1:1'" in r.stderr
     assert not (tmp_path / "o/manifest.json").exists()
+
+
+def test_score_gen_tiles_on_ray_equal_the_local_run(cluster, monkeypatch):
+    from gem3d_bench.metrics.generative import generative_point_metrics_detailed
+    from gem3d_bench.scoring import ray_pairwise
+    from gem3d_bench.scoring.ray_pairwise import SELF_BLOCK, ray_generative_point_metrics
+
+    rng = np.random.default_rng(7)
+    # Chamfer: more clouds than one self block (SELF_BLOCK = 128), so the block-triangle assembly is exercised
+    s = rng.normal(size=(SELF_BLOCK + 12, 48, 3)) * [0.4, 0.2, 0.1]
+    r = rng.normal(size=(SELF_BLOCK + 4, 48, 3)) * [0.3, 0.3, 0.1]
+    local = generative_point_metrics_detailed(s, r, chamfer="pointflow", emd=None)
+    on_ray = ray_generative_point_metrics(s, r, chamfer="pointflow", emd=None, with_1nna=True, tile=50)
+    assert set(on_ray.metrics) == {"mmd_cd", "cov_cd", "1nna_cd"}
+    assert on_ray.metrics == local.metrics  # exactly, not approximately
+    assert on_ray.details["chamfer"]["ray_tasks"] == 3 * 3 + 2 * 3  # S x R tiles of 50 + two 2-block triangles
+    assert on_ray.details["1nna_cd_sides"] == local.details["1nna_cd_sides"]
+    # EMD (43 ms a pair): few clouds, and small self blocks (EMD entries do not depend on the blocking)
+    monkeypatch.setattr(ray_pairwise, "SELF_BLOCK", 4)
+    s, r = s[:9, :32], r[:7, :32]
+    local = generative_point_metrics_detailed(s, r, chamfer=None, emd="approx")
+    on_ray = ray_generative_point_metrics(s, r, chamfer=None, emd="approx", with_1nna=True, tile=4)
+    assert set(on_ray.metrics) == {"mmd_emd", "cov_emd", "1nna_emd"} and on_ray.metrics == local.metrics
+    assert on_ray.details["emd"]["ray_tasks"] == 3 * 2 + 6 + 3 and on_ray.details["emd"]["pairs_total"] == 63 + 36 + 21
+
+
+def test_score_gen_executor_ray_through_score_generation(cluster, tmp_path):
+    import pandas as pd
+
+    from gem3d_bench.errors import UserError
+    from gem3d_bench.scoring.gen import GenConfig, score_generation
+    from test_score_gen import FakeDataset, cloud
+
+    rng = np.random.default_rng(1)
+    ds = FakeDataset(pd.DataFrame([{"shape_id": f"03001627/m{i}", "category": "chair", "synset": "03001627",
+                                    "split": "test", "surface_points": cloud(rng, "chair").astype(np.float32)}
+                                   for i in range(5)]))
+    (tmp_path / "gen").mkdir()
+    for i in range(6):
+        np.save(tmp_path / "gen" / f"03001627-{i}-0.npy", cloud(rng, "chair"))
+
+    def run(**kw):
+        c = GenConfig(samples=tmp_path / "gen", ref=None, categories=["chair"], log=lambda m: None,
+                      kid_subsets=5, emd="exact")
+        return score_generation(c, dataset=ds, **kw)["categories"]["chair"]
+
+    a, b = run(), run(executor="ray")
+    assert a["metrics"] == b["metrics"] and b["details"]["emd"]["search"] == "full matrices (ray tiles)"
+    with pytest.raises(UserError, match="--executor must be one of local, ray, got 'dask'"):
+        run(executor="dask")
+    with pytest.raises(UserError, match="--ray-address needs --executor ray"):
+        run(ray_address="127.0.0.1:1")

@@ -53,6 +53,10 @@ def register(score_app: typer.Typer) -> None:
         device: Optional[str] = typer.Option(default(D, "device"), "--device",
                                              help="torch device for the pairwise Chamfer matrices, e.g. cuda "
                                                   "(default: CPU kernels; EMD always runs on the CPU)"),
+        executor: str = typer.Option("local", "--executor", help="local | ray: the pairwise CD/EMD matrices "
+                                     "as tiles of Ray tasks (same results)"),
+        ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with "
+                                                  "--executor ray; default: RAY_ADDRESS, else a local cluster)"),
         as_json: bool = typer.Option(False, "--json", help="print the result JSON to stdout"),
         out: Optional[Path] = typer.Option(None, "--out", help="write the result JSON here"),
     ) -> None:
@@ -64,7 +68,8 @@ def register(score_app: typer.Typer) -> None:
                         features=features, pointbert_ckpt=pointbert_ckpt, normalize=normalize, method=method,
                         seed=seed, dense_points=dense_points, feature_cache=feature_cache, with_1nna=not no_1nna,
                         device=device)
-        result = score_generation(cfg)  # validates cfg (UserError) before any work
+        # validates cfg (UserError) before any work
+        result = score_generation(cfg, executor=executor, ray_address=ray_address)
         text = json.dumps(result, indent=2, sort_keys=False)
         if out is not None:
             _write_atomic(out, text + "\n")

@@ -85,6 +85,25 @@ def _tiles(na: int, nb: int):
             yield np.arange(a0, min(a0 + TILE, na)), np.arange(b0, min(b0 + TILE, nb))
 
 
+def tile_ranges(na: int, nb: int, tile: int) -> list[tuple[int, int, int, int]]:
+    """(a0, a1, b0, b1) blocks covering an (na, nb) matrix in tile x tile pieces (row-major).
+
+    Every pair's value is computed on its own, so any tiling gives the same matrix entries:
+    the split is free to follow the cluster (one Ray task per tile) instead of the caches.
+    """
+    if tile < 1:
+        raise ValueError(f"tile must be a positive integer, got {tile!r}")
+    return [(a0, min(a0 + tile, na), b0, min(b0 + tile, nb))
+            for a0 in range(0, na, tile) for b0 in range(0, nb, tile)]
+
+
+def upper_block_ranges(n: int, block: int) -> list[tuple[int, int, int, int]]:
+    """(i0, i1, j0, j1) blocks of the upper block triangle (j0 >= i0) of an (n, n) symmetric matrix."""
+    if block < 1:
+        raise ValueError(f"block must be a positive integer, got {block!r}")
+    return [(i, min(i + block, n), j, min(j + block, n)) for i in range(0, n, block) for j in range(i, n, block)]
+
+
 def _sets(S, R, S_lengths, R_lengths):
     sa, sl, sbat = as_batched_points(S, "S", S_lengths, "S_lengths")
     ra, rl, rbat = as_batched_points(R, "R", R_lengths, "R_lengths")

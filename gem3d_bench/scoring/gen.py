@@ -146,12 +146,25 @@ def _feature_metrics(fs: np.ndarray, fr: np.ndarray, cfg: GenConfig) -> tuple[di
     return m, det
 
 
-def score_generation(cfg: GenConfig, dataset=None) -> dict:
+def score_generation(cfg: GenConfig, dataset=None, *, executor: str = "local", ray_address: str | None = None) -> dict:
     """Score every category of ``cfg``; ``dataset`` overrides opening ``cfg.ref`` (tests).
+
+    executor : "local" (this machine) or "ray" (the pairwise CD/EMD matrices as tiles of Ray tasks on the
+        cluster at ``ray_address``, see :mod:`.ray_pairwise`; the metrics equal the local run's)
 
     Returns the ``gen_results`` dict. Raises UserError for user mistakes.
     """
     cfg.validate()
+    if executor not in ("local", "ray"):
+        raise UserError(f"--executor must be one of local, ray, got {executor!r}")
+    if executor == "ray" and cfg.device not in (None, "cpu"):
+        raise UserError(f"--executor ray runs the matrices on the cluster's CPUs; drop --device {cfg.device}")
+    if ray_address is not None and executor != "ray":
+        raise UserError("--ray-address needs --executor ray")
+    if executor == "ray":
+        from ..pipelines.ray_backend import ray_module
+
+        ray_module()  # UserError naming the install command, before any work
     log = cfg.log or (lambda msg: print(msg, file=sys.stderr))
     t_all = time.perf_counter()
     if dataset is None:
@@ -207,8 +220,14 @@ def score_generation(cfg: GenConfig, dataset=None) -> dict:
         R = normalize_clouds(refs, cfg.normalize)
         t_load = time.perf_counter() - t0
         log(f"{name}: {len(S)} samples, {len(R)} references, {npts} points")
-        res = generative_point_metrics_detailed(S, R, chamfer=cfg.chamfer, emd=emd, with_1nna=cfg.with_1nna,
-                                                device=cfg.device)
+        if executor == "ray":
+            from .ray_pairwise import ray_generative_point_metrics
+
+            res = ray_generative_point_metrics(S, R, chamfer=cfg.chamfer, emd=emd, with_1nna=cfg.with_1nna,
+                                               address=ray_address)
+        else:
+            res = generative_point_metrics_detailed(S, R, chamfer=cfg.chamfer, emd=emd, with_1nna=cfg.with_1nna,
+                                                    device=cfg.device)
         t1 = time.perf_counter()
         fs = cache.extract(extractor, S) if cache else extractor.extract(S)
         fr = cache.extract(extractor, R) if cache else extractor.extract(R)
