@@ -194,14 +194,16 @@ def test_coarse_to_fine_grid_matches_field_on_every_refined_sample():
     xs = grid_coordinates(res)
     pts = torch.stack(torch.meshgrid(xs, xs, xs, indexing="ij"), -1).reshape(-1, 3)
     assert torch.allclose(full.reshape(-1), envelope_field(fn, medial, pts, bounds, band=band), atol=1e-6)
-    fn.calls = 0
-    coarse = envelope_grid(fn, medial, res, bounds=bounds, band=band, block=4)
-    assert coarse.shape == (res, res, res)
-    same = (coarse - full).abs() <= 1e-6
-    # every sample that can matter (smallest bound ≤ band) is refined; the others hold a lower bound > band
-    assert bool(same[full <= band].all())
-    assert bool((coarse[~same] > band).all()) and bool((coarse[~same] <= full[~same] + 1e-6).all())
-    assert fn.calls <= 3 * int((full <= band).sum() * 2)  # the decoder ran near the band only
+    evaluated = (smallest_bounds(medial, pts, bounds, 1)[0][:, 0] <= band).reshape(res, res, res)
+    for block in (4, 8, 5):  # levels 4 → 2; 8 → 4 → 2; 5 alone (odd: no halving); 40 is no multiple of 8
+        fn.calls = 0
+        coarse = envelope_grid(fn, medial, res, bounds=bounds, band=band, block=block)
+        assert coarse.shape == (res, res, res)
+        same = (coarse - full).abs() <= 1e-6
+        # every sample that can matter (smallest bound ≤ band) is refined; the others hold a lower bound > band
+        assert bool(same[evaluated].all()), block
+        assert bool((coarse[~same] > band).all()) and bool((coarse[~same] <= full[~same] + 1e-6).all())
+        assert fn.calls == 3 * int(evaluated.sum())  # the decoder ran exactly where min b ≤ band
 
 
 def _ball_occupancy(res, centre, radius):

@@ -356,8 +356,10 @@ def envelope_grid(radius_fn: RadiusFn, medial: torch.Tensor, resolution: int = 1
     Returns (R, R, R) float32 on medial's device, ``[i, j, k]`` at ``(x_i, x_j, x_k)`` of
     :func:`grid_coordinates`. ``bounds`` default: :func:`bound_radii` with ``num_dirs``, ``quantile``.
     Blocks of ``block³`` samples (default ``max(2, R // 32)``; 1 turns the coarse pass off) with centre c
-    and sample circumradius ρ are refined when b(c) − ρ ≤ band; the others hold b(c) − ρ, a lower bound of
-    b (and of F under true bounds) that is > band. Refined samples get :func:`envelope_field`.
+    and sample circumradius ρ are refined when b(c) − ρ ≤ band (b is 1-Lipschitz, so b ≥ b(c) − ρ on the
+    block); the others hold b(c) − ρ, a lower bound of b (and of F under true bounds) that is > band.
+    Refined blocks are halved while their side is even and > 2 and tested again the same way; the samples
+    of the blocks left get :func:`envelope_field`.
     """
     medial = _check_medial(medial)
     dev = medial.device
@@ -385,16 +387,49 @@ def envelope_grid(radius_fn: RadiusFn, medial: torch.Tensor, resolution: int = 1
     bmin = smallest_bounds(medial, centres, bounds, 1)[0][:, 0] - rho
     lower = bmin.reshape(nb, nb, nb).repeat_interleave(s, 0).repeat_interleave(s, 1).repeat_interleave(s, 2)
     field.copy_(lower[:res, :res, :res])
-    active = (bmin <= band).reshape(nb, nb, nb)
-    act_fine = active.repeat_interleave(s, 0).repeat_interleave(s, 1).repeat_interleave(s, 2)[:res, :res, :res]
-    ijk = torch.nonzero(act_fine)
-    if ijk.shape[0]:
+    coords = torch.nonzero((bmin <= band).reshape(nb, nb, nb))      # active blocks (A, 3), origin coords·s
+    # halve the active blocks while they are even-sized and > 2: children whose own test says every sample
+    # has b > band take their (tighter) lower bound, the rest go on; the shell that reaches envelope_field
+    # shrinks from b ≤ band + 2ρ(s) towards b ≤ band + 2ρ(2)
+    corner = torch.stack(torch.meshgrid(*[torch.arange(2, device=dev)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    while s > 2 and s % 2 == 0 and coords.shape[0]:
+        s //= 2
+        child = (coords[:, None, :] * 2 + corner[None]).reshape(-1, 3)
+        child = child[(child * s < res).all(1)]
+        cc = (child.float() * s + (s - 1) / 2.0 + 0.5) * step - h
+        bm = smallest_bounds(medial, cc, bounds, 1, cell=3 * s * step)[0][:, 0] - (s - 1) / 2.0 * step * math.sqrt(3.0)
+        rej = bm > band
+        _fill_blocks(field, child[rej], s, bm[rej])
+        coords = child[~rej]
+    if coords.shape[0]:
+        ijk = _block_samples(coords, s, res)
         pts = xs[ijk]                                                # (A, 3)
         # the refined samples are a thin shell: size the candidate cells by the voxel (3 voxels measured
         # fastest at 128^3), not by the shell's bounding box
         vals = envelope_field(radius_fn, medial, pts, bounds, num_candidates, band, exact, chunk, cell=3 * step)
         field[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = vals
     return field
+
+
+def _block_samples(coords: torch.Tensor, s: int, res: int) -> torch.Tensor:
+    """Blocks (A, 3) int64 of side s → the grid indices (M, 3) of their samples inside the grid."""
+    off = torch.stack(torch.meshgrid(*[torch.arange(s, device=coords.device)] * 3, indexing="ij"), -1)
+    ijk = (coords[:, None, :] * s + off.reshape(1, -1, 3)).reshape(-1, 3)
+    return ijk[(ijk < res).all(1)]
+
+
+def _fill_blocks(field: torch.Tensor, coords: torch.Tensor, s: int, values: torch.Tensor) -> None:
+    """field[samples of block a] = values[a] for blocks (A, 3) of side s (in place)."""
+    if coords.shape[0] == 0:
+        return
+    res = field.shape[0]
+    off = torch.stack(torch.meshgrid(*[torch.arange(s, device=coords.device)] * 3, indexing="ij"), -1)
+    ijk = (coords[:, None, :] * s + off.reshape(1, -1, 3))          # (A, s³, 3)
+    val = values[:, None].expand(-1, ijk.shape[1]).reshape(-1)
+    ijk = ijk.reshape(-1, 3)
+    keep = (ijk < res).all(1)
+    ijk, val = ijk[keep], val[keep]
+    field[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = val
 
 
 def mesh_from_field(field: torch.Tensor | np.ndarray, half_extent: float = 0.5):
