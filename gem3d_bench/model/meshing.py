@@ -18,7 +18,7 @@ What is exact, and where. Call R *true bounds* when R_i ≥ r̂_i(d) for every d
 bounds the 1000 sampled directions only; between them a smooth decoder can exceed R_i slightly). Then
 b_i ≤ f_i, so b ≤ F everywhere, and:
 
-* every x with F(x) ≤ band has b(x) ≤ band, so it is evaluated; where b(x) > band, F̃ = b < F and both
+* every x with F(x) ≤ band has b(x) ≤ band, so it is evaluated; where b(x) > band, F̃ = b ≤ F and both
   are > band > 0 (the sign is right, the value is a lower bound);
 * with the top-k rule, F̃(x) ≥ F(x) where evaluated (a minimum over a subset), with equality whenever a
   minimising envelope is among the k smallest bounds; it can miss a medial point whose R_i is large but
@@ -32,8 +32,10 @@ candidates. F̃ ≥ F still holds wherever the radius function ran.
 
 :func:`envelope_grid` evaluates F̃ on the ``resolution³`` cell centres of [−h, h]³ coarse to fine: blocks of
 ``block³`` samples whose centre bound says every sample has b > band are not refined and hold the lower
-bound b(c) − ρ (> band) of b; all other samples get :func:`envelope_field`. The mesh does not depend on the
-unrefined values (positive, and only next to positive samples). :func:`mesh_envelope` runs marching cubes.
+bound b(c) − ρ (> band) of b; active blocks are halved and tested again down to side 2, and the samples
+left get :func:`envelope_field`. With true bounds and a band of at least one voxel the mesh does not depend
+on the unrefined values: b is 1-Lipschitz, so they and their grid neighbours are all positive.
+:func:`mesh_envelope` runs marching cubes.
 """
 from __future__ import annotations
 
