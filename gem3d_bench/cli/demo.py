@@ -59,7 +59,7 @@ def train_and_reconstruct(out_p: Path, progress: bool = True) -> dict:
                           resolution=96, num_medial=512, bound_dirs=250, device="cpu", progress=progress)
     finally:
         torch.set_num_threads(threads)
-    return {"train": {k: summary[k] for k in ("steps", "seconds", "first", "last", "num_parameters")},
+    return {"train": {k: summary[k] for k in ("steps", "seconds_total", "first", "last", "num_parameters")},
             "reconstruct": rec}
 
 

@@ -44,7 +44,7 @@ def register(app: typer.Typer) -> None:
                        resolution=resolution, bound_dirs=bound_dirs, batch_size=batch_size, device=device)
         print(json.dumps(s, indent=2, default=str) if as_json else
               f"{s['meshes']} meshes of {s['category']} in {s['folder']} ({len(s['failures'])} failed, "
-              f"{s['seconds']:.1f} s)")
+              f"{s['seconds_total']:.1f} s)")
 
     @app.command()
     def reconstruct(
@@ -73,4 +73,4 @@ def register(app: typer.Typer) -> None:
                             limit=limit)
         print(json.dumps(s, indent=2, default=str) if as_json else
               f"{s['written']} reconstructions in {out} ({s['kept_existing']} kept, {len(s['failures'])} failed, "
-              f"{s['seconds']:.1f} s)")
+              f"{s['seconds_total']:.1f} s)")

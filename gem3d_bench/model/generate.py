@@ -160,7 +160,7 @@ def sample(skeleton_run, latent_run, category: str, num: int, out, *, seed: int 
                "batch_size": batch_size,
                "device": str(dev), "skeleton_run": str(Path(skeleton_run).resolve()),
                "latent_run": str(Path(latent_run).resolve()), "meshes": len(written), "failures": failures,
-               "seconds": time.monotonic() - t0, "folder": str(folder)}
+               "seconds_total": time.monotonic() - t0, "folder": str(folder)}
     ck.atomic_write_json(folder / "samples.json", summary)
     return summary
 
@@ -221,6 +221,6 @@ def reconstruct(autoencoder_run, data, out, *, split: str | None = "test", categ
                "split": split, "categories": cats, "resolution": resolution, "shapes": n,
                "num_medial": num_medial, "bound_dirs": bound_dirs,
                "written": len(written), "kept_existing": skipped, "failures": failures,
-               "frame": ds.frame, "seconds": time.monotonic() - t0, "device": str(dev)}
+               "frame": ds.frame, "seconds_total": time.monotonic() - t0, "device": str(dev)}
     ck.atomic_write_json(out / "reconstruct.json", summary)
     return summary

@@ -388,8 +388,8 @@ def train(kind: str, data, out, *, config="paper", overrides=(), autoencoder=Non
         if dist.main and (done % tr.log_every == 0 or done == end or done == start + 1):
             now = time.monotonic()
             rate = (done - last_step) / max(now - last_t, 1e-9)
-            rec.update(steps_per_s=rate, eta_s=(tr.steps - done) / rate if rate > 0 else None,
-                       elapsed_s=now - t0)
+            rec.update(steps_per_s=rate, seconds_eta=(tr.steps - done) / rate if rate > 0 else None,
+                       seconds_elapsed=now - t0)
             log_f.write(json.dumps(rec) + "\n")
             log_f.flush()
             if tb is not None:
@@ -398,7 +398,7 @@ def train(kind: str, data, out, *, config="paper", overrides=(), autoencoder=Non
                         tb.add_scalar(k, v, done)
             if progress:
                 extra = " ".join(f"{k} {v:.4g}" for k, v in agg.items())
-                eta = "?" if rec["eta_s"] is None else f"{rec['eta_s']:.0f}s"
+                eta = "?" if rec["seconds_eta"] is None else f"{rec['seconds_eta']:.0f}s"
                 log(f"[{kind}] step {done}/{tr.steps} loss {total:.5g} {extra} lr {lr:.3g} "
                     f"{rate:.2f} steps/s ETA {eta}")
             last_t, last_step = now, done
@@ -425,7 +425,7 @@ def train(kind: str, data, out, *, config="paper", overrides=(), autoencoder=Non
     if tb is not None:
         tb.close()
     summary = {"kind": kind, "run": str(out), "steps": end, "finished": finished, "start_step": start,
-               "seconds": time.monotonic() - t0, "first": metrics_hist[0] if metrics_hist else None,
+               "seconds_total": time.monotonic() - t0, "first": metrics_hist[0] if metrics_hist else None,
                "last": metrics_hist[-1] if metrics_hist else None, "model": str(final_path) if final_path else None,
                "num_parameters": sum(p.numel() for p in ck.unwrap(model).parameters()),
                "world_size": dist.world_size, "device": str(dev), "param_sha256": checksum}
@@ -483,6 +483,13 @@ def _tensorboard(out: Path):
 
 
 def _prepare_run_folder(out: Path, run_cfg: dict, *, resume: bool, overwrite: bool, main: bool) -> None:
+    """Rank 0 checks and creates the run folder; the other ranks wait for it (and never judge it)."""
+    if not main:
+        if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+            import torch.distributed as tdist
+
+            tdist.barrier()
+        return
     existing = out / "config.json"
     if existing.is_file() and not overwrite:
         old = ck.read_run_config(out)
@@ -492,8 +499,7 @@ def _prepare_run_folder(out: Path, run_cfg: dict, *, resume: bool, overwrite: bo
         if old.get("config_hash") != run_cfg["config_hash"] or old.get("kind") != run_cfg["kind"]:
             raise UserError(f"--resume: {out} was trained with another config (hash {old.get('config_hash')}, "
                             f"now {run_cfg['config_hash']}); use the same --config/--set or --overwrite")
-        return
-    if main:
+    else:
         if overwrite and out.exists():
             shutil.rmtree(out)
         out.mkdir(parents=True, exist_ok=True)
