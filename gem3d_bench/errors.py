@@ -10,3 +10,14 @@ from __future__ import annotations
 
 class UserError(ValueError):
     """A mistake of the user's: one line, exit code 2 in the CLI."""
+
+
+class MachineError(UserError):
+    """The machine, not the data, stopped a run: disk full, read-only or unwritable output, an I/O error,
+    a lost output lock. One line and exit code 2 in the CLI, like a user mistake (the user fixes the machine
+    and re-runs the same command to resume); the shapes it hit are not recorded as failures."""
+
+
+class Interrupted(BaseException):
+    """Ctrl-C (SIGINT) during a CLI command: a BaseException like KeyboardInterrupt, so that no
+    ``except Exception`` swallows it, but not one (click turns KeyboardInterrupt into its own "Aborted!")."""

@@ -7,15 +7,19 @@ Each sub-command lives in its own module with a ``register(app)`` function, list
   ``DatasetError`` are subclasses): one ``error: ...`` line on stderr, exit code 2;
 * a usage mistake (unknown option or command, missing option, bad value, no arguments) is click's:
   the usage line and the error, exit code 2;
+* Ctrl-C (SIGINT) raises :class:`~gem3d_bench.errors.Interrupted` in this process (workers ignore it;
+  their parent stops them): "interrupted — re-run the same command to resume", exit code 130;
 * anything else is a bug and keeps its traceback.
 """
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 
 import typer
 
-from ..errors import UserError
+from ..errors import Interrupted, UserError
 
 __all__ = ["SUBCOMMANDS", "UserError", "app", "main", "run"]
 
@@ -65,9 +69,18 @@ def register_all() -> typer.Typer:
     return app
 
 
+INTERRUPTED_MESSAGE = "interrupted — re-run the same command to resume"
+
+
+def _on_sigint(signum, frame):
+    raise Interrupted()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line on ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     register_all()
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, _on_sigint) if main_thread else None
     try:
         # standalone mode: click prints usage errors itself (usage line + error, exit 2) and exits
         app(args=argv, prog_name="gem3d-bench", standalone_mode=True)
@@ -76,6 +89,12 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except (Interrupted, KeyboardInterrupt):
+        print(INTERRUPTED_MESSAGE, file=sys.stderr)
+        return 130  # 128 + SIGINT, as shells report a Ctrl-C
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
     return 0
 
 

@@ -97,30 +97,32 @@ def register(app: typer.Typer) -> None:
              json_out: bool = typer.Option(False, "--json", help="machine-readable summary on stdout")):
         """Run the whole toolkit on procedural shapes of known genus (works offline, no ../shared)."""
         from rich.console import Console
+        from rich.markup import escape as esc  # paths, ids and messages are not markup
         from rich.table import Table
 
         con = Console(stderr=json_out, width=None if sys.stdout.isatty() else 130)
         res = run_demo(out, workers)
-        t = Table(title=f"demo dataset: {res['dataset']}")
+        t = Table(title=f"demo dataset: {esc(str(res['dataset']))}")
         for c in ("shape", "split", "genus (known)", "genus (processed)", "kept", "watertight", "medial pts",
                   "seconds"):
             t.add_column(c)
         for r in res["shapes"]:
             kept = r.get("genus") == r.get("source_genus")
-            t.add_row(r["shape_id"], str(r.get("split")), str(r.get("source_genus")), str(r.get("genus", "-")),
+            t.add_row(esc(r["shape_id"]), esc(str(r.get("split"))), str(r.get("source_genus")), str(r.get("genus", "-")),
                       "yes" if kept else "[red]no[/red]", str(r.get("is_watertight", "-")),
                       str(r.get("medial_num_full", "-")), f"{r.get('seconds_total', 0):.2f}")
         con.print(t)
         if "genus_kept" in res:
             con.print(f"genus kept on {res['genus_kept']}/{res['genus_known']} shapes")
         for f in res["failures"]:
-            con.print(f"[red]failed[/red] {f['shape_id']} [{f['stage']}]: {f['message']}")
+            con.print(f"[red]failed[/red] {esc(f['shape_id'])} {esc('[' + f['stage'] + ']')}: {esc(f['message'])}")
         md = res["report"].get("md")
         if md and Path(md).is_file():
-            con.print(Path(md).read_text())
-        con.print(f"dataset written to [bold]{res['dataset']}[/bold] — inspect it with "
-                  f"`gem3d-bench inspect {res['dataset']}`")
-        con.print(f"per-shape scores: {res['results']}")
-        con.print(f"report (HTML with plots and a gallery of medial points): [bold]{res['report'].get('html')}[/bold]")
+            con.print(Path(md).read_text(), markup=False)
+        con.print(f"dataset written to [bold]{esc(str(res['dataset']))}[/bold] — inspect it with "
+                  f"`gem3d-bench inspect {esc(str(res['dataset']))}`")
+        con.print(f"per-shape scores: {esc(str(res['results']))}")
+        con.print("report (HTML with plots and a gallery of medial points): "
+                  f"[bold]{esc(str(res['report'].get('html')))}[/bold]")
         if json_out:
             sys.stdout.write(json.dumps(res, indent=1, default=str) + "\n")

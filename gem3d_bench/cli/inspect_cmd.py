@@ -50,20 +50,21 @@ def register(app: typer.Typer) -> None:
             sys.stdout.write(json.dumps(rep, indent=1) + "\n")
             return
         from rich.console import Console
+        from rich.markup import escape as esc  # every name below comes from the user's files
         from rich.table import Table
 
         con = Console()
-        con.print(f"[bold]{rep['path']}[/bold]  status={rep['status']}  shapes={rep['shapes']}  "
+        con.print(f"[bold]{esc(rep['path'])}[/bold]  status={rep['status']}  shapes={rep['shapes']}  "
                   f"failures={rep['failures']}  shards={rep['shards']['complete']}/{rep['shards']['planned']}  "
                   f"frame={rep['frame']}  config={rep['config_hash']}")
-        con.print(f"stages: {', '.join(rep['stages'])}")
+        con.print(f"stages: {esc(', '.join(rep['stages']))}")
         t = Table(title="shapes per category / split")
         t.add_column("category")
         t.add_column("split")
         t.add_column("shapes", justify="right")
         for k, v in rep["by_category_split"].items():
             c, s = k.split("/", 1)
-            t.add_row(c, s, str(v))
+            t.add_row(esc(c), esc(s), str(v))
         con.print(t)
         if rep["by_genus"]:
             g = Table(title="processed-mesh genus (-1 = not closed)")
@@ -77,11 +78,11 @@ def register(app: typer.Typer) -> None:
             f.add_column("stage")
             f.add_column("count", justify="right")
             for k, v in rep["failures_by_stage"].items():
-                f.add_row(k, str(v))
+                f.add_row(esc(k), str(v))
             con.print(f)
             for ex in rep.get("failure_examples", []):
-                con.print(f"  {ex['shape_id']} [{ex['stage']}]: {ex['message']}")
+                con.print(f"  {esc(ex['shape_id'])} {esc('[' + ex['stage'] + ']')}: {esc(ex['message'])}")
         if rep["missing_from_disk"]:
-            con.print(f"split entries with no model on disk: {rep['missing_from_disk']}")
+            con.print(f"split entries with no model on disk: {esc(str(rep['missing_from_disk']))}")
         if show_config:
             con.print_json(json.dumps(rep["config"]))

@@ -67,15 +67,18 @@ def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, s
 
 
 def print_summary(summary, console, manifest) -> None:
+    from rich.markup import escape
     from rich.table import Table
 
-    t = Table(title=f"preprocess → {summary.out}", show_header=True)
+    t = Table(title=f"preprocess → {escape(summary.out)}", show_header=True)
     t.add_column("")
     t.add_column("value", justify="right")
     t.add_row("shapes listed", str(summary.total))
     t.add_row("processed ok (this run)", str(summary.ok))
     t.add_row("failed (this run)", str(summary.failed))
     t.add_row("already done (resumed)", str(summary.skipped))
+    if summary.retried:
+        t.add_row("retried failures (--retry-failed)", str(summary.retried))
     t.add_row("in dataset: shapes / failures",
               f"{manifest['counts'].get('shapes', 0)} / {manifest['counts'].get('failures', 0)}")
     t.add_row("workers", str(summary.workers))
@@ -88,7 +91,7 @@ def print_summary(summary, console, manifest) -> None:
         ft.add_column("stage")
         ft.add_column("count", justify="right")
         for k, v in sorted(summary.failed_by_stage.items()):
-            ft.add_row(k, str(v))
+            ft.add_row(escape(k), str(v))
         console.print(ft)
     if summary.seconds_by_stage:
         st = Table(title="seconds per stage")
@@ -99,6 +102,13 @@ def print_summary(summary, console, manifest) -> None:
         console.print(st)
     if summary.missing_from_disk:
         console.print(f"split entries with no model on disk: {summary.missing_from_disk} (not fatal)")
+    for path, why in summary.unreadable_folders[:10]:
+        console.print(f"[yellow]warning[/yellow]: folder could not be read, its meshes are not listed: "
+                      f"{escape(path)} ({escape(why)})")
+    if summary.unreadable_folders:
+        console.print(f"[yellow]warning[/yellow]: {len(summary.unreadable_folders)} unreadable folder(s) in total")
+    for name in summary.rebuilt_shards:
+        console.print(f"rebuilt shard {escape(name)} (it could not be read)")
 
 
 def register(app: typer.Typer) -> None:
@@ -127,7 +137,10 @@ def register(app: typer.Typer) -> None:
         ship_inputs: Optional[bool] = typer.Option(None, "--ship-inputs/--no-ship-inputs",
                                                    help="ray: send each source file's bytes with its task "
                                                         "(workers cannot see the input folder)"),
-        overwrite: bool = typer.Option(False, help="replace a dataset made with another config"),
+        overwrite: bool = typer.Option(False, help="replace a dataset made with another config (or a corrupt one)"),
+        retry_failed: bool = typer.Option(False, "--retry-failed",
+                                          help="re-run the shapes whose failure is retryable (timeout, memory "
+                                               "cap, crashed worker); permanent failures are kept"),
         dry_run: bool = typer.Option(False, help="print the resolved config and the shape count, then stop"),
         json_out: bool = typer.Option(False, "--json", help="machine-readable summary on stdout"),
     ):
@@ -156,7 +169,7 @@ def register(app: typer.Typer) -> None:
             print(json.dumps({"config": cfg.to_dict(), "config_hash": cfg.hash(), "shapes": len(listing.sources)})
                   if json_out else f"{len(listing.sources)} shapes would be processed")
             return
-        summary = run_preprocess(cfg, out, overwrite=overwrite)
+        summary = run_preprocess(cfg, out, overwrite=overwrite, retry_failed=retry_failed)
         manifest = read_manifest(Path(out))
         print_summary(summary, err, manifest)
         if json_out:

@@ -15,11 +15,12 @@ from ..scoring.config import EMD_CHOICES, PRED_FRAMES, ReconConfig, default
 
 
 def _print_table(summary: dict, names: list[str], console) -> None:
+    from rich.markup import escape as esc  # method, categories, ids and file names are the user's
     from rich.table import Table
 
     from ..metrics.registry import lookup
 
-    t = Table(title=f"score recon: {summary['method']} (means over ok shapes)")
+    t = Table(title=f"score recon: {esc(str(summary['method']))} (means over ok shapes)")
     t.add_column("category")
     t.add_column("n", justify="right")
     for m in names:
@@ -29,7 +30,7 @@ def _print_table(summary: dict, names: list[str], console) -> None:
         return "-" if v is None else f"{v * lookup(m).display_scale:.2f}"
 
     for cat, d in sorted(summary["categories"].items()):
-        t.add_row(cat, str(d["n"]), *[fmt(d[m], m) for m in names])
+        t.add_row(esc(str(cat)), str(d["n"]), *[fmt(d[m], m) for m in names])
     ok = summary["counts"].get("ok", 0)
     t.add_row("[bold]all[/bold]", str(ok), *[fmt(summary["means"][m], m) for m in names])
     console.print(t)
@@ -37,15 +38,15 @@ def _print_table(summary: dict, names: list[str], console) -> None:
     console.print(f"{summary['references']} reference shapes: {counts} (coverage {summary['coverage'] * 100:.1f}%; "
                   "non-ok shapes are excluded from the means)")
     for r in summary["not_ok"][:20]:
-        console.print(f"  [yellow]{r['status']}[/yellow] {r['shape_id']}: {r['reason']}")
+        console.print(f"  [yellow]{esc(r['status'])}[/yellow] {esc(r['shape_id'])}: {esc(str(r['reason']))}")
     if len(summary["not_ok"]) > 20:
         console.print(f"  … and {len(summary['not_ok']) - 20} more (see the output file)")
     if summary["unmatched_predictions"]:
         u = summary["unmatched_predictions"]
-        console.print(f"{len(u)} prediction file(s) match no reference shape: " + ", ".join(u[:20])
+        console.print(f"{len(u)} prediction file(s) match no reference shape: " + esc(", ".join(u[:20]))
                       + (" …" if len(u) > 20 else ""))
     if summary["duplicate_predictions"]:
-        console.print(f"ignored duplicate predictions: {', '.join(summary['duplicate_predictions'][:20])}")
+        console.print(f"ignored duplicate predictions: {esc(', '.join(summary['duplicate_predictions'][:20]))}")
 
 
 def _csv(text: str | None) -> list[str] | None:
@@ -83,6 +84,7 @@ def register(score_app: typer.Typer) -> None:
     ) -> None:
         """Score a method's reconstructions shape by shape against a dataset (CD, F1, IoU, EMD)."""
         from rich.console import Console
+        from rich.markup import escape as esc
 
         from .. import open_dataset
         from ..scoring.recon import BASE, score_recon
@@ -100,6 +102,6 @@ def register(score_app: typer.Typer) -> None:
         summary["out"] = str(written)
         names = [c for c in df.columns if c not in ("pred_file", "seconds_total") and c not in BASE]
         _print_table(summary, names, console)
-        console.print(f"per-shape results written to [bold]{written}[/bold]")
+        console.print(f"per-shape results written to [bold]{esc(str(written))}[/bold]")
         if as_json:
             sys.stdout.write(json.dumps(summary, indent=1, default=str) + "\n")

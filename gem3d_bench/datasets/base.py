@@ -21,6 +21,8 @@ class DatasetListing:
     missing_from_disk: dict[str, int] = field(default_factory=dict)
     missing_examples: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    # folders the reader could not read: [(path, reason)] (counted in the run summary, never skipped silently)
+    unreadable: list[tuple[str, str]] = field(default_factory=list)
 
 
 def list_dataset(kind: str, root: str, **opts) -> DatasetListing:

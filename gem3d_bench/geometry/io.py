@@ -33,7 +33,10 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 
 
 def load_mesh(path: str | os.PathLike, *, max_faces: int | None = None, max_bytes: int | None = None):
-    """Load a mesh file as one ``trimesh.Trimesh`` (vertices float64, faces int64).
+    """Load a mesh file as one ``trimesh.Trimesh`` (vertices (V, 3) float64, faces (F, 3) int64).
+
+    Faces touching a non-finite (NaN/inf) vertex are dropped, and those vertices with them (indices
+    renumbered); ``mesh.metadata`` records ``num_dropped_faces`` and ``num_dropped_vertices``.
 
     path : a mesh file (obj, off, ply, stl, glb, gltf)
     max_faces : refuse meshes with more faces (a per-shape memory cap)
@@ -84,13 +87,20 @@ def load_mesh(path: str | os.PathLike, *, max_faces: int | None = None, max_byte
     if f.min() < 0 or f.max() >= len(v):
         raise MeshLoadError(f"face indices out of range [0, {len(v)}): min {f.min()}, max {f.max()}")
     finite = np.isfinite(v).all(axis=1)
+    dropped = 0
     if not finite.all():
-        # drop faces touching non-finite vertices rather than failing a mostly good mesh
+        # drop faces touching non-finite vertices rather than failing a mostly good mesh, and the
+        # non-finite vertices themselves (a NaN left in the vertex array would spoil the bounding box)
         bad = ~finite[f].all(axis=1)
+        dropped = int(bad.sum())
         f = f[~bad]
         if len(f) == 0:
             raise MeshLoadError("all faces touch non-finite (NaN/inf) vertices")
+        new_index = np.cumsum(finite) - 1
+        v, f = v[finite], new_index[f]
     mesh = trimesh.Trimesh(vertices=v, faces=f.astype(np.int64), process=False, validate=False)
+    mesh.metadata["num_dropped_faces"] = dropped
+    mesh.metadata["num_dropped_vertices"] = int((~finite).sum())
     area = float(mesh.area)
     if not np.isfinite(area) or area <= 0:
         raise MeshLoadError("mesh has zero surface area (all faces degenerate)")

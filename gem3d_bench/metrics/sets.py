@@ -44,6 +44,9 @@ def _check_matrix(name: str, d, rows: int | None = None, cols: int | None = None
         raise ValueError(f"{name} needs at least {min_rows} rows and {min_cols} columns, got shape {a.shape}")
     if not np.isfinite(a).all():
         raise ValueError(f"{name} contains NaN or inf ({int((~np.isfinite(a)).sum())} entries)")
+    if (a < 0).any():  # distances are never negative: a signed score or a wrong matrix was passed
+        raise ValueError(f"{name} has {int((a < 0).sum())} negative entries (min {a.min():.6g}); "
+                         "expected distances >= 0")
     return a
 
 

@@ -22,10 +22,13 @@ import collections
 import dataclasses
 import multiprocessing as mp
 import os
+import signal
 import time
 from abc import ABC, abstractmethod
 from multiprocessing.connection import wait as mp_wait
 from typing import Callable, Iterable, Iterator
+
+from .failures import describe_os_error
 
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
               "NUMBA_NUM_THREADS": "1", "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1"}
@@ -40,6 +43,10 @@ class Executor(ABC):
 
     def close(self) -> None:
         pass
+
+    def abort(self) -> None:
+        """Stop now (Ctrl-C, a machine error): kill the workers without waiting for their tasks."""
+        self.close()
 
 
 def available_executors() -> list[str]:
@@ -62,12 +69,19 @@ class InlineExecutor(Executor):
         for t in tasks:
             t0 = time.perf_counter()
             try:
-                yield self.task_fn(self.state, t)
+                res = self.task_fn(self.state, t)
+            except OSError as e:  # the machine's, as in a worker process
+                res = {"key": t["key"], "machine_error": describe_os_error(e, "processing a shape")}
             except Exception as e:  # the task function records its own failures; this is a last resort
-                yield self.on_lost(t, "worker", f"{type(e).__name__}: {e}", time.perf_counter() - t0)
+                res = self.on_lost(t, "worker", f"{type(e).__name__}: {e}", time.perf_counter() - t0)
+            yield res
 
 
 def _worker_main(conn, init_fn, init_arg, task_fn):
+    # Ctrl-C reaches the whole process group: the parent alone decides (it kills the workers and leaves a
+    # resumable state); a worker that died of it would look like a crashed shape
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # blocked by the parent while spawning
     try:
         state = init_fn(init_arg)
     except BaseException as e:  # noqa: BLE001 - report start-up failures to the parent
@@ -83,6 +97,8 @@ def _worker_main(conn, init_fn, init_arg, task_fn):
             return
         try:
             res = task_fn(state, task)
+        except OSError as e:  # an I/O error of the worker is the machine's, never the shape's
+            res = {"key": task["key"], "machine_error": describe_os_error(e, "in a worker")}
         except BaseException as e:  # noqa: BLE001
             res = {"key": task["key"], "lost": f"{type(e).__name__}: {e}"}
         conn.send(("result", res))
@@ -104,10 +120,14 @@ class _Worker:
         self.conn, child = ctx.Pipe()
         old = {k: os.environ.get(k) for k in THREAD_ENV}
         os.environ.update(THREAD_ENV)
+        # SIGINT blocked while the child starts (it inherits the mask, then ignores the signal): a Ctrl-C
+        # during its imports must not kill it; the parent gets the pending signal when unblocked below
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             self.proc = ctx.Process(target=_worker_main, args=(child, init_fn, init_arg, task_fn), daemon=True)
             self.proc.start()
         finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
             for k, v in old.items():
                 if v is None:
                     os.environ.pop(k, None)
@@ -204,6 +224,11 @@ class LocalProcessExecutor(Executor):
                             self.close()
                             raise RuntimeError(f"worker failed to start: {lost[1]}")
         self.close()
+
+    def abort(self):
+        for w in self.workers:
+            w.kill()
+        self.workers = []
 
     def close(self):
         for w in self.workers:

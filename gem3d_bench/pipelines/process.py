@@ -18,6 +18,7 @@ import pyarrow.ipc as ipc
 
 from ..store.schema import BASE_COLUMNS, FAILURE_COLUMNS, Column, arrow_schema
 from .config import RunConfig, resolve_config
+from .failures import describe_os_error, is_retryable, is_stage_machine_error
 from .stage import STAGES, ShapeContext, ShapeSource, StageError
 
 PROCESSED_COLUMNS = [
@@ -87,14 +88,17 @@ class ShapePipeline:
             stage = "finalize"
             ctx.row.update(mesh_summary(ctx.mesh, ctx.data.get("topology")))
         except Exception as e:  # one bad shape never kills a batch
+            if is_stage_machine_error(e):
+                raise  # disk full / EIO inside a stage: the machine's fault, the worker reports it
             msg = str(e) if isinstance(e, (StageError, MemoryLimitError)) else f"{e}\n{_short_tb()}"
             if isinstance(e, MemoryLimitError):
                 stage = "memory"
+            etype = {StageError: "StageError", MemoryLimitError: "MemoryLimit"}.get(type(e), type(e).__name__)
             failure = {
                 "shape_id": source.shape_id, "dataset": source.dataset, "category": source.category,
-                "split": source.split, "source_path": source.source_path, "stage": stage,
-                "error_type": {StageError: "StageError", MemoryLimitError: "MemoryLimit"}.get(type(e), type(e).__name__),
+                "split": source.split, "source_path": source.source_path, "stage": stage, "error_type": etype,
                 "message": msg.strip() or type(e).__name__, "seconds_total": time.perf_counter() - t_all,
+                "retryable": is_retryable(etype),
             }
             return None, failure, seconds
         row = {k: v for k, v in asdict(source).items()}
@@ -137,9 +141,13 @@ def work_file(out: Path, shard: int, index: int, ok: bool) -> Path:
 def write_ipc_atomic(table: pa.Table, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with pa.OSFile(str(tmp), "wb") as sink, ipc.new_file(sink, table.schema) as w:
-        w.write_table(table)
-    os.replace(tmp, path)
+    try:
+        with pa.OSFile(str(tmp), "wb") as sink, ipc.new_file(sink, table.schema) as w:
+            w.write_table(table)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # no half-written temp files left behind (disk full, interrupt)
+        raise
 
 
 # ---- worker entry points (module level: picklable for spawn/ray) ------------------------------
@@ -150,13 +158,25 @@ def worker_init(init: dict) -> dict:
     return {"pipeline": ShapePipeline(cfg, arrays, cfg.runner.max_memory_mb), "out": Path(init["out"])}
 
 
+def machine_error_result(task: dict, e: OSError, doing: str) -> dict:
+    """The result of a task stopped by the machine (no failure row: the runner stops, a re-run retries it)."""
+    return {"key": task["key"], "machine_error": describe_os_error(e, doing)}
+
+
 def worker_process(state: dict, task: dict) -> dict:
     pipe: ShapePipeline = state["pipeline"]
     src = ShapeSource(**task["source"])
-    row, failure, seconds = pipe.process(src)
+    try:
+        row, failure, seconds = pipe.process(src)
+    except OSError as e:  # only machine errnos get here (the pipeline records the shape's own errors)
+        return machine_error_result(task, e, f"processing {src.shape_id}")
     ok = row is not None
     table = pipe.table([row]) if ok else pipe.failure_table([failure])
-    write_ipc_atomic(table, work_file(state["out"], task["shard"], task["index"], ok))
+    path = work_file(state["out"], task["shard"], task["index"], ok)
+    try:
+        write_ipc_atomic(table, path)
+    except OSError as e:  # EFBIG / ENOSPC / EIO / EACCES writing the work file: never a shape failure
+        return machine_error_result(task, e, "writing a work file")
     import resource
 
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
@@ -172,6 +192,7 @@ def lost_task_failure(out: Path, task: dict, stage: str, message: str,
                "split": src.get("split"), "source_path": src["source_path"], "stage": stage,
                "error_type": {"timeout": "Timeout", "memory": "MemoryLimit"}.get(stage, "WorkerCrash"),
                "message": message, "seconds_total": seconds}
+    failure["retryable"] = is_retryable(failure["error_type"])
     arrays = [c.encode([failure.get(c.name)]) for c in FAILURE_COLUMNS]
     write_ipc_atomic(pa.Table.from_arrays(arrays, schema=arrow_schema(FAILURE_COLUMNS)),
                      work_file(out, task["shard"], task["index"], False))

@@ -26,6 +26,7 @@ import pyarrow as pa
 import pyarrow.ipc as ipc
 
 from ..errors import UserError
+from .failures import describe_os_error
 from .process import work_file
 from .stage import ShapeSource
 
@@ -92,9 +93,13 @@ def ipc_bytes(table: pa.Table) -> bytes:
 def write_bytes_atomic(data: bytes, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def store_result(out: Path, task: dict, res: dict) -> dict:
@@ -193,6 +198,8 @@ class ShapeWorker:
         t0 = time.perf_counter()
         try:
             return self.task_fn(self.state, task)
+        except OSError as e:  # disk full / EIO on the worker (e.g. the shipped input's copy): the machine's
+            return {"key": task["key"], "machine_error": describe_os_error(e, f"on Ray worker {os.uname().nodename}")}
         except Exception as e:  # the task function records its own failures; a raise here is a last resort
             return {"key": task["key"], "lost": f"{type(e).__name__}: {e}", "seconds_lost": time.perf_counter() - t0}
 

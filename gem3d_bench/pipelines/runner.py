@@ -7,6 +7,14 @@ Parquet files atomically. Re-running the same command skips finished shards and
 shapes, so a run killed at any point (SIGKILL included) and restarted ends with
 every shape exactly once. A different config (or a changed listing) than the one
 recorded in ``manifest.json`` is refused unless ``overwrite=True``.
+
+Failure handling (see :mod:`.failures`): one run per output folder (``OUT/.lock``, :mod:`..store.lock`);
+a machine error (disk full, unwritable output, EIO, a lost lock) stops the run with a
+:class:`~gem3d_bench.errors.MachineError` and records no failure for the shapes it hit; an interrupt
+or error leaves the manifest as it was (or ``interrupted`` when shards changed meanwhile); on resume,
+stale temp files are removed, a finished shard that no longer opens is rebuilt from its shapes (their
+work files where they still exist, else by re-running them), and ``retry_failed`` re-runs the
+retryable failures (timeouts, memory cap, crashed workers).
 """
 from __future__ import annotations
 
@@ -25,12 +33,15 @@ import numpy as np
 
 from .. import __version__
 from ..datasets import list_dataset
-from ..store.manifest import (MANIFEST, dependency_versions, encode_array, provenance, read_manifest,
-                              write_json_atomic)
+from ..errors import MachineError
+from ..store.lock import OutputLock
+from ..store.manifest import (MANIFEST, CorruptDatasetError, dependency_versions, encode_array, provenance,
+                              read_manifest, write_json_atomic)
 from ..store.schema import FAILURE_COLUMNS, SCHEMA_VERSION, arrow_schema
-from ..store.writer import assemble_shard, shard_name
+from ..store.writer import assemble_shard, check_shard, reopen_shard, shard_name
 from .config import ConfigError, RunConfig, resolve_config
 from .executors import InlineExecutor, LocalProcessExecutor, RayExecutor
+from .failures import machine_error
 from .process import ShapePipeline, lost_task_failure, shapes_columns, work_file, worker_init, worker_process
 from .progress import Progress
 from .stage import STAGES
@@ -51,6 +62,10 @@ class RunSummary:
     peak_worker_rss_mb: float = 0.0  # high-water mark of a worker's resident memory
     nodes: dict[str, int] = field(default_factory=dict)  # ray: shapes finished per cluster node id
     missing_from_disk: dict[str, int] = field(default_factory=dict)
+    unreadable_folders: list[list[str]] = field(default_factory=list)  # [path, reason] the listing could not read
+    retried: int = 0  # failures re-queued by retry_failed
+    rebuilt_shards: list[str] = field(default_factory=list)  # finished shards that did not open, rebuilt
+    removed_temp_files: int = 0  # stale temp files of a killed run, removed
     notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -85,14 +100,16 @@ def dataset_arrays_for(cfg: RunConfig) -> dict[str, np.ndarray]:
 
 
 def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrite: bool = False,
-                   progress: bool | None = None, log=None) -> RunSummary:
+                   retry_failed: bool = False, progress: bool | None = None, log=None) -> RunSummary:
     """Preprocess a dataset into ``out`` (or resume a run there).
 
     config : raw config dict (validated here) or a resolved RunConfig
     out : output folder (created)
-    overwrite : replace an existing dataset made with a different config
+    overwrite : replace an existing dataset made with a different config (or whose manifest is corrupt)
+    retry_failed : re-run the shapes whose failure is retryable (timeout, memory cap, crashed worker)
 
-    Raises ConfigError / DatasetError (UserErrors) for user mistakes.
+    Raises ConfigError / DatasetError (UserErrors) for user mistakes, UserError when another run holds
+    ``out``, MachineError (a UserError) when the output cannot be written or the machine fails.
     """
     t_start = time.monotonic()
     cfg = config if isinstance(config, RunConfig) else resolve_config(config)
@@ -101,17 +118,38 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
     ds = cfg.dataset
     listing = list_dataset(ds.kind, ds.root, splits=ds.splits, categories=list(ds.categories or []) or None,
                            split=list(ds.split or []) or None, metadata=ds.metadata, category=ds.category)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        lock = OutputLock(out, log).acquire()
+    except OSError as e:
+        raise machine_error(e, f"creating the output folder {out}") from None
+    try:
+        return _locked(cfg, out, listing, overwrite, retry_failed, progress, log, lock, t_start)
+    except OSError as e:  # the output or the machine, never a shape (those are failure rows)
+        raise machine_error(e) from None
+    finally:
+        lock.release()
+
+
+def _locked(cfg, out, listing, overwrite, retry_failed, progress, log, lock, t_start) -> RunSummary:
     sources = listing.sources
     lhash = _listing_hash(sources)
     chash = cfg.hash()
-    old = read_manifest(out)
+    try:
+        old = read_manifest(out)
+    except CorruptDatasetError as e:
+        if not overwrite:
+            raise
+        log(f"overwriting {out} ({e})")
+        old = {"config_hash": None}
     if old is not None and (old.get("config_hash") != chash or old.get("listing_hash") != lhash):
         if not overwrite:
             diff = _config_diff(old.get("config", {}), cfg.to_dict(runner=False))
             why = "; ".join(diff[:6]) if diff else "the dataset listing changed (files added or removed)"
             raise ConfigError(f"{out} holds a dataset made with a different config ({why}); "
                               "use --overwrite to replace it or another --out")
-        log(f"overwriting {out} (config changed)")
+        if old.get("config_hash") is not None:
+            log(f"overwriting {out} (config changed)")
         for sub in ("shapes", "failures", ".work"):
             shutil.rmtree(out / sub, ignore_errors=True)
         (out / MANIFEST).unlink(missing_ok=True)
@@ -124,7 +162,8 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
 
         ray_started = connect(cfg.runner.address)
     try:
-        return _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_start)
+        return _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_start,
+                    retry_failed=retry_failed, log=log, lock=lock)
     finally:
         if ray_started:
             import ray
@@ -132,7 +171,87 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
             ray.shutdown()
 
 
-def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_start) -> RunSummary:
+def remove_stale_temp_files(out: Path) -> int:
+    """Delete temp files a killed run left (``.part-….tmp``, ``.NNNNNN.ok.arrow.PID.tmp``, manifest temps).
+
+    Only called under the output lock, so no live writer owns them. Returns how many were removed.
+    """
+    n = 0
+    for pattern in (".*.tmp", "shapes/.*.tmp", "failures/.*.tmp", ".work/part-*/.*.tmp"):
+        for f in out.glob(pattern):
+            f.unlink(missing_ok=True)
+            n += 1
+    return n
+
+
+def _failure_is_retryable(row: dict) -> bool:
+    return bool(row.get("retryable"))
+
+
+def _work_failure_retryable(path: Path) -> bool:
+    import pyarrow as pa
+    import pyarrow.ipc as ipc
+
+    with pa.memory_map(str(path)) as src:
+        t = ipc.open_file(src).read_all()
+    if "retryable" in t.column_names:
+        return bool(t.column("retryable")[0].as_py())
+    from .failures import is_retryable
+
+    return is_retryable(t.column("error_type")[0].as_py())
+
+
+def _plan(cfg, out, shards, n_shards, retry_failed, summary, log) -> tuple[list[dict], dict[int, int]]:
+    """The tasks still to run and the shapes left per unfinished shard (repairing and reopening shards)."""
+    remaining: dict[int, int] = {}
+    tasks = []
+    for i, shard in enumerate(shards):
+        if (out / "shapes" / shard_name(i, n_shards)).is_file():
+            problem = check_shard(out, i, n_shards, len(shard))
+            if problem is None and retry_failed:
+                import pyarrow.parquet as pq
+
+                fails = pq.read_table(out / "failures" / shard_name(i, n_shards))
+                flags = fails.column("retryable").to_pylist() if "retryable" in fails.column_names else None
+                if flags is None or any(flags):
+                    index_of = {src.shape_id: j for j, src in enumerate(shard)}
+                    shutil.rmtree(out / ".work" / f"part-{i:05d}", ignore_errors=True)
+                    # (a legacy shard without the column is reopened whole and reassembled with it)
+                    summary.retried += len(reopen_shard(out, i, n_shards, index_of, _failure_is_retryable))
+            elif problem is None:
+                summary.skipped += len(shard)
+                shutil.rmtree(out / ".work" / f"part-{i:05d}", ignore_errors=True)  # leftovers of a kill
+                continue
+            else:
+                have = sum(work_file(out, i, j, ok).is_file() for j in range(len(shard)) for ok in (True, False))
+                log(f"warning: {problem}; rebuilding shard {i} ({have} of its {len(shard)} shapes from work files, "
+                    f"re-running the other {len(shard) - have})")
+                summary.rebuilt_shards.append(shard_name(i, n_shards))
+                for sub in ("shapes", "failures"):  # the shapes file (the "done" mark) first
+                    (out / sub / shard_name(i, n_shards)).unlink(missing_ok=True)
+            if (out / "shapes" / shard_name(i, n_shards)).is_file():
+                summary.skipped += len(shard)  # reopened nothing
+                continue
+        todo = 0
+        for j, src in enumerate(shard):
+            if work_file(out, i, j, True).is_file():
+                summary.skipped += 1
+                continue
+            fail = work_file(out, i, j, False)
+            if fail.is_file():
+                if not (retry_failed and _work_failure_retryable(fail)):
+                    summary.skipped += 1
+                    continue
+                fail.unlink()
+                summary.retried += 1
+            todo += 1
+            tasks.append({"key": [i, j], "shard": i, "index": j, "source": dataclasses.asdict(src)})
+        remaining[i] = todo
+    return tasks, remaining
+
+
+def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_start, *, retry_failed=False,
+         log=print, lock=None) -> RunSummary:
     n_shards = max(1, -(-len(sources) // cfg.shard_size))
     manifest = {
         "schema_version": SCHEMA_VERSION,
@@ -149,41 +268,58 @@ def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_star
         "dataset_arrays": {k: encode_array(v) for k, v in arrays.items()},
         "listing": {"dataset": listing.dataset, "root": listing.root, "num_sources": len(sources),
                     "missing_from_disk": listing.missing_from_disk,
-                    "missing_examples": listing.missing_examples, "notes": listing.notes},
+                    "missing_examples": listing.missing_examples, "notes": listing.notes,
+                    "unreadable_folders": [list(u) for u in listing.unreadable]},
         "status": "running",
         "counts": (old or {}).get("counts", {}),
     }
-    write_json_atomic(out / MANIFEST, manifest)
+    summary = RunSummary(out=str(out), total=len(sources), missing_from_disk=listing.missing_from_disk,
+                         notes=list(listing.notes), unreadable_folders=[list(u) for u in listing.unreadable])
+    summary.removed_temp_files = remove_stale_temp_files(out)
+    if summary.removed_temp_files:
+        log(f"removed {summary.removed_temp_files} temp file(s) left by an interrupted run")
+    shards = [sources[i * cfg.shard_size:(i + 1) * cfg.shard_size] for i in range(n_shards)]
+    try:
+        return _execute(cfg, out, listing, sources, shards, n_shards, manifest, arrays, progress, t_start,
+                        retry_failed, summary, log, lock)
+    except BaseException:
+        # a failed or interrupted run leaves the manifest as it was when it changed nothing on disk;
+        # else says "interrupted" (the shards that exist are complete; a re-run finishes the rest)
+        if old is not None and manifest["status"] == "running" and not manifest.get("_changed"):
+            try:
+                write_json_atomic(out / MANIFEST, old)
+            except OSError:
+                pass
+        elif manifest["status"] == "running":
+            manifest.pop("_changed", None)
+            manifest["status"] = "interrupted"
+            try:
+                write_json_atomic(out / MANIFEST, manifest)
+            except OSError:
+                pass
+        raise
+
+
+def _execute(cfg, out, listing, sources, shards, n_shards, manifest, arrays, progress, t_start, retry_failed,
+             summary, log, lock) -> RunSummary:
+    tasks, remaining = _plan(cfg, out, shards, n_shards, retry_failed, summary, log)
+    if summary.rebuilt_shards or summary.retried:
+        manifest["_changed"] = True
+    write_json_atomic(out / MANIFEST, {k: v for k, v in manifest.items() if k != "_changed"})
 
     pipe = ShapePipeline(cfg, arrays)
     meta = provenance(manifest)
     failure_schema = arrow_schema(FAILURE_COLUMNS)
-    shards = [sources[i * cfg.shard_size:(i + 1) * cfg.shard_size] for i in range(n_shards)]
-    remaining: dict[int, int] = {}
-    tasks = []
-    skipped = 0
-    for i, shard in enumerate(shards):
-        if (out / "shapes" / shard_name(i, n_shards)).is_file():
-            skipped += len(shard)
-            shutil.rmtree(out / ".work" / f"part-{i:05d}", ignore_errors=True)  # leftovers of a kill
-            continue
-        todo = 0
-        for j, src in enumerate(shard):
-            if work_file(out, i, j, True).is_file() or work_file(out, i, j, False).is_file():
-                skipped += 1
-                continue
-            todo += 1
-            tasks.append({"key": [i, j], "shard": i, "index": j, "source": dataclasses.asdict(src)})
-        remaining[i] = todo
-
-    summary = RunSummary(out=str(out), total=len(sources), skipped=skipped,
-                         missing_from_disk=listing.missing_from_disk, notes=list(listing.notes))
+    skipped = summary.skipped
     workers = cfg.runner.workers or os.cpu_count() or 1
     summary.workers = workers if cfg.runner.executor == "local" else 1
     stage_times: dict[str, list[float]] = {s: [] for s in cfg.stages}
 
     def finish_shard(i):
+        if lock is not None:
+            lock.verify()  # never write a shard into a folder another run has taken
         assemble_shard(out, i, n_shards, pipe.schema, failure_schema, meta)
+        manifest["_changed"] = True
 
     for i, left in list(remaining.items()):
         if left == 0:
@@ -212,8 +348,12 @@ def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_star
                                       timeout=cfg.runner.timeout, max_memory_mb=cfg.runner.max_memory_mb)
         show = cfg.runner.progress if progress is None else progress
         prog = Progress(len(sources), already=skipped, enabled=show)
+        finished = False
         try:
             for res in ex.run(tasks):
+                if res.get("machine_error"):  # no failure row: the shape is retried on resume
+                    raise MachineError(f"machine error, run stopped: {res['machine_error']}; fix it, then re-run "
+                                       "the same command to resume (shapes it hit are retried)")
                 i = res["key"][0]
                 prog.update(res["ok"])
                 if res["ok"]:
@@ -230,10 +370,16 @@ def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_star
                 if remaining[i] == 0:
                     finish_shard(i)
                     remaining.pop(i)
+            finished = True
         finally:
             prog.close()
-            ex.close()
+            if finished:
+                ex.close()
+            else:
+                ex.abort()  # Ctrl-C or a machine error: stop the workers now, not after their shapes
     assert not remaining, f"unfinished shards: {sorted(remaining)}"
+    if lock is not None:
+        lock.verify()
 
     summary.seconds_by_stage = {
         s: {"median": statistics.median(v), "mean": statistics.fmean(v), "total": sum(v), "n": len(v)}
@@ -241,6 +387,7 @@ def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_star
     summary.wall_seconds = time.monotonic() - t_start
     done_now = summary.ok + summary.failed
     summary.shapes_per_second = done_now / summary.wall_seconds if summary.wall_seconds > 0 else 0.0
+    manifest.pop("_changed", None)
     manifest["counts"] = _count_outputs(out)
     manifest["status"] = "complete"
     write_json_atomic(out / MANIFEST, manifest)

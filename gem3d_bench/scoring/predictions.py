@@ -128,6 +128,14 @@ def _read_npz(p: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
 def _read_cloud(p: Path) -> tuple[np.ndarray, np.ndarray | None]:
     suffix = p.suffix.lower()
+    if p.is_file() and p.stat().st_size == 0:
+        raise PredictionError("empty", "empty file (0 bytes)")
+    if suffix in (".npz", ".npy"):
+        with open(p, "rb") as f:
+            magic = f.read(6)
+        want = b"PK" if suffix == ".npz" else b"\x93NUMPY"  # zip archive / numpy array header
+        if not magic.startswith(want):
+            raise PredictionError("unreadable", f"not a {suffix} file (it does not start with {want!r})")
     try:
         if suffix == ".npz":
             pts, normals = _read_npz(p)
@@ -279,7 +287,10 @@ def find_gen_samples(root: str | Path, synset: str | None, name: str, *, several
     if not root.is_dir():
         raise UserError(f"--samples folder does not exist: {root}")
     if name == "all":
-        return _sample_files(root, recursive=False)
+        files = _sample_files(root, recursive=False)
+        if not files:
+            raise UserError(f"--category all: no sample files (meshes or point clouds) directly in {root}")
+        return files
     keys = [k for k in (name, name.replace(" ", "_"), synset) if k]
     for k in keys:
         sub = root / k

@@ -9,9 +9,16 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import UserError
 from .schema import SCHEMA_VERSION
 
 MANIFEST = "manifest.json"
+
+
+class CorruptDatasetError(UserError):
+    """A dataset file (manifest or shard) cannot be read; the message names the file and the way out."""
+
+
 DEPENDENCIES = ["numpy", "scipy", "pandas", "pyarrow", "trimesh", "pymeshlab", "embreex", "libigl", "open3d",
                 "numba", "pykdtree", "scikit-image", "torch"]
 
@@ -37,20 +44,32 @@ def decode_array(d: dict) -> np.ndarray:
 def write_json_atomic(path: Path, obj) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=False)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=1, sort_keys=False)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def read_manifest(out: Path) -> dict | None:
     p = Path(out) / MANIFEST
     if not p.is_file():
         return None
-    with open(p) as f:
-        return json.load(f)
+    try:
+        with open(p) as f:
+            m = json.load(f)
+    except (ValueError, UnicodeDecodeError) as e:  # truncated or overwritten: name the file
+        raise CorruptDatasetError(f"{p} is corrupt ({type(e).__name__}: {e}); re-run the preprocess command "
+                                  "with --overwrite to rebuild the dataset") from None
+    if not isinstance(m, dict):
+        raise CorruptDatasetError(f"{p} is not a gem3d-bench manifest (a JSON {type(m).__name__}, not an object); "
+                                  "re-run the preprocess command with --overwrite to rebuild the dataset")
+    return m
 
 
 def provenance(manifest: dict) -> dict[str, str]:

@@ -22,7 +22,7 @@ import pyarrow.parquet as pq
 
 from ..errors import UserError
 from ..geometry.normalize import FRAMES
-from .manifest import MANIFEST, decode_array, read_manifest
+from .manifest import MANIFEST, CorruptDatasetError, decode_array, read_manifest
 from .schema import SCHEMA_VERSION, decode_array_column
 
 # What a dataset of an older schema version stores differently; the reader shows every version as the
@@ -51,8 +51,24 @@ class Dataset:
         self._failure_files = sorted((self.path / "failures").glob("part-*.parquet"))
 
     # -- metadata --------------------------------------------------------------------------
+    def _parquet(self, f: Path) -> pq.ParquetFile:
+        """Open one shard, naming it (and the way out) when it cannot be read."""
+        try:
+            return pq.ParquetFile(f)
+        except (OSError, pa.ArrowException) as e:
+            raise CorruptDatasetError(f"{f} cannot be read ({type(e).__name__}: {e}); re-run the preprocess "
+                                      "command on this folder to rebuild the shard") from None
+
+    def _read(self, f: Path, **kw) -> pa.Table:
+        self._parquet(f)  # a footer that does not open: one line naming the file
+        try:
+            return pq.read_table(f, **kw)
+        except (OSError, pa.ArrowException) as e:
+            raise CorruptDatasetError(f"{f} cannot be read ({type(e).__name__}: {e}); re-run the preprocess "
+                                      "command on this folder to rebuild the shard") from None
+
     def __len__(self) -> int:
-        return sum(pq.ParquetFile(f).metadata.num_rows for f in self._shape_files)
+        return sum(self._parquet(f).metadata.num_rows for f in self._shape_files)
 
     def __repr__(self) -> str:
         return f"Dataset({str(self.path)!r}, shapes={len(self)}, frame={self.frame!r})"
@@ -112,7 +128,7 @@ class Dataset:
             raise UserError(f"dataset {self.path} has no finished shards yet")
         if columns is None:
             columns = self.columns  # (for old datasets: without the retired columns)
-        tables = [pq.read_table(f, columns=columns, filters=self._filters(categories, splits))
+        tables = [self._read(f, columns=columns, filters=self._filters(categories, splits))
                   for f in self._shape_files]
         return pa.concat_tables(tables)
 
@@ -140,7 +156,7 @@ class Dataset:
         extra = [c for c, _, _ in (filt or []) if columns is not None and c not in columns]
         read_cols = (columns or self.columns) + extra
         for f in self._shape_files:
-            pf = pq.ParquetFile(f)
+            pf = self._parquet(f)
             for batch in pf.iter_batches(batch_size=batch_size, columns=read_cols):
                 t = pa.Table.from_batches([batch])
                 if filt:
@@ -160,11 +176,18 @@ class Dataset:
 
         if not self._failure_files:
             return pd.DataFrame(columns=[c.name for c in FAILURE_COLUMNS])
-        df = pa.concat_tables([pq.read_table(f) for f in self._failure_files]).to_pandas()
-        return df.rename(columns=self._legacy.get("failures_renamed", {}))
+        from .writer import with_retryable
+
+        renamed = self._legacy.get("failures_renamed", {})
+        tables = []
+        for f in self._failure_files:
+            t = self._read(f)
+            # older files: renamed columns, no retryable column (derived from error_type)
+            tables.append(with_retryable(t.rename_columns([renamed.get(c, c) for c in t.column_names])))
+        return pa.concat_tables(tables, promote_options="default").to_pandas()
 
     def provenance(self) -> dict:
-        md = pq.ParquetFile(self._shape_files[0]).schema_arrow.metadata or {}
+        md = self._parquet(self._shape_files[0]).schema_arrow.metadata or {}
         return json.loads(md.get(b"gem3d_bench.provenance", b"{}"))
 
 

@@ -208,6 +208,8 @@ FAILURE_COLUMNS = [
     Column("error_type", "string"),
     Column("message", "string"),
     Column("seconds_total", "float64", doc="wall time until the failure"),
+    Column("retryable", "bool", doc="the run's fault, not the shape's (timeout, memory cap, crashed worker): "
+                                    "--retry-failed re-runs it; false = a property of the shape (permanent)"),
 ]
 
 

@@ -1,4 +1,8 @@
-"""Shard assembly: per-shape work files → ``shapes/part-SSSSS-of-NNNNN.parquet`` (+ failures), atomically."""
+"""Shard assembly: per-shape work files → ``shapes/part-SSSSS-of-NNNNN.parquet`` (+ failures), atomically.
+
+Also the way back, for resume: :func:`check_shard` tells whether a finished shard still opens (and holds
+its shapes), :func:`reopen_shard` turns a finished shard back into per-shape work files (``--retry-failed``).
+"""
 from __future__ import annotations
 
 import os
@@ -21,9 +25,13 @@ def write_parquet_atomic(table: pa.Table, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     # fixed writer settings (and no timestamps) so the same rows give the same bytes
-    pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP_SIZE, use_dictionary=False,
-                   write_statistics=["shape_id", "category", "split", "dataset"], store_schema=True)
-    os.replace(tmp, path)
+    try:
+        pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP_SIZE, use_dictionary=False,
+                       write_statistics=["shape_id", "category", "split", "dataset"], store_schema=True)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a kill -9 can still leave one: the runner removes those on resume
+        raise
 
 
 def read_work_files(work_dir: Path, suffix: str, skip: set[str] = frozenset()) -> list[pa.Table]:
@@ -52,6 +60,7 @@ def assemble_shard(out: Path, i: int, n: int, shapes_schema: pa.Schema, failures
     md = {k.encode(): v.encode() for k, v in metadata.items()}
 
     def _concat(tables, schema):
+        tables = [with_retryable(t) if "retryable" in schema.names else t for t in tables]
         t = pa.concat_tables(tables) if tables else schema.empty_table()
         t = t.cast(schema) if t.schema != schema else t
         if t.num_rows:
@@ -64,3 +73,52 @@ def assemble_shard(out: Path, i: int, n: int, shapes_schema: pa.Schema, failures
     write_parquet_atomic(shapes, out / "shapes" / shard_name(i, n))
     shutil.rmtree(work_dir, ignore_errors=True)
     return shapes.num_rows, failures.num_rows
+
+
+def with_retryable(t: pa.Table) -> pa.Table:
+    """A failures table with the ``retryable`` column (derived from ``error_type`` where it predates it)."""
+    if "retryable" in t.column_names:
+        return t
+    from ..pipelines.failures import is_retryable
+
+    flags = [is_retryable(e) for e in t.column("error_type").to_pylist()]
+    return t.append_column(pa.field("retryable", pa.bool_()), pa.array(flags, pa.bool_()))
+
+
+def check_shard(out: Path, i: int, n: int, expected_rows: int) -> str | None:
+    """None when shard ``i``'s shapes and failures files open and hold ``expected_rows`` rows, else why not."""
+    rows = 0
+    for sub in ("shapes", "failures"):
+        f = out / sub / shard_name(i, n)
+        if not f.is_file():
+            return f"{f} is missing"
+        try:
+            rows += pq.ParquetFile(f).metadata.num_rows
+        except (OSError, pa.ArrowException) as e:  # truncated, overwritten, not Parquet
+            return f"{f} cannot be read ({type(e).__name__}: {e})"
+    if rows != expected_rows:
+        return f"shard {i} holds {rows} rows, its plan {expected_rows} shapes"
+    return None
+
+
+def reopen_shard(out: Path, i: int, n: int, index_of: dict[str, int], drop_failure) -> list[str]:
+    """Turn finished shard ``i`` back into per-shape work files, leaving out failures ``drop_failure(row)`` picks.
+
+    index_of : shape_id → position in the shard's plan (the work file's index)
+    Work files are written first and the shapes file (the "done" mark) removed after them, so a kill at
+    any point leaves either the finished shard or work files that a resume completes. Returns the
+    shape ids left out (to be re-run).
+    """
+    from ..pipelines.process import work_file, write_ipc_atomic
+
+    shapes = pq.read_table(out / "shapes" / shard_name(i, n))
+    failures = with_retryable(pq.read_table(out / "failures" / shard_name(i, n)))
+    for t, ok in ((shapes.replace_schema_metadata(None), True), (failures.replace_schema_metadata(None), False)):
+        for k, sid in enumerate(t.column("shape_id").to_pylist()):
+            row = t.slice(k, 1)
+            if not ok and drop_failure(row.to_pylist()[0]):
+                continue
+            write_ipc_atomic(row, work_file(out, i, index_of[sid], ok))
+    (out / "shapes" / shard_name(i, n)).unlink()
+    (out / "failures" / shard_name(i, n)).unlink(missing_ok=True)
+    return [r["shape_id"] for r in failures.to_pylist() if drop_failure(r)]

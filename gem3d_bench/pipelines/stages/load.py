@@ -21,8 +21,11 @@ def run(ctx: ShapeContext, cfg: LoadConfig) -> None:
     except MeshLoadError as e:
         raise StageError(str(e)) from None
     ctx.row["source_sha256"] = file_sha256(ctx.source.source_path)
-    ctx.row["input_num_vertices"] = int(len(mesh.vertices))
-    ctx.row["input_num_faces"] = int(len(mesh.faces))
+    dropped_v = int(mesh.metadata.get("num_dropped_vertices", 0))
+    dropped_f = int(mesh.metadata.get("num_dropped_faces", 0))
+    ctx.row["input_num_vertices"] = int(len(mesh.vertices)) + dropped_v  # as in the file
+    ctx.row["input_num_faces"] = int(len(mesh.faces)) + dropped_f
+    ctx.row["input_dropped_faces"] = dropped_f
     ctx.mesh = mesh
 
 
@@ -30,6 +33,7 @@ def columns(cfg: LoadConfig) -> list[Column]:
     return [
         Column("input_num_vertices", "int64", doc="vertices in the source file"),
         Column("input_num_faces", "int64", doc="triangles in the source file (after triangulation)"),
+        Column("input_dropped_faces", "int64", doc="source triangles dropped for touching a NaN/inf vertex"),
     ]
 
 
