@@ -71,7 +71,8 @@ class InlineExecutor(Executor):
             try:
                 res = self.task_fn(self.state, t)
             except OSError as e:  # the machine's, as in a worker process
-                res = {"key": t["key"], "machine_error": describe_os_error(e, "processing a shape")}
+                res = {"key": t["key"], "machine_error": describe_os_error(e, "processing a shape"),
+                       "errno": e.errno}
             except Exception as e:  # the task function records its own failures; this is a last resort
                 res = self.on_lost(t, "worker", f"{type(e).__name__}: {e}", time.perf_counter() - t0)
             yield res
@@ -98,7 +99,7 @@ def _worker_main(conn, init_fn, init_arg, task_fn):
         try:
             res = task_fn(state, task)
         except OSError as e:  # an I/O error of the worker is the machine's, never the shape's
-            res = {"key": task["key"], "machine_error": describe_os_error(e, "in a worker")}
+            res = {"key": task["key"], "machine_error": describe_os_error(e, "in a worker"), "errno": e.errno}
         except BaseException as e:  # noqa: BLE001
             res = {"key": task["key"], "lost": f"{type(e).__name__}: {e}"}
         conn.send(("result", res))

@@ -43,10 +43,13 @@ def describe_os_error(e: OSError, doing: str = "") -> str:
     return f"{head}{what}" + (f" [{name}]" if name else "") + (f": {paths}" if paths else "")
 
 
-def machine_error(e: OSError, doing: str = "") -> MachineError:
-    """The MachineError (one line, with the resume hint) for an OSError of the output or the machine."""
-    hint = ("; free some space" if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG) else
-            "; make the output folder writable" if e.errno in (errno.EACCES, errno.EPERM, errno.EROFS) else "")
-    return MachineError(f"machine error, run stopped: {describe_os_error(e, doing)}{hint}, then re-run the same "
-                        "command to resume (shapes it hit are retried)")
-
+def machine_error(e: OSError | str, doing: str = "", code: int | None = None) -> MachineError:
+    """The MachineError (one line, with the resume hint) for an OSError of the output or the machine,
+    or for a worker's description of one (``e`` a string, ``code`` its errno)."""
+    text = e if isinstance(e, str) else describe_os_error(e, doing)
+    code = code if isinstance(e, str) else e.errno
+    hint = ("; free some space" if code in (errno.ENOSPC, errno.EDQUOT) else
+            "; raise the file size limit (ulimit -f)" if code == errno.EFBIG else
+            "; make the output folder writable" if code in (errno.EACCES, errno.EPERM, errno.EROFS) else "")
+    return MachineError(f"machine error, run stopped: {text}{hint}, then re-run the same command to resume "
+                        "(shapes it hit are retried)")

@@ -145,6 +145,11 @@ def write_ipc_atomic(table: pa.Table, path: Path) -> None:
         with pa.OSFile(str(tmp), "wb") as sink, ipc.new_file(sink, table.schema) as w:
             w.write_table(table)
         os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if e.filename is None:  # pyarrow's errors carry the errno but not the path: name the file
+            raise OSError(e.errno, e.strerror or str(e), str(path)) from None
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)  # no half-written temp files left behind (disk full, interrupt)
         raise
@@ -160,7 +165,7 @@ def worker_init(init: dict) -> dict:
 
 def machine_error_result(task: dict, e: OSError, doing: str) -> dict:
     """The result of a task stopped by the machine (no failure row: the runner stops, a re-run retries it)."""
-    return {"key": task["key"], "machine_error": describe_os_error(e, doing)}
+    return {"key": task["key"], "machine_error": describe_os_error(e, doing), "errno": e.errno}
 
 
 def worker_process(state: dict, task: dict) -> dict:

@@ -199,7 +199,8 @@ class ShapeWorker:
         try:
             return self.task_fn(self.state, task)
         except OSError as e:  # disk full / EIO on the worker (e.g. the shipped input's copy): the machine's
-            return {"key": task["key"], "machine_error": describe_os_error(e, f"on Ray worker {os.uname().nodename}")}
+            return {"key": task["key"], "errno": e.errno,
+                    "machine_error": describe_os_error(e, f"on Ray worker {os.uname().nodename}")}
         except Exception as e:  # the task function records its own failures; a raise here is a last resort
             return {"key": task["key"], "lost": f"{type(e).__name__}: {e}", "seconds_lost": time.perf_counter() - t0}
 

@@ -33,7 +33,6 @@ import numpy as np
 
 from .. import __version__
 from ..datasets import list_dataset
-from ..errors import MachineError
 from ..store.lock import OutputLock
 from ..store.manifest import (MANIFEST, CorruptDatasetError, dependency_versions, encode_array, provenance,
                               read_manifest, write_json_atomic)
@@ -352,8 +351,7 @@ def _execute(cfg, out, listing, sources, shards, n_shards, manifest, arrays, pro
         try:
             for res in ex.run(tasks):
                 if res.get("machine_error"):  # no failure row: the shape is retried on resume
-                    raise MachineError(f"machine error, run stopped: {res['machine_error']}; fix it, then re-run "
-                                       "the same command to resume (shapes it hit are retried)")
+                    raise machine_error(res["machine_error"], code=res.get("errno"))
                 i = res["key"][0]
                 prog.update(res["ok"])
                 if res["ok"]:

@@ -29,6 +29,11 @@ def write_parquet_atomic(table: pa.Table, path: Path) -> None:
         pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP_SIZE, use_dictionary=False,
                        write_statistics=["shape_id", "category", "split", "dataset"], store_schema=True)
         os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        if e.filename is None:  # pyarrow's errors carry the errno but not the path: name the file
+            raise OSError(e.errno, e.strerror or str(e), str(path)) from None
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)  # a kill -9 can still leave one: the runner removes those on resume
         raise
