@@ -55,13 +55,18 @@ def test_sample_writes_gem3d_names_that_score_gen_reads(tiny_runs, model_dataset
         mesh = trimesh.load(folder / m, process=False)
         assert len(mesh.faces) > 0 and np.isfinite(mesh.vertices).all()
     assert json.loads((folder / "samples.json").read_text())["seeds"] == [7, 8]
-    # the same seed again gives the same skeleton (regenerable from the recorded seed)
-    r2 = run("sample", "--skeleton", tiny_runs["skeleton"][0], "--latent", tiny_runs["latent"][0],
-             "--category", "torus", "--seeds", "8", "--out", tmp_path / "again", "--num-points", "256",
-             "--skeleton-steps", "8", "--latent-steps", "6", "--resolution", "48", "--device", "cpu")
-    assert r2.returncode == 0, r2.stderr[-3000:]
-    np.testing.assert_array_equal(np.load(tmp_path / "again" / "torus" / "torus_gen_skel_seed_8.npy"),
-                                  np.load(folder / "torus_gen_skel_seed_8.npy"))
+    # the recorded seeds regenerate the samples: bit for bit with the same command, up to float rounding
+    # for one seed alone (another batch composition)
+    common = ["--skeleton", tiny_runs["skeleton"][0], "--latent", tiny_runs["latent"][0], "--category", "torus",
+              "--num-points", "256", "--skeleton-steps", "8", "--latent-steps", "6", "--resolution", "48",
+              "--device", "cpu"]
+    assert run("sample", *common, "--seeds", "7,8", "--out", tmp_path / "same").returncode == 0
+    assert run("sample", *common, "--seeds", "8", "--out", tmp_path / "one").returncode == 0
+    ref = np.load(folder / "torus_gen_skel_seed_8.npy")
+    np.testing.assert_array_equal(np.load(tmp_path / "same" / "torus" / "torus_gen_skel_seed_8.npy"), ref)
+    np.testing.assert_allclose(np.load(tmp_path / "one" / "torus" / "torus_gen_skel_seed_8.npy"), ref, atol=1e-5)
+    if (folder / "torus-8-0.ply").is_file():
+        assert (tmp_path / "same" / "torus" / "torus-8-0.ply").read_bytes() == (folder / "torus-8-0.ply").read_bytes()
     g = run("score", "gen", "--samples", folder, "--ref", model_dataset, "--category", "torus", "--split", "all",
             "--emd", "none", "--json")
     assert g.returncode == 0, g.stderr[-3000:]

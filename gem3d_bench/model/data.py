@@ -170,7 +170,8 @@ def require_columns(dataset, task: str, num_pairs: int = 0, surface_source: str 
                         f"with --set stages.normalize.frame=unit_cube")
 
 
-def _column_shape(ds: Dataset, name: str) -> tuple[int, ...]:
+def column_shape(ds: Dataset, name: str) -> tuple[int, ...]:
+    """The stored per-row shape of array column ``name`` (from the manifest), e.g. (2048, 3)."""
     for c in ds.manifest["columns"]:
         if c["name"] == name:
             return tuple(c["shape"] or ())
@@ -264,7 +265,7 @@ class ShapeDataset(torch.utils.data.Dataset):
         self.columns = needed_columns(task, o.get("num_pairs", 0), o.get("surface_source", "surface"))
         if task == "autoencoder":
             dirs = self.ds.dataset_array("ray_directions")
-            d = _column_shape(self.ds, "ray_distances")[1]
+            d = column_shape(self.ds, "ray_distances")[1]
             assert dirs.shape == (d, 3), (dirs.shape, d)
             self.ray_directions = np.ascontiguousarray(dirs, dtype=np.float32)
             self._num_dirs = d
@@ -275,7 +276,7 @@ class ShapeDataset(torch.utils.data.Dataset):
 
     def _check_options(self) -> None:
         o, ds = self.options, self.ds
-        n_stored = _column_shape(ds, "medial_points")[0]
+        n_stored = column_shape(ds, "medial_points")[0]
         for name in ("num_medial", "num_surface", "num_rays"):
             if name in o and (isinstance(o[name], bool) or not isinstance(o[name], int) or o[name] < 1):
                 raise UserError(f"{name} must be a positive integer, got {o[name]!r}")
@@ -285,8 +286,8 @@ class ShapeDataset(torch.utils.data.Dataset):
             raise UserError(f"num_medial={o['num_medial']} but the dataset stores {n_stored} medial points")
         if "num_surface" in o:
             col = "surface_points" if o["surface_source"] == "surface" else "dense_points"
-            if o["num_surface"] > _column_shape(ds, col)[0]:
-                raise UserError(f"num_surface={o['num_surface']} but {col} has {_column_shape(ds, col)[0]} points")
+            if o["num_surface"] > column_shape(ds, col)[0]:
+                raise UserError(f"num_surface={o['num_surface']} but {col} has {column_shape(ds, col)[0]} points")
         if "ray_quantile" in o and not 0.0 < float(o["ray_quantile"]) <= 1.0:
             raise UserError(f"ray_quantile must be in (0, 1], got {o['ray_quantile']}")
         if o.get("medial_sampling", "fps") not in ("fps", "random"):

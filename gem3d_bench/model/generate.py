@@ -4,8 +4,9 @@ Output naming follows what ``score`` reads:
 
 * ``sample`` writes ``<out>/<category>/<synset>-<seed>-<k>.ply`` (surface ``k`` of skeleton ``seed``) and
   ``<out>/<category>/<synset>_gen_skel_seed_<seed>.npy`` ((N, 3) float32), GEM3D's published naming, plus
-  ``<out>/<category>/samples.json`` with every seed and setting: a sample is regenerated exactly by the same
-  command (same batch size and device) or by ``--seeds`` with its seed.
+  ``<out>/<category>/samples.json`` with every seed and setting: the same command (same seeds, batch size and
+  device) regenerates every file bit for bit; ``--seeds S`` alone regenerates seed S up to float rounding
+  (batched matrix products round differently for other batch compositions).
   Skeleton noise of seed ``s`` comes from ``derive_seed(s, synset, "skeleton")``, latent noise of surface
   ``k`` from ``derive_seed(s, synset, f"latent:{k}")``: a seed's sample does not depend on the others.
 * ``reconstruct`` writes ``<out>/<shape_id>.ply`` (ShapeNet: ``<synset>/<model_id>.ply``), matched by
@@ -175,7 +176,7 @@ def reconstruct(autoencoder_run, data, out, *, split: str | None = "test", categ
         radii (released 1000). Both trade accuracy for speed on CPU.
     """
     from .. import open_dataset
-    from .data import ShapeDataset, require_columns
+    from .data import ShapeDataset, column_shape, require_columns
     from .training import pick_device
 
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
@@ -188,7 +189,8 @@ def reconstruct(autoencoder_run, data, out, *, split: str | None = "test", categ
     require_columns(ds, "latent")
     cats = [categories] if isinstance(categories, str) else (list(categories) if categories else None)
     items = ShapeDataset(ds, "latent", split=split, categories=cats, seed=int(cfg["train"]["seed"]),
-                         num_medial=2048, num_surface=num_surface)
+                         num_medial=column_shape(ds, "medial_points")[0],
+                         num_surface=min(num_surface, column_shape(ds, "surface_points")[0]))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     n = len(items) if limit is None else min(limit, len(items))
