@@ -36,3 +36,14 @@ def tiny_runs(model_dataset, tmp_path_factory) -> dict:
         runs[kind] = (root / kind, train(kind, model_dataset, root / kind, config="tiny", device="cpu",
                                          progress=False, autoencoder=ae))
     return runs
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Run a test with one torch thread (CPU tests stay small and deterministic), restoring the count after."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

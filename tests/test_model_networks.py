@@ -13,12 +13,7 @@ from gem3d_bench.model.layers import (AdaLayerNorm, Attention, FourierEmbed, Pac
                                       PositionalEmbedding, ViTAttention, fourier_basis)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _gen(seed):

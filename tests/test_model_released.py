@@ -19,12 +19,7 @@ KEY_FILES = {"autoencoder": "released_autoencoder_keys.txt",
 RAY_LAYERS = ("l1", "l2", "l3", "l4", "l5", "l6", "l7", "l_out")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _gen(seed):

@@ -139,20 +139,11 @@ def work_file(out: Path, shard: int, index: int, ok: bool) -> Path:
 
 
 def write_ipc_atomic(table: pa.Table, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    from ..store.writer import atomic_file
+
+    with atomic_file(path) as tmp:
         with pa.OSFile(str(tmp), "wb") as sink, ipc.new_file(sink, table.schema) as w:
             w.write_table(table)
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        if e.filename is None:  # pyarrow's errors carry the errno but not the path: name the file
-            raise OSError(e.errno, e.strerror or str(e), str(path)) from None
-        raise
-    except BaseException:
-        tmp.unlink(missing_ok=True)  # no half-written temp files left behind (disk full, interrupt)
-        raise
 
 
 # ---- worker entry points (module level: picklable for spawn/ray) ------------------------------

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from contextlib import contextmanager
 from pathlib import Path
 
 import pyarrow as pa
@@ -21,22 +22,33 @@ def shard_name(i: int, n: int) -> str:
     return f"part-{i:05d}-of-{n:05d}.parquet"
 
 
-def write_parquet_atomic(table: pa.Table, path: Path) -> None:
+@contextmanager
+def atomic_file(path: Path):
+    """Yield a temporary path beside ``path``; on success rename it onto ``path``, on any error remove it.
+
+    OSErrors without a file name (pyarrow's carry the errno only) are re-raised naming ``path``; a kill -9
+    can still leave a temp file behind: the runner removes those on resume.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    # fixed writer settings (and no timestamps) so the same rows give the same bytes
     try:
-        pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP_SIZE, use_dictionary=False,
-                       write_statistics=["shape_id", "category", "split", "dataset"], store_schema=True)
+        yield tmp
         os.replace(tmp, path)
     except OSError as e:
         tmp.unlink(missing_ok=True)
-        if e.filename is None:  # pyarrow's errors carry the errno but not the path: name the file
+        if e.filename is None:
             raise OSError(e.errno, e.strerror or str(e), str(path)) from None
         raise
     except BaseException:
-        tmp.unlink(missing_ok=True)  # a kill -9 can still leave one: the runner removes those on resume
+        tmp.unlink(missing_ok=True)
         raise
+
+
+def write_parquet_atomic(table: pa.Table, path: Path) -> None:
+    # fixed writer settings (and no timestamps) so the same rows give the same bytes
+    with atomic_file(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP_SIZE, use_dictionary=False,
+                       write_statistics=["shape_id", "category", "split", "dataset"], store_schema=True)
 
 
 def read_work_files(work_dir: Path, suffix: str, skip: set[str] = frozenset()) -> list[pa.Table]:
