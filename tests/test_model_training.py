@@ -49,8 +49,8 @@ def test_tiny_autoencoder_learns_and_beats_constant_radius(ae_run, model_dataset
 
     for _, row in rows.iterrows():
         n = min(int(row.medial_num_full), len(row.medial_points))
-        medial = torch.as_tensor(row.medial_points[:n], dtype=torch.float32)
-        surface = torch.as_tensor(row.surface_points, dtype=torch.float32)
+        medial = torch.tensor(np.array(row.medial_points[:n]), dtype=torch.float32)
+        surface = torch.tensor(np.array(row.surface_points), dtype=torch.float32)
         with torch.no_grad():
             z = model.encode(surface[None], medial[None])[0]
         gt = trimesh.Trimesh(row.mesh_vertices, row.mesh_faces, process=False)
