@@ -4,7 +4,8 @@ Prints, all measured in this run:
 
 1. training steps/s of the ``tiny`` configs (autoencoder, skeleton, latent) through the real loop
    (data from the Parquet store) and the share of a step spent in data loading — the ratio of the loop's
-   steps/s to the same steps fed from batches held in memory;
+   steps/s to the same steps fed from batches held in memory (for ``latent`` the loop's first steps fit the
+   small VAE, cheaper than the diffusion steps the in-memory baseline times, so its ratio can exceed 1);
 2. forward+backward seconds per batch of the ``paper`` configs (batch 2 on CPU; the autoencoder with
    512 medial points, 2048 surface points and 12,000 rays per shape, the released step's sizes);
 3. the meshing bench (``bench/model_meshing.py``): accelerated envelope field vs the naive all-points
@@ -51,7 +52,7 @@ def tiny_training(args, data: Path, tmp: Path) -> None:
         sets = [f"train.steps={steps}", f"train.log_every={steps}", f"train.checkpoint_every={steps}"]
         t0 = time.perf_counter()
         s = train(kind, data, tmp / kind, config="tiny", overrides=sets, device=args.device, progress=False,
-                  autoencoder=ae_run if kind == "latent" else None)
+                  autoencoder=ae_run if kind == "latent" else None, log=lambda msg: None)
         loop_rate = steps / (time.perf_counter() - t0)
         if kind == "autoencoder":
             ae_run = tmp / kind
