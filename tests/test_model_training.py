@@ -207,3 +207,13 @@ def test_grad_accumulation_ema_and_device_options(model_dataset, tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(UserError, match="no CUDA device"):
             train("autoencoder", model_dataset, tmp_path / "cu", config="tiny", overrides=sets, device="cuda")
+
+
+def test_loader_workers_do_not_change_the_batches(model_dataset, tmp_path):
+    sets = ["train.steps=3", "train.log_every=1", "data.num_rays=64", "data.num_pairs=8", "train.batch_size=2"]
+    a = train("autoencoder", model_dataset, tmp_path / "w0", config="tiny", overrides=sets, device="cpu",
+              progress=False)
+    b = train("autoencoder", model_dataset, tmp_path / "w2", config="tiny", overrides=sets + ["train.num_workers=2"],
+              device="cpu", progress=False)
+    assert [r["loss"] for r in _log(tmp_path / "w0")] == [r["loss"] for r in _log(tmp_path / "w2")]
+    assert a["param_sha256"] == b["param_sha256"]

@@ -58,7 +58,7 @@ class TrainConfig:
     log_every: int = 50
     checkpoint_every: int = 5000
     keep_checkpoints: int = 2
-    num_workers: int = 0
+    num_workers: int = 0  # DataLoader worker processes (batches are identical for any count)
 
     def __post_init__(self):
         if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
@@ -253,6 +253,7 @@ def train(kind: str, data, out, *, config="paper", overrides=(), autoencoder=Non
     """
     from .. import open_dataset
     from . import build
+    from torch.utils.data import DataLoader
     from torch.utils.data import default_collate as collate
 
     from .data import RowGroupSampler, ShapeDataset, category_vocabulary, require_columns
@@ -338,7 +339,7 @@ def train(kind: str, data, out, *, config="paper", overrides=(), autoencoder=Non
     tb = _tensorboard(out) if dist.main else None
     autocast = torch.autocast(device_type="cuda", dtype=torch.bfloat16) if tr.precision == "bf16" else None
     t0, last_t, last_step = time.monotonic(), time.monotonic(), start
-    epoch_cached, order = -1, []
+    epoch_cached, order, batches = -1, [], iter(())
     end = tr.steps if stop_after is None else min(tr.steps, start + stop_after)
     metrics_hist: list[dict] = []
     step = start
@@ -352,12 +353,17 @@ def train(kind: str, data, out, *, config="paper", overrides=(), autoencoder=Non
             while len(order) < per_step * steps_per_epoch:  # fewer shapes than one batch: repeat them
                 order += order
             epoch_cached = epoch
+            # this epoch's micro-batches from the current position on (a resumed run starts mid-epoch);
+            # items depend only on (seed, shape, epoch), so any number of loader workers gives the same batches
+            micro = [order[k * tr.batch_size:(k + 1) * tr.batch_size]
+                     for k in range(pos * tr.grad_accum, steps_per_epoch * tr.grad_accum)]
+            batches = iter(DataLoader(dataset, batch_sampler=micro, num_workers=tr.num_workers,
+                                      collate_fn=collate, pin_memory=dev.type == "cuda"))
         lr = lr_at(step, tr, base_lr, warmup)
         gen = torch.Generator(device=dev).manual_seed(derive_seed(tr.seed, f"rank{dist.rank}", f"step:{step}"))
         total, agg, opt_name = 0.0, {}, "main"
         for micro in range(tr.grad_accum):
-            lo = (pos * tr.grad_accum + micro) * tr.batch_size
-            batch = collate([dataset[i] for i in order[lo:lo + tr.batch_size]])
+            batch = next(batches)
             sync = micro == tr.grad_accum - 1 or dist.world_size == 1
             ctx = model.no_sync() if (not sync and hasattr(model, "no_sync")) else _Null()
             with ctx:
