@@ -195,12 +195,83 @@ def test_cli_end_to_end_on_shapenet_fixtures(mug_dataset, tmp_path, capsys):
     assert "chamfer_3ds2vs" in res.metrics and len(res.frame) == len(refs)
 
 
+def test_gem3d_reconstruction_names_and_user_patterns(tmp_path):
+    refs = pd.DataFrame([
+        {"shape_id": "1207667", "dataset": "thingi10k", "split": "test"},
+        {"shape_id": "1207668", "dataset": "thingi10k", "split": "test"},
+        {"shape_id": "03001627/aaa", "dataset": "shapenet", "split": "test"},
+        {"shape_id": "02691156/ddd", "dataset": "shapenet", "split": "val"},
+        {"shape_id": "04379243/ddd", "dataset": "shapenet", "split": "val"},
+    ])
+    names = ["00000000_1207667.ply",  # rule 5: GEM3D's reconstruct_dataset.py <folder>_<id>
+             "recon/00000000_1207668.obj",
+             "99999999_aaa.ply",  # rule 5 with the model id: matches 03001627/aaa
+             "00000000_ddd.ply",  # model id not unique: unmatched
+             "00000000_nothing.ply"]
+    files = []
+    for n in names:
+        p = tmp_path / n
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"x")
+        files.append(p)
+    got = match_predictions(sorted(files), tmp_path, refs)
+    assert {k: v.name for k, v in got.matched.items()} == {
+        "1207667": "00000000_1207667.ply", "1207668": "00000000_1207668.obj", "03001627/aaa": "99999999_aaa.ply"}
+    assert sorted(got.unmatched) == ["00000000_ddd.ply", "00000000_nothing.ply"]
+    # a user pattern replaces the rules: only files it fits, its id looked up as shape_id / flat / model id
+    got = match_predictions(sorted(files), tmp_path, refs, r"^recon/\d+_(?P<id>\d+)$")
+    assert {k: v.name for k, v in got.matched.items()} == {"1207668": "00000000_1207668.obj"}
+    assert len(got.unmatched) == 4
+    got = match_predictions(sorted(files), tmp_path, refs, r"_(?P<id>[a-z]+)$")
+    assert set(got.matched) == {"03001627/aaa"}
+    for bad, msg in [("(?P<id>", "--match is not a valid regular expression: '(?P<id>'"),
+                     (r"\d+", "--match needs a named group 'id'")]:
+        with pytest.raises(UserError, match=msg.replace("(", r"\(").replace("?", r"\?").replace("\\d", "")):
+            ReconConfig(pred=str(tmp_path), ref="x", match=bad).validate()
+
+
+def test_gem3d_named_reconstructions_are_scored(tmp_path):
+    box = trimesh.creation.box((0.6, 0.8, 0.5))
+    rows = [_ref_row("1207667", box), _ref_row("1207668", box, split="train"), _ref_row("1207669", box)]
+    for r in rows:
+        r.update(dataset="thingi10k", category="thingi10k", synset=None)
+    ds = FakeDataset(pd.DataFrame(rows))
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    box.export(pred / "00000000_1207667.ply")
+    df, summary = score_recon(ReconConfig(pred=str(pred), ref="x", points=500, iou_resolution=16,
+                                          min_coverage=0.0), ds)
+    assert df.set_index("shape_id")["status"].to_dict() == {"1207667": "ok", "1207668": "missing",
+                                                             "1207669": "missing"}
+    assert summary["coverage"] == pytest.approx(1 / 3) and summary["unmatched_predictions"] == []
+    # 1 of 3 is below the default 0.5; coverage counts the selected references only: 1 of 2 test shapes
+    with pytest.raises(UserError, match=r"^only 1 of 3 reference shapes \(33.3%\)"):
+        score_recon(ReconConfig(pred=str(pred), ref="x", points=500), ds)
+    df, summary = score_recon(ReconConfig(pred=str(pred), ref="x", points=500, iou_resolution=16,
+                                          splits=["test"]), ds)
+    assert summary["references"] == 2 and summary["counts"] == {"ok": 1, "missing": 1}
+    with pytest.raises(UserError) as e:
+        score_recon(ReconConfig(pred=str(pred), ref="x", points=500, min_coverage=0.6, splits=["test"]), ds)
+    assert str(e.value).startswith("only 1 of 2 reference shapes (50.0%) have a prediction file")
+    assert "below --min-coverage 0.6" in str(e.value) and "references without a file: 1207669" in str(e.value)
+    assert "\n" not in str(e.value)
+    with pytest.raises(UserError, match=r"--min-coverage must be a number in \[0, 1\], got 1.5"):
+        ReconConfig(pred=str(pred), ref="x", min_coverage=1.5).validate()
+
+
 def test_cli_generation_outputs_are_unmatched(mug_dataset, shared_data, tmp_path, capsys):
     from gem3d_bench.cli import main
 
     gen = shared_data / "gem3d_outputs" / "generation"
     out = tmp_path / "r.csv"
-    rc = main(["score", "recon", "--pred", str(gen), "--ref", str(mug_dataset), "--out", str(out), "--json"])
+    # generation samples are no reconstructions: nothing matches, a user mistake (one line, exit 2)
+    rc = main(["score", "recon", "--pred", str(gen), "--ref", str(mug_dataset), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and err.startswith("error: only 0 of ") and len(err.splitlines()) == 1
+    assert "unmatched files: 02691156-187-0.ply" in err and "below --min-coverage 0.5" in err
+    assert not out.exists()
+    rc = main(["score", "recon", "--pred", str(gen), "--ref", str(mug_dataset), "--out", str(out), "--json",
+               "--min-coverage", "0"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out)
     n_files = len([p for p in gen.iterdir() if p.suffix in (".ply", ".npy")])

@@ -80,6 +80,13 @@ def register(score_app: typer.Typer) -> None:
         seed: int = typer.Option(default(D, "seed"), "--seed", help="seed of surface sampling"),
         category: Optional[str] = typer.Option(None, "--category", help="only these categories (comma-separated)"),
         split: Optional[str] = typer.Option(None, "--split", help="only these splits (comma-separated)"),
+        match: Optional[str] = typer.Option(
+            default(D, "match"), "--match",
+            help="regex with a named group 'id' searched in each file's relative path without suffix, e.g. "
+                 "'(?P<id>[0-9]+)_rec' (replaces the naming rules)"),
+        min_coverage: float = typer.Option(
+            default(D, "min_coverage"), "--min-coverage",
+            help="refuse (exit 2) when fewer than this share of the selected references has a file"),
         as_json: bool = typer.Option(False, "--json", help="print a machine-readable summary on stdout"),
     ) -> None:
         """Score a method's reconstructions shape by shape against a dataset (CD, F1, IoU, EMD)."""
@@ -92,7 +99,8 @@ def register(score_app: typer.Typer) -> None:
 
         cfg = ReconConfig(pred=str(pred), ref=str(ref), points=points, eval_frame=eval_frame, pred_frame=pred_frame,
                           fscore_threshold=threshold, iou_resolution=iou_resolution, emd=emd, seed=seed,
-                          method=method, categories=_csv(category), splits=_csv(split))
+                          method=method, categories=_csv(category), splits=_csv(split), match=match,
+                          min_coverage=min_coverage)
         cfg.validate()  # before opening the dataset: option mistakes first
         console = Console(stderr=True) if as_json else Console()
         ds = open_dataset(ref)

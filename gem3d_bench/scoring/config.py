@@ -64,8 +64,12 @@ class ReconConfig:
     method: str | None = None
     categories: list[str] | None = None
     splits: list[str] | None = None
+    match: str | None = None  # a regex with a named group ``id`` replacing the naming rules
+    min_coverage: float = 0.5  # share of selected references that must have a file, else UserError
 
     def validate(self) -> None:
+        from .predictions import compile_match_pattern
+
         if self.emd is None:  # Python callers may say None for "none"
             self.emd = "none"
         _choice(self.eval_frame, "--eval-frame", tuple(FRAMES))
@@ -78,6 +82,10 @@ class ReconConfig:
             raise UserError(f"--fscore-threshold must be positive, got {self.fscore_threshold!r}")
         if not 1 <= int(self.iou_resolution) <= 1024:
             raise UserError(f"--iou-resolution must be in [1, 1024], got {self.iou_resolution!r}")
+        if isinstance(self.min_coverage, bool) or not isinstance(self.min_coverage, (int, float)) \
+                or not 0.0 <= self.min_coverage <= 1.0:
+            raise UserError(f"--min-coverage must be a number in [0, 1], got {self.min_coverage!r}")
+        compile_match_pattern(self.match)
         if not Path(self.pred).is_dir():
             raise UserError(f"--pred must be a folder of predictions, got {str(self.pred)!r} (not a folder)")
 

@@ -24,10 +24,21 @@ candidate. It matches the reference shape ``shape_id`` by the first rule that ap
    (``02691156/1a2b.ply`` ↔ ``02691156/1a2b``; ``chairs/a.obj`` ↔ ``chairs/a`` for folder datasets);
 2. its stem equals ``shape_id`` with ``/`` replaced by ``_`` (GEM3D: ``<synset>_<model_id>.ply``);
 3. its stem is ``<dataset>_<split>_<id>`` with ``<id>`` the flattened shape_id or the model id;
-4. its stem equals the model id (the last ``/`` component of ``shape_id``) when that id is unique.
+4. its stem equals the model id (the last ``/`` component of ``shape_id``) when that id is unique;
+5. its stem is ``<folder>_<rest>`` (``<folder>`` has no ``_``) with ``<rest>`` the flattened shape_id or
+   the unique model id: GEM3D's released ``reconstruct_dataset.py`` names its outputs
+   ``<folder>_<id>.ply``, e.g. ``00000000_1207667.ply`` for the Thingi10K file ``1207667``.
+
+A user pattern (``score recon --match REGEX``, :func:`compile_match_pattern`) replaces these rules: a
+regular expression with a named group ``id``, searched (``re.search``) in the file's relative path
+without its suffix (POSIX separators); the ``id`` text matches a reference whose shape_id, flattened
+shape_id or unique model id it equals. Files the pattern does not fit are unmatched.
 
 Unmatched files are listed (the run goes on); of several files matching one shape the first in
-sorted path order is used and the others are listed as duplicates.
+sorted path order is used and the others are listed as duplicates. ``score recon`` then refuses
+(a user mistake) when fewer than ``--min-coverage`` of the selected reference shapes (after
+``--category``/``--split``) have a file, naming unmatched examples: a folder scored under the wrong
+naming would otherwise give 0% coverage and exit 0.
 
 Naming: generations (``score gen``)
 -----------------------------------
@@ -229,11 +240,36 @@ class ReconMatch(NamedTuple):
     duplicates: list[str]
 
 
-def match_recon_predictions(files: list[Path], root: str | Path, refs) -> ReconMatch:
+def compile_match_pattern(pattern: str | None) -> re.Pattern | None:
+    """``--match`` text → compiled regex with a named group ``id``; UserError naming the pattern."""
+    if pattern is None:
+        return None
+    try:
+        rx = re.compile(pattern)
+    except re.error as e:
+        raise UserError(f"--match is not a valid regular expression: {pattern!r} ({e})") from None
+    if "id" not in rx.groupindex:
+        raise UserError(f"--match needs a named group 'id', e.g. '(?P<id>[0-9]+)', got {pattern!r}")
+    return rx
+
+
+def _id_lookup(rows: list[dict], models: list[str], model_count: dict[str, int]) -> dict[str, str]:
+    """{shape_id, flattened shape_id, unique model id: shape_id} (the first spelling wins)."""
+    out: dict[str, str] = {}
+    for r, model in zip(rows, models):
+        sid = str(r["shape_id"])
+        for key in (sid, sid.replace("/", "_")) + ((model,) if model_count[model] == 1 else ()):
+            out.setdefault(key, sid)
+    return out
+
+
+def match_recon_predictions(files: list[Path], root: str | Path, refs, pattern: str | re.Pattern | None = None
+                            ) -> ReconMatch:
     """Assign prediction files to reference shapes by the rules of the module docstring.
 
     files : paths under ``root`` (sorted: the first match wins)
     refs : DataFrame with ``shape_id`` and, optionally, ``dataset`` and ``split`` columns
+    pattern : a ``--match`` regex with a named group ``id`` (replaces the built-in rules), or None
     """
     root = Path(root)
     rows = refs.to_dict("records")
@@ -241,6 +277,8 @@ def match_recon_predictions(files: list[Path], root: str | Path, refs) -> ReconM
     model_count: dict[str, int] = {}
     for m in models:
         model_count[m] = model_count.get(m, 0) + 1
+    ids = _id_lookup(rows, models, model_count)
+    rx = compile_match_pattern(pattern) if isinstance(pattern, str) else pattern
     by_rule: list[dict[str, str]] = [{}, {}, {}, {}]
     for r, model in zip(rows, models):
         sid = str(r["shape_id"])
@@ -253,12 +291,23 @@ def match_recon_predictions(files: list[Path], root: str | Path, refs) -> ReconM
                 by_rule[2].setdefault(f"{ds}_{sp}_{tail}", sid)
         if model_count[model] == 1:
             by_rule[3][model] = sid
+
+    def find(rel: Path, stem: str) -> str | None:
+        path_key = rel.with_suffix("").as_posix()
+        if rx is not None:
+            m = rx.search(path_key)
+            return None if m is None or m.group("id") is None else ids.get(m.group("id"))
+        keys = (path_key, stem, stem, stem)
+        sid = next((rule[k] for rule, k in zip(by_rule, keys) if k in rule), None)
+        if sid is None and "_" in stem:  # rule 5: GEM3D's <folder>_<id>
+            sid = ids.get(stem.split("_", 1)[1])
+        return sid
+
     matched: dict[str, Path] = {}
     unmatched, dups = [], []
     for p in files:
         rel = p.relative_to(root)
-        keys = (rel.with_suffix("").as_posix(), p.stem, p.stem, p.stem)
-        sid = next((rule[k] for rule, k in zip(by_rule, keys) if k in rule), None)
+        sid = find(rel, p.stem)
         if sid is None:
             unmatched.append(rel.as_posix())
         elif sid in matched:

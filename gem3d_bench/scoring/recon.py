@@ -26,7 +26,9 @@ values (``unreadable``), with an empty prediction (``empty``), or whose *referen
 (``ref_unreadable``) becomes a row with that ``status``, a ``reason`` and NaN metrics. Such rows are
 *excluded* from the means and *counted* in the summary (``counts`` and ``coverage`` = ok / reference
 shapes), so a method that skips hard shapes shows a lower coverage instead of better means. Any other
-exception is a bug and propagates.
+exception is a bug and propagates. Before any scoring, fewer than ``min_coverage`` (default 0.5) of the
+selected references (after ``categories``/``splits``) having a matched file is a user mistake
+(:func:`check_coverage`: UserError naming unmatched examples), since it means the naming is wrong.
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..errors import UserError
 from .config import ReconConfig
 from .predictions import (PredictionError, list_prediction_files, load_prediction, match_recon_predictions,
                           prediction_rng)
@@ -91,7 +94,8 @@ def score_recon(cfg: ReconConfig, dataset=None, log=None) -> tuple[pd.DataFrame,
     log = log or (lambda msg: None)
     refs = _ref_rows(dataset, cfg)
     files = list_prediction_files(cfg.pred)
-    match = match_recon_predictions(files, cfg.pred, refs)
+    match = match_recon_predictions(files, cfg.pred, refs, cfg.match)
+    check_coverage(match, refs, cfg)
     ds_half = dataset_half_extent(dataset)
     pred_frame = cfg.pred_frame or dataset.frame
     names = metric_names(cfg)
@@ -123,6 +127,28 @@ def score_recon(cfg: ReconConfig, dataset=None, log=None) -> tuple[pd.DataFrame,
     df = pd.DataFrame(rows, columns=BASE + list(names.values()) + ["pred_file", "seconds_total"])
     summary = summarize(df, list(names.values()), cfg, match, len(files), time.monotonic() - t_all)
     return df, summary
+
+
+def check_coverage(match, refs: pd.DataFrame, cfg: ReconConfig, examples: int = 5) -> None:
+    """Raise UserError when fewer than ``cfg.min_coverage`` of the selected references have a file.
+
+    Checked before scoring (a wrongly named folder fails in seconds); the message names a few
+    unmatched files and references without a file, on one line.
+    """
+    n = len(refs)
+    if n == 0 or len(match.matched) >= cfg.min_coverage * n:
+        return
+    missing = [str(s) for s in refs["shape_id"] if str(s) not in match.matched]
+    u = match.unmatched
+    files = (", ".join(u[:examples]) + (f" (+{len(u) - examples} more)" if len(u) > examples else "")) or "none"
+    refs_txt = ", ".join(missing[:examples]) + (f" (+{len(missing) - examples} more)" if len(missing) > examples
+                                                else "")
+    how = f"--match {cfg.match!r}" if cfg.match else "the naming rules of gem3d_bench.scoring.predictions"
+    raise UserError(f"only {len(match.matched)} of {n} reference shapes ({len(match.matched) / n:.1%}) have a "
+                    f"prediction file under {cfg.pred} by {how}, below --min-coverage {cfg.min_coverage:g}; "
+                    f"unmatched files: {files}; references without a file: {refs_txt} "
+                    f"(name files by shape_id or pass --match with a named group 'id'; "
+                    f"--min-coverage 0 scores anyway)")
 
 
 def _mean(s: pd.Series) -> float | None:
