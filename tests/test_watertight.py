@@ -380,3 +380,63 @@ def test_thin_closed_part_grows_by_the_offset_not_shrinks(offset):
     expected = m.volume * (1 + 2 * offset / 256 / thickness)  # slab grown by the offset on both faces
     assert m.volume < out.volume < expected * 1.1
     assert abs(out.volume / expected - 1) < 0.06
+
+
+# -- keep_if_closed (issue #12 item 4) ------------------------------------------------------------
+def _soup(m: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The same surface as an STL file stores it: three own vertices per face, none shared."""
+    v = np.asarray(m.vertices, np.float64)[np.asarray(m.faces)].reshape(-1, 3)
+    return trimesh.Trimesh(v, np.arange(len(v)).reshape(-1, 3), process=False, validate=False)
+
+
+def test_keep_if_closed_tests_the_merged_mesh_not_the_soup():
+    from gem3d_bench.pipelines.stage import STAGES, ShapeContext, ShapeSource
+    from gem3d_bench.pipelines.stages import watertight as stage_mod
+
+    torus = trimesh.creation.torus(0.3, 0.1, major_sections=24, minor_sections=12)
+    soup = _soup(torus)
+    got = stage_mod.closed_clean(soup)
+    assert got is not None and len(got[0]) == len(torus.vertices) and len(got[1]) == len(torus.faces)
+    ctx = ShapeContext(ShapeSource("t", "procedural", "-"), seed=0)
+    ctx.mesh = ctx.source_mesh = soup
+    STAGES["watertight"].run(ctx, stage_mod.WatertightConfig(keep_if_closed=True, quality_points=300))
+    assert ctx.row["watertight_kept_input"] and len(ctx.row["mesh_vertices"]) == len(torus.vertices)
+    assert ctx.data["topology"][1]["genus"] == 1
+    # what stays refused: inward orientation, a zero-area face, an open surface, self-intersections
+    box = trimesh.creation.box((0.5, 0.4, 0.3))
+    assert stage_mod.closed_clean(_soup(box)) is not None
+    assert stage_mod.closed_clean(_soup(trimesh.Trimesh(box.vertices, box.faces[:, ::-1], process=False))) is None
+    assert stage_mod.closed_clean(_soup(trimesh.Trimesh(box.vertices, box.faces[1:], process=False))) is None
+    sliver = trimesh.Trimesh(np.vstack([box.vertices, box.vertices[[0, 1]].mean(0)]), box.faces, process=False)
+    assert stage_mod.closed_clean(sliver) is not None  # an unused vertex is dropped by merging
+    v = np.asarray(box.vertices, float)
+    a, b = trimesh.Trimesh(v, box.faces), trimesh.Trimesh(v + [0.1, 0.05, 0.02], box.faces)
+    both = trimesh.util.concatenate([a, b])  # two overlapping closed boxes: they intersect
+    assert stage_mod.closed_clean(_soup(both)) is None
+
+
+def test_keep_if_closed_on_closed_thingi10k_fixtures(shared_data):
+    """Closed, clean files by the dataset's metadata: before the fix 7 of 88 closed files were kept."""
+    import csv
+
+    from gem3d_bench.geometry.io import load_mesh
+    from gem3d_bench.pipelines.stages import watertight as stage_mod
+
+    meta = shared_data / "thingi10k" / "metadata"
+    closed = {r["ID"] for r in csv.DictReader(open(meta / "input_summary.csv")) if r["Closed"] == "TRUE"}
+    geo = {r["file_id"]: r for r in csv.DictReader(open(meta / "geometry_data.csv"))}
+    files = sorted(p for p in (shared_data / "thingi10k" / "raw_meshes").glob("*.stl")
+                   if p.stem in closed and p.stem in geo and int(geo[p.stem]["num_faces"]) <= 20_000)
+    if len(files) < 10:
+        pytest.skip(f"only {len(files)} closed Thingi10K fixtures under {shared_data}")
+    clean = [p for p in files if all(geo[p.stem][k] == v for k, v in (
+        ("num_self_intersections", "0"), ("oriented", "1"), ("vertex_manifold", "1"), ("edge_manifold", "1"),
+        ("num_geometrical_degenerated_faces", "0"), ("num_boundary_edges", "0")))]
+    kept = {p.stem for p in files if stage_mod.closed_clean(load_mesh(p)) is not None}
+    kept_clean = kept & {p.stem for p in clean}
+    # measured on all 88 closed files: 52 kept (7 before the fix); 50 of the 54 clean by the metadata (the
+    # other 4: two inward-oriented, one meshlab self-intersection, one with zero-area faces after merging)
+    assert len(kept_clean) >= 0.85 * len(clean), (len(kept_clean), len(clean))
+    assert len(kept) >= 0.5 * len(files), (len(kept), len(files))
+    nonmanifold = {p.stem for p in files if geo[p.stem]["vertex_manifold"] == "0"}
+    assert not kept & nonmanifold

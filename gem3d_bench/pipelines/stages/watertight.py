@@ -57,19 +57,35 @@ class WatertightConfig:
             raise ValueError(f"quality_points must be >= 1, got {self.quality_points}")
 
 
-def _closed_clean(mesh) -> bool:
-    """Closed, edge/vertex-manifold, consistently oriented, positive volume and no self-intersections."""
+def closed_clean(mesh) -> tuple[np.ndarray, np.ndarray] | None:
+    """The vertex-merged mesh when it is closed, manifold, oriented, intersection free; else None.
+
+    mesh : trimesh.Trimesh with vertices (V, 3) float and faces (F, 3) int (a raw STL is a triangle soup)
+    Returns (vertices (V', 3) float64, faces (F, 3) int64) or None.
+
+    Every test runs on the merged mesh: on the soup no two faces share a vertex, so meshlab's
+    self-intersection test (which skips faces sharing a vertex) flags every pair of neighbours and no
+    STL was ever kept. Also refused: non-positive volume (inward orientation) and zero-area faces
+    (their normals are undefined downstream).
+    """
     import pymeshlab
 
-    t = mesh_topology(mesh, speck_size=0.0)
+    v, f = merge_vertices(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64))
+    if len(f) == 0:
+        return None
+    t = mesh_topology((v, f), merge=False, speck_size=0.0)
     if not (t["is_watertight"] and t["is_vertex_manifold"] and t["is_winding_consistent"] and t["genus"] >= 0):
-        return False
-    if mesh.volume <= 0:
-        return False
+        return None
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cross = np.cross(b - a, c - a)
+    if not (np.linalg.norm(cross, axis=1) > 0).all():
+        return None
+    if np.einsum("ij,ij->", a, cross) <= 0:  # 6 x signed volume (divergence theorem)
+        return None
     ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int32)))
+    ms.add_mesh(pymeshlab.Mesh(v, f.astype(np.int32)))
     ms.compute_selection_by_self_intersections_per_face()
-    return ms.current_mesh().selected_face_number() == 0
+    return (v, f) if ms.current_mesh().selected_face_number() == 0 else None
 
 
 def _distances(points: np.ndarray, mesh) -> np.ndarray:
@@ -87,9 +103,9 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
     voxel = 2.0 * half / cfg.resolution
     kept = False
     info = {"holes_patched": 0, "faces_marching_cubes": 0, "decimation": "none"}
-    if cfg.keep_if_closed and _closed_clean(src):
-        v, f = np.asarray(src.vertices, np.float64), np.asarray(src.faces, np.int64)
-        v, f = merge_vertices(v, f)
+    clean = closed_clean(src) if cfg.keep_if_closed else None
+    if clean is not None:
+        v, f = clean
         if len(f) > cfg.max_faces:
             v, f, info["decimation"] = decimate(v, f, cfg.max_faces)
         out = trimesh.Trimesh(v, f, process=False, validate=False)
