@@ -11,6 +11,14 @@
 * ``chamfer_l1_sym`` — the halved sum of the two;
 * ``dist_to_input_max`` — the largest of the watertight→input sample distances.
 
+Frame: every vertex is clamped into the dataset's frame ``[-h, h]^3`` (``h = frame_half_extent``). The
+offset surface lies up to ``offset`` (a quarter or half voxel, 1/1024 or 1/512 at the default 256 grid)
+outside the input, and normalised inputs touch the frame, so without the clamp the mesh, and every
+point sampled from it or found on it, stuck out of the frame by that much (on chairs along the height
+axis). The clamp flattens only that sliver, where the surface is a cap over the frame's face; it keeps
+the connectivity (genus, closedness) and moves no vertex by more than the offset; shrinking the
+normalisation instead would change every shape's scale by a shape-dependent amount.
+
 Genus and component count are those of :func:`gem3d_bench.geometry.topology.mesh_topology`
 after dropping specks below ``speck_voxels`` voxels (bounding-box diagonal).
 """
@@ -118,6 +126,9 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
                                         max_faces=cfg.max_faces, speck_voxels=cfg.speck_voxels)
         except ValueError as e:
             raise StageError(f"watertighting failed: {e}") from None
+    # the offset surface bulges past the frame where the input touches it: clamp (module docstring)
+    out = trimesh.Trimesh(np.clip(np.asarray(out.vertices, np.float64), -half, half), out.faces, process=False,
+                          validate=False)
     topo = mesh_topology(out, merge=False, speck_size=cfg.speck_voxels * voxel)
     volume = float(out.volume)
     if not (topo["is_watertight"] and topo["is_winding_consistent"] and volume > 0):
