@@ -1,10 +1,35 @@
-"""``gem3d-bench inspect DATASET``: counts per category/split/genus, failures by stage, config."""
+"""``gem3d-bench inspect DATASET``: counts per category/split/genus, failures by stage, columns, timings, config.
+
+The report (``--json`` prints it whole) has ``columns``: one ``{"name", "dtype", "shape", "doc"}`` per
+stored column, ``shape`` the per-shape array shape (-1 = varies per shape) or None for a scalar; and
+``seconds_by_stage``: ``{stage: {"median", "mean", "max", "total", "n"}}`` from the stored
+``seconds_<stage>`` columns (one timing column per stage), accumulated in float64.
+"""
 from __future__ import annotations
 
 import json
 import sys
 
+import numpy as np
 import typer
+
+
+def _columns(ds) -> list[dict]:
+    keep = set(ds.columns)  # without columns an older schema wrote and the reader retires
+    return [{"name": c["name"], "dtype": c["dtype"], "shape": c.get("shape"), "doc": c.get("doc", "")}
+            for c in ds.manifest["columns"] if c["name"] in keep]
+
+
+def _seconds_by_stage(df) -> dict:
+    out = {}
+    for c in df.columns:
+        if not c.startswith("seconds_"):
+            continue
+        v = df[c].dropna().to_numpy(np.float64)
+        if len(v):
+            out[c[len("seconds_"):]] = {"median": float(np.median(v)), "mean": float(v.mean()),
+                                        "max": float(v.max()), "total": float(v.sum()), "n": int(len(v))}
+    return out
 
 
 def dataset_report(path: str) -> dict:
@@ -13,6 +38,7 @@ def dataset_report(path: str) -> dict:
     ds = open_dataset(path)
     scalar = [c for c in ("shape_id", "category", "split", "genus", "source_genus", "is_watertight")
               if c in ds.columns]
+    scalar += [c for c in ds.columns if c.startswith("seconds_")]
     df = ds.shapes(columns=scalar) if len(ds) else None
     fails = ds.failures()
     rep = {
@@ -21,6 +47,7 @@ def dataset_report(path: str) -> dict:
         "frame": ds.frame, "shapes": len(ds), "failures": int(len(fails)),
         "shards": {"complete": len(ds._shape_files), "planned": ds.manifest["num_shards"]},
         "stages": list(ds.config["stages"]), "config": ds.config,
+        "columns": _columns(ds), "seconds_by_stage": {},
         "by_category_split": {}, "by_genus": {}, "failures_by_stage": {},
         "missing_from_disk": ds.manifest.get("listing", {}).get("missing_from_disk", {}),
     }
@@ -31,6 +58,7 @@ def dataset_report(path: str) -> dict:
             rep["by_genus"] = {str(k): int(v) for k, v in df["genus"].value_counts().sort_index().items()}
         if "is_watertight" in df:
             rep["watertight_fraction"] = float(df["is_watertight"].mean())
+        rep["seconds_by_stage"] = _seconds_by_stage(df)
     if len(fails):
         rep["failures_by_stage"] = {str(k): int(v) for k, v in fails["stage"].value_counts().items()}
         rep["failure_examples"] = [
@@ -43,8 +71,10 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def inspect(path: str = typer.Argument(..., help="dataset folder made by preprocess"),
                 json_out: bool = typer.Option(False, "--json", help="machine-readable output"),
-                show_config: bool = typer.Option(False, "--config", help="print the full config")):
-        """Counts per category/split/genus, failures by stage, and the config of a dataset."""
+                show_config: bool = typer.Option(False, "--config", help="print the full config"),
+                verbose: bool = typer.Option(False, "--verbose", help="also the columns with shapes and dtypes, "
+                                             "and split entries with no model on disk per split")):
+        """Counts per category/split/genus, failures by stage, timings, columns and the config of a dataset."""
         rep = dataset_report(path)
         if json_out:
             sys.stdout.write(json.dumps(rep, indent=1) + "\n")
@@ -82,7 +112,24 @@ def register(app: typer.Typer) -> None:
             con.print(f)
             for ex in rep.get("failure_examples", []):
                 con.print(f"  {esc(ex['shape_id'])} {esc('[' + ex['stage'] + ']')}: {esc(ex['message'])}")
+        if rep["seconds_by_stage"]:
+            st = Table(title="seconds per stage")
+            for c in ("stage", "median", "mean", "max", "total"):
+                st.add_column(c, justify="right" if c != "stage" else "left")
+            for k, v in rep["seconds_by_stage"].items():
+                st.add_row(esc(k), f"{v['median']:.3f}", f"{v['mean']:.3f}", f"{v['max']:.3f}", f"{v['total']:.1f}")
+            con.print(st)
+        if verbose:
+            ct = Table(title="columns")
+            for c in ("column", "dtype", "shape", "doc"):
+                ct.add_column(c)
+            for c in rep["columns"]:
+                shape = "scalar" if not c["shape"] else "(" + ", ".join(str(x) for x in c["shape"]) + ")"
+                ct.add_row(esc(c["name"]), c["dtype"], shape, esc(c["doc"] or ""))
+            con.print(ct)
         if rep["missing_from_disk"]:
-            con.print(f"split entries with no model on disk: {esc(str(rep['missing_from_disk']))}")
+            from .preprocess import missing_from_disk_line
+
+            con.print(esc(missing_from_disk_line(rep["missing_from_disk"], verbose)), soft_wrap=True)
         if show_config:
             con.print_json(json.dumps(rep["config"]))

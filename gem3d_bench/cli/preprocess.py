@@ -66,7 +66,19 @@ def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, s
     return raw
 
 
-def print_summary(summary, console, manifest) -> None:
+def missing_from_disk_line(missing: dict[str, int], verbose: bool) -> str:
+    """One line about split-list entries without a model on disk: a count, per split with ``verbose``.
+
+    Normal for a subset root (the lists name every ShapeNet model), so by default it is one number.
+    """
+    total = sum(int(v) for v in missing.values())
+    if verbose:
+        per = ", ".join(f"{k} {int(v)}" for k, v in sorted(missing.items()))
+        return f"split entries with no model on disk: {total} ({per}; not fatal)"
+    return f"split entries with no model on disk: {total} (not fatal; --verbose shows them per split)"
+
+
+def print_summary(summary, console, manifest, verbose: bool = False) -> None:
     from rich.markup import escape
     from rich.table import Table
 
@@ -95,13 +107,13 @@ def print_summary(summary, console, manifest) -> None:
         console.print(ft)
     if summary.seconds_by_stage:
         st = Table(title="seconds per stage")
-        for c in ("stage", "median", "mean", "total"):
+        for c in ("stage", "median", "mean", "max", "total"):
             st.add_column(c, justify="right" if c != "stage" else "left")
         for k, v in summary.seconds_by_stage.items():
-            st.add_row(k, f"{v['median']:.3f}", f"{v['mean']:.3f}", f"{v['total']:.1f}")
+            st.add_row(k, f"{v['median']:.3f}", f"{v['mean']:.3f}", f"{v['max']:.3f}", f"{v['total']:.1f}")
         console.print(st)
     if summary.missing_from_disk:
-        console.print(f"split entries with no model on disk: {summary.missing_from_disk} (not fatal)")
+        console.print(missing_from_disk_line(summary.missing_from_disk, verbose), soft_wrap=True)
     for path, why in summary.unreadable_folders[:10]:
         console.print(f"[yellow]warning[/yellow]: folder could not be read, its meshes are not listed: "
                       f"{escape(path)} ({escape(why)})")
@@ -143,6 +155,8 @@ def register(app: typer.Typer) -> None:
                                                "cap, crashed worker); permanent failures are kept"),
         dry_run: bool = typer.Option(False, help="print the resolved config and the shape count, then stop"),
         json_out: bool = typer.Option(False, "--json", help="machine-readable summary on stdout"),
+        verbose: bool = typer.Option(False, "--verbose", help="also list split entries with no model on disk "
+                                     "per split"),
     ):
         """Preprocess a dataset into sharded Parquet (resumable: re-run the same command to finish)."""
         from rich.console import Console
@@ -171,7 +185,7 @@ def register(app: typer.Typer) -> None:
             return
         summary = run_preprocess(cfg, out, overwrite=overwrite, retry_failed=retry_failed)
         manifest = read_manifest(Path(out))
-        print_summary(summary, err, manifest)
+        print_summary(summary, err, manifest, verbose)
         if json_out:
             d = summary.to_dict()
             d["config_hash"] = manifest["config_hash"]

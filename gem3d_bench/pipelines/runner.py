@@ -380,7 +380,8 @@ def _execute(cfg, out, listing, sources, shards, n_shards, manifest, arrays, pro
         lock.verify()
 
     summary.seconds_by_stage = {
-        s: {"median": statistics.median(v), "mean": statistics.fmean(v), "total": sum(v), "n": len(v)}
+        s: {"median": statistics.median(v), "mean": statistics.fmean(v), "max": max(v), "total": sum(v),
+            "n": len(v)}
         for s, v in stage_times.items() if v}
     summary.wall_seconds = time.monotonic() - t_start
     done_now = summary.ok + summary.failed
