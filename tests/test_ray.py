@@ -224,7 +224,12 @@ def test_score_gen_tiles_on_ray_equal_the_local_run(cluster, monkeypatch):
     local = generative_point_metrics_detailed(s, r, chamfer=None, emd="approx")
     on_ray = ray_generative_point_metrics(s, r, chamfer=None, emd="approx", with_1nna=True, tile=4)
     assert set(on_ray.metrics) == {"mmd_emd", "cov_emd", "1nna_emd"} and on_ray.metrics == local.metrics
-    assert on_ray.details["emd"]["ray_tasks"] == 3 * 2 + 6 + 3 and on_ray.details["emd"]["pairs_total"] == 63 + 36 + 21
+    # PointFlow order (default): both orders of every self pair, in the same upper-triangle tasks
+    assert on_ray.details["emd"]["ray_tasks"] == 3 * 2 + 6 + 3 and on_ray.details["emd"]["pairs_total"] == 63 + 72 + 42
+    legacy = generative_point_metrics_detailed(s, r, chamfer=None, emd="approx", emd_order="sample_ref_triangle")
+    on_ray = ray_generative_point_metrics(s, r, chamfer=None, emd="approx", with_1nna=True, tile=4,
+                                          emd_order="sample_ref_triangle")
+    assert on_ray.metrics == legacy.metrics and on_ray.details["emd"]["pairs_total"] == 63 + 36 + 21
 
 
 def test_score_gen_executor_ray_through_score_generation(cluster, tmp_path):

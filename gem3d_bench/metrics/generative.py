@@ -27,6 +27,16 @@ for clouds far apart relative to its widest kernel; every solved pair is checked
 against its bound and one violation switches to full matrices (with a warning).
 For the approximate EMD the pruned result therefore equals the full matrices' only
 as far as those checks can see; for the exact EMD it always does.
+
+Argument order of the EMD pair function (``emd_order``)
+-------------------------------------------------------
+Fan et al.'s matcher is not symmetric (swapping its arguments changes a pair by up to a few
+percent). The default ``"pointflow"`` evaluates it as PointFlow's ``compute_all_metrics`` does, so
+the numbers are those of PointFlow's tables: the cross matrix is ``match(ref_i, sample_j)``, and
+the self matrices are full (both orders), a point's own-set distance to ``p`` being
+``match(p, point)`` (the column of PointFlow's 1-NN matrix). ``"sample_ref_triangle"`` is the
+toolkit's earlier variant: ``match(sample, ref)`` and one triangle of each self matrix. The exact
+EMD is symmetric, so both orders give the same values and each pair is solved once.
 """
 from __future__ import annotations
 
@@ -43,6 +53,7 @@ from .pairwise import pairwise_chamfer
 from .sets import coverage, mmd, nearest_reference, one_nna, one_nna_from_minima
 
 CHAMFER_CONVENTIONS = ("pointflow", "onet_l1", "3ds2vs")
+EMD_ORDERS = ("pointflow", "sample_ref_triangle")  # see the module docstring
 
 
 # --- inputs ----------------------------------------------------------------------------
@@ -135,14 +146,17 @@ class EMDNearestNeighbours:
     """Exact nearest-neighbour queries under an EMD pair function with lower-bound pruning.
 
     clouds : (n, N, 3) float64 (samples then references, any grouping)
-    pair_fn : (x (N,3), y (N,3)) → float, symmetric, >= the bounds (checked on every solve)
+    pair_fn : (x (N,3), y (N,3)) → float, >= the bounds (checked on every solve)
+    symmetric : pair_fn(x, y) == pair_fn(y, x): each unordered pair is solved once, as
+        ``pair_fn(lower index, higher index)``; else every ordered pair on its own
     """
 
     def __init__(self, clouds: np.ndarray, pair_fn, *, directions: int = 16, blocks: int = 64,
-                 check_bounds: bool = True) -> None:
+                 check_bounds: bool = True, symmetric: bool = True) -> None:
         self.x = clouds
         self.pair_fn = pair_fn
         self.check_bounds = check_bounds
+        self.symmetric = symmetric
         n, npts, _ = clouds.shape
         self.centroid = clouds.mean(axis=1)
         u = _fibonacci_directions(directions)
@@ -176,8 +190,14 @@ class EMDNearestNeighbours:
             v = self.mid[key] = float(max(a, b))
         return v
 
-    def solve(self, i: int, j: int, bound: float) -> float:
-        key = (i, j) if i < j else (j, i)
+    def key(self, i: int, j: int, query_first: bool) -> tuple[int, int]:
+        """The (first, second) arguments of pair_fn for query ``i`` and candidate ``j``."""
+        if self.symmetric:
+            return (i, j) if i < j else (j, i)
+        return (i, j) if query_first else (j, i)
+
+    def solve(self, i: int, j: int, bound: float, query_first: bool = True) -> float:
+        key = self.key(i, j, query_first)
         v = self.exact.get(key)
         if v is None:
             v = self.exact[key] = float(self.pair_fn(self.x[key[0]], self.x[key[1]]))
@@ -185,11 +205,12 @@ class EMDNearestNeighbours:
                 raise _BoundsViolated(f"pair ({i}, {j}): value {v!r} below its lower bound {bound!r}")
         return v
 
-    def search(self, i: int, cands: np.ndarray, limit: float = np.inf, stop_below: bool = False
-               ) -> tuple[float, int]:
+    def search(self, i: int, cands: np.ndarray, limit: float = np.inf, stop_below: bool = False,
+               query_first: bool = True) -> tuple[float, int]:
         """min over ``cands`` of d(i, ·) and its lowest argmin, exactly.
 
-        With ``stop_below``, returns as soon as a value < ``limit`` is found (the
+        d(i, j) is ``pair_fn(x_i, x_j)`` with ``query_first``, else ``pair_fn(x_j, x_i)`` (the same
+        for a symmetric pair function). With ``stop_below``, returns as soon as a value < ``limit`` is found (the
         value then only certifies min < limit), and returns (inf, -1) when
         min > limit. Ties are found: every candidate whose bound is <= the best is examined.
         """
@@ -199,7 +220,7 @@ class EMDNearestNeighbours:
         order = np.argsort(lb, kind="stable")
         best, best_j = np.inf, -1
         for j in cands:  # pairs solved by earlier queries give a tight starting best for free
-            v = self.exact.get((i, int(j)) if i < j else (int(j), i))
+            v = self.exact.get(self.key(i, int(j), query_first))
             if v is not None and (v < best or (v == best and j < best_j)):
                 best, best_j = v, int(j)
         heap: list[tuple[float, int]] = []
@@ -217,7 +238,7 @@ class EMDNearestNeighbours:
                 j = int(cands[order[p]])
                 b = float(nc)
                 p += 1
-                key = (i, j) if i < j else (j, i)
+                key = self.key(i, j, query_first)
                 if key in self.exact:
                     v = self.exact[key]
                 else:
@@ -225,7 +246,7 @@ class EMDNearestNeighbours:
                     continue
             else:
                 b, j = heapq.heappop(heap)
-                v = self.solve(i, j, b)
+                v = self.solve(i, j, b, query_first)
             if v < best or (v == best and j < best_j):
                 best, best_j = v, j
             if stop_below and best < limit:
@@ -235,44 +256,73 @@ class EMDNearestNeighbours:
         return best, best_j
 
 
-def emd_set_minima(s: np.ndarray, r: np.ndarray, pair_fn, *, with_1nna: bool = True
-                   ) -> tuple[dict, EMDSearchStats]:
+def _check_order(order: str) -> None:
+    if order not in EMD_ORDERS:
+        raise ValueError(f"emd_order must be one of {', '.join(EMD_ORDERS)}, got {order!r}")
+
+
+def emd_set_minima(s: np.ndarray, r: np.ndarray, pair_fn, *, with_1nna: bool = True, order: str = "pointflow",
+                   symmetric: bool | None = None) -> tuple[dict, EMDSearchStats]:
     """Nearest-neighbour quantities under EMD for MMD / COV / 1-NNA, by pruned search.
+
+    s : (|S|, N, 3) float64, r : (|R|, N, 3) float64
+    order : argument order of ``pair_fn`` (module docstring); symmetric : the pair function is
+        symmetric (default: only for ``"sample_ref_triangle"``, which evaluates one order of every pair)
 
     Returns ({"sr_row_min" (|S|,), "nearest_ref" (|S|,) int64, "rs_min" (|R|,),
     "ss_min" (|S|,), "rr_min" (|R|,)}, stats). ``ss_min``/``rr_min`` only decide 1-NNA:
     a value below the other set's minimum is not necessarily the own-set minimum.
     """
+    _check_order(order)
+    if symmetric is None:
+        symmetric = order == "sample_ref_triangle"
     t0 = time.perf_counter()
     ns, nr = len(s), len(r)
-    nn = EMDNearestNeighbours(np.concatenate([s, r]), pair_fn)
+    nn = EMDNearestNeighbours(np.concatenate([s, r]), pair_fn, symmetric=symmetric)
+    # pointflow: every cross pair is match(ref, sample); own-set pairs are match(other, query)
+    pf = order == "pointflow"
     s_idx = np.arange(ns)
     r_idx = np.arange(ns, ns + nr)
     sr_row_min = np.empty(ns)
     nearest = np.empty(ns, dtype=np.int64)
     for i in range(ns):
-        sr_row_min[i], j = nn.search(i, r_idx)
+        sr_row_min[i], j = nn.search(i, r_idx, query_first=not pf)
         nearest[i] = j - ns
-    rs_min = np.array([nn.search(int(j), s_idx)[0] for j in r_idx])
+    rs_min = np.array([nn.search(int(j), s_idx, query_first=True)[0] for j in r_idx])
     out = {"sr_row_min": sr_row_min, "nearest_ref": nearest, "rs_min": rs_min}
     total = ns * nr
     if with_1nna:
-        out["ss_min"] = np.array([nn.search(i, np.delete(s_idx, i), sr_row_min[i], True)[0] for i in range(ns)])
-        out["rr_min"] = np.array([nn.search(int(j), np.delete(r_idx, k), rs_min[k], True)[0]
+        out["ss_min"] = np.array([nn.search(i, np.delete(s_idx, i), sr_row_min[i], True, query_first=not pf)[0]
+                                  for i in range(ns)])
+        out["rr_min"] = np.array([nn.search(int(j), np.delete(r_idx, k), rs_min[k], True, query_first=not pf)[0]
                                   for k, j in enumerate(r_idx)])
-        total += ns * (ns - 1) // 2 + nr * (nr - 1) // 2
+        total += (ns * (ns - 1) + nr * (nr - 1)) // (2 if symmetric else 1)
     stats = EMDSearchStats(total, len(nn.exact), len(nn.mid), time.perf_counter() - t0)
     return out, stats
 
 
-def emd_full_matrices(s: np.ndarray, r: np.ndarray, pair_fn, *, with_1nna: bool = True) -> dict:
-    """Brute-force EMD matrices {"sr", "ss", "rr"} (the reference the pruned search must equal)."""
-    def mat(a, b, sym):
+def emd_full_matrices(s: np.ndarray, r: np.ndarray, pair_fn, *, with_1nna: bool = True, order: str = "pointflow",
+                      symmetric: bool | None = None) -> dict:
+    """Brute-force EMD matrices {"sr", "ss", "rr"} (the reference the pruned search must equal).
+
+    Oriented for :mod:`gem3d_bench.metrics.sets` (rows are the queries: samples in ``sr``; a row's
+    minimum is that point's nearest neighbour). ``"pointflow"``: ``sr[i, j] = match(r_j, s_i)``,
+    ``ss[q, p] = match(s_p, s_q)`` for every p != q; ``"sample_ref_triangle"`` (or ``symmetric``):
+    ``sr[i, j] = match(s_i, r_j)``, the self matrices one triangle mirrored.
+    """
+    _check_order(order)
+    if symmetric is None:
+        symmetric = order == "sample_ref_triangle"
+    pf = order == "pointflow"
+
+    def mat(a, b, own):
         m = np.zeros((len(a), len(b)))
         for i in range(len(a)):
-            for j in range(i + 1 if sym else 0, len(b)):
-                m[i, j] = pair_fn(a[i], b[j])
-                if sym:
+            for j in range(len(b)):
+                if own and (j == i or (symmetric and j < i)):
+                    continue
+                m[i, j] = pair_fn(b[j], a[i]) if pf and not symmetric else pair_fn(a[i], b[j])
+                if own and symmetric:
                     m[j, i] = m[i, j]
         return m
 
@@ -293,10 +343,13 @@ class GenPointResult:
 
 def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "pointflow",
                                       emd: str | None = "approx", with_1nna: bool = True,
-                                      emd_search: str = "pruned", device=None) -> GenPointResult:
+                                      emd_search: str = "pruned", device=None, emd_order: str = "pointflow"
+                                      ) -> GenPointResult:
     """As :func:`generative_point_metrics`, plus details (1-NNA sides, EMD search stats, timing, backends).
 
     device : torch device for the Chamfer matrices (None: CPU kernels); EMD always runs on the CPU
+    emd_order : "pointflow" (default: PointFlow's argument order and full self matrices) or
+        "sample_ref_triangle" (the earlier variant); see the module docstring
     """
     s = _check_clouds("samples", samples)
     r = _check_clouds("refs", refs)
@@ -306,6 +359,7 @@ def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "p
         raise ValueError(f"emd must be 'exact', 'approx' or None, got {emd!r}")
     if emd_search not in ("pruned", "brute"):
         raise ValueError(f"emd_search must be 'pruned' or 'brute', got {emd_search!r}")
+    _check_order(emd_order)
     if emd is not None and s.shape[1] != r.shape[1]:
         raise ValueError(f"EMD needs equal point counts: samples have {s.shape[1]} points per cloud, "
                          f"refs have {r.shape[1]}; resample both to one count or use emd=None")
@@ -327,19 +381,22 @@ def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "p
     if emd is not None:
         t0 = time.perf_counter()
         pair_fn, backend = emd_pair_function(emd)
-        info = {"method": emd, "backend": backend, "search": emd_search}
+        # the exact W1 is symmetric: one solve per pair whatever the order
+        sym = emd == "exact" or emd_order == "sample_ref_triangle"
+        info = {"method": emd, "backend": backend, "search": emd_search, "order": emd_order}
         mins = None
         if emd_search == "pruned":
             try:
-                mins, stats = emd_set_minima(s, r, pair_fn, with_1nna=with_1nna)
+                mins, stats = emd_set_minima(s, r, pair_fn, with_1nna=with_1nna, order=emd_order, symmetric=sym)
                 info.update(stats.as_dict())
             except _BoundsViolated as e:
                 warnings.warn(f"EMD ({emd}) values violate W1 lower bounds ({e}); computing full matrices",
                               RuntimeWarning, stacklevel=2)
                 info["search"] = "brute (bounds violated)"
         if mins is None:
-            m = emd_full_matrices(s, r, pair_fn, with_1nna=with_1nna)
-            npairs = m["sr"].size + (len(s) * (len(s) - 1) // 2 + len(r) * (len(r) - 1) // 2 if with_1nna else 0)
+            m = emd_full_matrices(s, r, pair_fn, with_1nna=with_1nna, order=emd_order, symmetric=sym)
+            own = len(s) * (len(s) - 1) + len(r) * (len(r) - 1)
+            npairs = m["sr"].size + ((own // 2 if sym else own) if with_1nna else 0)
             info.update({"pairs_total": npairs, "pairs_solved": npairs, "fraction_solved": 1.0})
             metrics["mmd_emd"] = mmd(m["sr"])
             metrics["cov_emd"] = coverage(m["sr"])
@@ -359,13 +416,14 @@ def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "p
 
 
 def generative_point_metrics(samples, refs, *, chamfer: str | None = "pointflow", emd: str | None = "approx",
-                             with_1nna: bool = True, device=None) -> dict[str, float]:
+                             with_1nna: bool = True, device=None, emd_order: str = "pointflow") -> dict[str, float]:
     """MMD, COV and 1-NNA of generated clouds against references, under Chamfer and EMD.
 
     samples : (|S|, N, 3) float, refs : (|R|, M, 3) float, |S|, |R| >= 2 (M == N for EMD)
     chamfer : Chamfer convention ("pointflow", "onet_l1", "3ds2vs") or None to skip
     emd : "approx" (Fan et al. matcher), "exact" (optimal bijection) or None to skip
     device : torch device for the Chamfer matrices (None: CPU kernels)
+    emd_order : "pointflow" (PointFlow's argument order, full self matrices) or "sample_ref_triangle"
 
     Returns {"mmd_cd", "cov_cd", "1nna_cd", "mmd_emd", "cov_emd", "1nna_emd"} (floats; the
     1-NNA entries only with ``with_1nna``). MMD is the mean over references of the
@@ -373,9 +431,9 @@ def generative_point_metrics(samples, refs, *, chamfer: str | None = "pointflow"
     nearest; 1-NNA the leave-one-out 1-NN accuracy (ideal 0.5).
     """
     return generative_point_metrics_detailed(samples, refs, chamfer=chamfer, emd=emd,
-                                             with_1nna=with_1nna, device=device).metrics
+                                             with_1nna=with_1nna, device=device, emd_order=emd_order).metrics
 
 
-__all__ = ["CHAMFER_CONVENTIONS", "EMDNearestNeighbours", "EMDSearchStats", "GenPointResult",
+__all__ = ["CHAMFER_CONVENTIONS", "EMD_ORDERS", "EMDNearestNeighbours", "EMDSearchStats", "GenPointResult",
            "chamfer_matrix", "chamfer_self_matrix", "emd_full_matrices", "emd_set_minima",
            "generative_point_metrics", "generative_point_metrics_detailed", "nearest_reference"]

@@ -9,8 +9,10 @@ whose answer equals the full matrices'. Here every tile is one Ray task (one CPU
   so the entries are the local matrix's bit for bit whatever the tiling;
 * S x S and R x R: the local upper-triangle blocks, assembled with the same writes (block, then
   its transpose), so even the float rounding of CD(x, y) vs CD(y, x) matches;
-* EMD: the full matrices, each pair by the local pair function (``emd_pair_function``), the upper
-  triangle of the self matrices mirrored as locally (a cluster has the CPUs a pruned search saves).
+* EMD: the full matrices, each pair by the local pair function (``emd_pair_function``) in the local
+  argument order (``emd_order``, :mod:`gem3d_bench.metrics.generative`): by default ``match(ref, sample)``
+  and both orders of every self pair (one upper-triangle task computes both); for the exact EMD or
+  ``"sample_ref_triangle"`` one order, mirrored (a cluster has the CPUs a pruned search saves).
 
 MMD / COV / 1-NNA are then computed from the matrices by :mod:`gem3d_bench.metrics.sets` — the
 same functions as locally. The clouds are put into the object store once; tasks take references.
@@ -21,7 +23,7 @@ import time
 
 import numpy as np
 
-from ..metrics.generative import chamfer_self_matrix, emd_pair_function
+from ..metrics.generative import EMD_ORDERS, chamfer_self_matrix, emd_pair_function
 from ..metrics.pairwise import pairwise_chamfer, tile_ranges, upper_block_ranges
 from ..metrics.sets import coverage, mmd, one_nna
 
@@ -33,14 +35,25 @@ def _chamfer_tile(a: np.ndarray, b: np.ndarray, ia: tuple, ib: tuple, convention
     return pairwise_chamfer(a[ia[0]:ia[1]], b[ib[0]:ib[1]], convention=convention, n_threads=1)
 
 
-def _emd_tile(a: np.ndarray, b: np.ndarray, ia: tuple, ib: tuple, method: str, upper: bool) -> np.ndarray:
-    """EMD of a tile's pairs; ``upper``: a self block, only pairs above the diagonal (the rest stay 0)."""
+def _emd_tile(a: np.ndarray, b: np.ndarray, ia: tuple, ib: tuple, method: str, upper: bool,
+              swap: bool = False) -> np.ndarray:
+    """EMD of a tile's pairs: ``(h, w)`` of ``match(a_i, b_j)`` (``match(b_j, a_i)`` with ``swap``).
+
+    ``upper``: a self block, only pairs above the diagonal (the rest stay 0); with ``swap`` too it
+    returns ``(2, h, w)``: both orders, ``[0]`` = match(a_i, b_j), ``[1]`` = match(b_j, a_i).
+    """
     pair_fn, _ = emd_pair_function(method)
-    out = np.zeros((ia[1] - ia[0], ib[1] - ib[0]))
+    h, w = ia[1] - ia[0], ib[1] - ib[0]
+    out = np.zeros((2, h, w) if upper and swap else (h, w))
     for i in range(ia[0], ia[1]):
         for j in range(ib[0], ib[1]):
-            if not upper or j > i:
-                out[i - ia[0], j - ib[0]] = pair_fn(a[i], b[j])
+            if upper and j <= i:
+                continue
+            if upper and swap:
+                out[0, i - ia[0], j - ib[0]] = pair_fn(a[i], b[j])
+                out[1, i - ia[0], j - ib[0]] = pair_fn(b[j], a[i])
+            else:
+                out[i - ia[0], j - ib[0]] = pair_fn(b[j], a[i]) if swap else pair_fn(a[i], b[j])
     return out
 
 
@@ -80,30 +93,37 @@ def _chamfer_self(t: _Tiles, x_ref, n, convention, out):
         t.add(t.chamfer.remote(x_ref, x_ref, (i0, i1), (j0, j1), convention), write)
 
 
-def _emd_rect(t: _Tiles, a_ref, b_ref, na, nb, method, out, tile):
+def _emd_rect(t: _Tiles, a_ref, b_ref, na, nb, method, out, tile, swap=False):
     for a0, a1, b0, b1 in tile_ranges(na, nb, tile):
         def write(m, a0=a0, a1=a1, b0=b0, b1=b1):
             out[a0:a1, b0:b1] = m
-        t.add(t.emd.remote(a_ref, b_ref, (a0, a1), (b0, b1), method, False), write)
+        t.add(t.emd.remote(a_ref, b_ref, (a0, a1), (b0, b1), method, False, swap), write)
 
 
-def _emd_self(t: _Tiles, x_ref, n, method, out):
+def _emd_self(t: _Tiles, x_ref, n, method, out, both=False):
+    """Self matrix: one order mirrored, or (``both``) out[q, p] = match(x_p, x_q) as the local search."""
     for i0, i1, j0, j1 in upper_block_ranges(n, SELF_BLOCK):
         def write(m, i0=i0, i1=i1, j0=j0, j1=j1):
-            rows, cols = np.nonzero(np.triu(np.ones(m.shape, dtype=bool), k=1 + i0 - j0))
-            out[i0 + rows, j0 + cols] = m[rows, cols]
-            out[j0 + cols, i0 + rows] = m[rows, cols]
-        t.add(t.emd.remote(x_ref, x_ref, (i0, i1), (j0, j1), method, True), write)
+            rows, cols = np.nonzero(np.triu(np.ones(m.shape[-2:], dtype=bool), k=1 + i0 - j0))
+            if both:  # pair (i, j), i < j: match(x_i, x_j) is j's distance to i, match(x_j, x_i) i's to j
+                out[j0 + cols, i0 + rows] = m[0, rows, cols]
+                out[i0 + rows, j0 + cols] = m[1, rows, cols]
+            else:
+                out[i0 + rows, j0 + cols] = m[rows, cols]
+                out[j0 + cols, i0 + rows] = m[rows, cols]
+        t.add(t.emd.remote(x_ref, x_ref, (i0, i1), (j0, j1), method, True, both), write)
 
 
 def ray_generative_point_metrics(s: np.ndarray, r: np.ndarray, *, chamfer: str | None, emd: str | None,
-                                 with_1nna: bool, address: str | None = None, tile: int = TILE):
+                                 with_1nna: bool, address: str | None = None, tile: int = TILE,
+                                 emd_order: str = "pointflow"):
     """As ``generative_point_metrics_detailed`` (same metric names and values) with the matrices on Ray.
 
     s : (|S|, N, 3) float64 samples, r : (|R|, N, 3) float64 references (validated by the caller)
     chamfer : convention or None; emd : "approx" / "exact" / None
     address : Ray cluster (None: RAY_ADDRESS, else a local cluster for this call)
     tile : S x R clouds per tile side (any value gives the same matrices)
+    emd_order : "pointflow" or "sample_ref_triangle", as locally
 
     Returns a GenPointResult.
     """
@@ -144,17 +164,22 @@ def ray_generative_point_metrics(s: np.ndarray, r: np.ndarray, *, chamfer: str |
         if emd is not None:
             t0 = time.perf_counter()
             start = tiles.count
+            if emd_order not in EMD_ORDERS:
+                raise ValueError(f"emd_order must be one of {', '.join(EMD_ORDERS)}, got {emd_order!r}")
+            both = emd != "exact" and emd_order == "pointflow"  # the exact W1 is symmetric
             e_sr = np.empty((ns, nr))
-            _emd_rect(tiles, s_ref, r_ref, ns, nr, emd, e_sr, tile)
+            _emd_rect(tiles, s_ref, r_ref, ns, nr, emd, e_sr, tile, swap=both)
             if with_1nna:
                 e_ss, e_rr = np.zeros((ns, ns)), np.zeros((nr, nr))
-                _emd_self(tiles, s_ref, ns, emd, e_ss)
-                _emd_self(tiles, r_ref, nr, emd, e_rr)
+                _emd_self(tiles, s_ref, ns, emd, e_ss, both)
+                _emd_self(tiles, r_ref, nr, emd, e_rr, both)
             n_tasks = tiles.count - start
             tiles.collect()
-            npairs = ns * nr + (ns * (ns - 1) // 2 + nr * (nr - 1) // 2 if with_1nna else 0)
+            own = ns * (ns - 1) + nr * (nr - 1)
+            npairs = ns * nr + ((own if both else own // 2) if with_1nna else 0)
             _, backend = emd_pair_function(emd)
             details["emd"] = {"method": emd, "backend": backend, "search": "full matrices (ray tiles)",
+                              "order": emd_order,
                               "pairs_total": npairs, "pairs_solved": npairs, "fraction_solved": 1.0,
                               "ray_tasks": n_tasks}
             metrics["mmd_emd"] = mmd(e_sr)
