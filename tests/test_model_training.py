@@ -201,6 +201,8 @@ def test_grad_accumulation_ema_and_device_options(model_dataset, tmp_path):
     key = "decoder.fc.l1.weight"
     assert not torch.equal(ema[key], live[key])  # EMA lags the live weights
     assert torch.equal(final[key], ema[key])  # the final weights are the EMA weights
+    state = json.loads((ck_dir / "state.json").read_text())  # seeds, config and versions with every checkpoint
+    assert state["config"]["kind"] == "autoencoder" and state["seed"] == 0 and "torch" in state["versions"]
     with pytest.raises(UserError, match="bf16 needs a CUDA device"):
         train("autoencoder", model_dataset, tmp_path / "bf", config="tiny", overrides=sets + ["train.precision=bf16"],
               device="cpu")

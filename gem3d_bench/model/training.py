@@ -410,7 +410,8 @@ def train(kind: str, data, out, *, config="paper", overrides=(), autoencoder=Non
             last_t, last_step = now, done
         if dist.main and (done % tr.checkpoint_every == 0 or done == end):
             ck.save_checkpoint(out, done, model=model, optimizers=opts, ema=ema, keep=tr.keep_checkpoints,
-                               state={"epoch": epoch, "config_hash": spec.hash(), "versions": _versions()})
+                               state={"epoch": epoch, "config_hash": spec.hash(), "versions": _versions(),
+                                      "seed": tr.seed, "config": run_cfg})
         if dist.world_size > 1 and (done % tr.checkpoint_every == 0 or done == end):
             import torch.distributed as tdist
 
