@@ -64,7 +64,7 @@ def test_tiny_autoencoder_learns_and_beats_constant_radius(ae_run, model_dataset
 
         base = mesh_envelope(lambda i, dirs: torch.full((len(i),), r0), medial, resolution=64)
         const.append(float(chamfer_distance(sample_surface(base, 4000, rng)[0], gt_pts, convention="onet_l1")))
-    # Measured on this set: 0.65-0.74 after 300 steps (0.66 after 600). Issue #9 aims at <= 0.5; the tiny
+    # Measured on this set: 0.65 after 300 steps (0.66 after 600 in a simpler loop). Issue #9 aims at <= 0.5; the tiny
     # model does not reach it in 300 CPU steps (see the closing note), so this guards the level it does reach.
     assert np.mean(ours) <= 0.8 * np.mean(const), (ours, const)
 
