@@ -110,8 +110,11 @@ def test_rich_markup_in_names_is_printed_as_text(tmp_path):
     pred = tmp_path / "pred[/x]"
     pred.mkdir(parents=True)
     trimesh.creation.box(extents=(1.1, 1, 0.5)).export(pred / "[bold]__n.ply")  # matches no shape
-    r = run("score", "recon", "--pred", pred, "--ref", out, "--out", tmp_path / "r.csv", "--json",
-            "--points", "256", "--iou-resolution", "16", "--emd", "none")
+    args = ["score", "recon", "--pred", pred, "--ref", out, "--out", tmp_path / "r.csv", "--json",
+            "--points", "256", "--iou-resolution", "16", "--emd", "none"]
+    r = run(*args)  # nothing matches: below --min-coverage, one error line naming the file as text
+    assert r.returncode == 2 and "unmatched files: [bold]__n.ply" in r.stderr, r.stderr[-2000:]
+    r = run(*args, "--min-coverage", "0")
     assert "MarkupError" not in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
     import json
 

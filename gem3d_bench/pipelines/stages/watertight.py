@@ -16,7 +16,8 @@ offset surface lies up to ``offset`` (a quarter or half voxel, 1/1024 or 1/512 a
 outside the input, and normalised inputs touch the frame, so without the clamp the mesh, and every
 point sampled from it or found on it, stuck out of the frame by that much (on chairs along the height
 axis). The clamp flattens only that sliver, where the surface is a cap over the frame's face; it keeps
-the connectivity (genus, closedness) and moves no vertex by more than the offset; shrinking the
+the connectivity (genus, closedness) and moves a vertex only by how far it stuck out (the offset, or
+a little more where decimation placed it); shrinking the
 normalisation instead would change every shape's scale by a shape-dependent amount.
 
 Genus and component count are those of :func:`gem3d_bench.geometry.topology.mesh_topology`
