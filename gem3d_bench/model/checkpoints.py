@@ -23,17 +23,17 @@ from pathlib import Path
 import torch
 
 from ..errors import UserError
+from ..store.writer import atomic_file
 
 CHECKPOINT_FORMAT = 1
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    with atomic_file(Path(path)) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
 
 
 def atomic_write_json(path: Path, obj) -> None:
@@ -70,8 +70,8 @@ def unwrap(model: torch.nn.Module) -> torch.nn.Module:
 
 
 def model_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
-    """Parameters and persistent buffers of ``model`` (unwrapped), with shared tensors de-duplicated."""
-    return {k: v for k, v in unwrap(model).state_dict().items()}
+    """Parameters and persistent buffers of ``model`` (unwrapped from DDP)."""
+    return dict(unwrap(model).state_dict())
 
 
 # -- optimiser state ------------------------------------------------------------------------------

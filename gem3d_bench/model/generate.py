@@ -18,7 +18,6 @@ Meshes are in the dataset's frame (GEM3D's [−0.5, 0.5]³).
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -28,6 +27,7 @@ import torch
 
 from ..errors import UserError
 from ..pipelines.stage import derive_seed
+from ..store.writer import atomic_file
 from . import checkpoints as ck
 from .diffusion import EDMSettings, heun_sample
 
@@ -58,17 +58,13 @@ def decode_mesh(decoder, medial: torch.Tensor, latents: torch.Tensor, *, resolut
 
 
 def _export(mesh, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    mesh.export(tmp, file_type=path.suffix.lstrip("."))
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        mesh.export(tmp, file_type=path.suffix.lstrip("."))
 
 
 def _save_npy(arr: np.ndarray, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npy")
-    np.save(tmp, arr)
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:  # a file object: np.save adds no suffix
+        np.save(f, arr)
 
 
 def _resolve_category(name: str, vocabulary: list[str]) -> tuple[int, str, str]:

@@ -16,6 +16,7 @@ import torch
 
 from ..errors import UserError
 from .autoencoder import ray_l1_loss, ray_pair_loss
+from .checkpoints import unwrap
 from .diffusion import EDMSettings, edm_loss
 
 
@@ -174,7 +175,7 @@ class LatentTask:
 
     def loss(self, model, batch, step, generator):
         z, b = self.encode(batch)
-        vae = model.module.latent_encoder if hasattr(model, "module") else model.latent_encoder
+        vae = unwrap(model).latent_encoder
         if step < self.data.vae_steps:
             loss = vae.loss(z, generator)
             return loss, {"vae": float(loss.detach())}, "vae"

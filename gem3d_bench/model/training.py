@@ -32,6 +32,7 @@ import torch
 from ..errors import UserError
 from ..pipelines.config import _coerce, set_by_path
 from ..pipelines.stage import derive_seed
+from ..store.writer import atomic_file
 from . import checkpoints as ck
 from .tasks import DATA_CLASSES, TASKS, data_to_dict
 
@@ -449,13 +450,12 @@ def _truncate_log(path: Path, step: int) -> None:
     if not path.is_file():
         return
     keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(ln + "\n" for ln in keep))
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        tmp.write_text("".join(ln + "\n" for ln in keep))
 
 
 def _latent_width(net: dict):
-    for key in ("latent_dim", "width", "dim"):
+    for key in ("latent_dim", "width"):  # the latent network's, else the autoencoder's
         if key in net:
             return int(net[key])
     return None
