@@ -53,8 +53,11 @@ def test_fid_warns_rank_deficient():
 def test_kid_full_subsets_equal_direct_estimator():
     rng = np.random.default_rng(4)
     x, y = rng.normal(size=(12, 5)), rng.normal(size=(10, 5)) + 0.3
-    r = kid(x, y, subsets=3, subset_size=1000, seed=0)
-    assert r.subset_size == 10 and r.subsets == 3
+    with pytest.warns(RuntimeWarning, match="KID subset size 1000 requested but the sets have 12 and 10 rows: "
+                                            "used subsets of 10"):
+        r = kid(x, y, subsets=3, subset_size=1000, seed=0)
+    assert r.subset_size == 10 and r.subsets == 3 and r.subset_size_requested == 1000
+    assert r.note == "KID subset size 1000 requested but the sets have 12 and 10 rows: used subsets of 10"
     # subsets of size 10 from y are y itself (order does not matter); x differs per subset
     g = np.random.default_rng(0)
     vals = []
@@ -88,3 +91,17 @@ def test_bad_features(fn):
         fn(a[:1], a)
     with pytest.raises(ValueError, match="2-D feature array"):
         fn(np.zeros(5), a)
+
+
+def test_kid_strict_refuses_small_sets_and_full_size_sets_are_silent():
+    import warnings
+
+    rng = np.random.default_rng(6)
+    x, y = rng.normal(size=(12, 5)), rng.normal(size=(10, 5))
+    with pytest.raises(ValueError, match=r"KID subset_size 11 is larger than the sets \(a has 12 rows, b has 10; "
+                                         r"at most 10 is possible\)"):
+        kid(x, y, subsets=2, subset_size=11, strict=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # subset size <= both sets: nothing to warn about
+        r = kid(x, y, subsets=2, subset_size=10, strict=True)
+    assert r.subset_size == r.subset_size_requested == 10 and r.note is None

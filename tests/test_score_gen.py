@@ -202,9 +202,11 @@ def test_numbers_equal_the_metrics_package_on_the_same_arrays(fake):
     with pytest.warns(RuntimeWarning, match="rank-deficient"):  # 4 and 3 clouds: reported, not hidden
         f = fid(fs, fr)
     assert got["fid"] == pytest.approx(f, rel=1e-9, abs=1e-12)
-    k = kid(fs, fr, subsets=5, subset_size=1000, seed=0)
+    with pytest.warns(RuntimeWarning, match="used subsets of 3"):  # 4 and 3 clouds
+        k = kid(fs, fr, subsets=5, subset_size=1000, seed=0)
     assert got["kid"] == pytest.approx(k.mean, rel=1e-9, abs=1e-15) and got["kid_std"] == pytest.approx(k.std, abs=1e-15)
-    p = prd(fs, fr, seed=0)
+    with pytest.warns(RuntimeWarning, match="unequal size: 4 samples and 3 references"):
+        p = prd(fs, fr, seed=0)
     assert (got["prd_precision"], got["prd_recall"]) == pytest.approx((p.precision, p.recall))
     ipr = improved_precision_recall(fs, fr, k=min(3, len(fs) - 1, len(fr) - 1))
     assert (got["ipr_precision"], got["ipr_recall"]) == pytest.approx((ipr.precision, ipr.recall))
@@ -264,3 +266,80 @@ def test_device_option(fake):
     for k in ("mmd_cd", "cov_cd", "1nna_cd"):
         assert res["categories"]["table"]["metrics"][k] == pytest.approx(base["categories"]["table"]["metrics"][k],
                                                                           rel=1e-9)
+
+
+def test_feature_metric_details_record_sizes_clustering_and_warnings(fake):
+    """4 chair samples against 3 references: KID shrinks its subsets and PRD sees unequal sets (issue #12)."""
+    import sklearn
+
+    ds, samples = fake
+    res = score_generation(cfg(samples, ["chair"], emd="none")[0], dataset=ds)
+    det = res["categories"]["chair"]["details"]
+    assert det["kid_subset_size"] == 3 and det["kid_subset_size_requested"] == 1000
+    assert det["kid_note"] == "KID subset size 1000 requested but the sets have 4 and 3 rows: used subsets of 3"
+    assert det["prd_clustering"] == ("sklearn.cluster.MiniBatchKMeans(n_clusters=7, n_init=10, batch_size=1024), "
+                                     f"scikit-learn {sklearn.__version__}")  # 20 clusters capped at 4 + 3 rows
+    assert det["prd_note"].startswith("PRD on sets of unequal size: 4 samples and 3 references")
+    assert f"chair: {det['kid_note']}" in res["warnings"] and f"chair: {det['prd_note']}" in res["warnings"]
+    assert res["versions"]["scikit_learn"] == sklearn.__version__
+    assert res["config"]["kid_subset_size"] == 1000 and res["config"]["samples"] == str(samples)
+    with pytest.raises(UserError, match=r"--kid-strict: KID subset_size 1000 is larger than the sets \(a has 4 rows, "
+                                        r"b has 3; at most 3 is possible\)"):
+        score_generation(cfg(samples, ["chair"], emd="none", kid_strict=True)[0], dataset=ds)
+    with pytest.raises(UserError, match="--prd-enforce-balance: PRD with enforce_balance=True needs sets of equal "
+                                        "size, got 4 samples and 3 references"):
+        score_generation(cfg(samples, ["chair"], emd="none", kid_subset_size=3, prd_enforce_balance=True)[0],
+                         dataset=ds)
+
+
+def test_emd_order_reaches_the_metrics_and_the_saved_config(fake):
+    from gem3d_bench.metrics.generative import EMD_ORDERS, generative_point_metrics_detailed
+    from gem3d_bench.scoring.config import EMD_ORDER_CHOICES
+    from gem3d_bench.scoring.gen import load_sample, normalize_clouds
+
+    assert EMD_ORDER_CHOICES == EMD_ORDERS  # the CLI offers exactly what the metrics accept
+    ds, samples = fake
+    files = sorted(samples.glob("04379243-*"))
+    S = normalize_clouds(np.stack([load_sample(p, N, 3000, 0) for p in files]), "unit_cube")
+    R = ds.df[(ds.df["category"] == "table") & (ds.df["split"] == "test")]["surface_points"]
+    R = normalize_clouds(np.stack([np.asarray(r, np.float64) for r in R]), "unit_cube")
+    got = {}
+    for order in EMD_ORDERS:
+        res = score_generation(cfg(samples, ["table"], emd="approx", emd_order=order)[0], dataset=ds)
+        assert res["conventions"]["emd_order"] == order and res["config"]["emd_order"] == order
+        table = res["categories"]["table"]
+        assert table["details"]["emd"]["order"] == order
+        want = generative_point_metrics_detailed(S, R, chamfer=None, emd="approx", emd_order=order).metrics
+        for k, v in want.items():
+            assert table["metrics"][k] == pytest.approx(v, rel=1e-12, abs=1e-15), (order, k)
+        got[order] = table["metrics"]["mmd_emd"]
+    assert got["pointflow"] != got["sample_ref_triangle"]  # the matcher is not symmetric: the order shows
+    with pytest.raises(UserError, match="--emd-order must be one of pointflow, sample_ref_triangle, got 'ref_sample'"):
+        score_generation(cfg(samples, ["table"], emd_order="ref_sample")[0], dataset=ds)
+
+
+def test_cli_passes_emd_order_and_size_policies(tmp_path, monkeypatch, capsys):
+    import gem3d_bench.scoring.gen as gen_module
+    from gem3d_bench.cli import main
+
+    seen = {}
+
+    def fake_score(c, **kw):
+        c.validate()
+        seen["cfg"] = c
+        return {"categories": {}, "config": c.as_dict()}
+
+    base = ["score", "gen", "--samples", str(tmp_path), "--ref", str(tmp_path), "--category", "chair"]
+    monkeypatch.setattr(gen_module, "score_generation", fake_score)
+    assert main(base + ["--emd-order", "sample_ref_triangle", "--kid-subset-size", "50", "--kid-strict",
+                        "--prd-enforce-balance", "--json"]) == 0
+    c = seen["cfg"]
+    assert (c.emd_order, c.kid_subset_size, c.kid_strict, c.prd_enforce_balance) == ("sample_ref_triangle", 50,
+                                                                                       True, True)
+    assert json.loads(capsys.readouterr().out)["config"]["emd_order"] == "sample_ref_triangle"
+    assert main(base) == 0
+    assert (seen["cfg"].emd_order, seen["cfg"].kid_strict, seen["cfg"].prd_enforce_balance) == ("pointflow", False,
+                                                                                                 False)
+    monkeypatch.undo()  # the real command validates before opening --ref
+    assert main(base + ["--emd-order", "ref_sample"]) == 2
+    assert "--emd-order must be one of pointflow, sample_ref_triangle, got 'ref_sample'" in capsys.readouterr().err

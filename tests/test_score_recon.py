@@ -447,3 +447,36 @@ def test_config_checks_name_the_option(tmp_path):
         assert str(e.value) == msg
     cfg = ReconConfig(pred=str(tmp_path), ref="x", eval_frame="unit_cube")
     assert cfg.threshold == pytest.approx(0.01)  # the paper's 0.02 in [-1, 1]^3 is 0.01 in [-0.5, 0.5]^3
+
+
+def test_metadata_says_precision_and_recall_are_swapped_in_3ds2vs(tmp_path):
+    """A half-covering prediction: precision (predicted points near the reference) is ~1, recall ~0.5; the
+    metadata states which is which, under the column names actually written (issue #12 item 12)."""
+    from gem3d_bench.metrics.fscore import NAMING_NOTE
+    from gem3d_bench.scoring.predictions import Prediction
+    from gem3d_bench.scoring.recon_metrics import score_pair
+    from gem3d_bench.scoring.results import metadata, write_results
+
+    from gem3d_bench.geometry.sampling import sample_surface
+
+    ref_mesh = trimesh.creation.box((1.0, 1.0, 1.0))
+    pts, _, _ = sample_surface(ref_mesh, 100_000, np.random.default_rng(1))
+    # 50k reference samples on area 6: a predicted point's nearest one is farther than 0.02 with p ~ 3e-5
+    cfg = ReconConfig(pred=str(tmp_path), ref="x", points=50_000, iou_resolution=32)
+    ref = Prediction(vertices=np.asarray(ref_mesh.vertices, float), faces=np.asarray(ref_mesh.faces))
+    pred = Prediction(points=pts[pts[:, 0] >= 0])  # points on the x >= 0 half of the box surface only
+    m, _ = score_pair(ref, pred, cfg, np.random.default_rng(0))
+    # recall: the covered half (area 3 of 6) plus the 0.02-wide strips of the 4 side faces just past x = 0
+    assert m["precision"] > 0.999 and m["recall"] == pytest.approx(0.5 + 4 * 0.02 / 6, abs=0.01)
+    for c, t in [(cfg, None), (ReconConfig(pred=str(tmp_path), ref="x", fscore_threshold=0.05), 0.05)]:
+        meta = metadata(c, {"method": "m", "counts": {"ok": 1}})
+        assert meta["naming_note"] == NAMING_NOTE
+        assert "3DShape2VecSet" in NAMING_NOTE and "other way round" in NAMING_NOTE
+        sfx = "" if t is None else f"@{t:g}"
+        assert set(meta["columns"]) == {"precision" + sfx, "recall" + sfx, "fscore" + sfx}
+        assert "predicted points" in meta["columns"]["precision" + sfx]
+        assert "calls this 'recall'" in meta["columns"]["precision" + sfx]
+        assert "calls this 'precision'" in meta["columns"]["recall" + sfx]
+    out = write_results(pd.DataFrame({"shape_id": ["a"], "precision": [1.0]}), tmp_path / "r.parquet", meta)
+    written = json.loads(pq.read_table(out).schema.metadata[b"gem3d_bench.meta"])
+    assert written["naming_note"] == NAMING_NOTE and "precision@0.05" in written["columns"]

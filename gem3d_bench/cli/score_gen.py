@@ -12,7 +12,7 @@ from typing import Optional
 
 import typer
 
-from ..scoring.config import CHAMFER_CHOICES, EMD_CHOICES, NORMALIZE_MODES, GenConfig, default
+from ..scoring.config import CHAMFER_CHOICES, EMD_CHOICES, EMD_ORDER_CHOICES, NORMALIZE_MODES, GenConfig, default
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -35,6 +35,10 @@ def register(score_app: typer.Typer) -> None:
                                      "'all' pools every sample against every reference of the split"),
         split: str = typer.Option(default(D, "split"), "--split", help="reference split ('all' for every split)"),
         emd: str = typer.Option(default(D, "emd"), "--emd", help=" | ".join(EMD_CHOICES)),
+        emd_order: str = typer.Option(default(D, "emd_order"), "--emd-order",
+                                      help=" | ".join(EMD_ORDER_CHOICES) + ": argument order of the approximate "
+                                           "EMD (pointflow: match(ref, sample) and full self matrices, as "
+                                           "PointFlow's tables; sample_ref_triangle: the earlier variant)"),
         chamfer: str = typer.Option(default(D, "chamfer"), "--chamfer",
                                     help="Chamfer convention: " + " | ".join(CHAMFER_CHOICES)),
         features: str = typer.Option(default(D, "features"), "--features", help="default | pointbert"),
@@ -50,6 +54,14 @@ def register(score_app: typer.Typer) -> None:
                                                         "dataset's surface stage setting)"),
         feature_cache: Optional[Path] = typer.Option(None, "--feature-cache", help="folder caching features"),
         no_1nna: bool = typer.Option(False, "--no-1nna", help="skip 1-NNA (needs the sample-sample matrices)"),
+        kid_subset_size: int = typer.Option(default(D, "kid_subset_size"), "--kid-subset-size",
+                                            help="rows per KID subset (smaller sets: warned and recorded)"),
+        kid_strict: bool = typer.Option(default(D, "kid_strict"), "--kid-strict",
+                                        help="refuse when a set is smaller than --kid-subset-size (torch-fidelity)"),
+        prd_enforce_balance: bool = typer.Option(
+            default(D, "prd_enforce_balance"), "--prd-enforce-balance",
+            help="refuse PRD on unequal sample and reference counts (the reference code's enforce_balance; "
+                 "default: warn and record)"),
         device: Optional[str] = typer.Option(default(D, "device"), "--device",
                                              help="torch device for the pairwise Chamfer matrices, e.g. cuda "
                                                   "(default: CPU kernels; EMD always runs on the CPU)"),
@@ -65,9 +77,10 @@ def register(score_app: typer.Typer) -> None:
 
         cats = [c.strip() for c in category.split(",") if c.strip()]
         cfg = GenConfig(samples=samples, ref=ref, categories=cats, split=split, chamfer=chamfer, emd=emd,
-                        features=features, pointbert_ckpt=pointbert_ckpt, normalize=normalize, method=method,
-                        seed=seed, dense_points=dense_points, feature_cache=feature_cache, with_1nna=not no_1nna,
-                        device=device)
+                        emd_order=emd_order, features=features, pointbert_ckpt=pointbert_ckpt, normalize=normalize,
+                        method=method, seed=seed, dense_points=dense_points, feature_cache=feature_cache,
+                        with_1nna=not no_1nna, kid_subset_size=kid_subset_size, kid_strict=kid_strict,
+                        prd_enforce_balance=prd_enforce_balance, device=device)
         # validates cfg (UserError) before any work
         result = score_generation(cfg, executor=executor, ray_address=ray_address)
         text = json.dumps(result, indent=2, sort_keys=False)

@@ -71,8 +71,10 @@ def fid(a, b) -> float:
 class KID(NamedTuple):
     mean: float
     std: float
-    subset_size: int
+    subset_size: int  # rows per subset actually used: min(requested, na, nb)
     subsets: int
+    subset_size_requested: int
+    note: str | None  # set when a set was smaller than the requested subset size
 
 
 def polynomial_kernel(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -92,26 +94,37 @@ def mmd2_unbiased(x: np.ndarray, y: np.ndarray) -> float:
     return float(sxx + syy - 2.0 * kxy.mean())
 
 
-def kid(a, b, *, subsets: int = 100, subset_size: int = 1000, seed: int | np.random.Generator = 0) -> KID:
+def kid(a, b, *, subsets: int = 100, subset_size: int = 1000, seed: int | np.random.Generator = 0,
+        strict: bool = False) -> KID:
     """Kernel (Inception) distance: unbiased MMD² with the cubic kernel, averaged over subsets.
 
     a : (na, d) float, b : (nb, d) float; na, nb >= 2
-    subsets : number of random subsets; subset_size : rows per subset, capped at
-    min(na, nb) (the size used is returned). Each subset draws rows without
-    replacement from a and from b independently.
+    subsets : number of random subsets; subset_size : rows per subset requested. Each subset
+    draws rows without replacement from a and from b independently.
+    When na or nb < subset_size, the subset size used is min(na, nb): a RuntimeWarning names the
+    sizes and :attr:`KID.note` records it; ``strict=True`` raises ValueError instead (as
+    torch-fidelity does), since KID at another subset size is not the same estimate.
 
-    Returns :class:`KID` (mean, std over subsets, subset size used, subsets).
+    Returns :class:`KID` (mean, std over subsets, subset size used, subsets, subset size requested, note).
     """
     x, y = check_feature_pair(a, b)
     if subsets < 1:
         raise ValueError(f"subsets must be >= 1, got {subsets}")
     if subset_size < 2:
         raise ValueError(f"subset_size must be >= 2, got {subset_size}")
-    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     m = int(min(subset_size, len(x), len(y)))
+    note = None
+    if m < subset_size:
+        if strict:
+            raise ValueError(f"KID subset_size {subset_size} is larger than the sets (a has {len(x)} rows, b has "
+                             f"{len(y)}; at most {m} is possible)")
+        note = (f"KID subset size {subset_size} requested but the sets have {len(x)} and {len(y)} rows: "
+                f"used subsets of {m}")
+        warnings.warn(note, RuntimeWarning, stacklevel=2)
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     vals = np.empty(subsets, dtype=np.float64)
     for i in range(subsets):
         xi = x[rng.choice(len(x), m, replace=False)]
         yi = y[rng.choice(len(y), m, replace=False)]
         vals[i] = mmd2_unbiased(xi, yi)
-    return KID(float(vals.mean()), float(vals.std()), m, int(subsets))
+    return KID(float(vals.mean()), float(vals.std()), m, int(subsets), int(subset_size), note)

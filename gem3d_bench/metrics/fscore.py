@@ -8,6 +8,11 @@ only on hand-made inputs (the tests pin the strict case).
 
 GEM3D's protocol: threshold 0.02 in the [-1, 1]^3 frame (1% of the cube side), i.e. 0.01 in
 the [-0.5, 0.5]^3 frame. ``x`` is the prediction and ``y`` the reference.
+
+Names: this module's ``precision`` (share of *predicted* points near the reference; Tatarchenko et
+al.'s naming) is what 3DShape2VecSet's evaluation code calls ``recall``, and its ``recall`` (share
+of *reference* points near the prediction) is their ``precision``; F1 is the same number.
+:data:`NAMING_NOTE` says so in result metadata.
 """
 from __future__ import annotations
 
@@ -19,6 +24,10 @@ from ._validate import as_point_pair, check_positive, finish
 from .chamfer import nearest_neighbor
 
 PAPER_THRESHOLD = 0.02  # in the [-1, 1]^3 frame
+NAMING_NOTE = ("precision = share of predicted points within the threshold of the reference, recall = share of "
+               "reference points within the threshold of the prediction (Tatarchenko et al.); 3DShape2VecSet's "
+               "evaluation code names them the other way round (its 'recall' is this precision, its 'precision' "
+               "is this recall); fscore (F1) is the same under both namings")
 
 
 class FScore(NamedTuple):

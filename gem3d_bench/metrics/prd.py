@@ -1,7 +1,8 @@
 """Generative precision and recall on feature arrays.
 
 * :func:`prd` — precision and recall for distributions (Sajjadi et al., NeurIPS 2018),
-  the measure GEM3D reports: cluster the union of both feature sets with k-means,
+  the measure GEM3D reports: cluster the union of both feature sets with scikit-learn's
+  ``MiniBatchKMeans`` (20 clusters, ``n_init=10``, 10 runs, as the reference code),
   compare the two cluster histograms along a fan of slopes λ = tan θ
   (α(λ) = Σ min(λ·P_ref, P_gen), β(λ) = α(λ)/λ), average the curves over runs and
   summarise them as max F_8 (recall-like) and max F_{1/8} (precision-like).
@@ -10,6 +11,7 @@
 """
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -27,6 +29,10 @@ class PRD(NamedTuple):
     curve_recall: np.ndarray  # (num_angles,) float64
     num_clusters: int
     num_runs: int
+    clustering: str  # estimator, settings and scikit-learn version that ran
+    num_samples: int
+    num_refs: int
+    note: str | None  # set when the two sets differ in size (the reference refuses them)
 
 
 class IPR(NamedTuple):
@@ -65,69 +71,78 @@ def max_f_beta(precision, recall, beta: float) -> float:
     return float(f.max())
 
 
-def kmeans(x: np.ndarray, k: int, rng: np.random.Generator, *, n_init: int = 10,
-           max_iter: int = 100) -> np.ndarray:
-    """Lloyd's k-means with k-means++ seeding; x (n, d) float64 → labels (n,) int64 (best of n_init)."""
-    n = len(x)
-    assert 1 <= k <= n
-    sq = (x * x).sum(axis=1)
-    best_labels, best_inertia = None, np.inf
-    for _ in range(n_init):
-        centers = np.empty((k, x.shape[1]))
-        centers[0] = x[rng.integers(n)]
-        d2 = np.maximum(sq - 2 * x @ centers[0] + centers[0] @ centers[0], 0.0)
-        for c in range(1, k):
-            tot = d2.sum()
-            i = rng.choice(n, p=d2 / tot) if tot > 0 else rng.integers(n)
-            centers[c] = x[i]
-            d2 = np.minimum(d2, np.maximum(sq - 2 * x @ centers[c] + centers[c] @ centers[c], 0.0))
-        labels = np.full(n, -1)
-        for _it in range(max_iter):
-            dist = sq[:, None] - 2 * x @ centers.T + (centers * centers).sum(axis=1)[None, :]
-            new = dist.argmin(axis=1)
-            if np.array_equal(new, labels):
-                break
-            labels = new
-            for c in range(k):
-                members = labels == c
-                if members.any():
-                    centers[c] = x[members].mean(axis=0)
-                else:  # re-seed an empty cluster at the worst-fit point
-                    far = dist[np.arange(n), labels].argmax()
-                    centers[c] = x[far]
-        inertia = float(np.maximum(dist[np.arange(n), labels], 0).sum())
-        if inertia < best_inertia:
-            best_inertia, best_labels = inertia, labels.copy()
-    return best_labels.astype(np.int64)
+# The reference code (Sajjadi et al.'s prd_score.compute_prd_from_embedding) clusters with
+# MiniBatchKMeans(n_clusters=20, n_init=10) and scikit-learn's other defaults; we pin n_init because
+# scikit-learn's own default changed ('auto' = 1 run for k-means++), and seed each run explicitly.
+KMEANS_N_INIT = 10
+
+
+def _minibatch_kmeans_labels(x: np.ndarray, k: int, random_state: int) -> tuple[np.ndarray, str]:
+    """x (n, d) float64 → (labels (n,) int64, description of the clustering that ran)."""
+    import sklearn
+    from sklearn.cluster import MiniBatchKMeans
+    from sklearn.exceptions import ConvergenceWarning
+
+    km = MiniBatchKMeans(n_clusters=k, n_init=KMEANS_N_INIT, random_state=random_state)
+    with warnings.catch_warnings():
+        # duplicate feature rows (identical shapes) leave fewer distinct points than clusters: the
+        # histograms are still well defined, so the warning is noise here
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        labels = km.fit(x).labels_
+    desc = (f"sklearn.cluster.MiniBatchKMeans(n_clusters={k}, n_init={KMEANS_N_INIT}, "
+            f"batch_size={km.batch_size}), scikit-learn {sklearn.__version__}")
+    return np.asarray(labels, dtype=np.int64), desc
 
 
 def prd(samples, refs, *, num_clusters: int = 20, num_angles: int = 1001, num_runs: int = 10,
-        beta: float = 8.0, seed: int | np.random.Generator = 0) -> PRD:
-    """Precision and recall for distributions (Sajjadi et al. 2018).
+        beta: float = 8.0, seed: int | np.random.Generator = 0, enforce_balance: bool = False) -> PRD:
+    """Precision and recall for distributions (Sajjadi et al. 2018), with the reference code's clustering.
 
     samples : (n, d) float features of generated shapes; refs : (m, d) float features
     of references (n, m >= 2). Each run clusters the union into ``num_clusters``
-    (capped at n + m) with k-means, builds the two normalised histograms and their
-    PRD curve; curves are averaged over ``num_runs`` runs.
+    (capped at n + m) with scikit-learn's ``MiniBatchKMeans`` (``n_init=10``, as the
+    reference), builds the two normalised histograms and their PRD curve; curves are
+    averaged over ``num_runs`` runs. Run i uses ``random_state`` = the i-th integer drawn
+    from ``default_rng(seed)`` (or from ``seed`` when it is a Generator).
 
-    Returns :class:`PRD` with precision = max F_{1/β} and recall = max F_β (β = 8).
+    Unequal n and m: the reference refuses them (``enforce_balance``); here they warn
+    (RuntimeWarning naming both sizes, and :attr:`PRD.note`) unless ``enforce_balance=True``,
+    which raises ValueError.
+
+    Returns :class:`PRD` with precision = max F_{1/β} and recall = max F_β (β = 8) and
+    ``clustering`` naming the estimator, its settings and the scikit-learn version.
     """
     x, y = check_feature_pair(samples, refs, names=("samples", "refs"))
     if num_clusters < 1 or num_runs < 1:
         raise ValueError(f"num_clusters and num_runs must be >= 1, got {num_clusters}, {num_runs}")
+    note = None
+    if len(x) != len(y):
+        note = (f"PRD on sets of unequal size: {len(x)} samples and {len(y)} references (the reference "
+                "implementation refuses unequal sets: enforce_balance)")
+        if enforce_balance:
+            raise ValueError(f"PRD with enforce_balance=True needs sets of equal size, got {len(x)} samples "
+                             f"and {len(y)} references")
+        warnings.warn(note, RuntimeWarning, stacklevel=2)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     union = np.concatenate([x, y])
     k = int(min(num_clusters, len(union)))
     ps, rs = [], []
-    for _ in range(num_runs):
-        labels = kmeans(union, k, rng)
-        eval_hist = np.bincount(labels[: len(x)], minlength=k)
-        ref_hist = np.bincount(labels[len(x):], minlength=k)
-        p, r = prd_curve_from_histograms(ref_hist, eval_hist, num_angles=num_angles)
-        ps.append(p)
-        rs.append(r)
+    desc = ""
+    from threadpoolctl import threadpool_limits
+
+    # one thread (OpenMP and BLAS): the sets are small (thousands of rows), and on a busy machine the
+    # threads' barriers made a fit up to ~50x slower than single-threaded; the labels do not depend on it
+    with threadpool_limits(limits=1):
+        for _ in range(num_runs):
+            labels, desc = _minibatch_kmeans_labels(union, k, int(rng.integers(2**31 - 1)))
+            eval_hist = np.bincount(labels[: len(x)], minlength=k)
+            ref_hist = np.bincount(labels[len(x):], minlength=k)
+            p, r = prd_curve_from_histograms(ref_hist, eval_hist, num_angles=num_angles)
+            ps.append(p)
+            rs.append(r)
     p, r = np.mean(ps, axis=0), np.mean(rs, axis=0)
-    return PRD(max_f_beta(p, r, 1.0 / beta), max_f_beta(p, r, beta), p, r, k, int(num_runs))
+    return PRD(max_f_beta(p, r, 1.0 / beta), max_f_beta(p, r, beta), p, r, k, int(num_runs), desc,
+               len(x), len(y), note)
 
 
 def _kth_nn_radius(x: np.ndarray, k: int, chunk: int = 1024) -> np.ndarray:

@@ -17,6 +17,7 @@ from ..geometry.normalize import FRAMES
 
 PRED_FRAMES = (*FRAMES, "raw")
 EMD_CHOICES = ("none", "approx", "exact")
+EMD_ORDER_CHOICES = ("pointflow", "sample_ref_triangle")  # the same tuple as metrics.generative.EMD_ORDERS
 CHAMFER_CHOICES = ("pointflow", "onet_l1", "3ds2vs")  # the same tuple as metrics.chamfer.CONVENTIONS
 NORMALIZE_MODES = ("none", "unit_cube", "unit_sphere")
 FEATURE_CHOICES = ("default", "pointbert")
@@ -115,6 +116,7 @@ class GenConfig:
     split: str | None = "test"
     chamfer: str = "pointflow"
     emd: str = "approx"
+    emd_order: str = "pointflow"  # approx-EMD argument order, see metrics.generative
     features: str = "default"
     pointbert_ckpt: str | None = None
     normalize: str = "unit_cube"
@@ -125,6 +127,8 @@ class GenConfig:
     with_1nna: bool = True
     kid_subsets: int = 100
     kid_subset_size: int = 1000
+    kid_strict: bool = False  # refuse (like torch-fidelity) when a set is smaller than kid_subset_size
+    prd_enforce_balance: bool = False  # refuse (like the PRD reference) samples and references of unequal count
     device: str | None = None  # torch device for the pairwise Chamfer matrices; None = CPU kernels
     log: object = field(default=None, repr=False)
 
@@ -134,6 +138,7 @@ class GenConfig:
         self.normalize = str(self.normalize).replace("-", "_")
         _choice(self.normalize, "--normalize", NORMALIZE_MODES)
         _choice(self.emd, "--emd", EMD_CHOICES)
+        _choice(self.emd_order, "--emd-order", EMD_ORDER_CHOICES)
         _choice(self.chamfer, "--chamfer", CHAMFER_CHOICES)
         _choice(self.features, "--features", FEATURE_CHOICES)
         if self.features == "pointbert" and not self.pointbert_ckpt:
@@ -142,4 +147,14 @@ class GenConfig:
             raise UserError("no category given (--category chair[,table] or 'all')")
         if self.dense_points is not None and self.dense_points < 1:
             raise UserError(f"--dense-points must be a positive integer, got {self.dense_points!r}")
+        if isinstance(self.kid_subsets, bool) or not isinstance(self.kid_subsets, int) or self.kid_subsets < 1:
+            raise UserError(f"--kid-subsets must be a positive integer, got {self.kid_subsets!r}")
+        if isinstance(self.kid_subset_size, bool) or not isinstance(self.kid_subset_size, int) \
+                or self.kid_subset_size < 2:
+            raise UserError(f"--kid-subset-size must be an integer >= 2, got {self.kid_subset_size!r}")
         _device(self.device)
+
+    def as_dict(self) -> dict:
+        """The settings as JSON-able values (paths as strings, without the log callback)."""
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "log"}
+        return {k: str(v) if isinstance(v, Path) else v for k, v in d.items()}

@@ -122,28 +122,42 @@ def load_references(ds, synset: str | None, name: str, split: str | None) -> tup
 
 def _versions() -> dict:
     import scipy
+    import sklearn
 
     from .. import __version__
 
     return {"gem3d_bench": __version__, "numpy": np.__version__, "scipy": scipy.__version__,
-            "python": sys.version.split()[0]}
+            "scikit_learn": sklearn.__version__, "python": sys.version.split()[0]}
 
 
-def _feature_metrics(fs: np.ndarray, fr: np.ndarray, cfg: GenConfig) -> tuple[dict, dict]:
+def _feature_metrics(fs: np.ndarray, fr: np.ndarray, cfg: GenConfig) -> tuple[dict, dict, list[str]]:
+    """FID, KID, PRD, improved P&R → (metrics, details, notes for the result's warnings)."""
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # n <= d is reported in details instead
+        # FID's n <= d is reported in details; KID's and PRD's size warnings are their results' notes,
+        # which go to the result's warnings below
+        warnings.simplefilter("ignore", RuntimeWarning)
         m = {"fid": fid(fs, fr)}
-    k = kid(fs, fr, subsets=cfg.kid_subsets, subset_size=cfg.kid_subset_size, seed=cfg.seed)
+        # fid validated the features: a ValueError below is the size refusal the user asked for
+        try:
+            k = kid(fs, fr, subsets=cfg.kid_subsets, subset_size=cfg.kid_subset_size, seed=cfg.seed,
+                    strict=cfg.kid_strict)
+        except ValueError as e:
+            raise UserError(f"--kid-strict: {e}") from None
+        try:
+            p = prd(fs, fr, seed=cfg.seed, enforce_balance=cfg.prd_enforce_balance)
+        except ValueError as e:
+            raise UserError(f"--prd-enforce-balance: {e}") from None
     m["kid"], m["kid_std"] = k.mean, k.std
-    p = prd(fs, fr, seed=cfg.seed)
     m["prd_precision"], m["prd_recall"] = p.precision, p.recall
     knn = int(min(3, len(fs) - 1, len(fr) - 1))
     ipr = improved_precision_recall(fs, fr, k=knn)
     m["ipr_precision"], m["ipr_recall"] = ipr.precision, ipr.recall
-    det = {"kid_subset_size": k.subset_size, "kid_subsets": k.subsets, "prd_clusters": p.num_clusters,
-           "prd_runs": p.num_runs, "ipr_k": knn,
+    det = {"kid_subset_size": k.subset_size, "kid_subset_size_requested": k.subset_size_requested,
+           "kid_subsets": k.subsets, "kid_note": k.note,
+           "prd_clusters": p.num_clusters, "prd_runs": p.num_runs, "prd_clustering": p.clustering,
+           "prd_note": p.note, "ipr_k": knn,
            "fid_rank_deficient": bool(min(len(fs), len(fr)) <= fs.shape[1])}
-    return m, det
+    return m, det, [n for n in (k.note, p.note) if n]
 
 
 def score_generation(cfg: GenConfig, dataset=None, *, executor: str = "local", ray_address: str | None = None) -> dict:
@@ -224,16 +238,18 @@ def score_generation(cfg: GenConfig, dataset=None, *, executor: str = "local", r
             from .ray_pairwise import ray_generative_point_metrics
 
             res = ray_generative_point_metrics(S, R, chamfer=cfg.chamfer, emd=emd, with_1nna=cfg.with_1nna,
-                                               address=ray_address)
+                                               address=ray_address, emd_order=cfg.emd_order)
         else:
             res = generative_point_metrics_detailed(S, R, chamfer=cfg.chamfer, emd=emd, with_1nna=cfg.with_1nna,
-                                                    device=cfg.device)
+                                                    device=cfg.device, emd_order=cfg.emd_order)
         t1 = time.perf_counter()
         fs = cache.extract(extractor, S) if cache else extractor.extract(S)
         fr = cache.extract(extractor, R) if cache else extractor.extract(R)
         t_feat = time.perf_counter() - t1
         t2 = time.perf_counter()
-        fm, fdet = _feature_metrics(fs, fr, cfg)
+        fm, fdet, notes = _feature_metrics(fs, fr, cfg)
+        for n in notes:
+            warn(f"{name}: {n}")
         metrics = {**res.metrics, **fm}
         bad = [k for k, v in metrics.items() if not np.isfinite(v)]
         if bad:
@@ -261,7 +277,7 @@ def score_generation(cfg: GenConfig, dataset=None, *, executor: str = "local", r
             "mmd": "mean over references of the distance to the closest sample",
             "cov": "share of references that are the nearest reference of some sample",
             "1nna": "leave-one-out 1-NN accuracy on samples + references; exact cross-set ties count 1/2",
-            "chamfer": cfg.chamfer, "emd": cfg.emd,
+            "chamfer": cfg.chamfer, "emd": cfg.emd, "emd_order": cfg.emd_order,
             "emd_definition": "mean unsquared distance of the optimal (exact) or approximate bijection",
             "normalize": cfg.normalize, "frame": getattr(dataset, "frame", None),
             "sampling": f"meshes: FPS of a {dense}-point uniform surface sample to the references' count",
@@ -275,4 +291,5 @@ def score_generation(cfg: GenConfig, dataset=None, *, executor: str = "local", r
         "timing": {"seconds_total": time.perf_counter() - t_all},
         "warnings": warn_list,
         "versions": _versions(),
+        "config": cfg.as_dict(),
     }

@@ -3,6 +3,9 @@
 Column names: ``chamfer_3ds2vs``, ``chamfer_onet_l1``, ``chamfer_pointflow`` (the three conventions of
 :mod:`gem3d_bench.metrics.chamfer`), ``fscore``/``precision``/``recall`` (``@<threshold>`` when not the
 paper's), ``iou`` (``@<resolution>`` when not 256), ``normal_consistency``, ``emd_approx``/``emd_exact``.
+``precision`` is the share of predicted points near the reference, ``recall`` the share of reference points
+near the prediction: 3DShape2VecSet's evaluation code names them the other way round (F1 is the same), see
+:data:`gem3d_bench.metrics.fscore.NAMING_NOTE`, which the result metadata carries.
 """
 from __future__ import annotations
 

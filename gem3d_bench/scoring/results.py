@@ -1,7 +1,8 @@
 """Writing ``score recon`` results: Parquet with key-value metadata, or CSV plus ``<out>.meta.json``.
 
 The metadata (``gem3d_bench.meta``) records the protocol: method, paths, frames, Chamfer/F-score/EMD
-conventions, thresholds, IoU grid, points, seed, the failure policy, status counts and versions.
+conventions, thresholds, IoU grid, points, seed, the failure policy, status counts and versions, and
+``naming_note`` / ``columns``: what ``precision`` and ``recall`` mean (3DShape2VecSet swaps the names).
 """
 from __future__ import annotations
 
@@ -24,8 +25,11 @@ def metadata(cfg: ReconConfig, summary: dict) -> dict[str, Any]:
     import scipy
 
     from .. import __version__
+    from ..metrics.fscore import NAMING_NOTE
     from ..metrics.occupancy import DEFAULT_PADDING
+    from .recon_metrics import metric_names
 
+    names = metric_names(cfg)  # precision@<threshold> etc. when the threshold is not the paper's
     half = cfg.eval_half_extent
     emd = None if cfg.emd == "none" else f"{cfg.emd}, FPS-{EMD_POINTS}, mean per point"
     return {
@@ -36,6 +40,13 @@ def metadata(cfg: ReconConfig, summary: dict) -> dict[str, Any]:
                         "fscore": "strict d < threshold, x = prediction", "emd": emd,
                         "normal_consistency": "unit normals, mean |cos| of both directions"},
         "thresholds": {"fscore": cfg.threshold},
+        # copy columns into a table under these names only: 3DShape2VecSet swaps precision and recall
+        "naming_note": NAMING_NOTE,
+        "columns": {names["precision"]: "share of predicted points closer than the threshold to the reference "
+                                        "(3DShape2VecSet's code calls this 'recall')",
+                    names["recall"]: "share of reference points closer than the threshold to the prediction "
+                                     "(3DShape2VecSet's code calls this 'precision')",
+                    names["fscore"]: "2 precision recall / (precision + recall), the same under both namings"},
         "iou": {"resolution": cfg.iou_resolution, "bounds_half_extent": half * (1 + DEFAULT_PADDING)},
         "points": cfg.points, "seed": cfg.seed,
         "failure_policy": "non-ok rows excluded from means, counted",
