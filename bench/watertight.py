@@ -1,7 +1,8 @@
 """Benchmark and quality figures of the watertighting kernel (issue #3).
 
 Usage: .venv/bin/python bench/watertight.py [--shared ../shared/data] [--resolution 256]
-       [--genus-resolutions 256,512] [--limit N] [--no-baselines]
+       [--genus-resolutions 256,512] [--limit N] [--no-baselines] [--no-genus-shapenet]
+       [--only genus-shapenet] [--fusion-resolution 256] [--fusion-views 100]
 
 Prints, at the given resolution:
 * ShapeNet and Thingi10K fixtures that load: % watertight + winding consistent + positive volume,
@@ -12,7 +13,12 @@ Prints, at the given resolution:
   failures, and the mean distance to the input;
 * baselines timed in the same run: exact distances on the whole (cropped) grid with libigl's
   AABB tree vs the narrow-band kernel; libigl's fast winding number on a coarse grid (scaled to
-  256^3); pymeshlab's quadric edge collapse vs the numba decimator on one marching-cubes mesh.
+  256^3); pymeshlab's quadric edge collapse vs the numba decimator on one marching-cubes mesh;
+* genus on the ShapeNet fixtures (issue #12 item 1): distribution (bins 0, 1, 2, 3-4, 5-9, 10-19,
+  >=20) and per-shape list before (``close_voxels=0``) and after (the default closing), handles
+  closed per shape, and the mesh-fusion reference (bench/mesh_fusion.py: 100 depth maps fused into
+  a 256^3 TSDF with open3d) on the same meshes: genus or "not closed", % closed, mean unsquared
+  Chamfer to the input both ways, seconds per mesh, and the ratio of seconds ours / reference.
 """
 from __future__ import annotations
 
@@ -36,6 +42,8 @@ from gem3d_bench.geometry.watertight import make_watertight  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from mesh_damage import damage_mesh  # noqa: E402  (test-side helper, shared with the bench)
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/mesh_fusion.py, the reference
 
 
 def _load_norm(path):
@@ -91,7 +99,7 @@ def _summary(name, rows):
           f"{np.mean([r['info'].get('input_closed', False) for r in rows]) * 100:.0f}%")
     parts = ["seconds_prepare", "seconds_distance", "seconds_flood", "seconds_marching_cubes", "seconds_decimate"]
     print("   median seconds per step: " + ", ".join(
-        f"{p[len("seconds_"):]} {np.median([r['info'][p] for r in rows]):.3f}" for p in parts))
+        f"{p[len('seconds_'):]} {np.median([r['info'][p] for r in rows]):.3f}" for p in parts))
     bad = [r["name"] for r in rows if not r["ok"]]
     if bad:
         print("   not solid:", bad)
@@ -156,6 +164,98 @@ def bench_genus(shared, resolution):
         for k, r in zip(kept, rows):
             if not k:
                 print(f"    {r['name']}: source genus {r['source_genus']} -> {r['genus']}")
+
+
+GENUS_BINS = ((0, 0, "0"), (1, 1, "1"), (2, 2, "2"), (3, 4, "3-4"), (5, 9, "5-9"), (10, 19, "10-19"),
+              (20, None, ">=20"))
+
+
+def genus_histogram(genera) -> dict:
+    """{bin label: count} over GENUS_BINS plus "not closed" (genus -1) for a sequence of ints."""
+    g = np.asarray(list(genera), np.int64)
+    out = {lab: int(((g >= lo) & ((g <= hi) if hi is not None else True)).sum()) for lo, hi, lab in GENUS_BINS}
+    out["not closed"] = int((g < 0).sum())
+    return out
+
+
+def _chamfer_both(out, mesh, n=10_000, seed=0):
+    """Mean unsquared distances (output→input, input→output) of n area-uniform samples, in 1/256."""
+    from gem3d_bench.geometry.sampling import sample_surface
+
+    rng = np.random.default_rng(seed)
+    p_out, _, _ = sample_surface(out, n, rng)
+    p_in, _, _ = sample_surface(mesh, n, rng)
+    return (float(points_mesh_distance(p_out, mesh.vertices, mesh.faces).mean()) * 256,
+            float(points_mesh_distance(p_in, out.vertices, out.faces).mean()) * 256)
+
+
+def _timed(fn, *args, **kw):
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    res = fn(*args, **kw)
+    return res, time.perf_counter() - t_wall, time.process_time() - t_cpu
+
+
+def _genus_or_open(topo):
+    return topo["genus"] if topo["is_watertight"] else -1
+
+
+def bench_genus_shapenet(files, shared, resolution, fusion_resolution, fusion_views):
+    """Genus before/after the closing and the mesh-fusion reference on the ShapeNet fixtures (docstring)."""
+    from mesh_fusion import mesh_fusion
+
+    print(f"genus on ShapeNet fixtures: ours at res {resolution}, before = close_voxels 0, after = default; "
+          f"reference = mesh-fusion ({fusion_views} views, TSDF {fusion_resolution}^3 over the padded cube)")
+    rows, unreadable = [], 0
+    for p in files:
+        try:
+            m = _load_norm(p)
+        except (MeshLoadError, ValueError):
+            unreadable += 1
+            continue
+        r = {"name": "/".join(Path(p).parts[-4:-2])}  # synset/model_id
+        for key, kw in (("before", dict(close_voxels=0)), ("after", {})):
+            (out, info), wall, cpu = _timed(make_watertight, m, resolution=resolution, **kw)
+            topo = mesh_topology(out, merge=False, speck_size=2.0 / resolution)
+            r[key] = dict(genus=_genus_or_open(topo), wall=wall, cpu=cpu,
+                          handles_closed=int(info.get("handles_closed", 0)), cd=_chamfer_both(out, m))
+        (out, info), wall, cpu = _timed(mesh_fusion, m, resolution=fusion_resolution, n_views=fusion_views)
+        # specks: the same 2 voxels, of the reference's own grid (1.2x coarser: the padding)
+        topo = mesh_topology(out, merge=False, speck_size=2.0 / (fusion_resolution * info["scale"]))
+        r["ref"] = dict(genus=_genus_or_open(topo), wall=wall, cpu=cpu, cd=_chamfer_both(out, m))
+        rows.append(r)
+        print(f"  {r['name']}: genus before {r['before']['genus']} after {r['after']['genus']} "
+              f"(handles closed {r['after']['handles_closed']}) reference "
+              f"{r['ref']['genus'] if r['ref']['genus'] >= 0 else 'not closed'} | CD out->in / in->out (1/256) "
+              f"after {r['after']['cd'][0]:.3f}/{r['after']['cd'][1]:.3f} ref {r['ref']['cd'][0]:.3f}/"
+              f"{r['ref']['cd'][1]:.3f} | cpu s after {r['after']['cpu']:.2f} ref {r['ref']['cpu']:.2f}", flush=True)
+    if not rows:
+        print(f"  no ShapeNet meshes ({unreadable} did not load)")
+        return rows
+    keys = (("before", "ours before"), ("after", "ours after"), ("ref", "mesh-fusion"))
+    hists = {k: genus_histogram(r[k]["genus"] for r in rows) for k, _ in keys}
+    labels = [lab for _, _, lab in GENUS_BINS] + ["not closed"]
+    print(f"genus distribution, {len(rows)} ShapeNet meshes ({unreadable} did not load):")
+    print("  " + f"{'genus':<14}" + "".join(f"{lab:>11}" for lab in labels))
+    for k, name in keys:
+        print("  " + f"{name:<14}" + "".join(f"{hists[k][lab]:>11}" for lab in labels))
+    hc = [r["after"]["handles_closed"] for r in rows]
+    print(f"  handles closed per shape: total {sum(hc)}, median {np.median(hc):.0f}, max {max(hc)}")
+    print(f"  {'':<14}{'% closed':>10}{'CD out->in':>12}{'CD in->out':>12}{'CD mean':>10}"
+          f"{'cpu s/mesh':>12}{'wall s/mesh':>13}   (CD: mean unsquared, 1/256 of the cube side)")
+    for k, name in keys:
+        cd = np.array([r[k]["cd"] for r in rows])
+        print(f"  {name:<14}{np.mean([r[k]['genus'] >= 0 for r in rows]) * 100:>9.1f}%{cd[:, 0].mean():>12.3f}"
+              f"{cd[:, 1].mean():>12.3f}{cd.mean():>10.3f}{np.mean([r[k]['cpu'] for r in rows]):>12.2f}"
+              f"{np.mean([r[k]['wall'] for r in rows]):>13.2f}")
+    for k, name in keys[:2]:
+        cpu = sum(r[k]["cpu"] for r in rows) / sum(r["ref"]["cpu"] for r in rows)
+        wall = sum(r[k]["wall"] for r in rows) / sum(r["ref"]["wall"] for r in rows)
+        print(f"  seconds {name} / mesh-fusion (same run, same meshes): cpu {cpu:.3f}, wall {wall:.3f}")
+    print("  per shape (genus before -> after [handles closed] | mesh-fusion):")
+    for r in rows:
+        print(f"    {r['name']}: {r['before']['genus']} -> {r['after']['genus']} [{r['after']['handles_closed']}] | "
+              f"{r['ref']['genus'] if r['ref']['genus'] >= 0 else 'not closed'}")
+    return rows
 
 
 def bench_baselines(shapenet_files, cad_file, resolution):
@@ -224,6 +324,10 @@ def main():
     ap.add_argument("--genus-resolutions", default="256")
     ap.add_argument("--limit", type=int, default=0, help="at most N meshes per dataset (0 = all)")
     ap.add_argument("--no-baselines", action="store_true")
+    ap.add_argument("--no-genus-shapenet", action="store_true", help="skip the genus before/after section")
+    ap.add_argument("--only", choices=["genus-shapenet"], help="run only this section")
+    ap.add_argument("--fusion-resolution", type=int, default=256, help="mesh-fusion reference TSDF grid")
+    ap.add_argument("--fusion-views", type=int, default=100, help="mesh-fusion reference depth maps")
     a = ap.parse_args()
     shared = Path(a.shared)
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores (shared machine: cpu seconds are "
@@ -232,7 +336,11 @@ def main():
     th = sorted(glob.glob(str(shared / "thingi10k/raw_meshes/*.stl")))
     if a.limit:
         sn, th = sn[:a.limit], th[:a.limit]
-    make_watertight(_load_norm(sn[0]) if sn else None, resolution=32)  # compile / load numba caches
+    if sn:
+        make_watertight(_load_norm(sn[0]), resolution=32)  # compile / load numba caches
+    if a.only == "genus-shapenet":
+        bench_genus_shapenet(sn, shared, a.resolution, a.fusion_resolution, a.fusion_views)
+        return
     for name, files in (("ShapeNet", sn), ("Thingi10K", th)):
         rows, unreadable = [], 0
         for p in files:
@@ -250,6 +358,8 @@ def main():
         bench_genus(shared, res)
     if not a.no_baselines and sn:
         bench_baselines(sn, str(shared / "misc/cad/fixed_top.ply"), a.resolution)
+    if not a.no_genus_shapenet:
+        bench_genus_shapenet(sn, shared, a.resolution, a.fusion_resolution, a.fusion_views)
 
 
 if __name__ == "__main__":
