@@ -187,3 +187,32 @@ def test_clamp_distances_reference():
     surf = np.array([[1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0], [4.0, 0, 0]])
     out = clamp_distances(np.array([[0.5, 2.5, 9.0, np.inf]]), pts, surf, quantile=0.5, neighbors=4)
     np.testing.assert_allclose(out, [[0.5, 2.5, 2.5, 2.5]])  # median of 1..4 = 2.5; misses become it
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_grid_of_rays_equals_first_hit_of_every_pair(backend, monkeypatch):
+    # ray_targets traces (point, direction) pairs in Morton order, directions normalised once:
+    # bit for bit the plain first_hit of np.repeat / np.tile, hits and misses (an open mesh)
+    mesh = trimesh.creation.icosphere(3, radius=0.3)
+    mesh = trimesh.Trimesh(mesh.vertices, mesh.faces[mesh.triangles_center[:, 2] < 0.2], process=False)
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(-0.25, 0.25, (97, 3))
+    dirs = random_directions(61, rng) * rng.uniform(0.5, 2.0, (61, 1))  # non-unit
+    for nthreads in (1, 2):
+        rc = R.make_raycaster(mesh, backend, nthreads=nthreads)
+        ref, ref_hit = rc.first_hit(np.repeat(pts, len(dirs), 0), np.tile(dirs, (len(pts), 1)))
+        monkeypatch.setattr(R, "_CHUNK", 1000)  # several calls of whole points, the last one short
+        got, hit = rc.first_hit_grid(pts, dirs)
+        monkeypatch.undo()
+        assert got.shape == hit.shape == (97, 61) and got.dtype == np.float64
+        np.testing.assert_array_equal(got, ref.reshape(97, 61))
+        np.testing.assert_array_equal(hit, ref_hit.reshape(97, 61))
+        assert 0.05 < (~hit).mean() < 0.95  # both hits and misses
+    # distances alone (embree's DISTANCE query) equal those of the full query with face ids
+    o, d = np.repeat(pts, len(dirs), 0), np.tile(dirs, (len(pts), 1))
+    t_only, _ = R.make_raycaster(mesh, backend).first_hit(o, d)
+    t_full, _, face = R.make_raycaster(mesh, backend).first_hit(o, d, return_index=True)
+    np.testing.assert_array_equal(t_only, t_full)
+    assert np.array_equal(face < 0, np.isinf(t_full))
+    with pytest.raises(ValueError, match=r"directions must have shape \(D, 3\), got \(4,\)"):
+        R.make_raycaster(mesh, backend).first_hit_grid(pts, np.ones(4))

@@ -157,3 +157,43 @@ def test_validation_messages():
     with pytest.raises(ValueError, match="speck_size"):
         mesh_topology((TETRA_V, TETRA_F), speck_size=-1)
     assert mesh_topology((TETRA_V, np.zeros((0, 3), int)))["genus"] == -1
+
+
+def _damaged_meshes(seed: int):
+    """Closed, open, flipped, non-manifold, pinched, speckled and high-valence meshes (vertices, faces)."""
+    rng = np.random.default_rng(seed)
+    parts = [trimesh.creation.torus(major_radius=0.3, minor_radius=0.08, major_sections=16, minor_sections=8),
+             trimesh.creation.icosphere(subdivisions=2).apply_translation([2, 0, 0]),
+             trimesh.creation.cone(radius=0.5, height=1.0, sections=100).apply_translation([0, 2, 0]),  # valence 100
+             trimesh.creation.icosphere(subdivisions=1, radius=0.003).apply_translation([-1, 0, 0])]  # a speck
+    m = trimesh.util.concatenate(parts)
+    v, f = np.asarray(m.vertices), np.asarray(m.faces).copy()
+    out = [(v, f)]
+    g = f.copy()
+    g[rng.choice(len(g), 5, replace=False)] = g[rng.choice(len(g), 5, replace=False)][:, ::-1]  # flipped faces
+    out.append((v, g))
+    out.append((v, np.delete(f, rng.choice(len(f), 7, replace=False), axis=0)))  # holes
+    fin = f[rng.choice(len(f), 3)]
+    out.append((v, np.concatenate([f, np.stack([fin[:, 0], fin[:, 1], rng.integers(0, len(v), 3)], 1)])))  # 3-face edges
+    pinch = f.copy()
+    pinch[pinch == int(f[-1, 0])] = int(f[0, 0])  # glue a vertex of the speck onto the torus
+    out.append((v, pinch))
+    out.append((rng.normal(size=(6, 3)), RP2_F))
+    out.append((v, rng.integers(0, len(v), size=(300, 3))))  # random soup with degenerate faces
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_numba_topology_matches_reference_implementation(seed):
+    from gem3d_bench.geometry.topology import mesh_topology_reference
+
+    for v, f in _damaged_meshes(seed):
+        for merge in (False, True):
+            for speck in (None, 0.0, 0.05):
+                got = mesh_topology((v, f), merge=merge, speck_size=speck)
+                assert got == mesh_topology_reference((v, f), merge=merge, speck_size=speck)
+    # the cases are not all alike: closed, open, non-manifold and non-orientable results occur
+    res = [mesh_topology(vf, speck_size=0.0) for vf in _damaged_meshes(seed)]
+    assert {r["is_watertight"] for r in res} == {True, False}
+    assert any(r["num_nonmanifold_edges"] for r in res) and any(not r["is_vertex_manifold"] for r in res)
+    assert any(not r["is_winding_consistent"] for r in res) and any(r["genus"] > 0 for r in res)

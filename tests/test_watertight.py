@@ -440,3 +440,60 @@ def test_keep_if_closed_on_closed_thingi10k_fixtures(shared_data):
     assert len(kept) >= 0.5 * len(files), (len(kept), len(files))
     nonmanifold = {p.stem for p in files if geo[p.stem]["vertex_manifold"] == "0"}
     assert not kept & nonmanifold
+
+
+def test_pruned_distance_query_equals_brute_force_exactly():
+    # many triangles per cell, sheets spanning hundreds of cells, queries on, near and far from
+    # the mesh: skipping repeats and triangles whose box is no closer must not change the minimum
+    rng = np.random.default_rng(11)
+    sph = trimesh.creation.icosphere(4, radius=0.3)  # 5120 small faces
+    sheets = np.array([[[-1, -1, 0.35], [1, -1, 0.35], [0, 1, 0.36]], [[-1, 0.5, -1], [1, 0.5, -1], [0, 0.52, 1]]])
+    tris = np.concatenate([np.asarray(sph.triangles), sheets])
+    v, f = tris.reshape(-1, 3), np.arange(3 * len(tris)).reshape(-1, 3)
+    pts = np.concatenate([sph.sample(400, seed=1) + rng.normal(scale=1e-3, size=(400, 3)),
+                          rng.uniform(-1.2, 1.2, size=(200, 3)), v[:50]])  # near, far, on vertices
+    got = points_mesh_distance(pts, v, f)
+    np.testing.assert_array_equal(got, np.sqrt(points_triangles_sq(pts, tris)))
+    assert (got == 0).sum() >= 50 and got.max() > 0.5
+    with pytest.raises(ValueError, match=r"faces index vertices outside \[0, 15366\): range \[0, 15366\]"):
+        points_mesh_distance(pts, v, np.concatenate([f, [[0, 1, len(v)]]]))
+
+
+def test_decimation_heap_and_cost_match_plain_versions():
+    from gem3d_bench.geometry.decimate import _collapse_cost, _sift_down
+
+    # bottom-up sift-down ends where the plain one does, ties included (heaps of few distinct costs)
+    rng = np.random.default_rng(2)
+    for trial in range(200):
+        n = int(rng.integers(1, 60))
+        costs = np.sort(rng.integers(0, 4, n))  # sorted: a valid min-heap with many ties
+        h = np.stack([costs, np.arange(n)], 1).astype(np.int64)
+        h[0, 0] = int(rng.integers(0, 5))  # a new root, as after a pop
+        ref = h.copy()
+        j = 0
+        while 2 * j + 1 < n:  # the plain sift: stop at the first smaller child that is >= the element
+            l, r = 2 * j + 1, 2 * j + 2
+            s = r if r < n and ref[r, 0] < ref[l, 0] else l
+            if ref[s, 0] >= ref[j, 0]:
+                break
+            ref[[j, s]] = ref[[s, j]]
+            j = s
+        _sift_down(h, 0, n)
+        np.testing.assert_array_equal(h, ref)
+    # the scalar cost equals the quadric formula written with arrays; the bits order like the floats
+    Q = rng.normal(size=(2, 10))
+    Q[:, [0, 4, 7, 9]] = np.abs(Q[:, [0, 4, 7, 9]]) + 1
+    V = rng.normal(size=(2, 3))
+    cost, px, py, pz = _collapse_cost(Q, V, 0, 1, 0.01)
+    q = Q[0] + Q[1]
+    A = np.array([[q[0], q[1], q[2]], [q[1], q[4], q[5]], [q[2], q[5], q[7]]])
+    lam = 1e-3 * (q[0] + q[4] + q[7]) / 3.0 + 1e-300
+    p = np.linalg.solve(A + lam * np.eye(3), -q[[3, 6, 8]] + lam * (V[0] + V[1]) / 2)
+    np.testing.assert_allclose([px, py, pz], p, rtol=1e-9, atol=1e-12)
+    p4 = np.append(p, 1.0)
+    K = np.array([[q[0], q[1], q[2], q[3]], [q[1], q[4], q[5], q[6]], [q[2], q[5], q[7], q[8]],
+                  [q[3], q[6], q[8], q[9]]])
+    expect = max(p4 @ K @ p4, 0.0) + 0.01 * np.sum((V[0] - V[1]) ** 2)
+    assert cost == pytest.approx(expect, rel=1e-9, abs=1e-12)
+    c = np.sort(np.concatenate([[0.0, -0.0 + 0.0, 5e-324], rng.exponential(size=50)]))
+    assert np.all(np.diff(c.view(np.int64)) >= 0) and (-0.0 + 0.0) == 0.0

@@ -28,21 +28,21 @@ def is_closed_consistent(f: np.ndarray) -> bool:
     return bool(np.all(key[1:] != key[:-1]) and np.array_equal(key, rkey))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _collapse_cost(Q, V, u, v, w_len):
     """Quadric cost and position of collapsing edge (u, v); regularised towards the midpoint.
 
     ``w_len * length²`` is added so that flat regions (zero quadric error) collapse short edges
-    first instead of piling up fans of high valence.
+    first instead of piling up fans of high valence. The cost is >= +0.0 (never -0.0): its bits,
+    read as int64, order like the float (the heap compares them so).
     """
-    q = np.empty(10)
-    for i in range(10):
-        q[i] = Q[u, i] + Q[v, i]
-    # q: (10,) upper triangle of the 4x4 quadric: a2 ab ac ad b2 bc bd c2 cd d2
+    # q: the summed upper triangle of the 4x4 quadrics: a2 ab ac ad b2 bc bd c2 cd d2
+    q0, q1, q2, q3, q4 = Q[u, 0] + Q[v, 0], Q[u, 1] + Q[v, 1], Q[u, 2] + Q[v, 2], Q[u, 3] + Q[v, 3], Q[u, 4] + Q[v, 4]
+    q5, q6, q7, q8, q9 = Q[u, 5] + Q[v, 5], Q[u, 6] + Q[v, 6], Q[u, 7] + Q[v, 7], Q[u, 8] + Q[v, 8], Q[u, 9] + Q[v, 9]
     mx, my, mz = 0.5 * (V[u, 0] + V[v, 0]), 0.5 * (V[u, 1] + V[v, 1]), 0.5 * (V[u, 2] + V[v, 2])
-    lam = 1e-3 * (q[0] + q[4] + q[7]) / 3.0 + 1e-300
-    a00, a01, a02, a11, a12, a22 = q[0] + lam, q[1], q[2], q[4] + lam, q[5], q[7] + lam
-    r0, r1, r2 = -q[3] + lam * mx, -q[6] + lam * my, -q[8] + lam * mz
+    lam = 1e-3 * (q0 + q4 + q7) / 3.0 + 1e-300
+    a00, a01, a02, a11, a12, a22 = q0 + lam, q1, q2, q4 + lam, q5, q7 + lam
+    r0, r1, r2 = -q3 + lam * mx, -q6 + lam * my, -q8 + lam * mz
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
@@ -56,10 +56,10 @@ def _collapse_cost(Q, V, u, v, w_len):
         pz = (c02 * r0 + c12 * r1 + c22 * r2) / det
     else:
         px, py, pz = mx, my, mz
-    cost = (q[0] * px * px + 2 * q[1] * px * py + 2 * q[2] * px * pz + 2 * q[3] * px + q[4] * py * py
-            + 2 * q[5] * py * pz + 2 * q[6] * py + q[7] * pz * pz + 2 * q[8] * pz + q[9])
+    cost = (q0 * px * px + 2 * q1 * px * py + 2 * q2 * px * pz + 2 * q3 * px + q4 * py * py
+            + 2 * q5 * py * pz + 2 * q6 * py + q7 * pz * pz + 2 * q8 * pz + q9)
     ex, ey, ez = V[u, 0] - V[v, 0], V[u, 1] - V[v, 1], V[u, 2] - V[v, 2]
-    return max(cost, 0.0) + w_len * (ex * ex + ey * ey + ez * ez), px, py, pz
+    return (max(cost, 0.0) + w_len * (ex * ex + ey * ey + ez * ez)) + 0.0, px, py, pz
 
 
 @nb.njit(cache=True)
@@ -85,19 +85,31 @@ def _gather(x, vhead, cnext, falive, buf):
 
 
 @nb.njit(cache=True, inline="always")
-def _sift_down(hc, hi, j, nh):
-    """Restore the min-heap (costs hc, payloads hi, size nh) below position j."""
+def _sift_down(h, j, nh):
+    """Restore the min-heap h (nh rows of (cost bits, payload) int64) below position j.
+
+    Bottom-up (Floyd): the hole at j follows the smaller child down to a leaf, then the
+    element that was at j climbs back while its parent is >= it. That ends where the plain
+    sift-down (stop at the first child >= the element) ends, ties included, with one
+    comparison per level instead of two. Cost and payload share a row: one cache line a level.
+    """
+    x0, x1 = h[j, 0], h[j, 1]
+    top = j
     while True:
         l = 2 * j + 1
         if l >= nh:
             break
         r = l + 1
-        s = r if r < nh and hc[r] < hc[l] else l
-        if hc[s] >= hc[j]:
-            break
-        hc[j], hc[s] = hc[s], hc[j]
-        hi[j], hi[s] = hi[s], hi[j]
+        s = r if r < nh and h[r, 0] < h[l, 0] else l
+        h[j, 0], h[j, 1] = h[s, 0], h[s, 1]
         j = s
+    while j > top:
+        p = (j - 1) // 2
+        if h[p, 0] < x0:
+            break
+        h[j, 0], h[j, 1] = h[p, 0], h[p, 1]
+        j = p
+    h[j, 0], h[j, 1] = x0, x1
 
 
 @nb.njit(cache=True)
@@ -169,28 +181,29 @@ def _qem_decimate(V, F, target, min_cos):
     # heap of (cost, key), key = u << 40 | v << 16 | (stamp[u] + stamp[v]) & 0xFFFF: a stale key
     # that happens to pass the stamp test only costs a collapse whose cost is recomputed anyway
     cap = 2 * m + 64
-    hc = np.empty(cap)
-    hi = np.empty(cap, np.int64)
+    h = np.empty((cap, 2), np.int64)
+    cbuf = np.empty(1)
+    cbits = cbuf.view(np.int64)
     nh = 0
     # initial edges: each directed edge (a, b) with a < b appears once in a closed oriented mesh
     for f in range(m):
         for k in range(3):
             a, b = F[f, k], F[f, (k + 1) % 3]
             if a < b:
-                cost, _, _, _ = _collapse_cost(Q, V, a, b, w_len)
-                hc[nh], hi[nh] = cost, (a << 40) | (b << 16)
+                cbuf[0], _, _, _ = _collapse_cost(Q, V, a, b, w_len)
+                h[nh, 0], h[nh, 1] = cbits[0], (a << 40) | (b << 16)
                 nh += 1
     for i in range(nh // 2 - 1, -1, -1):  # heapify
-        _sift_down(hc, hi, i, nh)
+        _sift_down(h, i, nh)
     bufu = np.empty(256, np.int64)
     bufv = np.empty(256, np.int64)
     shared = np.empty(2, np.int64)
     nf = m
     while nf > target and nh > 0:
-        e = hi[0]
+        e = h[0, 1]
         nh -= 1
-        hc[0], hi[0] = hc[nh], hi[nh]
-        _sift_down(hc, hi, 0, nh)
+        h[0, 0], h[0, 1] = h[nh, 0], h[nh, 1]
+        _sift_down(h, 0, nh)
         u, v = e >> 40, (e >> 16) & 0xFFFFFF
         if not (valive[u] and valive[v]) or ((stamp[u] + stamp[v]) & 0xFFFF) != (e & 0xFFFF):
             continue  # stale entry
@@ -268,9 +281,9 @@ def _qem_decimate(V, F, target, min_cos):
             continue
         if nh + cu + 2 > cap:  # grow the heap
             cap = 2 * cap
-            hc2, hi2 = np.empty(cap), np.empty(cap, np.int64)
-            hc2[:nh], hi2[:nh] = hc[:nh], hi[:nh]
-            hc, hi = hc2, hi2
+            h2 = np.empty((cap, 2), np.int64)
+            h2[:nh] = h[:nh]
+            h = h2
         token += 1
         for i in range(cu):
             f = bufu[i] // 3
@@ -278,16 +291,17 @@ def _qem_decimate(V, F, target, min_cos):
             if mark[w] == token:
                 continue
             mark[w] = token
-            cost, _, _, _ = _collapse_cost(Q, V, u, w, w_len)
+            cbuf[0], _, _, _ = _collapse_cost(Q, V, u, w, w_len)
             j = nh
-            hc[j], hi[j] = cost, (u << 40) | (w << 16) | ((stamp[u] + stamp[w]) & 0xFFFF)
+            h[j, 0], h[j, 1] = cbits[0], (u << 40) | (w << 16) | ((stamp[u] + stamp[w]) & 0xFFFF)
             nh += 1
             while j > 0:  # sift up
                 p = (j - 1) // 2
-                if hc[p] <= hc[j]:
+                if h[p, 0] <= h[j, 0]:
                     break
-                hc[j], hc[p] = hc[p], hc[j]
-                hi[j], hi[p] = hi[p], hi[j]
+                a0, a1 = h[j, 0], h[j, 1]
+                h[j, 0], h[j, 1] = h[p, 0], h[p, 1]
+                h[p, 0], h[p, 1] = a0, a1
                 j = p
     return falive, valive
 

@@ -208,7 +208,30 @@ def band_distance(tris_grid: np.ndarray, shape: tuple[int, int, int], radius: fl
 
 
 @nb.njit(cache=True)
-def _hash_triangles(tris, lo, cell, dims):
+def _triangle_soup(v, f):
+    """Triangles (T, 3, 3) float64 of v (V, 3)[f (T, 3)], their boxes bmin/bmax (T, 3) and the whole box lo/hi (3,)."""
+    n = f.shape[0]
+    tris = np.empty((n, 3, 3))
+    bmin = np.empty((n, 3))
+    bmax = np.empty((n, 3))
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for t in range(n):
+        for c in range(3):
+            for d in range(3):
+                tris[t, c, d] = v[f[t, c], d]
+        for d in range(3):
+            a = min(tris[t, 0, d], tris[t, 1, d], tris[t, 2, d])
+            b = max(tris[t, 0, d], tris[t, 1, d], tris[t, 2, d])
+            bmin[t, d] = a
+            bmax[t, d] = b
+            lo[d] = min(lo[d], a)
+            hi[d] = max(hi[d], b)
+    return tris, bmin, bmax, lo, hi
+
+
+@nb.njit(cache=True)
+def _hash_triangles(tris, bmin, bmax, lo, cell, dims):
     """CSR lists of the triangles near each cell: (start (C + 1,), items) int64.
 
     A triangle goes into every cell of its bounding box whose centre is within half a cell
@@ -217,6 +240,8 @@ def _hash_triangles(tris, lo, cell, dims):
     """
     n0, n1, n2 = dims[0], dims[1], dims[2]
     counts = np.zeros(n0 * n1 * n2 + 1, np.int64)
+    items = np.empty(0, np.int64)
+    fill = counts
     half_diag = 0.8660254037844386 * cell + 1e-12
     for sweep in range(2):
         if sweep == 1:
@@ -225,23 +250,24 @@ def _hash_triangles(tris, lo, cell, dims):
             items = np.empty(counts[-1], np.int64)
             fill = counts.copy()
         for t in range(tris.shape[0]):
-            a, b, c = tris[t, 0], tris[t, 1], tris[t, 2]
-            nx = (b[1] - a[1]) * (c[2] - a[2]) - (b[2] - a[2]) * (c[1] - a[1])
-            ny = (b[2] - a[2]) * (c[0] - a[0]) - (b[0] - a[0]) * (c[2] - a[2])
-            nz = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+            ax, ay, az = tris[t, 0, 0], tris[t, 0, 1], tris[t, 0, 2]
+            ux, uy, uz = tris[t, 1, 0] - ax, tris[t, 1, 1] - ay, tris[t, 1, 2] - az
+            wx, wy, wz = tris[t, 2, 0] - ax, tris[t, 2, 1] - ay, tris[t, 2, 2] - az
+            nx, ny, nz = uy * wz - uz * wy, uz * wx - ux * wz, ux * wy - uy * wx
             nl = np.sqrt(nx * nx + ny * ny + nz * nz)
-            i0 = np.empty(3, np.int64)
-            i1 = np.empty(3, np.int64)
-            for k in range(3):
-                i0[k] = min(max(int((min(a[k], b[k], c[k]) - lo[k]) / cell), 0), dims[k] - 1)
-                i1[k] = min(max(int((max(a[k], b[k], c[k]) - lo[k]) / cell), 0), dims[k] - 1)
-            for i in range(i0[0], i1[0] + 1):
-                for j in range(i0[1], i1[1] + 1):
-                    for k in range(i0[2], i1[2] + 1):
+            i0 = min(max(int((bmin[t, 0] - lo[0]) / cell), 0), n0 - 1)
+            i1 = min(max(int((bmax[t, 0] - lo[0]) / cell), 0), n0 - 1)
+            j0 = min(max(int((bmin[t, 1] - lo[1]) / cell), 0), n1 - 1)
+            j1 = min(max(int((bmax[t, 1] - lo[1]) / cell), 0), n1 - 1)
+            k0 = min(max(int((bmin[t, 2] - lo[2]) / cell), 0), n2 - 1)
+            k1 = min(max(int((bmax[t, 2] - lo[2]) / cell), 0), n2 - 1)
+            for i in range(i0, i1 + 1):
+                for j in range(j0, j1 + 1):
+                    for k in range(k0, k1 + 1):
                         if nl > 0.0:
-                            cx = lo[0] + (i + 0.5) * cell - a[0]
-                            cy = lo[1] + (j + 0.5) * cell - a[1]
-                            cz = lo[2] + (k + 0.5) * cell - a[2]
+                            cx = lo[0] + (i + 0.5) * cell - ax
+                            cy = lo[1] + (j + 0.5) * cell - ay
+                            cz = lo[2] + (k + 0.5) * cell - az
                             if abs(cx * nx + cy * ny + cz * nz) > half_diag * nl:
                                 continue
                         idx = (i * n1 + j) * n2 + k
@@ -253,42 +279,79 @@ def _hash_triangles(tris, lo, cell, dims):
     return counts, items
 
 
+@nb.njit(cache=True, inline="always")
+def _scan_cell(idx, p, px, py, pz, best, tris, bmin, bmax, start, items, stamp):
+    """Lower ``best`` (squared) by the cell's triangles not yet seen by query p (box test first)."""
+    for s in range(start[idx], start[idx + 1]):
+        t = items[s]
+        if stamp[t] == p:  # a triangle spanning several cells is tested once per query
+            continue
+        stamp[t] = p
+        dx = max(bmin[t, 0] - px, 0.0, px - bmax[t, 0])
+        dy = max(bmin[t, 1] - py, 0.0, py - bmax[t, 1])
+        dz = max(bmin[t, 2] - pz, 0.0, pz - bmax[t, 2])
+        if dx * dx + dy * dy + dz * dz >= best:  # its box is no closer: it cannot be either
+            continue
+        d = point_triangle_sq(px, py, pz, tris[t, 0, 0], tris[t, 0, 1], tris[t, 0, 2],
+                              tris[t, 1, 0], tris[t, 1, 1], tris[t, 1, 2], tris[t, 2, 0], tris[t, 2, 1], tris[t, 2, 2])
+        if d < best:
+            best = d
+    return best
+
+
 @nb.njit(cache=True)
-def _hashed_distance_sq(points, tris, lo, cell, dims, start, items):
-    """Exact squared distance from each point to the nearest triangle, searching rings of cells."""
+def _hashed_distance_sq(points, tris, bmin, bmax, lo, cell, dims, start, items):
+    """Exact squared distance from each point to the nearest triangle, searching shells of cells.
+
+    The minimum over the same exact point–triangle values as a scan of every triangle in the
+    searched cells: skipping repeats and triangles whose box is no closer than the best so far
+    leaves the result unchanged.
+    """
     out = np.empty(points.shape[0])
-    n1, n2 = dims[1], dims[2]
+    n0, n1, n2 = dims[0], dims[1], dims[2]
+    stamp = np.full(tris.shape[0], -1, np.int64)
     for p in range(points.shape[0]):
         px, py, pz = points[p, 0], points[p, 1], points[p, 2]
-        ci = np.empty(3, np.int64)
-        for k in range(3):
-            ci[k] = min(max(int(np.floor((points[p, k] - lo[k]) / cell)), 0), dims[k] - 1)
+        c0 = min(max(int(np.floor((px - lo[0]) / cell)), 0), n0 - 1)
+        c1 = min(max(int(np.floor((py - lo[1]) / cell)), 0), n1 - 1)
+        c2 = min(max(int(np.floor((pz - lo[2]) / cell)), 0), n2 - 1)
         best = np.inf
         r = 0
         while True:
-            for i in range(max(ci[0] - r, 0), min(ci[0] + r, dims[0] - 1) + 1):
-                for j in range(max(ci[1] - r, 0), min(ci[1] + r, dims[1] - 1) + 1):
-                    for k in range(max(ci[2] - r, 0), min(ci[2] + r, dims[2] - 1) + 1):
-                        if max(abs(i - ci[0]), abs(j - ci[1]), abs(k - ci[2])) != r:
-                            continue  # inner cells were searched at smaller r
-                        idx = (i * n1 + j) * n2 + k
-                        for s in range(start[idx], start[idx + 1]):
-                            t = items[s]
-                            d = point_triangle_sq(px, py, pz, tris[t, 0, 0], tris[t, 0, 1], tris[t, 0, 2],
-                                                  tris[t, 1, 0], tris[t, 1, 1], tris[t, 1, 2],
-                                                  tris[t, 2, 0], tris[t, 2, 1], tris[t, 2, 2])
-                            if d < best:
-                                best = d
+            for i in range(max(c0 - r, 0), min(c0 + r, n0 - 1) + 1):
+                for j in range(max(c1 - r, 0), min(c1 + r, n1 - 1) + 1):
+                    base = (i * n1 + j) * n2
+                    if abs(i - c0) == r or abs(j - c1) == r:  # on the shell: the whole k range
+                        for k in range(max(c2 - r, 0), min(c2 + r, n2 - 1) + 1):
+                            best = _scan_cell(base + k, p, px, py, pz, best, tris, bmin, bmax, start, items, stamp)
+                    else:  # inside: only the two end cells are on the shell (inner ones were searched)
+                        if c2 - r >= 0:
+                            best = _scan_cell(base + c2 - r, p, px, py, pz, best, tris, bmin, bmax, start, items,
+                                              stamp)
+                        if c2 + r <= n2 - 1:
+                            best = _scan_cell(base + c2 + r, p, px, py, pz, best, tris, bmin, bmax, start, items,
+                                              stamp)
             # unsearched triangles lie in cells outside the searched block: at least this far
             margin = np.inf
             whole = True
-            for k in range(3):
-                if ci[k] - r > 0:
-                    whole = False
-                    margin = min(margin, points[p, k] - (lo[k] + (ci[k] - r) * cell))
-                if ci[k] + r < dims[k] - 1:
-                    whole = False
-                    margin = min(margin, lo[k] + (ci[k] + r + 1) * cell - points[p, k])
+            if c0 - r > 0:
+                whole = False
+                margin = min(margin, px - (lo[0] + (c0 - r) * cell))
+            if c0 + r < n0 - 1:
+                whole = False
+                margin = min(margin, lo[0] + (c0 + r + 1) * cell - px)
+            if c1 - r > 0:
+                whole = False
+                margin = min(margin, py - (lo[1] + (c1 - r) * cell))
+            if c1 + r < n1 - 1:
+                whole = False
+                margin = min(margin, lo[1] + (c1 + r + 1) * cell - py)
+            if c2 - r > 0:
+                whole = False
+                margin = min(margin, pz - (lo[2] + (c2 - r) * cell))
+            if c2 + r < n2 - 1:
+                whole = False
+                margin = min(margin, lo[2] + (c2 + r + 1) * cell - pz)
             if whole or (margin > 0.0 and best <= margin * margin):
                 break
             r += 1
@@ -302,18 +365,25 @@ def points_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.nda
     points : (P, 3) float ; vertices : (V, 3) float ; faces : (F, 3) int, F > 0 → (P,) float64
 
     Triangles are hashed into a uniform grid of about 2F cells (at most 64 per side) and each
-    point searches rings of cells around its own until no unsearched cell can be closer.
+    point searches shells of cells around its own until no unsearched cell can be closer; in a
+    cell it tests each triangle once and only when its bounding box is closer than the best so
+    far (the same minimum as testing them all: ``bench/profile_stages.py`` times both).
     """
     pts = np.ascontiguousarray(points, dtype=np.float64)
-    tris = np.ascontiguousarray(np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64)])
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (P, 3), got {pts.shape}")
-    if tris.ndim != 3 or len(tris) == 0:
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
         raise ValueError(f"faces must be a non-empty (F, 3) integer array, got {np.shape(faces)}")
-    lo = tris.reshape(-1, 3).min(0)
-    ext = float((tris.reshape(-1, 3).max(0) - lo).max()) + 1e-12
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (V, 3), got {v.shape}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError(f"faces index vertices outside [0, {len(v)}): range [{f.min()}, {f.max()}]")
+    tris, bmin, bmax, lo, hi = _triangle_soup(v, f)
+    ext = float((hi - lo).max()) + 1e-12
     side = int(np.clip(round((2.0 * len(tris)) ** (1 / 3)), 1, 64))
     cell = ext / side
-    dims = np.maximum(np.ceil((tris.reshape(-1, 3).max(0) - lo) / cell).astype(np.int64), 1)
-    start, items = _hash_triangles(tris, lo, cell, dims)
-    return np.sqrt(_hashed_distance_sq(pts, tris, lo, cell, dims, start, items))
+    dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
+    start, items = _hash_triangles(tris, bmin, bmax, lo, cell, dims)
+    return np.sqrt(_hashed_distance_sq(pts, tris, bmin, bmax, lo, cell, dims, start, items))

@@ -30,6 +30,7 @@ import numpy as np
 
 BACKENDS = ("embree", "open3d")  # in order of preference for "auto" (see module docstring)
 _CHUNK = 1 << 19  # rays per backend call: bounds temporary memory (embree returns 7 arrays)
+_EMBREE_MISS = np.float32(1e37)  # embreex's initial tfar, kept by rays that hit nothing
 
 
 def available_backends() -> list[str]:
@@ -71,15 +72,28 @@ def _check_rays(origins, directions) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"origins must have shape (N, 3), got {o.shape}")
     if d.shape != o.shape:
         raise ValueError(f"directions must have the shape of origins {o.shape}, got {d.shape}")
-    o = np.ascontiguousarray(o, dtype=np.float32)
+    d = _unit_directions(d)
+    return _as_origins(o), d
+
+
+def _unit_directions(d) -> np.ndarray:
+    """(N, 3) → (N, 3) float32 unit rows (normalised in float64, row by row)."""
     d = np.asarray(d, dtype=np.float64)
+    if d.ndim != 2 or d.shape[1] != 3:
+        raise ValueError(f"directions must have shape (D, 3), got {d.shape}")
     norm = np.linalg.norm(d, axis=1)
     if len(d) and not (np.isfinite(norm).all() and norm.min() > 0):
         raise ValueError("directions must be finite and non-zero")
+    return np.ascontiguousarray(d / norm[:, None], dtype=np.float32)
+
+
+def _as_origins(o) -> np.ndarray:
+    o = np.ascontiguousarray(o, dtype=np.float32)
+    if o.ndim != 2 or o.shape[1] != 3:
+        raise ValueError(f"origins must have shape (N, 3), got {o.shape}")
     if not np.isfinite(o).all():
         raise ValueError("origins contain NaN or inf")
-    d = np.ascontiguousarray(d / norm[:, None], dtype=np.float32)
-    return o, d
+    return o
 
 
 class _Raycaster:
@@ -104,11 +118,42 @@ class _Raycaster:
         o, d = _check_rays(origins, directions)
         n = len(o)
         dist = np.full(n, np.inf, dtype=np.float64)
-        face = np.full(n, -1, dtype=np.int64)
+        face = np.full(n, -1, dtype=np.int64) if return_index else None
         if n:
             self._run_chunks(o, d, dist, face)
         hit = np.isfinite(dist)
         return (dist, hit, face) if return_index else (dist, hit)
+
+    def first_hit_grid(self, points, directions):
+        """First-hit distances from every point along every direction: ``first_hit`` of all pairs.
+
+        points : (M, 3) float ; directions : (D, 3) float, non-zero (normalised here)
+
+        Returns distances (M, D) float64 (``inf`` for misses) and hit (M, D) bool, the values of
+        ``first_hit(np.repeat(points, D, 0), np.tile(directions, (M, 1)))`` (each ray is traced
+        on its own: order does not change its result). The D directions are normalised once,
+        and rays are traced point by point (Morton order) with the directions in Morton order
+        on the sphere, so consecutive rays walk similar paths through the BVH (~10-20% fewer
+        CPU seconds on 2048 x 1000 rays, ``bench/profile_stages.py``).
+        """
+        from .sampling import morton_order
+
+        dn = _unit_directions(directions)
+        p = _as_origins(points)
+        m, nd = len(p), len(dn)
+        dist = np.full((m, nd), np.inf, dtype=np.float64)
+        if m and nd:
+            po = morton_order(p.astype(np.float64))
+            do = morton_order(dn.astype(np.float64))
+            dsort = dn[do]
+            step = max(1, _CHUNK // nd)  # whole points per call
+            for s in range(0, m, step):
+                rows = po[s:s + step]
+                o = np.repeat(p[rows], nd, axis=0)
+                out = np.full(len(o), np.inf, dtype=np.float64)
+                self._run_chunks(o, np.tile(dsort, (len(rows), 1)), out, None)
+                dist[rows[:, None], do[None, :]] = out.reshape(len(rows), nd)
+        return dist, np.isfinite(dist)
 
     def _pieces(self, n: int) -> list[slice]:
         # at least nthreads pieces so every thread has work, at most _CHUNK rays each
@@ -116,8 +161,18 @@ class _Raycaster:
         return [slice(s, min(s + step, n)) for s in range(0, n, step)]
 
     def _run_chunks(self, o, d, dist, face):
+        """Trace rays o, d (N, 3) float32 into dist (N,) and face (N,), or distances only when face is None."""
         for sl in [slice(s, min(s + _CHUNK, len(o))) for s in range(0, len(o), _CHUNK)]:
-            dist[sl], face[sl] = self._cast(o[sl], d[sl])
+            self._cast_into(o[sl], d[sl], dist, face, sl)
+
+    def _cast_into(self, o, d, dist, face, sl):
+        if face is None:
+            dist[sl] = self._cast_distance(o, d)
+        else:
+            dist[sl], face[sl] = self._cast(o, d)
+
+    def _cast_distance(self, o, d):
+        return self._cast(o, d)[0]
 
 
 class EmbreeRaycaster(_Raycaster):
@@ -144,12 +199,19 @@ class EmbreeRaycaster(_Raycaster):
         f[miss] = -1
         return t, f
 
+    def _cast_distance(self, o, d):
+        # the DISTANCE query fills only tfar (the same values, ~10% faster); a miss keeps the
+        # initial tfar = 1e37, farther than any hit in a normalised frame
+        t = self._scene.run(o, d, query="DISTANCE").astype(np.float64)
+        t[t >= _EMBREE_MISS] = np.inf
+        return t
+
     def _run_chunks(self, o, d, dist, face):
         if self.nthreads == 1 or len(o) < 16384:
             return super()._run_chunks(o, d, dist, face)
 
         def work(sl):
-            dist[sl], face[sl] = self._cast(o[sl], d[sl])
+            self._cast_into(o[sl], d[sl], dist, face, sl)
 
         with ThreadPoolExecutor(self.nthreads) as ex:
             list(ex.map(work, self._pieces(len(o))))

@@ -20,6 +20,7 @@ Conventions (what :func:`mesh_topology` reports):
 """
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
@@ -211,6 +212,188 @@ def _orientable(faces: np.ndarray, face_edge: np.ndarray, counts: np.ndarray, la
     return np.bincount(labels, weights=bad, minlength=n_comp) == 0
 
 
+# ---------------------------------------------------------------------------------------------
+# numba kernels of mesh_topology: one bucket pass for the edges, union-find for the rest
+# ---------------------------------------------------------------------------------------------
+@nb.njit(cache=True, inline="always")
+def _find(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]  # path halving
+        x = parent[x]
+    return x
+
+
+@nb.njit(cache=True, inline="always")
+def _union(parent, a, b):
+    ra = _find(parent, a)
+    rb = _find(parent, b)
+    if ra != rb:
+        if ra < rb:
+            parent[rb] = ra
+        else:
+            parent[ra] = rb
+
+
+@nb.njit(cache=True)
+def _edge_groups(f, n_v):
+    """Group the face corners by undirected edge (corner c = 3 * face + k holds edge (f[k], f[k+1])).
+
+    f : (F, 3) int64 with values < n_v. Returns slot (3F,) corners ordered by edge, estart (E + 1,)
+    (edge e's corners are slot[estart[e]:estart[e + 1]], in increasing corner order), face_edge (3F,)
+    edge per corner. Edges are numbered in (lower vertex, higher vertex) order, as ``edge_table``.
+    """
+    n_c = 3 * f.shape[0]
+    start = np.zeros(n_v + 1, np.int64)
+    for c in range(n_c):
+        a, b = f[c // 3, c % 3], f[c // 3, (c % 3 + 1) % 3]
+        start[min(a, b) + 1] += 1
+    for i in range(n_v):
+        start[i + 1] += start[i]
+    fill = start[:-1].copy()
+    slot = np.empty(n_c, np.int64)
+    other = np.empty(n_c, np.int64)
+    for c in range(n_c):  # increasing c: every bucket starts in corner order
+        a, b = f[c // 3, c % 3], f[c // 3, (c % 3 + 1) % 3]
+        lo = min(a, b)
+        slot[fill[lo]] = c
+        other[fill[lo]] = max(a, b)
+        fill[lo] += 1
+    for lo in range(n_v):  # stable sort of each bucket by the higher vertex
+        s0, s1 = start[lo], start[lo + 1]
+        if s1 - s0 <= 32:
+            for i in range(s0 + 1, s1):
+                c, o = slot[i], other[i]
+                j = i - 1
+                while j >= s0 and other[j] > o:
+                    slot[j + 1], other[j + 1] = slot[j], other[j]
+                    j -= 1
+                slot[j + 1], other[j + 1] = c, o
+        else:
+            order = np.argsort(other[s0:s1], kind="mergesort")
+            slot[s0:s1] = slot[s0:s1][order]
+            other[s0:s1] = other[s0:s1][order]
+    estart = np.empty(n_c + 1, np.int64)
+    face_edge = np.empty(n_c, np.int64)
+    e = -1
+    for lo in range(n_v):
+        for s in range(start[lo], start[lo + 1]):
+            if s == start[lo] or other[s] != other[s - 1]:
+                e += 1
+                estart[e] = s
+            face_edge[slot[s]] = e
+    estart[e + 1] = n_c
+    return slot, estart[:e + 2].copy(), face_edge
+
+
+@nb.njit(cache=True)
+def _face_labels(n_f, slot, estart):
+    """Components of faces joined through shared edges: (count, labels (F,) int64 in order of first face)."""
+    parent = np.arange(n_f)
+    for e in range(estart.shape[0] - 1):
+        f0 = slot[estart[e]] // 3
+        for s in range(estart[e] + 1, estart[e + 1]):
+            _union(parent, f0, slot[s] // 3)
+    labels = np.empty(n_f, np.int64)
+    root_label = np.full(n_f, -1, np.int64)
+    n = 0
+    for i in range(n_f):
+        r = _find(parent, i)
+        if root_label[r] < 0:
+            root_label[r] = n
+            n += 1
+        labels[i] = root_label[r]
+    return n, labels
+
+
+@nb.njit(cache=True)
+def _component_diagonals(v, f, labels, n_comp):
+    """Bounding-box diagonal (n_comp,) of each face component."""
+    lo = np.full((n_comp, 3), np.inf)
+    hi = np.full((n_comp, 3), -np.inf)
+    for i in range(f.shape[0]):
+        c = labels[i]
+        for k in range(3):
+            for d in range(3):
+                x = v[f[i, k], d]
+                lo[c, d] = min(lo[c, d], x)
+                hi[c, d] = max(hi[c, d], x)
+    out = np.empty(n_comp)
+    for c in range(n_comp):
+        out[c] = np.sqrt((hi[c, 0] - lo[c, 0]) ** 2 + (hi[c, 1] - lo[c, 1]) ** 2 + (hi[c, 2] - lo[c, 2]) ** 2)
+    return out
+
+
+@nb.njit(cache=True)
+def _topology_counts(f, n_v, slot, estart, labels, n_comp):
+    """Counts behind mesh_topology's dict (see there), from the edge groups of f (F, 3).
+
+    Returns (n_vertices, n_boundary, n_nonmanifold, consistent, n_fans, comp_chi (C,), comp_ok (C,)
+    closed & orientable).
+    """
+    n_f = f.shape[0]
+    n_e = estart.shape[0] - 1
+    seen = np.zeros(n_v, np.bool_)
+    n_verts = 0
+    for i in range(n_f):
+        for k in range(3):
+            if not seen[f[i, k]]:
+                seen[f[i, k]] = True
+                n_verts += 1
+    comp_edges = np.zeros(n_comp, np.int64)
+    comp_open = np.zeros(n_comp, np.bool_)
+    n_bnd = 0
+    n_nm = 0
+    consistent = True
+    fan = np.arange(3 * n_f)  # corners of one vertex joined across manifold edges
+    cover = np.arange(2 * n_f)  # orientation double cover: face i and its flip i + F
+    for e in range(n_e):
+        s0 = estart[e]
+        cnt = estart[e + 1] - s0
+        comp = labels[slot[s0] // 3]
+        comp_edges[comp] += 1
+        if cnt != 2:
+            comp_open[comp] = True
+            if cnt == 1:
+                n_bnd += 1
+            else:
+                n_nm += 1
+            continue
+        ca, cb = slot[s0], slot[s0 + 1]
+        fa, ka = ca // 3, ca % 3
+        fb, kb = cb // 3, cb % 3
+        va0 = f[fa, ka]
+        same = f[fb, kb] == va0  # both traverse the edge in one direction: inconsistent
+        if same:
+            consistent = False
+            _union(cover, fa, fb + n_f)
+            _union(cover, fa + n_f, fb)
+        else:
+            _union(cover, fa, fb)
+            _union(cover, fa + n_f, fb + n_f)
+        kb1 = (kb + 1) % 3
+        if same:
+            _union(fan, 3 * fa + ka, 3 * fb + kb)
+            _union(fan, 3 * fa + (ka + 1) % 3, 3 * fb + kb1)
+        else:
+            _union(fan, 3 * fa + ka, 3 * fb + kb1)
+            _union(fan, 3 * fa + (ka + 1) % 3, 3 * fb + kb)
+    comp_fans = np.zeros(n_comp, np.int64)
+    n_fans = 0
+    for c in range(3 * n_f):
+        if _find(fan, c) == c:
+            n_fans += 1
+            comp_fans[labels[c // 3]] += 1
+    comp_faces = np.zeros(n_comp, np.int64)
+    comp_bad = np.zeros(n_comp, np.bool_)
+    for i in range(n_f):
+        comp_faces[labels[i]] += 1
+        if _find(cover, i) == _find(cover, i + n_f):
+            comp_bad[labels[i]] = True
+    chi = comp_fans - comp_edges + comp_faces
+    ok = ~comp_open & ~comp_bad
+    return n_verts, n_e, n_bnd, n_nm, consistent, n_fans, chi, ok
+
+
 def mesh_topology(mesh, *, merge: bool = True, speck_size: float | None = None,
                   speck_rel: float = DEFAULT_SPECK_REL) -> dict:
     """Genus, Euler characteristic, components and closedness of a triangle mesh.
@@ -226,7 +409,57 @@ def mesh_topology(mesh, *, merge: bool = True, speck_size: float | None = None,
     (every kept edge has exactly two faces), ``is_edge_manifold``, ``is_vertex_manifold``,
     ``is_winding_consistent``, ``num_boundary_edges``, ``num_nonmanifold_edges``,
     ``num_vertices``, ``num_faces``, ``component_genus`` (tuple, -1 per open component; sorted).
+
+    numba kernels (edges bucketed by their lower vertex, union-find for components, vertex fans
+    and the orientation double cover): the results of :func:`mesh_topology_reference`, ~10x faster
+    on 200k faces (``bench/profile_stages.py``).
     """
+    v, f = _as_arrays(mesh)
+    if speck_size is not None and speck_size < 0:
+        raise ValueError(f"speck_size must be >= 0, got {speck_size}")
+    if merge and len(f):
+        v, f = merge_vertices(v, f)
+    f = np.ascontiguousarray(drop_degenerate_faces(f))
+    out = dict(genus=-1, num_components=0, euler=0, num_specks=0, is_watertight=False, is_edge_manifold=True,
+               is_vertex_manifold=True, is_winding_consistent=True, num_boundary_edges=0, num_nonmanifold_edges=0,
+               num_vertices=0, num_faces=0, component_genus=())
+    if len(f) == 0:
+        return out
+    n_v = int(f.max()) + 1
+    slot, estart, _ = _edge_groups(f, n_v)
+    n_comp, labels = _face_labels(len(f), slot, estart)
+    diag = _component_diagonals(v, f, labels, n_comp)
+    if speck_size is None:
+        used = v[np.unique(f)]
+        speck_size = speck_rel * float((used.max(0) - used.min(0)).max())
+    keep_comp = diag >= speck_size
+    out["num_specks"] = int((~keep_comp).sum())
+    if not keep_comp.all():
+        f = np.ascontiguousarray(f[keep_comp[labels]])
+        if len(f) == 0:
+            return out
+        remap = np.cumsum(keep_comp) - 1
+        labels = remap[labels[keep_comp[labels]]]
+        n_comp = int(keep_comp.sum())
+        slot, estart, _ = _edge_groups(f, n_v)
+    n_verts, n_e, n_bnd, n_nm, consistent, n_fans, chi, ok = _topology_counts(f, n_v, slot, estart, labels, n_comp)
+    out.update(num_vertices=int(n_verts), num_faces=len(f), num_components=n_comp,
+               euler=int(n_verts - n_e + len(f)), num_boundary_edges=int(n_bnd), num_nonmanifold_edges=int(n_nm))
+    out["is_edge_manifold"] = n_nm == 0
+    out["is_watertight"] = bool(n_bnd == 0 and n_nm == 0)
+    out["is_winding_consistent"] = bool(consistent)
+    out["is_vertex_manifold"] = bool(n_fans == n_verts) and out["is_edge_manifold"]
+    ok = ok & (chi % 2 == 0)
+    g = np.where(ok, (2 - chi) // 2, -1)
+    out["component_genus"] = tuple(sorted(int(x) for x in g))
+    out["genus"] = int(g.sum()) if ok.all() else -1
+    return out
+
+
+def mesh_topology_reference(mesh, *, merge: bool = True, speck_size: float | None = None,
+                            speck_rel: float = DEFAULT_SPECK_REL) -> dict:
+    """The numpy/scipy implementation of :func:`mesh_topology` (same results; the test and
+    bench baseline of the numba kernels)."""
     v, f = _as_arrays(mesh)
     if speck_size is not None and speck_size < 0:
         raise ValueError(f"speck_size must be >= 0, got {speck_size}")

@@ -66,6 +66,13 @@ def ray_targets(raycaster, points, directions) -> tuple[np.ndarray, np.ndarray]:
 
     Returns distances (M, D) float64 (inf for misses) and hit (M, D) bool.
     """
+    # the values of first_hit over np.repeat(points, D) / np.tile(directions, M), traced in a
+    # coherent order (geometry/raycast.py); ray_targets_reference is that plain call
+    return raycaster.first_hit_grid(np.asarray(points, dtype=np.float64), np.asarray(directions, dtype=np.float64))
+
+
+def ray_targets_reference(raycaster, points, directions) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ray_targets` as one ``first_hit`` call over every (point, direction) pair (test/bench baseline)."""
     pts = np.asarray(points, dtype=np.float64)
     dirs = np.asarray(directions, dtype=np.float64)
     m, d = len(pts), len(dirs)

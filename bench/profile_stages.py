@@ -1,0 +1,212 @@
+"""Per-shape preprocessing cost by stage, and inside the watertight stage, old kernels vs new (issue #12 item 8).
+
+Usage: .venv/bin/python bench/profile_stages.py [--limit N] [--stages load,normalize,watertight,...]
+       [--only-new] [--json]
+
+Runs the default pipeline on the ShapeNet fixtures in this process (single-threaded workers
+are what a preprocessing run has) and times every stage with ``time.process_time`` (CPU
+seconds: the machine is shared, wall time is not a measure). Each shape runs twice, once with
+the previous kernels patched in (``old``) and once as the package is (``new``), alternating
+which goes first; the table prints per stage the median / mean / max CPU seconds of both and
+the ratio old / new of the totals, then the same for the parts of the watertight stage. Both
+runs must produce the same row (every column, bit for bit): the bench says so or names the
+columns that differ.
+
+Old kernels (the baselines): ``mesh_topology_reference`` (numpy/scipy) for the stage's topology,
+``bench/baseline_kernels.py`` for the distance queries and the decimator, and
+``ray_targets_reference`` (one ``first_hit`` call over every pair, embree's full-output query)
+for the raycast stage.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import baseline_kernels as old  # noqa: E402
+import gem3d_bench.geometry.raycast as grc  # noqa: E402
+import gem3d_bench.geometry.watertight as gwt  # noqa: E402
+import gem3d_bench.pipelines.stages.raycast as src  # noqa: E402
+import gem3d_bench.pipelines.stages.watertight as swt  # noqa: E402
+from gem3d_bench.datasets.base import list_dataset  # noqa: E402
+from gem3d_bench.geometry.topology import mesh_topology_reference  # noqa: E402
+from gem3d_bench.pipelines.config import resolve_config  # noqa: E402
+from gem3d_bench.pipelines.process import mesh_summary  # noqa: E402
+from gem3d_bench.pipelines.stage import STAGES, ShapeContext  # noqa: E402
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+# parts of the watertight stage, timed by wrapping the names its modules call (missing ones are skipped)
+PARTS = [(swt, "make_watertight"), (gwt, "_clean"), (gwt, "_hole_patches"), (gwt, "band_distance"),
+         (gwt, "close_outside"), (gwt, "_flood_outside"), (gwt, "_outside_label"), (gwt, "_sheet_nodes"),
+         (gwt, "_marching_cubes"), (gwt, "_drop_specks"), (gwt, "decimate"), (swt, "mesh_topology"),
+         (swt, "sample_surface"), (swt, "_distances")]
+
+
+def _old_distances(points, mesh):
+    return old.points_mesh_distance_old(points, mesh.vertices, mesh.faces)
+
+
+def _old_cast_distance(self, o, d):
+    return self._cast(o, d)[0]
+
+
+@contextlib.contextmanager
+def patched(mode: str):
+    """The package as it is (``new``) or with the previous kernels in its place (``old``)."""
+    saved = []
+
+    def put(mod, name, value):
+        saved.append((mod, name, getattr(mod, name)))
+        setattr(mod, name, value)
+
+    if mode == "old":
+        put(swt, "mesh_topology", mesh_topology_reference)
+        put(swt, "_distances", _old_distances)
+        put(swt, "decimate", old.decimate_old)
+        put(gwt, "decimate", old.decimate_old)
+        put(src, "ray_targets", src.ray_targets_reference)
+        put(grc.EmbreeRaycaster, "_cast_distance", _old_cast_distance)
+    try:
+        yield
+    finally:
+        for mod, name, value in reversed(saved):
+            setattr(mod, name, value)
+
+
+@contextlib.contextmanager
+def part_timers(acc: dict):
+    """Accumulate process CPU seconds of each PARTS function (calls nest: make_watertight holds the others)."""
+    saved = []
+    for mod, name in PARTS:
+        fn = getattr(mod, name, None)
+        if fn is None:
+            continue
+
+        def timed(*a, _fn=fn, _key=name, **k):
+            t = time.process_time()
+            try:
+                return _fn(*a, **k)
+            finally:
+                acc[_key] = acc.get(_key, 0.0) + time.process_time() - t
+
+        saved.append((mod, name, fn))
+        setattr(mod, name, timed)
+    try:
+        yield
+    finally:
+        for mod, name, fn in reversed(saved):
+            setattr(mod, name, fn)
+
+
+def run_shape(cfg, arrays, source, mode: str):
+    """One shape through the enabled stages. Returns (row, stage CPU seconds, part CPU seconds)."""
+    ctx = ShapeContext(source=source, seed=cfg.seed, dataset_arrays=arrays)
+    stages, parts = {}, {}
+    with patched(mode), part_timers(parts):
+        for name, scfg in cfg.stages.items():
+            t = time.process_time()
+            STAGES[name].run(ctx, scfg)
+            stages[name] = time.process_time() - t
+        if ctx.mesh is not None:
+            t = time.process_time()
+            ctx.row.update(mesh_summary(ctx.mesh, ctx.data.get("topology")))
+            stages["finalize"] = time.process_time() - t
+    stages["total"] = sum(stages.values())
+    return ctx.row, stages, parts
+
+
+def rows_differ(a: dict, b: dict) -> list[str]:
+    out = []
+    for k in sorted(set(a) | set(b)):
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            x, y = np.asarray(x), np.asarray(y)
+            same = x.shape == y.shape and x.dtype == y.dtype and np.array_equal(
+                x, y, equal_nan=x.dtype.kind in "fc")
+        else:
+            same = x == y or (isinstance(x, float) and isinstance(y, float) and np.isnan(x) and np.isnan(y))
+        if not same:
+            out.append(k)
+    return out
+
+
+def _stats(v):
+    return statistics.median(v), statistics.mean(v), max(v)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--shared", default=str(SHARED))
+    ap.add_argument("--limit", type=int, default=None, help="first N fixtures only")
+    ap.add_argument("--stages", default=None, help="comma list (default: the default pipeline)")
+    ap.add_argument("--only-new", action="store_true", help="skip the old kernels (per-stage profile only)")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    root = Path(args.shared) / "shapenet" / "ShapeNetCore.v2"
+    if not root.is_dir():
+        print(f"no ShapeNet fixtures at {root}; nothing to measure")
+        return
+    raw = {"dataset": {"kind": "shapenet", "root": str(root)}}
+    if args.stages:
+        raw["stages"] = args.stages.split(",")
+    cfg = resolve_config(raw)
+    arrays = {}
+    for name, scfg in cfg.stages.items():
+        if STAGES[name].dataset_arrays:
+            arrays.update(STAGES[name].dataset_arrays(scfg, cfg.seed))
+    sources = list_dataset("shapenet", str(root)).sources[:args.limit]
+    modes = ["new"] if args.only_new else ["old", "new"]
+    for m in modes:  # numba compiles / loads its caches outside the timings
+        run_shape(cfg, arrays, sources[0], m)
+    res = {m: {"stages": [], "parts": []} for m in modes}
+    differ = {}
+    for i, s in enumerate(sources):
+        rows = {}
+        for m in (modes if i % 2 == 0 else modes[::-1]):
+            rows[m], st, pt = run_shape(cfg, arrays, s, m)
+            res[m]["stages"].append(st)
+            res[m]["parts"].append(pt)
+        if len(modes) == 2:
+            d = rows_differ({k: v for k, v in rows["old"].items()}, rows["new"])
+            if d:
+                differ[s.shape_id] = d
+        print(f"[{i + 1}/{len(sources)}] {s.shape_id}: " + ", ".join(
+            f"{m} {res[m]['stages'][-1]['total']:.2f} s" for m in modes), file=sys.stderr, flush=True)
+    summary = {"shapes": len(sources), "stages": list(res[modes[-1]]["stages"][0]), "modes": modes,
+               "rows_identical": not differ, "rows_differ": differ}
+    for kind in ("stages", "parts"):
+        keys = []
+        for m in modes:
+            for r in res[m][kind]:
+                keys += [k for k in r if k not in keys]
+        summary[kind] = {k: {m: _stats([r.get(k, 0.0) for r in res[m][kind]]) for m in modes} for k in keys}
+    if args.json:
+        print(json.dumps(summary, indent=1))
+        return
+    print(f"ShapeNet fixtures: {len(sources)} shapes, process CPU seconds per shape, median / mean / max")
+    for kind, title in (("stages", "stage"), ("parts", "watertight part")):
+        print(f"  {title:24s}" + "".join(f"{m + ' med / mean / max':>26s}" for m in modes)
+              + ("   old/new (sum)" if len(modes) == 2 else ""))
+        for k, by in summary[kind].items():
+            line = f"  {k:24s}" + "".join(f"{by[m][0]:9.3f}{by[m][1]:8.3f}{by[m][2]:8.3f}  " for m in modes)
+            if len(modes) == 2:
+                so = sum(r.get(k, 0.0) for r in res["old"][kind])
+                sn = sum(r.get(k, 0.0) for r in res["new"][kind])
+                line += f"   {so / sn:6.2f}x" if sn > 0 else "        -"
+            print(line)
+    if len(modes) == 2:
+        print("  rows old vs new: " + ("identical on every shape (all columns, bit for bit)" if not differ else
+                                       f"DIFFER on {len(differ)} shapes: {differ}"))
+
+
+if __name__ == "__main__":
+    main()
