@@ -197,3 +197,48 @@ def test_numba_topology_matches_reference_implementation(seed):
     assert {r["is_watertight"] for r in res} == {True, False}
     assert any(r["num_nonmanifold_edges"] for r in res) and any(not r["is_vertex_manifold"] for r in res)
     assert any(not r["is_winding_consistent"] for r in res) and any(r["genus"] > 0 for r in res)
+
+
+def _scipy_drop_specks(v, f, min_diag):
+    """The watertighting's former speck filter (scipy vertex graph, np.minimum.at), as the reference."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(2 * len(f), np.int8), (np.concatenate([f[:, 0], f[:, 1]]),
+                                                   np.concatenate([f[:, 1], f[:, 2]]))), shape=(len(v),) * 2)
+    n_comp, lab = connected_components(g, directed=False)
+    if n_comp <= 1:
+        return v, f, 0, (n_comp, lab)
+    lo, hi = np.full((n_comp, 3), np.inf), np.full((n_comp, 3), -np.inf)
+    np.minimum.at(lo, lab, v)
+    np.maximum.at(hi, lab, v)
+    keep = np.linalg.norm(hi - lo, axis=1) >= min_diag
+    if keep.all() or not keep.any():
+        return v, f, 0, (n_comp, lab)
+    f = f[keep[lab[f[:, 0]]]]
+    used = np.zeros(len(v), bool)
+    used[f.reshape(-1)] = True
+    return v[used], (np.cumsum(used) - 1)[f], int((~keep).sum()), (n_comp, lab)
+
+
+def test_drop_small_components_matches_scipy_reference():
+    from gem3d_bench.geometry.topology import drop_small_components, vertex_components
+
+    rng = np.random.default_rng(3)
+    parts = [trimesh.creation.icosphere(2, radius=0.3)]
+    parts += [trimesh.creation.icosphere(0, radius=r).apply_translation(rng.uniform(-1, 1, 3))
+              for r in rng.uniform(0.002, 0.05, 12)]
+    m = trimesh.util.concatenate(parts)
+    v = np.concatenate([m.vertices, rng.normal(size=(5, 3))])  # unused vertices: components of their own
+    f = np.asarray(m.faces)[rng.permutation(len(m.faces))]
+    for min_diag in (0.0, 0.01, 0.05, 0.08, 10.0):
+        *ref, (n_ref, lab_ref) = _scipy_drop_specks(v, f, min_diag)
+        got = drop_small_components(v, f, min_diag)
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_array_equal(got[1], ref[1])
+        assert got[2] == ref[2]
+        n, lab = vertex_components(f, len(v))
+        assert n == n_ref == 13 + 5 and np.array_equal(lab, lab_ref)
+    assert drop_small_components(v, f, 0.05)[2] > 0  # some specks dropped, the sphere kept
+    with pytest.raises(ValueError, match=r"faces index vertices outside \[0, 3\)"):
+        vertex_components(np.array([[0, 1, 3]]), 3)

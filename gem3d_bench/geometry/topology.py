@@ -394,6 +394,71 @@ def _topology_counts(f, n_v, slot, estart, labels, n_comp):
     return n_verts, n_e, n_bnd, n_nm, consistent, n_fans, chi, ok
 
 
+@nb.njit(cache=True)
+def _vertex_labels(f, n_v):
+    parent = np.arange(n_v)
+    for i in range(f.shape[0]):
+        _union(parent, f[i, 0], f[i, 1])
+        _union(parent, f[i, 1], f[i, 2])
+    labels = np.empty(n_v, np.int64)
+    root_label = np.full(n_v, -1, np.int64)
+    n = 0
+    for i in range(n_v):
+        r = _find(parent, i)
+        if root_label[r] < 0:
+            root_label[r] = n
+            n += 1
+        labels[i] = root_label[r]
+    return n, labels
+
+
+@nb.njit(cache=True)
+def _label_boxes(v, labels, n):
+    lo = np.full((n, 3), np.inf)
+    hi = np.full((n, 3), -np.inf)
+    for i in range(v.shape[0]):
+        c = labels[i]
+        for d in range(3):
+            lo[c, d] = min(lo[c, d], v[i, d])
+            hi[c, d] = max(hi[c, d], v[i, d])
+    return lo, hi
+
+
+def vertex_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
+    """Components of the vertex graph of faces (F, 3) int → (count, labels (n_vertices,) int64).
+
+    Union-find; labels are numbered in order of each component's lowest vertex (an unused
+    vertex is a component of its own), as scipy's ``connected_components`` numbers them.
+    """
+    f = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    if len(f) and (f.min() < 0 or f.max() >= n_vertices):
+        raise ValueError(f"faces index vertices outside [0, {n_vertices}): range [{f.min()}, {f.max()}]")
+    n, labels = _vertex_labels(f, int(n_vertices))
+    return int(n), labels
+
+
+def drop_small_components(v: np.ndarray, f: np.ndarray, min_diag: float):
+    """Remove vertex-connected components whose bounding-box diagonal is below min_diag.
+
+    v : (V, 3) float64 ; f : (F, 3) int64 → (v' (V', 3), f' (F', 3) int64, number dropped); nothing
+    is dropped when every component, or none, is that small. The result of the watertighting's
+    ``_drop_specks`` (scipy graph + ``np.minimum.at``), bit for bit, without the scipy graph.
+    """
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    n_comp, lab = vertex_components(f, len(v))
+    if n_comp <= 1:
+        return v, f, 0
+    lo, hi = _label_boxes(v, lab, n_comp)
+    keep = np.linalg.norm(hi - lo, axis=1) >= min_diag
+    if keep.all() or not keep.any():
+        return v, f, 0
+    f = f[keep[lab[f[:, 0]]]]
+    used = np.zeros(len(v), bool)
+    used[f.reshape(-1)] = True
+    remap = np.cumsum(used) - 1
+    return v[used], remap[f], int((~keep).sum())
+
+
 def mesh_topology(mesh, *, merge: bool = True, speck_size: float | None = None,
                   speck_rel: float = DEFAULT_SPECK_REL) -> dict:
     """Genus, Euler characteristic, components and closedness of a triangle mesh.
