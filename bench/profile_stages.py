@@ -13,9 +13,10 @@ runs must produce the same row (every column, bit for bit): the bench says so or
 columns that differ.
 
 Old kernels (the baselines): ``mesh_topology_reference`` (numpy/scipy) for the stage's topology,
-``bench/baseline_kernels.py`` for the distance queries and the decimator, and
+``bench/baseline_kernels.py`` for the distance queries and the decimator,
+``sample_surface_reference`` (numpy on ``mesh.triangles``) for every stage that samples, and
 ``ray_targets_reference`` (one ``first_hit`` call over every pair, embree's full-output query)
-for the raycast stage.
+for the raycast stage (and embree's full-output query for every ``first_hit``).
 """
 from __future__ import annotations
 
@@ -34,8 +35,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import baseline_kernels as old  # noqa: E402
 import gem3d_bench.geometry.raycast as grc  # noqa: E402
+import gem3d_bench.geometry.sampling as gsm  # noqa: E402
 import gem3d_bench.geometry.watertight as gwt  # noqa: E402
+import gem3d_bench.pipelines.stages.dense as sdn  # noqa: E402
 import gem3d_bench.pipelines.stages.raycast as src  # noqa: E402
+import gem3d_bench.pipelines.stages.surface as ssf  # noqa: E402
 import gem3d_bench.pipelines.stages.watertight as swt  # noqa: E402
 from gem3d_bench.datasets.base import list_dataset  # noqa: E402
 from gem3d_bench.geometry.topology import mesh_topology_reference  # noqa: E402
@@ -75,6 +79,8 @@ def patched(mode: str):
         put(gwt, "decimate", old.decimate_old)
         put(src, "ray_targets", src.ray_targets_reference)
         put(grc.EmbreeRaycaster, "_cast_distance", _old_cast_distance)
+        for mod in (gsm, swt, ssf, sdn):  # medial and raypairs import it from gsm when they run
+            put(mod, "sample_surface", gsm.sample_surface_reference)
     try:
         yield
     finally:

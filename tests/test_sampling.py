@@ -73,3 +73,28 @@ def test_sample_surface_deterministic_given_seed():
     a = sample_surface(m, 100, np.random.default_rng(5))[0]
     b = sample_surface(m, 100, np.random.default_rng(5))[0]
     np.testing.assert_array_equal(a, b)
+
+
+def test_sample_surface_equals_numpy_reference_bit_for_bit():
+    from gem3d_bench.geometry.sampling import sample_surface_reference
+
+    rng = np.random.default_rng(7)
+    m = trimesh.creation.torus(major_radius=0.3, minor_radius=0.1, major_sections=30, minor_sections=15)
+    v = np.concatenate([m.vertices, rng.normal(size=(3, 3))])
+    n = len(m.vertices)
+    # a zero-area face (repeated corner) and a collinear one: zero normals, never sampled
+    f = np.concatenate([m.faces, [[n, n, n + 1], [n, n + 1, n + 1]]])
+    f[5] = [f[5, 0], f[5, 0], f[5, 2]]
+    mesh = trimesh.Trimesh(v, f, process=False)
+    for k in (1, 17, 5000):
+        got = sample_surface(mesh, k, np.random.default_rng(k))
+        ref = sample_surface_reference(mesh, k, np.random.default_rng(k))
+        for a, b in zip(got, ref):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
+    pts, nrm, face = sample_surface(mesh, 5000, np.random.default_rng(1))
+    assert not np.isin(face, [5, len(f) - 2, len(f) - 1]).any()  # zero area: zero probability
+    with pytest.raises(ValueError, match="zero or non-finite surface area"):
+        sample_surface(trimesh.Trimesh(v, [[0, 0, 1]], process=False), 3, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="mesh has no faces"):
+        sample_surface(trimesh.Trimesh(v, np.zeros((0, 3), int), process=False), 3, np.random.default_rng(0))

@@ -19,8 +19,87 @@ import numba as nb
 import numpy as np
 
 
+@nb.njit(cache=True)
+def _face_cdf(v, f):
+    """Cross products (F, 3) of the edges from corner 0 and the cumulative doubled areas (F,) of v[f].
+
+    The numpy expressions of sample_surface_reference, operation by operation (no fast-math:
+    the same float64 results).
+    """
+    m = f.shape[0]
+    cross = np.empty((m, 3))
+    cdf = np.empty(m)
+    acc = 0.0
+    for i in range(m):
+        a, b, c = f[i, 0], f[i, 1], f[i, 2]
+        e1x, e1y, e1z = v[b, 0] - v[a, 0], v[b, 1] - v[a, 1], v[b, 2] - v[a, 2]
+        e2x, e2y, e2z = v[c, 0] - v[a, 0], v[c, 1] - v[a, 1], v[c, 2] - v[a, 2]
+        cx = e1y * e2z - e1z * e2y
+        cy = e1z * e2x - e1x * e2z
+        cz = e1x * e2y - e1y * e2x
+        cross[i, 0], cross[i, 1], cross[i, 2] = cx, cy, cz
+        acc += np.sqrt(cx * cx + cy * cy + cz * cz)
+        cdf[i] = acc
+    return cross, cdf
+
+
+@nb.njit(cache=True)
+def _points_on_faces(v, f, cross, face, u):
+    """Points v[f[face, 0]] + u0 e1 + u1 e2 and unit face normals (0 where not finite), (n, 3) each."""
+    n = face.shape[0]
+    pts = np.empty((n, 3))
+    nrm = np.empty((n, 3))
+    for i in range(n):
+        t = face[i]
+        a, b, c = f[t, 0], f[t, 1], f[t, 2]
+        dbl = np.sqrt(cross[t, 0] * cross[t, 0] + cross[t, 1] * cross[t, 1] + cross[t, 2] * cross[t, 2])
+        for k in range(3):
+            pts[i, k] = v[a, k] + u[i, 0] * (v[b, k] - v[a, k]) + u[i, 1] * (v[c, k] - v[a, k])
+            x = cross[t, k] / dbl if dbl != 0.0 else np.nan
+            nrm[i, k] = x if np.isfinite(x) else 0.0
+    return pts, nrm
+
+
 def sample_surface(mesh, n: int, rng: np.random.Generator):
     """Uniform area-weighted samples on a triangle mesh.
+
+    mesh : trimesh.Trimesh (or anything with ``vertices`` (V, 3) and ``faces`` (F, 3) int) with
+        F > 0 faces of positive total area
+    n : number of samples
+    rng : numpy Generator (the only source of randomness)
+
+    Returns points (n, 3) float64, normals (n, 3) float64 (unit face normals, zero for
+    degenerate faces), face_index (n,) int64.
+
+    Two numba passes (areas of all faces, then only the sampled faces) on the vertex and face
+    arrays: the values of :func:`sample_surface_reference`, without its (F, 3, 3) temporaries
+    (~3x faster on 200k faces, ``bench/profile_stages.py``).
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    f = np.ascontiguousarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
+    if len(f) == 0:
+        raise ValueError("mesh has no faces")
+    if f.min() < 0 or f.max() >= len(v):
+        raise ValueError(f"mesh faces index vertices outside [0, {len(v)}): range [{f.min()}, {f.max()}]")
+    cross, cdf = _face_cdf(v, f)
+    total = cdf[-1]
+    if not np.isfinite(total) or total <= 0:
+        raise ValueError("mesh has zero or non-finite surface area")
+    cdf /= cdf[-1]
+    face = np.searchsorted(cdf, rng.random(n), side="right")
+    np.minimum(face, len(f) - 1, out=face)
+    u = rng.random((n, 2))
+    flip = u.sum(axis=1) > 1.0  # fold the unit square onto the triangle
+    u[flip] = 1.0 - u[flip]
+    face = face.astype(np.int64)
+    pts, nrm = _points_on_faces(v, f, cross, face, u)
+    return pts, nrm, face
+
+
+def sample_surface_reference(mesh, n: int, rng: np.random.Generator):
+    """:func:`sample_surface` in numpy on ``mesh.triangles`` (the same values; test and bench baseline).
 
     mesh : trimesh.Trimesh with F > 0 faces of positive total area
     n : number of samples
