@@ -18,9 +18,19 @@ Method (chosen by measurement, see ``bench/watertight.py``):
    and through edges that cross no triangle. Everything the fill does not reach is solid:
    closed parts become their volume, thin sheets become solids ``2 * offset`` thick, internal
    faces vanish, real handles stay open (down to about two voxels wide at the default offset).
+   Open inputs (cracks between the patches of a shell) get a topological closing
+   (:mod:`gem3d_bench.geometry.closing`, ``close_voxels``): tunnels that a fill through nodes
+   farther than ``close_voxels`` from the surface cannot pass are sealed by one-node membranes,
+   everywhere else the outside is the plain fill; closed inputs have no cracks, their tunnels are
+   real holes and are kept. ``info["handles_closed"]`` counts the sealed tunnels.
 4. Marching cubes (scikit-image, Lewiner) of the field "distance - offset" (negative on the
    solid side), so the surface is the outer boundary of the offset solid: closed and
-   manifold, at most ``offset`` away from closed inputs.
+   manifold, at most ``offset`` away from closed inputs. Before it, positive values are lowered
+   where the asymptotic decider would join two outside nodes across a face diagonal or a cube's
+   body diagonal (``separate_diagonals``): marching cubes then sees the outside 6-connected, as
+   the fill does. Without this, one-node-thick sheets of shells come out with pin-hole tunnels
+   wherever the decider joins the two sides (hundreds on a ShapeNet car, measured in
+   ``bench/watertight.py``).
 5. Drop specks (components with a bounding-box diagonal below ``speck_voxels`` voxels), orient
    outward (positive volume) and, above ``max_faces``, decimate with a numba quadric edge
    collapse that keeps the topology (link condition), closedness and orientation (normal test);
@@ -39,6 +49,7 @@ import warnings
 import numba as nb
 import numpy as np
 
+from .closing import close_outside, separate_body_diagonal_outside, separate_diagonal_outside
 from .decimate import decimate  # noqa: F401  (re-exported: the kernel's decimation step)
 from .topology import (boundary_components, drop_degenerate_faces, edge_table, face_components, merge_vertices,
                        unique_faces)
@@ -46,6 +57,7 @@ from .topology import (boundary_components, drop_degenerate_faces, edge_table, f
 DEFAULT_RESOLUTION = 256
 AUTO_CLOSED_OFFSET = 0.25  # offset (voxels) of "auto" when the patched input is closed ...
 AUTO_OPEN_OFFSET = 0.5  # ... and when it is not (see make_watertight)
+DEFAULT_CLOSE_VOXELS = 1.25  # seal tunnels narrower than about twice this (geometry/closing.py)
 
 
 from .distance import band_distance, points_mesh_distance  # noqa: F401  (points_mesh_distance re-exported)
@@ -320,7 +332,8 @@ def _validate(mesh):
 
 def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: float = 0.5,
                     offset_voxels: float | str = "auto", hole_max_edges: int = 16, hole_max_area_fraction: float = 0.1,
-                    max_faces: int | None = 200_000, speck_voxels: float = 2.0, max_grid_nodes: int = 80_000_000):
+                    max_faces: int | None = 200_000, speck_voxels: float = 2.0, max_grid_nodes: int = 80_000_000,
+                    close_voxels: float = DEFAULT_CLOSE_VOXELS, separate_diagonals: bool = True):
     """Solid watertight version of a mesh (see the module docstring for the method).
 
     mesh : trimesh.Trimesh (or anything with ``vertices`` (V, 3) and ``faces`` (F, 3) int)
@@ -339,6 +352,12 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     hole_max_edges / hole_max_area_fraction : which boundary loops get patched (0 edges = none)
     max_faces : decimate above this many faces (None = never)
     speck_voxels : drop output components whose bounding-box diagonal is below this many voxels
+    close_voxels : open inputs only: seal the tunnels that a fill through nodes farther than this
+        many voxels from the surface cannot pass (cracks and holes narrower than about twice this;
+        0 = off). Real handles of open shells narrower than that are sealed too; the default 1.25 keeps
+        the slats of ShapeNet benches (gaps of about 3 voxels) and seals the cracks of tubs and chairs
+    separate_diagonals : make marching cubes see the outside 6-connected (module docstring, step 4);
+        False gives scikit-image's own decisions
 
     Returns (trimesh.Trimesh with float64 vertices / int64 faces, info dict with timings in
     seconds and counts). Raises ValueError for invalid input or an empty result.
@@ -354,6 +373,8 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
         raise ValueError(f"offset_voxels must be in [0.1, 2], got {offset_voxels}")
     if not half_extent > 0:
         raise ValueError(f"half_extent must be > 0, got {half_extent}")
+    if not 0 <= close_voxels <= 8:
+        raise ValueError(f"close_voxels must be in [0, 8] (0 = no closing), got {close_voxels}")
     if max_faces is not None and max_faces < 4:
         raise ValueError(f"max_faces must be >= 4 or None, got {max_faces}")
     v_in, f_in = _validate(mesh)
@@ -365,13 +386,14 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     patch, n_patched, n_holes = _hole_patches(v, f, hole_max_edges, hole_max_area_fraction)
     info["holes_patched"] = n_patched
     info["holes_left_open"] = n_holes - n_patched
+    info["input_closed"] = n_holes == n_patched and _no_odd_interior_edges(f)
     if auto:
-        info["input_closed"] = n_holes == n_patched and _no_odd_interior_edges(f)
         offset_voxels = AUTO_CLOSED_OFFSET if info["input_closed"] else AUTO_OPEN_OFFSET
     info["offset_voxels"] = float(offset_voxels)
     h = 2.0 * half_extent / int(resolution)
     eps = offset_voxels  # grid units from here on
-    radius = eps + 1.0 + 1e-3  # exact distances where a level crossing can involve the voxel
+    # exact distances where a level crossing can involve the voxel, and as far as the closing's core
+    radius = max(eps + 1.0, float(close_voxels)) + 1e-3
     pad = int(np.ceil(radius)) + 2
     lo_b, hi_b = v[np.unique(f)].min(0), v[np.unique(f)].max(0)
     i_lo = np.floor((lo_b + half_extent) / h).astype(np.int64) - pad
@@ -396,13 +418,20 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
 
     t = time.perf_counter()
     info["sheet_nodes"] = 0
+    info["handles_closed"] = info["sealed_nodes"] = 0
+    sealed = None
+    flood = (lambda m: _flood_outside(m, blocked)) if thin else _outside_label
+    # a closed input has no cracks (inside and outside are defined): its tunnels are real holes
+    if close_voxels > eps and not info["input_closed"]:
+        outside, cinfo = close_outside(udf > eps, udf, close_voxels, blocked=blocked if thin else None, flood=flood)
+        sealed = cinfo["plain"] & ~outside
+        info["handles_closed"], info["sealed_nodes"] = cinfo["handles_closed"], cinfo["sealed_nodes"]
+    else:
+        outside = flood(udf > eps)
     if thin:
-        outside = _flood_outside(udf > eps, blocked)
         sheet, zone = _sheet_nodes(outside, udf, blocked)
         outside &= ~sheet
         info["sheet_nodes"] = int(sheet.sum())
-    else:
-        outside = _outside_label(udf > eps)
     # phi > 0 exactly on the outside; the solid side is < 0 (never exactly 0: no vertices on nodes)
     phi = udf - np.float32(eps)
     if thin:  # around sheets the offset is half a voxel: a closed layer of solid nodes on both sides
@@ -413,6 +442,11 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     deep = ~outside & (udf >= np.float32(eps))
     phi[deep] = -udf[deep] - np.float32(eps)
     np.minimum(phi, np.float32(-1e-3), out=phi, where=~outside)
+    if sealed is not None:  # membranes: half a voxel inside, so the caps over sealed tunnels are plain
+        np.minimum(phi, np.float32(-0.5), out=phi, where=sealed)
+    if separate_diagonals:
+        info["diagonal_fixes"] = separate_diagonal_outside(phi)
+        info["body_fixes"] = separate_body_diagonal_outside(phi)
     info["seconds_flood"] = time.perf_counter() - t
     info["grid_shape"] = shape
 

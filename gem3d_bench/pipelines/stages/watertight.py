@@ -33,7 +33,7 @@ from ...geometry.sampling import sample_surface
 from ...geometry.topology import merge_vertices, mesh_topology
 from ...geometry.decimate import decimate
 from ...geometry.distance import points_mesh_distance
-from ...geometry.watertight import DEFAULT_RESOLUTION, make_watertight
+from ...geometry.watertight import DEFAULT_CLOSE_VOXELS, DEFAULT_RESOLUTION, make_watertight
 from ...store.schema import Column
 from ..stage import ShapeContext, StageError, StageSpec, register_stage
 
@@ -48,6 +48,9 @@ class WatertightConfig:
     hole_max_edges: int = 16  # patch boundary loops up to this many edges (0 = never) ...
     hole_max_area_fraction: float = 0.1  # ... whose patch is at most this fraction of their component's area
     quality_points: int = 10_000  # samples per direction for the distance figures
+    # open inputs: seal tunnels that a fill through nodes farther than this (voxels) cannot pass, i.e.
+    # cracks narrower than about twice this between patches (0 = off; make_watertight, geometry/closing.py)
+    close_voxels: float = DEFAULT_CLOSE_VOXELS
 
     def __post_init__(self):
         if self.resolution < 8:
@@ -62,6 +65,8 @@ class WatertightConfig:
         if self.hole_max_edges < 0 or not 0 <= self.hole_max_area_fraction <= 1:
             raise ValueError(f"need hole_max_edges >= 0 and 0 <= hole_max_area_fraction <= 1, got "
                              f"{self.hole_max_edges}, {self.hole_max_area_fraction}")
+        if not (isinstance(self.close_voxels, (int, float)) and 0 <= self.close_voxels <= 8):
+            raise ValueError(f"close_voxels must be a number in [0, 8] (0 = off), got {self.close_voxels!r}")
         if self.quality_points < 1:
             raise ValueError(f"quality_points must be >= 1, got {self.quality_points}")
 
@@ -111,7 +116,7 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
     half = float(ctx.data.get("frame_half_extent", 0.5))
     voxel = 2.0 * half / cfg.resolution
     kept = False
-    info = {"holes_patched": 0, "faces_marching_cubes": 0, "decimation": "none"}
+    info = {"holes_patched": 0, "faces_marching_cubes": 0, "decimation": "none", "handles_closed": 0}
     clean = closed_clean(src) if cfg.keep_if_closed else None
     if clean is not None:
         v, f = clean
@@ -124,7 +129,8 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
             out, info = make_watertight(src, resolution=cfg.resolution, half_extent=half,
                                         offset_voxels=cfg.offset_voxels, hole_max_edges=cfg.hole_max_edges,
                                         hole_max_area_fraction=cfg.hole_max_area_fraction,
-                                        max_faces=cfg.max_faces, speck_voxels=cfg.speck_voxels)
+                                        max_faces=cfg.max_faces, speck_voxels=cfg.speck_voxels,
+                                        close_voxels=cfg.close_voxels)
         except ValueError as e:
             raise StageError(f"watertighting failed: {e}") from None
     # the offset surface bulges past the frame where the input touches it: clamp (module docstring)
@@ -159,6 +165,7 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
     r["dist_to_input_max"] = float(d_to.max())
     r["watertight_kept_input"] = kept
     r["watertight_holes_patched"] = int(info["holes_patched"])
+    r["watertight_handles_closed"] = int(info["handles_closed"])
     r["watertight_mc_faces"] = int(info["faces_marching_cubes"])
     r["watertight_decimation"] = str(info["decimation"])
 
@@ -179,6 +186,8 @@ def columns(cfg: WatertightConfig) -> list[Column]:
         Column("dist_to_input_max", "float64", doc="max distance, watertight-surface samples → input surface"),
         Column("watertight_kept_input", "bool", doc="keep_if_closed kept the input mesh as it was"),
         Column("watertight_holes_patched", "int64", doc="small boundary loops patched before the distance field"),
+        Column("watertight_handles_closed", "int64",
+               doc="tunnels sealed by the closing (genus of the plain fill's solid minus the result's; 0 when off)"),
         Column("watertight_mc_faces", "int64", doc="marching-cubes faces before decimation"),
         Column("watertight_decimation", "string", doc="none | ok | partial | skipped"),
     ]
