@@ -51,7 +51,7 @@ SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 # parts of the watertight stage, timed by wrapping the names its modules call (missing ones are skipped)
 PARTS = [(swt, "make_watertight"), (gwt, "_clean"), (gwt, "_hole_patches"), (gwt, "band_distance"),
          (gwt, "close_outside"), (gwt, "_flood_outside"), (gwt, "_outside_label"), (gwt, "_sheet_nodes"),
-         (gwt, "_marching_cubes"), (gwt, "_drop_specks"), (gwt, "decimate"), (swt, "mesh_topology"),
+         (gwt, "_marching_cubes"), (gwt, "drop_small_components"), (gwt, "decimate"), (swt, "mesh_topology"),
          (swt, "sample_surface"), (swt, "_distances")]
 
 

@@ -51,8 +51,8 @@ import numpy as np
 
 from .closing import close_outside, separate_body_diagonal_outside, separate_diagonal_outside
 from .decimate import decimate  # noqa: F401  (re-exported: the kernel's decimation step)
-from .topology import (boundary_components, drop_degenerate_faces, edge_table, face_components, merge_vertices,
-                       unique_faces)
+from .topology import (boundary_components, drop_degenerate_faces, drop_small_components, edge_table, face_components,
+                       merge_vertices, unique_faces)
 
 DEFAULT_RESOLUTION = 256
 AUTO_CLOSED_OFFSET = 0.25  # offset (voxels) of "auto" when the patched input is closed ...
@@ -275,36 +275,6 @@ def _marching_cubes(phi: np.ndarray):
     return verts.astype(np.float64), faces.astype(np.int64)
 
 
-def _vertex_components(f: np.ndarray, n_v: int) -> tuple[int, np.ndarray]:
-    """Components of the vertex graph of faces f (F, 3) → (count, labels (n_v,))."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    r = np.concatenate([f[:, 0], f[:, 1]])
-    c = np.concatenate([f[:, 1], f[:, 2]])
-    g = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(n_v, n_v))
-    return connected_components(g, directed=False)
-
-
-def _drop_specks(v: np.ndarray, f: np.ndarray, min_diag: float):
-    """Remove components (vertex-connected) with a bounding-box diagonal below min_diag."""
-    n_comp, lab = _vertex_components(f, len(v))
-    if n_comp <= 1:
-        return v, f, 0
-    lo = np.full((n_comp, 3), np.inf)
-    hi = np.full((n_comp, 3), -np.inf)
-    np.minimum.at(lo, lab, v)
-    np.maximum.at(hi, lab, v)
-    keep = np.linalg.norm(hi - lo, axis=1) >= min_diag
-    if keep.all() or not keep.any():
-        return v, f, 0
-    f = f[keep[lab[f[:, 0]]]]
-    used = np.zeros(len(v), bool)
-    used[f.reshape(-1)] = True
-    remap = np.cumsum(used) - 1
-    return v[used], remap[f], int((~keep).sum())
-
-
 def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
     t = v[f]
     return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0)
@@ -455,7 +425,7 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     if len(mf) == 0:
         raise ValueError("marching cubes found no surface (mesh smaller than a voxel?)")
     mv = mv * h + origin
-    mv, mf, n_specks = _drop_specks(mv, mf, speck_voxels * h)
+    mv, mf, n_specks = drop_small_components(mv, mf, speck_voxels * h)
     info["specks_dropped"] = n_specks
     if _signed_volume(mv, mf) < 0:
         mf = mf[:, ::-1].copy()
