@@ -214,11 +214,15 @@ def test_medial_covers_the_slab_square(medial_results):
 
 
 def test_plain_lambda_overshoots_and_scaled_step_does_not(torus, medial_results):
-    """λ = 0.1 on the exact gradient with a fixed step is the overshoot the issue describes."""
+    """λ = 0.1 on the exact gradient with a fixed step is the overshoot the issue describes.
+
+    Measured on the plain iteration (keep_inside=False): keeping points inside and re-centring them
+    hides part of the overshoot, which is not what this test is about.
+    """
     diag = np.linalg.norm(torus.extents)
     plain = M.extract_medial(torus, rng=np.random.default_rng(0), grad_scale=1.0, step_control=False,
-                             num_samples=3000)
-    init = M.extract_medial(torus, rng=np.random.default_rng(0), iterations=0, num_samples=3000)
+                             num_samples=3000, keep_inside=False)
+    init = M.extract_medial(torus, rng=np.random.default_rng(0), iterations=0, num_samples=3000, keep_inside=False)
     e_plain = torus_axis_dist(plain.points).mean() / diag
     e_init = torus_axis_dist(init.points).mean() / diag
     e_ours = torus_axis_dist(medial_results["torus"].points).mean() / diag
@@ -303,3 +307,245 @@ def test_medial_stage_writes_columns(capsule):
         stage.run(ShapeContext(source=ShapeSource("a/b", "procedural", "x"), seed=0), cfg)
     with pytest.raises(ValueError, match="backend must be auto, embree or open3d, got 'x'"):
         stage.MedialConfig(backend="x")
+
+
+# -- keeping points inside (issue #12 item 2) -------------------------------------------------
+def naive_iterations_inside(p, n, beta, q0, rc, *, k, sigma2, lam_eff, tau, iterations, growth, max_mult, tol):
+    """The naive loop above plus the take-back rule, one point and one ray at a time."""
+    q = [np.array(x) for x in q0]
+    mult, crossed, gprev, active = [1.0] * len(q), [False] * len(q), [np.zeros(3) for _ in q], [True] * len(q)
+    for _ in range(iterations):
+        if not any(active):
+            break
+        for i in range(len(q)):
+            if not active[i]:
+                continue
+            d2 = ((p - q[i]) ** 2).sum(axis=1)
+            nb = np.argsort(d2, kind="stable")[:k]
+            f, grad = M.kernel_sdf_grad(q[i][None], p[nb][None], n[nb][None], sigma2)
+            grad = grad[0]
+            if grad @ gprev[i] < 0:
+                mult[i] *= 0.5
+                crossed[i] = True
+            elif not crossed[i] and mult[i] * growth <= max_mult:
+                mult[i] *= growth
+            s = lam_eff * mult[i]
+            qn = q[i] - s * grad
+            gprev[i] = grad
+            if np.linalg.norm(qn - p[i]) > tau * beta[i]:
+                active[i] = False
+                continue
+            step = qn - q[i]
+            t, hit = rc.first_hit(q[i][None], step[None])
+            if hit[0] and t[0] <= np.linalg.norm(step) * (1 + 1e-6) + 1e-7:  # the step crosses the surface
+                mult[i] *= 0.5
+                crossed[i] = True
+                active[i] = (lam_eff * mult[i]) ** 2 * min(1.0, grad @ grad) >= tol * tol
+                continue
+            q[i] = qn
+            if s * s * min(1.0, grad @ grad) < tol * tol:
+                active[i] = False
+    return np.array(q)
+
+
+@pytest.fixture(scope="module")
+def thin_slab():
+    """A 0.8 × 0.8 plate 0.01 thick (the tray's proportions): its medial set is the mid-plane z = 0."""
+    return trimesh.creation.box(extents=(0.8, 0.8, 0.01))
+
+
+def test_take_back_matches_naive_loop(thin_slab):
+    rng = np.random.default_rng(11)
+    rc = make_raycaster(thin_slab)
+    p, n, _ = sample_surface(thin_slab, 400, rng)
+    beta, _ = M.shape_diameter(p, n, rc, rng=rng)
+    q0 = p - 0.5 * beta[:, None] * n
+    kw = dict(k=20, sigma2=0.002, tau=0.6, iterations=30, growth=1.5, max_mult=16.0, tol=1e-5)
+    q, counts = M.medial_iterations(p, n, beta, q0, raycaster=rc, **kw)
+    ref = naive_iterations_inside(p, n, beta, q0, rc, lam_eff=0.1 * M.GRAD_SCALE_RELEASED, **kw)
+    np.testing.assert_allclose(q, ref, rtol=0, atol=1e-12)
+    assert counts["backtracked"] > 0  # the take-back path was exercised
+    assert (np.abs(q[:, 2]) < 0.005).all()  # nobody left the plate
+    plain, _ = M.medial_iterations(p, n, beta, q0, **kw)
+    assert (np.abs(plain[:, 2]) >= 0.005).sum() > 0.1 * len(p)  # ... which the plain iteration does
+
+
+def test_thin_slab_points_stay_inside_on_the_mid_plane(thin_slab):
+    h = 0.005
+    res = M.extract_medial(thin_slab, rng=np.random.default_rng(0), num_points=None, num_samples=3000)
+    q = res.points
+    assert res.num_full == 3000 and res.info["dropped_outside"] == 0
+    assert (np.abs(q[:, 2]) < h).all() and (np.abs(q[:, :2]) < 0.4).all()  # every point inside
+    inner = (np.abs(q[:, :2]) < 0.4 - 0.02).all(axis=1)  # away from the rim, where the axis forks to the edges
+    z = np.abs(q[inner, 2]) / h
+    assert z.max() <= 0.5 and np.median(z) <= 0.25, (z.max(), np.median(z))
+    plain = M.extract_medial(thin_slab, rng=np.random.default_rng(0), num_points=None, num_samples=3000,
+                             keep_inside=False)
+    assert plain.num_full < 0.85 * 3000  # without keep_inside a quarter of the plate's points is lost
+
+
+def test_tray_keeps_its_points_inside(shared_data):
+    import igl
+
+    from gem3d_bench.geometry.normalize import apply, normalization
+
+    m = trimesh.load(shared_data / "misc/cad/1002_tray_bottom.STL", force="mesh", process=True)
+    c, s = normalization(m.vertices)
+    tray = trimesh.Trimesh(apply(m.vertices, c, s), m.faces, process=False)  # 0.9% thick
+    res = M.extract_medial(tray, rng=np.random.default_rng(0), num_points=None)
+    assert res.num_full >= 0.99 * res.info["num_samples"]
+    w = igl.winding_number(np.asarray(tray.vertices, dtype=np.float64), np.asarray(tray.faces, dtype=np.int64),
+                           res.points)
+    assert (w > 0.5).all()  # inside by the winding number, independent of the ray caster
+    plain = M.extract_medial(tray, rng=np.random.default_rng(0), num_points=None, keep_inside=False)
+    assert plain.num_full < 0.9 * plain.info["num_samples"]  # the loss the issue reports (27%)
+
+
+def test_tube_wall_medial_surface_and_coverage():
+    """A tube with a one-voxel wall (radii 0.046–0.05): points on the mid-surface r = 0.048, coverage ~ 1."""
+    from gem3d_bench.geometry.medial_coverage import visibility_coverage
+
+    tube = trimesh.creation.annulus(r_min=0.046, r_max=0.05, height=0.8, sections=256)
+    rc = make_raycaster(tube)
+    res = M.extract_medial(tube, rng=np.random.default_rng(0), raycaster=rc)
+    assert res.num_full == 6000 and res.points.shape == (2048, 3)
+    err = np.abs(np.linalg.norm(res.points[:, :2], axis=1) - 0.048)
+    assert err.max() < 0.002 and np.median(err) < 0.0005  # inside the wall, near its middle
+    dense = sample_surface(tube, 20000, np.random.default_rng(9))[0]
+    assert visibility_coverage(dense, res.points, rc, 0.8 / 256) >= 0.995
+
+
+# -- visibility coverage and the coverage selection ---------------------------------------------
+@pytest.fixture(scope="module")
+def two_balls():
+    """Two disjoint spheres (radius 0.2 at x = ∓0.25): a point sees only its own sphere's surface."""
+    return trimesh.util.concatenate([trimesh.creation.icosphere(3, radius=0.2).apply_translation([c, 0, 0])
+                                     for c in (-0.25, 0.25)])
+
+
+def naive_covered(x, medial, k, rc, tol):
+    """Per sample: brute-force k nearest, one ray each."""
+    out = []
+    for xi in x:
+        order = np.argsort(np.linalg.norm(medial - xi, axis=1), kind="stable")[:k]
+        seen = False
+        for j in order:
+            t, hit = rc.first_hit(medial[j][None], (xi - medial[j])[None])
+            seen |= bool(hit[0] and abs(t[0] - np.linalg.norm(xi - medial[j])) <= tol)
+        out.append(seen)
+    return np.array(out)
+
+
+def test_coverage_matches_naive_reference(two_balls):
+    from gem3d_bench.geometry import medial_coverage as C
+
+    rng = np.random.default_rng(3)
+    rc = make_raycaster(two_balls)
+    x = sample_surface(two_balls, 300, rng)[0]
+    # points in the left ball only: its samples are seen, the right ball's are not (the left surface is in between)
+    med = [-0.25, 0, 0] + rng.uniform(-0.1, 0.1, (30, 3))
+    for k in (1, 8):
+        want = naive_covered(x, med, k, rc, 1 / 256)
+        got, dk = C.covered(x, med, k, rc, 1 / 256)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(got, C.visible_candidates(x, med, k, rc, 1 / 256)[1].any(axis=1))
+        assert C.visibility_coverage(x, med, rc, 1 / 256, k=k) == pytest.approx(want.mean(), abs=1e-15)
+        np.testing.assert_allclose(dk, np.sort(np.linalg.norm(x[:, None] - med[None], axis=2), axis=1)[:, k - 1])
+    assert 0.4 < want.mean() < 0.6  # both outcomes occur
+
+
+def test_select_for_coverage_adds_points_where_samples_are_unseen(two_balls):
+    from gem3d_bench.geometry import medial_coverage as C
+
+    rng = np.random.default_rng(4)
+    rc = make_raycaster(two_balls)
+    pts = np.concatenate([[-0.25, 0, 0] + rng.uniform(-0.1, 0.1, (200, 3)),
+                          [0.25, 0, 0] + rng.uniform(-0.1, 0.1, (200, 3))])
+    xs, xn, _ = sample_surface(two_balls, 4000, rng)
+    fresh = sample_surface(two_balls, 4000, np.random.default_rng(5))[0]
+    # a core of one point (in the left ball): the right ball's samples are unseen until points are added there
+    chosen, counts = C.select_for_coverage(pts, xs, xn, rc, num_points=10, tol=1 / 256, start=0, budget=0.9)
+    assert chosen.shape == (10, 3) and len(np.unique(chosen, axis=0)) == 10
+    np.testing.assert_array_equal(chosen[0], pts[0])  # the FPS core comes first
+    assert counts["core"] == 1 and counts["added_set"] + counts["added_chord"] + counts["filled"] == 9
+    assert counts["added_set"] + counts["added_chord"] > 0 and (chosen[1:, 0] > 0).any()
+    assert M.inside_mask(chosen, two_balls, rc).all()
+    assert C.visibility_coverage(fresh, pts[:1], rc, 1 / 256) < 0.6
+    assert C.visibility_coverage(fresh, chosen, rc, 1 / 256) >= 0.99
+    with pytest.raises(ValueError, match="budget must be in \\[0, 1\\), got 1.0"):
+        C.select_for_coverage(pts, xs, xn, rc, num_points=40, tol=1 / 256, start=0, budget=1.0)
+    with pytest.raises(ValueError, match="num_points must be in \\[1, 400\\) for 400 points, got 400"):
+        C.select_for_coverage(pts, xs, xn, rc, num_points=400, tol=1 / 256, start=0)
+
+
+def test_greedy_cover_picks_new_coverage_only():
+    from gem3d_bench.geometry.medial_coverage import _greedy_cover
+
+    # samples 0..4; candidate 7 covers 0,1,2; candidate 3 covers 2,3; candidate 5 covers 1; candidate 9 covers 4
+    cand = np.array([[7, 5], [7, 5], [7, 3], [3, 3], [9, 9]])
+    valid = np.array([[1, 0], [1, 1], [1, 1], [1, 0], [1, 0]], dtype=bool)
+    np.testing.assert_array_equal(_greedy_cover(cand, valid, 10), [7, 3, 9])  # 5 adds nothing after 7
+    np.testing.assert_array_equal(_greedy_cover(cand, valid, 1), [7])
+    assert len(_greedy_cover(cand, np.zeros_like(valid), 10)) == 0
+
+
+# -- the released algorithm's reference in bench/ (kept from rotting) ----------------------------
+@pytest.fixture(scope="module")
+def released():
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "medial_released.py"
+    spec = importlib.util.spec_from_file_location("medial_released", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
+    spec.loader.exec_module(mod)
+    yield mod
+    sys.modules.pop(spec.name, None)
+
+
+def test_released_reference_on_a_sphere(released):
+    """Its points converge to the centre region of a sphere (the medial axis is the centre) and stay inside."""
+    import igl
+
+    ball = trimesh.creation.icosphere(1, radius=0.1)  # edges 0.062: subdivided once to 162 vertices
+    res = released.released_medial(ball, rng=np.random.default_rng(0), num_points=64)
+    assert res.num_init == 162 and res.info["iterations"] == 50
+    assert 1 <= res.num_full <= res.num_unique <= res.num_init and len(res.points) == min(64, res.num_full)
+    w = igl.winding_number(np.asarray(ball.vertices, dtype=np.float64), np.asarray(ball.faces, dtype=np.int64),
+                           res.points)
+    assert (w > 0.5).all()  # every kept point inside
+    r = np.linalg.norm(res.points, axis=1)
+    assert np.median(r) < 0.01  # most of them at the centre: rounding to 0.002 merged them
+    assert res.info["upward_normals"] >= 1  # the +z pole vertex: the released rotation degenerates there
+
+
+def test_released_helpers(released):
+    rng = np.random.default_rng(1)
+    t = M.random_directions(50, rng)
+    t[0] = [0.0, 0.0, -1.0]
+    rot = released.cone_rotations(t)
+    # +z onto the target, rotations; the released 1e-8 in the denominator costs ~1e-5 near the antipode
+    np.testing.assert_allclose(rot[1:] @ np.array([0.0, 0.0, 1.0]), t[1:], atol=1e-4)
+    np.testing.assert_allclose(np.einsum("nij,nkj->nik", rot[1:], rot[1:]), np.broadcast_to(np.eye(3), (49, 3, 3)),
+                               atol=1e-4)
+    np.testing.assert_array_equal(rot[0], np.eye(3))  # the released formula's degenerate case
+    # gradient through the weights only, against finite differences with the values held fixed
+    q = rng.normal(scale=0.01, size=(5, 3))
+    nb = q[:, None, :] + rng.normal(scale=0.003, size=(5, 20, 3))
+    f = rng.normal(scale=0.01, size=(5, 20))
+
+    def value(qq):
+        d2 = ((qq[:, None, :] - nb) ** 2).sum(-1)
+        w = np.exp(-d2 / 0.002)
+        return (w * f).sum(1) / w.sum(1)
+
+    g = released.weights_gradient(q, nb, f)
+    for ax in range(3):
+        e = np.zeros(3)
+        e[ax] = 1e-7
+        np.testing.assert_allclose(g[:, ax], (value(q + e) - value(q - e)) / 2e-7, rtol=1e-5, atol=1e-9)
+    pts = rng.uniform(size=(200, 3))
+    idx = released.farthest_points(pts, 20, np.random.default_rng(0))
+    assert len(set(idx.tolist())) == 20

@@ -133,3 +133,29 @@ def test_preprocess_identical_for_1_and_2_workers_and_feeds_the_dataset(tmp_path
     end = it["medial"][it["ray_index"]] + it["ray_target"][:, None] * it["ray_dirs"]
     assert it["pair_valid"].any()
     torch.testing.assert_close(end[pr[:, 0]], end[pr[:, 1]], atol=1e-5, rtol=0)
+
+
+def test_visibility_coverage_column_is_the_issue_definition(two_spheres):
+    """Dense surface samples, first hit within one voxel, seen from one of the 8 nearest medial points."""
+    rng = np.random.default_rng(7)
+    # 24 points in the left sphere, one off-centre in the right one: right samples facing the left sphere
+    # have only left points among their 8 nearest, and those cannot see them
+    med = np.concatenate([medial_points(rng, per_sphere=24)[:24], [[0.43, 0.0, 0.0]]])
+    from gem3d_bench.geometry.sampling import sample_surface
+
+    dense_pts = sample_surface(two_spheres, 600, rng)[0]
+    ctx = context(two_spheres, med, len(med))
+    ctx.data["dense_sample"] = (dense_pts, np.zeros_like(dense_pts))
+    cfg = stage.RaypairsConfig(num_samples=100, k=8, num_pairs=100, coverage_samples=500)
+    stage.run(ctx, cfg)
+    rc = make_raycaster(two_spheres)
+    extent = float(np.ptp(two_spheres.vertices, axis=0).max())
+    seen = []
+    for x in dense_pts[:500]:  # naive: the first 500 dense samples, brute-force 8 nearest, one ray each
+        near = med[np.argsort(np.linalg.norm(med - x, axis=1), kind="stable")[:8]]
+        t, hit = rc.first_hit(near, x - near)
+        seen.append(bool((hit & (np.abs(t - np.linalg.norm(x - near, axis=1)) <= extent / 256)).any()))
+    assert ctx.row["visibility_coverage"] == pytest.approx(np.mean(seen), abs=1e-15)
+    assert 0.5 < ctx.row["visibility_coverage"] < 1.0  # both outcomes occur
+    doc = {c.name: c.doc for c in stage.columns(cfg)}["visibility_coverage"]
+    assert "dense surface samples" in doc and "8 nearest" in doc and "one voxel" in doc

@@ -17,8 +17,26 @@ Algorithm (paper constants as defaults):
    Step ``q̂ = q − λ_eff ∇f``; accept while ``‖q̂ − p_i‖ ≤ τ β_i`` (``τ = 0.6``), else the
    point stays where it is and is finished (with a deterministic gradient a rejected
    step would be proposed again forever).
-5. Drop points that ended outside the mesh (the released ray-target script keeps only
-   SDF < 0); FPS to ``num_points``; radii = exact distance to the mesh.
+4b. Keep inside (``keep_inside=True``, default). The kernel SDF is a local fit: across a
+   wall thinner than the kernel (σ ≈ 0.045 against one-voxel shells of ≈ 0.004) its gradient
+   does not vanish at the mid-plane, and a step of up to 16 · 1e-3 jumps the wall; outside,
+   the gradient pushes the point further out. Without this, 5–30% of the points on thin shells
+   ended outside and were dropped (27% on the 0.9%-thick 1002_tray_bottom), so thin parts lost
+   their share of the medial set. Now (a) an initial point ``p − ½ β n`` that is outside (the
+   cone's mean chord overshoots a thin or curved part) restarts at the midpoint of the inward
+   chord from ``p`` along ``−n``; (b) every step is a segment tested against the mesh with one
+   ray; a step that would cross the surface is taken back and the point's step halved (as after a
+   medial-sheet crossing), so it approaches the surface but stays at its last inside position.
+5. Re-centre (with 4b): a point that ended closer to the surface than ``β/4`` moves to the
+   midpoint of the chord through it along its nearest face's normal (see ``_recentre``: on
+   walls thinner than the kernel the kernel SDF's minimum is not the mid-plane). Drop points
+   that ended outside the mesh (the released ray-target script keeps only SDF < 0; with 4b
+   only numerically grazing points remain).
+6. Select ``num_points`` of the converged set: ``selection="coverage"`` (default) keeps an FPS
+   core of half of them and spends up to the other half on places where surface samples are not
+   visible from any of their 8 nearest medial points, the rest on FPS (``geometry/medial_coverage.py``:
+   on one-voxel shells an FPS of 2048 is too sparse for that); ``"fps"`` = plain FPS. Radii = exact
+   distance to the mesh.
 
 Step size (why ``λ_eff`` and not ``λ = 0.1``): the paper's ``λ = 0.1`` was tuned on the
 released code's gradient, a Monte-Carlo estimate of a Gaussian-smoothed SDF gradient
@@ -63,11 +81,13 @@ GRAD_SCALE_RELEASED = 2 * 0.003**2 / 0.002  # 2 s² / σ² of the released code 
 class MedialResult:
     """Output of :func:`extract_medial`.
 
-    points : (M, 3) float64 — FPS of the converged set inside the mesh (all of it when smaller)
+    points : (M, 3) float64 — selection from the converged set inside the mesh (step 6; all of it
+        when smaller); the first half are an FPS in selection order with ``selection="coverage"``
     radii : (M,) float64 — exact distance of each point to the mesh surface
     num_full : int — size of the converged set inside the mesh (M = min(num_points, num_full))
     info : dict — counts and timings (``iterations``, ``converged``, ``frozen``, ``max_iter``,
-        ``requeries``, ``dropped_outside``, ``ray_miss_fraction``, ``seconds_*``)
+        ``requeries``, ``backtracked``, ``reinitialised``, ``recentred``, ``dropped_outside``,
+        ``ray_miss_fraction``, ``selection_*``, ``seconds_*``)
     """
 
     points: np.ndarray
@@ -274,16 +294,21 @@ def _step_kernel(idx, q, p, n, lim2, cand, cand_c, cand_r, g_prev, step_mult, cr
 def medial_iterations(p, n, beta, q0, *, k: int = 20, sigma2: float = 0.002, lam: float = 0.1,
                       grad_scale: float = GRAD_SCALE_RELEASED, tau: float = 0.6, iterations: int = 50,
                       step_control: bool = True, growth: float = 1.5, max_mult: float = 16.0, tol: float = 1e-5,
-                      candidates: int = 48) -> tuple[np.ndarray, dict]:
+                      candidates: int = 48, raycaster=None) -> tuple[np.ndarray, dict]:
     """The iterative phase of Algorithm 1 on all points (exact k-NN, compiled step).
 
     p, n : (N, 3) float64 surface samples and outward unit normals (the neighbour set)
     beta : (N,) float64 shape diameters; q0 : (N, 3) float64 initial points (q_i belongs to p_i)
     candidates : size of the cached neighbour list per point (re-queried only when the
         cached list can no longer prove that it holds the k nearest)
+    raycaster : when given (``geometry.raycast``), a step whose segment crosses the mesh is taken
+        back: the point stays at its last position, its step multiplier is halved and it stops
+        accelerating (as after a medial-sheet crossing); once the step is below ``tol`` the point is
+        finished there. Points that start inside therefore never leave the solid.
 
     Returns q (N, 3) float64 and counts (``iterations``, ``converged``, ``frozen``,
-    ``max_iter`` = points still moving after the last iteration, ``requeries``).
+    ``max_iter`` = points still moving after the last iteration, ``requeries``,
+    ``backtracked`` = steps taken back).
     """
     p = np.ascontiguousarray(p, dtype=np.float64)
     n = np.ascontiguousarray(n, dtype=np.float64)
@@ -318,12 +343,13 @@ def medial_iterations(p, n, beta, q0, *, k: int = 20, sigma2: float = 0.002, lam
     args = (k, float(sigma2), float(lam * grad_scale), float(tol * tol), bool(step_control), float(growth),
             float(max_mult))
     query(np.arange(nq))
-    it = requeries = 0
+    it = requeries = backtracked = 0
     for it in range(1, iterations + 1):
         act = np.flatnonzero(status == ACTIVE)
         if len(act) == 0:
             it -= 1
             break
+        q_old = q[act]
         _step_kernel(act, q, p, n, lim2, cand, cand_c, cand_r, g_prev, step_mult, crossed, status, *args)
         rq = np.flatnonzero(status == REQUERY)
         if len(rq):
@@ -332,10 +358,38 @@ def medial_iterations(p, n, beta, q0, *, k: int = 20, sigma2: float = 0.002, lam
             status[rq] = ACTIVE
             _step_kernel(rq, q, p, n, lim2, cand, cand_c, cand_r, g_prev, step_mult, crossed, status, *args)
             assert not (status == REQUERY).any()
+        if raycaster is not None:
+            backtracked += _take_back_crossings(act, q_old, q, g_prev, step_mult, crossed, status, raycaster,
+                                                args[2], args[3])
     counts = {"iterations": it, "converged": int((status == CONVERGED).sum()),
               "frozen": int((status == FROZEN).sum()), "max_iter": int((status == ACTIVE).sum()),
-              "requeries": requeries}
+              "requeries": requeries, "backtracked": backtracked}
     return q, counts
+
+
+def _take_back_crossings(act, q_old, q, g_prev, step_mult, crossed, status, raycaster, lam_eff, tol2) -> int:
+    """Undo the steps of points ``act`` whose segment q_old → q meets the mesh (in place).
+
+    A step is a straight segment, so a point that starts inside and never crosses the surface stays
+    inside. Returns the number of steps taken back.
+    """
+    d = q[act] - q_old
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    moved = np.flatnonzero(length > 0)
+    if len(moved) == 0:
+        return 0
+    t, hit = raycaster.first_hit(q_old[moved], d[moved])
+    # float32 ray casting: a hit up to a hair beyond the end still counts (the end is then on the surface)
+    back = moved[hit & (t <= length[moved] * (1 + 1e-6) + 1e-7)]
+    if len(back) == 0:
+        return 0
+    ids = act[back]
+    q[ids] = q_old[back]
+    step_mult[ids] *= 0.5
+    crossed[ids] = True
+    g2 = np.minimum(1.0, np.einsum("ij,ij->i", g_prev[ids], g_prev[ids]))
+    status[ids] = np.where((lam_eff * step_mult[ids]) ** 2 * g2 < tol2, CONVERGED, ACTIVE)
+    return len(ids)
 
 
 _INSIDE_DIRS = np.array([[0.5774, 0.5774, 0.5774], [-0.8018, 0.2673, 0.5345], [0.2673, -0.8018, -0.5345]])
@@ -359,46 +413,125 @@ def inside_mask(points, mesh, raycaster) -> np.ndarray:
     return back.reshape(len(pts), len(dirs)).sum(axis=1) >= 2
 
 
+def _start_inside(p, n, q0, mesh, raycaster, offset: float = 1e-5) -> tuple[np.ndarray, int]:
+    """Initial points moved inside where ``p − ½ β n`` is outside (the cone's mean chord overshoots
+    thin or curved parts): they restart at the midpoint of the straight inward chord from p along −n,
+    which lies inside a closed mesh. Returns q0 (N, 3) float64 and how many were moved.
+    """
+    out = np.flatnonzero(~inside_mask(q0, mesh, raycaster))
+    if len(out) == 0:
+        return q0, 0
+    t, hit = raycaster.first_hit(p[out] - offset * n[out], -n[out])
+    out, t = out[hit], t[hit]  # a ray escaping a leaky mesh: leave the point (it is dropped at the end)
+    q0 = q0.copy()
+    q0[out] = p[out] - (offset + 0.5 * t)[:, None] * n[out]
+    return q0, int(len(out))
+
+
+NEAR_SURFACE = 0.25  # a point closer to the surface than this times β is re-centred (see _recentre)
+
+
+def _recentre(q, p, beta, tau, mesh, raycaster, nearest) -> tuple[np.ndarray, int]:
+    """Points that ended near the surface move to the midpoint of the chord through them along the
+    normal of their nearest face: the mid-plane of a thin wall.
+
+    On walls much thinner than the kernel the kernel SDF's minimum is not the mid-plane (the 20
+    neighbours are rarely split evenly between the two faces, and the imbalance outweighs the weak
+    restoring term), so points drift onto a face, where step 4b stops them. A point is moved when its
+    distance to the surface is below ``NEAR_SURFACE · β`` (a medial point is ≈ β/2 deep) and the chord
+    is no longer than the sample's own diameter allows (half-chord ≤ τ β); the midpoint of two first
+    hits from an inside point is inside.
+
+    q, p : (N, 3) float64 points and their samples; beta : (N,) float64; nearest : :class:`_NearestSurface`
+    Returns q (N, 3) float64 (a copy when changed) and how many moved.
+    """
+    dist, face = nearest(q)
+    ids = np.flatnonzero(dist < NEAR_SURFACE * beta)
+    if len(ids) == 0:
+        return q, 0
+    u = np.asarray(mesh.face_normals, dtype=np.float64)[face[ids]]
+    t_out, h_out = raycaster.first_hit(q[ids], u)
+    t_in, h_in = raycaster.first_hit(q[ids], -u)
+    ok = h_out & h_in & (0.5 * (t_out + t_in) <= tau * beta[ids])
+    ids, u, shift = ids[ok], u[ok], 0.5 * (t_out[ok] - t_in[ok])
+    q = q.copy()
+    q[ids] += shift[:, None] * u
+    return q, int(len(ids))
+
+
+class _NearestSurface:
+    """Closest-point queries on a triangle mesh; the search structure is built once.
+
+    open3d's RaycastingScene where installed, else libigl's AABB tree (same values up to float32
+    rounding). Calling it with points (N, 3) float returns distances (N,) float64 and the nearest
+    face (N,) int64.
+    """
+
+    def __init__(self, mesh):
+        self.v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+        self.f = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+        try:
+            import open3d as o3d
+        except ImportError:  # pragma: no cover - open3d is a dependency
+            self.scene = None
+            return
+        self.o3c = o3d.core
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(o3d.core.Tensor(self.v.astype(np.float32)),
+                                 o3d.core.Tensor(self.f.astype(np.uint32)))
+
+    def __call__(self, points) -> tuple[np.ndarray, np.ndarray]:
+        pts = np.ascontiguousarray(points, dtype=np.float64)
+        if len(pts) == 0:
+            return np.zeros(0), np.zeros(0, dtype=np.int64)
+        if self.scene is None:
+            import igl
+
+            d2, face, _ = igl.point_mesh_squared_distance(pts, self.v, self.f)
+            return np.sqrt(np.asarray(d2, dtype=np.float64)), np.asarray(face, dtype=np.int64)
+        ans = self.scene.compute_closest_points(self.o3c.Tensor(pts.astype(np.float32)))
+        d = np.linalg.norm(ans["points"].numpy().astype(np.float64) - pts.astype(np.float32), axis=1)
+        return d, ans["primitive_ids"].numpy().astype(np.int64)
+
+
 def surface_distance(points, mesh) -> np.ndarray:
     """Exact unsigned distance from points to a triangle mesh.
 
     points : (N, 3) float. Returns (N,) float64. open3d's closest-point query where
     installed, else libigl's AABB tree (same values up to float32 rounding).
     """
-    pts = np.ascontiguousarray(points, dtype=np.float64)
-    if len(pts) == 0:
-        return np.zeros(0)
-    try:
-        import open3d as o3d
-    except ImportError:  # pragma: no cover - open3d is a dependency
-        import igl
-
-        v = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
-        d2, _, _ = igl.point_mesh_squared_distance(pts, v, np.ascontiguousarray(mesh.faces, dtype=np.int64))
-        return np.sqrt(np.asarray(d2, dtype=np.float64))
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-    return scene.compute_distance(o3d.core.Tensor(pts.astype(np.float32))).numpy().astype(np.float64)
+    return _NearestSurface(mesh)(points)[0]
 
 
 def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 2048, rng: np.random.Generator,
                    raycaster=None, num_rays: int = 50, cone_deg: float = 30.0, k: int = 20, sigma2: float = 0.002,
                    lam: float = 0.1, grad_scale: float = GRAD_SCALE_RELEASED, tau: float = 0.6, iterations: int = 50,
                    step_control: bool = True, growth: float = 1.5, max_mult: float = 16.0, tol: float = 1e-5,
-                   candidates: int = 48, drop_outside: bool = True) -> MedialResult:
+                   candidates: int = 48, drop_outside: bool = True, keep_inside: bool = True,
+                   selection: str = "coverage", coverage_samples: int | None = None, coverage_budget: float = 0.5,
+                   coverage_k: int = 8, coverage_tolerance: float = 1.0 / 256) -> MedialResult:
     """Medial points of a closed, outward-oriented triangle mesh (Algorithm 1).
 
     mesh : trimesh.Trimesh, closed, consistently oriented outward (e.g. the watertight stage's)
     num_samples : surface samples = initial medial points
-    num_points : FPS size of the returned set (None = return the whole converged set)
+    num_points : size of the returned set (None = return the whole converged set)
     rng : numpy Generator (surface samples, cone twists, FPS start)
     raycaster : from ``geometry.raycast.make_raycaster(mesh)``; built here when None
+    keep_inside : start every point inside and take back steps that would cross the surface
+        (module docstring, step 4b); False = the plain iteration, whose escaped points are dropped
+    selection : how ``num_points`` are chosen from a larger converged set: ``"fps"`` or ``"coverage"``
+        (an FPS core plus points for uncovered places, ``geometry.medial_coverage``, step 6)
+    coverage_samples, coverage_budget, coverage_k, coverage_tolerance : the coverage selection's surface
+        samples (drawn here, independent of any stored sample; None = 50 per selected point, 102,400 for
+        2048: on the two thin-shell fixtures worst off, 50k left 0.5% of the dense samples unseen, 100k 0.3%), share
+        of ``num_points`` outside the FPS core, nearest medial points a sample may be seen from, and the
+        visibility tolerance as a fraction of the mesh's longest side (1/256: one voxel)
     other parameters : see the module docstring (paper constants by default)
 
     Returns a :class:`MedialResult`: ``points`` (M, 3) float64 and ``radii`` (M,) float64
     with M = min(num_points, num_full); ``num_full`` = size of the converged set.
     """
+    from .medial_coverage import select_for_coverage
     from .sampling import farthest_point_sample, sample_surface
 
     if num_samples < k + 1:
@@ -407,6 +540,8 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
         raise ValueError(f"num_points must be >= 1 or None, got {num_points}")
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    if selection not in ("fps", "coverage"):
+        raise ValueError(f"selection must be 'fps' or 'coverage', got {selection!r}")
     t0 = time.perf_counter()
     p, n, _ = sample_surface(mesh, num_samples, rng)
     keep = np.einsum("ij,ij->i", n, n) > 0.5  # degenerate faces have zero normals
@@ -420,23 +555,42 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
     t1 = time.perf_counter()
     beta, miss = shape_diameter(p, n, raycaster, num_rays=num_rays, cone_deg=cone_deg, rng=rng)
     q0 = p - 0.5 * beta[:, None] * n
+    reinit = 0
+    if keep_inside:
+        q0, reinit = _start_inside(p, n, q0, mesh, raycaster)
     t2 = time.perf_counter()
     q, counts = medial_iterations(p, n, beta, q0, k=k, sigma2=sigma2, lam=lam, grad_scale=grad_scale, tau=tau,
                                   iterations=iterations, step_control=step_control, tol=tol, candidates=candidates,
-                                  growth=growth, max_mult=max_mult)
+                                  growth=growth, max_mult=max_mult, raycaster=raycaster if keep_inside else None)
+    nearest = _NearestSurface(mesh)
+    recentred = 0
+    if keep_inside:
+        q, recentred = _recentre(q, p, beta, tau, mesh, raycaster, nearest)
     t3 = time.perf_counter()
     inside = inside_mask(q, mesh, raycaster) if drop_outside else np.ones(len(q), dtype=bool)
     full = q[inside]
     if len(full) == 0:
         raise ValueError("no medial point ended inside the mesh: is it closed and oriented outward?")
+    t4 = time.perf_counter()
+    picked = {}
     if num_points is not None and num_points < len(full):
-        idx = farthest_point_sample(full, num_points, start=int(rng.integers(len(full))))
-        pts = full[idx]
+        start = int(rng.integers(len(full)))
+        if selection == "coverage":
+            xs, xn, _ = sample_surface(mesh, coverage_samples or 50 * num_points, rng)
+            good = np.einsum("ij,ij->i", xn, xn) > 0.5  # degenerate faces have zero normals
+            xs, xn = xs[good], xn[good]
+            tol = coverage_tolerance * float(np.ptp(np.asarray(mesh.vertices), axis=0).max())
+            pts, picked = select_for_coverage(full, xs, xn, raycaster, num_points=num_points, tol=tol, start=start,
+                                              k=coverage_k, budget=coverage_budget)
+        else:
+            pts = full[farthest_point_sample(full, num_points, start=start)]
     else:
         pts = full
-    radii = surface_distance(pts, mesh)
-    t4 = time.perf_counter()
+    radii = nearest(pts)[0]
+    t5 = time.perf_counter()
     info = dict(counts, num_samples=int(len(p)), dropped_outside=int((~inside).sum()), ray_miss_fraction=miss,
+                reinitialised=reinit, recentred=recentred, **{f"selection_{key}": v for key, v in picked.items()},
                 raycast_backend=getattr(raycaster, "backend", "?"),
-                seconds_sample=t1 - t0, seconds_diameter=t2 - t1, seconds_iterate=t3 - t2, seconds_finish=t4 - t3)
+                seconds_sample=t1 - t0, seconds_diameter=t2 - t1, seconds_iterate=t3 - t2,
+                seconds_finish=t5 - t3, seconds_select=t5 - t4)
     return MedialResult(points=pts, radii=radii, num_full=int(len(full)), info=info)

@@ -1,10 +1,14 @@
 """Stage ``medial``: GEM3D medial points (Algorithm 1) of the watertight mesh.
 
-Writes ``medial_points`` (FPS of the converged set, float32), ``medial_radii``
+Writes ``medial_points`` (``num_points`` of the converged set, float32), ``medial_radii``
 (exact distance of each to the surface) and ``medial_num_full`` (size of the
-converged set inside the mesh). When the converged set is smaller than
-``num_points`` (tiny or very thin shapes) it is padded by repeating random points of
-it (``medial_num_full`` tells); below ``min_points`` the shape fails.
+converged set inside the mesh). Points never leave the solid (``keep_inside``), so thin
+walls keep their share. The stored points are chosen for visibility coverage
+(``selection="coverage"``: an FPS core — the first half, in FPS order, so any prefix up to
+that (1024 of 2048) is an FPS — then points where surface samples were not visible from their 8 nearest,
+then FPS fill; ``"fps"``: a plain FPS order). When the converged set is smaller than
+``num_points`` (tiny shapes) it is padded by repeating random points of it
+(``medial_num_full`` tells); below ``min_points`` the shape fails.
 
 Leaves ``ctx.data['medial_points']`` (float64) and ``ctx.data['raycaster']`` for the
 ``raycast`` stage. See ``geometry/medial.py`` for the algorithm and its step size.
@@ -38,6 +42,10 @@ class MedialConfig:
     growth: float = 1.5
     max_mult: float = 16.0
     tol: float = 1e-5
+    keep_inside: bool = True  # steps never cross the surface (geometry/medial.py, step 4b)
+    selection: str = "coverage"  # coverage | fps (geometry/medial.py, step 6)
+    coverage_samples: int = 0  # surface samples the coverage selection checks (its own); 0 = 50 per point
+    coverage_budget: float = 0.5  # share of num_points outside the FPS core (used only where needed)
     backend: str = "auto"  # ray casting backend: auto | embree | open3d
 
     def __post_init__(self):
@@ -45,6 +53,12 @@ class MedialConfig:
             raise ValueError(f"need 1 <= min_points <= num_points, got {self.min_points}, {self.num_points}")
         if self.num_samples <= self.k:
             raise ValueError(f"num_samples must be > k = {self.k}, got {self.num_samples}")
+        if self.selection not in ("coverage", "fps"):
+            raise ValueError(f"selection must be 'coverage' or 'fps', got {self.selection!r}")
+        if not 0.0 <= self.coverage_budget < 1.0:
+            raise ValueError(f"coverage_budget must be in [0, 1), got {self.coverage_budget}")
+        if self.coverage_samples < 0:
+            raise ValueError(f"coverage_samples must be >= 0 (0 = 50 per point), got {self.coverage_samples}")
         if self.backend not in ("auto", "embree", "open3d"):
             raise ValueError(f"backend must be auto, embree or open3d, got {self.backend!r}")
         for name in ("num_rays", "k", "iterations"):
@@ -63,7 +77,9 @@ def run(ctx: ShapeContext, cfg: MedialConfig) -> None:
             mesh, num_samples=cfg.num_samples, num_points=cfg.num_points, rng=rng, raycaster=rc,
             num_rays=cfg.num_rays, cone_deg=cfg.cone_deg, k=cfg.k, sigma2=cfg.sigma2, lam=cfg.lam,
             grad_scale=cfg.grad_scale, tau=cfg.tau, iterations=cfg.iterations, step_control=cfg.step_control,
-            growth=cfg.growth, max_mult=cfg.max_mult, tol=cfg.tol)
+            growth=cfg.growth, max_mult=cfg.max_mult, tol=cfg.tol,
+            keep_inside=cfg.keep_inside, selection=cfg.selection, coverage_samples=cfg.coverage_samples or None,
+            coverage_budget=cfg.coverage_budget)
     except ValueError as e:
         raise StageError(f"medial extraction failed: {e}") from None
     pts, radii = res.points, res.radii
@@ -82,7 +98,8 @@ def run(ctx: ShapeContext, cfg: MedialConfig) -> None:
 def columns(cfg: MedialConfig) -> list[Column]:
     n = cfg.num_points
     return [
-        Column("medial_points", "float32", (n, 3), doc="GEM3D medial points (Algorithm 1), FPS of the converged set"),
+        Column("medial_points", "float32", (n, 3), doc="GEM3D medial points (Algorithm 1) chosen from the converged "
+               f"set ({cfg.selection} selection)"),
         Column("medial_radii", "float32", (n,), doc="distance of each medial point to the surface"),
         Column("medial_num_full", "int64", doc="size of the converged medial set (< num_points: padded by repeats)"),
     ]

@@ -10,8 +10,14 @@ Every two distinct visible medial points of one x make a pair (i, j, x); up to `
 
 Columns: ``ray_pair_medial (P, 2) int32`` (indices into ``medial_points``), ``ray_pair_points (P, 3)
 float32`` (the shared x), ``ray_pair_count`` (distinct pairs; rows past it repeat the first ones, or are
-zeros when there is none) and ``visibility_coverage`` float64 (share of the samples visible from at least
-one of their k nearest medial points). P = ``num_pairs`` for every shape, so the column has a fixed shape.
+zeros when there is none) and ``visibility_coverage`` float64. P = ``num_pairs`` for every shape, so the
+column has a fixed shape.
+
+``visibility_coverage`` is what the envelope decoder needs: the share of dense surface samples visible
+(first ray hit within ``tolerance``, one voxel = 1/256 of the longest side) from at least one of their
+``k = 8`` nearest distinct medial points. It is measured on the ``surface`` stage's dense sample (its
+first ``coverage_samples`` points, 100k by default: all of it), else on as many fresh samples of the mesh
+(seeded by ``ctx.rng("raypairs_coverage")``); never on the medial stage's own selection samples.
 
 The training data layer turns a pair into two rays from s_i and s_j with directions (x − s)/‖x − s‖ and
 targets ‖x − s‖ (see ``gem3d_bench/model/data.py``).
@@ -22,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...geometry.medial_coverage import visibility_coverage, visible_candidates
 from ...geometry.raycast import make_raycaster
 from ...store.schema import Column
 from ..stage import ShapeContext, StageError, StageSpec, register_stage
@@ -35,6 +42,7 @@ class RaypairsConfig:
     # visibility tolerance as a fraction of the mesh's longest side: 1/256 = one voxel of a 256³ grid over
     # the shape, whatever the frame
     tolerance: float = 1.0 / 256
+    coverage_samples: int = 100_000  # dense surface samples visibility_coverage is measured on
     backend: str = "auto"  # ray casting backend (reuses the medial stage's when it matches)
 
     def __post_init__(self):
@@ -42,41 +50,14 @@ class RaypairsConfig:
             raise ValueError(f"num_samples must be >= 1, got {self.num_samples}")
         if self.k < 2:
             raise ValueError(f"k must be >= 2 (a pair needs two medial points), got {self.k}")
+        if self.coverage_samples < 1:
+            raise ValueError(f"coverage_samples must be >= 1, got {self.coverage_samples}")
         if self.num_pairs < 1:
             raise ValueError(f"num_pairs must be >= 1, got {self.num_pairs}")
         if not self.tolerance > 0:
             raise ValueError(f"tolerance must be > 0, got {self.tolerance}")
         if self.backend not in ("auto", "embree", "open3d"):
             raise ValueError(f"backend must be auto, embree or open3d, got {self.backend!r}")
-
-
-def visible_candidates(points, medial, k: int, raycaster, tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """The k nearest medial points of each surface point and whether each sees it.
-
-    points : (S, 3) float — surface points x
-    medial : (n, 3) float — distinct medial points, n >= 2
-    k : candidates per point (at most n are used)
-    raycaster : ``geometry.raycast`` ray caster of the mesh
-    tol : absolute distance between the first hit and x under which s sees x
-
-    Returns idx (S, k') int64 indices into ``medial`` (nearest first) and visible (S, k') bool, k' = min(k, n).
-    """
-    from pykdtree.kdtree import KDTree
-
-    x = np.ascontiguousarray(points, dtype=np.float64)
-    s = np.ascontiguousarray(medial, dtype=np.float64)
-    kk = min(k, len(s))
-    _, idx = KDTree(s).query(x, k=kk)
-    idx = np.asarray(idx, dtype=np.int64).reshape(len(x), kk)
-    origins = s[idx].reshape(-1, 3)
-    v = np.repeat(x, kk, axis=0) - origins
-    length = np.linalg.norm(v, axis=1)
-    ok = length > 0  # a medial point on x itself has no direction: not visible
-    visible = np.zeros(len(v), bool)
-    if ok.any():
-        t, hit = raycaster.first_hit(origins[ok], v[ok])
-        visible[ok] = hit & (np.abs(t - length[ok]) <= tol)
-    return idx, visible.reshape(len(x), kk)
 
 
 def visible_pairs(idx: np.ndarray, visible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -124,9 +105,10 @@ def run(ctx: ShapeContext, cfg: RaypairsConfig) -> None:
     if n_valid >= 2:
         idx, vis = visible_candidates(x, medial, cfg.k, rc, cfg.tolerance * extent)
         pairs, sample = visible_pairs(idx, vis)
-        coverage = float(np.mean(vis.any(axis=1), dtype=np.float64))
     else:  # a single medial point cannot form a pair
-        pairs, sample, coverage = np.zeros((0, 2), np.int64), np.zeros(0, np.int64), 0.0
+        pairs, sample = np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
+    coverage = visibility_coverage(_coverage_points(ctx, dense, cfg.coverage_samples), medial, rc,
+                                   cfg.tolerance * extent, k=cfg.k)
     if len(pairs) > cfg.num_pairs:
         keep = np.sort(rng.choice(len(pairs), cfg.num_pairs, replace=False))  # sorted: keeps sample order
         pairs, sample = pairs[keep], sample[keep]
@@ -143,6 +125,18 @@ def run(ctx: ShapeContext, cfg: RaypairsConfig) -> None:
     ctx.row["visibility_coverage"] = coverage
 
 
+def _coverage_points(ctx: ShapeContext, dense, n: int) -> np.ndarray:
+    """(n, 3) float64 dense surface samples for the coverage: the stored dense sample's first n, else fresh."""
+    if dense is not None and len(dense[0]) >= n:
+        return np.asarray(dense[0][:n], dtype=np.float64)  # uniform i.i.d. samples: any n of them are uniform
+    from ...geometry.sampling import sample_surface
+
+    try:
+        return sample_surface(ctx.mesh, n, ctx.rng("raypairs_coverage"))[0].astype(np.float64)
+    except ValueError as e:
+        raise StageError(f"cannot sample surface: {e}") from None
+
+
 def columns(cfg: RaypairsConfig) -> list[Column]:
     p = cfg.num_pairs
     return [
@@ -150,8 +144,9 @@ def columns(cfg: RaypairsConfig) -> list[Column]:
                "surface point (rows past ray_pair_count repeat)"),
         Column("ray_pair_points", "float32", (p, 3), doc="the surface point each pair's rays reach"),
         Column("ray_pair_count", "int64", doc="number of distinct ray pairs stored"),
-        Column("visibility_coverage", "float64", doc="share of sampled surface points visible from one of "
-               "their k nearest medial points"),
+        Column("visibility_coverage", "float64", doc=f"share of {cfg.coverage_samples} dense surface samples "
+               f"visible from at least one of their {cfg.k} nearest medial points: the first ray hit lies within "
+               f"{cfg.tolerance:.6g} x the longest side (1/256 = one voxel) of the sample"),
     ]
 
 

@@ -1,0 +1,222 @@
+"""Visibility coverage of a medial point set, and a final selection that keeps it high.
+
+Visibility (what GEM3D's envelope decoder needs): a surface point x is *visible* from a medial point s
+when the first hit of the ray from s towards x lies within ``tol`` of x (``tol`` = one voxel of a 256³
+grid over the shape, 1/256 of its longest side). The *visibility coverage* of a set S is the share of
+dense surface samples visible from at least one of their ``k = 8`` nearest points of S.
+
+Why a selection step (measured on the 41 ShapeNet fixtures): on one-voxel shells (bathtubs, a car,
+chairs) the coverage of an FPS of 2048 points is limited by their spacing (≈ 0.02 on a shell the size
+of the frame) against a wall ≈ 0.004 thick: a medial point sees its own wall only at shallow angles,
+and over a crease, a bend or the facets of a marching-cubes surface such a ray leaves the wall early.
+The invisible samples sit on creases, bends and between parallel walls a few voxels apart, where
+their 8 nearest medial points belong to the neighbouring wall. FPS spacing does not adapt to that;
+:func:`select_for_coverage` keeps an FPS core and spends the rest of the budget where samples are not
+covered.
+"""
+from __future__ import annotations
+
+import numpy as np
+from pykdtree.kdtree import KDTree
+
+
+def visible_candidates(points, medial, k: int, raycaster, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """The k nearest medial points of each surface point and whether each sees it.
+
+    points : (S, 3) float — surface points x
+    medial : (n, 3) float — distinct medial points, n >= 1
+    k : candidates per point (at most n are used)
+    raycaster : ``geometry.raycast`` ray caster of the mesh
+    tol : absolute distance between the first hit and x under which s sees x
+
+    Returns idx (S, k') int64 indices into ``medial`` (nearest first) and visible (S, k') bool, k' = min(k, n).
+    """
+    x = np.ascontiguousarray(points, dtype=np.float64)
+    s = np.ascontiguousarray(medial, dtype=np.float64)
+    kk = min(k, len(s))
+    _, idx = KDTree(s).query(x, k=kk)
+    idx = np.asarray(idx, dtype=np.int64).reshape(len(x), kk)
+    return idx, sees(s[idx].reshape(-1, 3), np.repeat(x, kk, axis=0), raycaster, tol).reshape(len(x), kk)
+
+
+def sees(origins, targets, raycaster, tol: float) -> np.ndarray:
+    """Whether the first hit from each origin towards its target lies within ``tol`` of the target.
+
+    origins, targets : (R, 3) float. Returns (R,) bool (False where origin = target: no direction).
+    """
+    o = np.asarray(origins, dtype=np.float64)
+    v = np.asarray(targets, dtype=np.float64) - o
+    length = np.linalg.norm(v, axis=1)
+    ok = length > 0
+    out = np.zeros(len(o), dtype=bool)
+    if ok.any():
+        t, hit = raycaster.first_hit(o[ok], v[ok])
+        out[ok] = hit & (np.abs(t - length[ok]) <= tol)
+    return out
+
+
+def covered(points, medial, k: int, raycaster, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Whether each point is visible from one of its k nearest medial points, and its k-th nearest distance.
+
+    points : (S, 3) float; medial : (n, 3) float, n >= 1. Returns covered (S,) bool and dist_k (S,) float64.
+    Same answer as ``visible_candidates(...)[1].any(axis=1)``, with one ray per point and candidate rank
+    only while the point is still unseen (most are seen from their nearest medial point).
+    """
+    x = np.ascontiguousarray(points, dtype=np.float64)
+    s = np.ascontiguousarray(medial, dtype=np.float64)
+    kk = min(k, len(s))
+    dist, idx = KDTree(s).query(x, k=kk)
+    idx = np.asarray(idx, dtype=np.int64).reshape(len(x), kk)
+    dist = np.asarray(dist, dtype=np.float64).reshape(len(x), kk)
+    seen = np.zeros(len(x), dtype=bool)
+    for j in range(kk):
+        todo = np.flatnonzero(~seen)
+        if len(todo) == 0:
+            break
+        seen[todo] = sees(s[idx[todo, j]], x[todo], raycaster, tol)
+    return seen, dist[:, -1]
+
+
+def visibility_coverage(points, medial, raycaster, tol: float, k: int = 8) -> float:
+    """Share of ``points`` (S, 3) visible from at least one of their k nearest ``medial`` (n, 3) points."""
+    if len(medial) == 0 or len(points) == 0:
+        return 0.0
+    return float(np.mean(covered(points, medial, k, raycaster, tol)[0], dtype=np.float64))
+
+
+def _fps_continue(pool, chosen, m: int) -> np.ndarray:
+    """Indices of ``m`` more points of ``pool`` (P, 3), farthest first from ``chosen`` (C, 3) and each other."""
+    if m <= 0 or len(pool) == 0:
+        return np.zeros(0, dtype=np.int64)
+    d, _ = KDTree(np.ascontiguousarray(chosen, dtype=np.float64)).query(pool, k=1)
+    d = np.asarray(d, dtype=np.float64).reshape(-1)
+    out = np.empty(min(m, len(pool)), dtype=np.int64)
+    for i in range(len(out)):
+        j = int(np.argmax(d))
+        out[i] = j
+        d = np.minimum(d, np.linalg.norm(pool - pool[j], axis=1))
+        d[j] = -1.0  # never again (an exact duplicate of a chosen point has d = 0 > -1)
+    return out
+
+
+def _greedy_cover(cand_of: np.ndarray, valid: np.ndarray, limit: int) -> np.ndarray:
+    """Greedy set cover by initial gain: candidate ids, best first, each covering at least one new sample.
+
+    cand_of : (U, C) int64 candidate id per uncovered sample and slot; valid : (U, C) bool
+    (that candidate would cover that sample). At most ``limit`` ids.
+    """
+    rows, cols = np.nonzero(valid)
+    if len(rows) == 0 or limit <= 0:
+        return np.zeros(0, dtype=np.int64)
+    cid = cand_of[rows, cols]
+    order = np.argsort(cid, kind="stable")
+    cid, rows = cid[order], rows[order]
+    ids, start, gain = np.unique(cid, return_index=True, return_counts=True)
+    done = np.zeros(valid.shape[0], dtype=bool)
+    left = valid.shape[0]
+    picked = []
+    # a candidate's gain only shrinks as others are taken: walk them by initial gain and take each one
+    # that still covers a new sample
+    for j in np.argsort(-gain, kind="stable"):
+        g = rows[start[j]:start[j] + gain[j]]
+        new = g[~done[g]]
+        if len(new) == 0:
+            continue
+        picked.append(ids[j])
+        done[new] = True
+        left -= len(new)
+        if len(picked) >= limit or left == 0:
+            break
+    return np.asarray(picked, dtype=np.int64)
+
+
+def select_for_coverage(points, samples, normals, raycaster, *, num_points: int, tol: float, start: int,
+                        k: int = 8, budget: float = 0.5, rounds: int = 8, candidates: int = 16,
+                        offset: float = 1e-5) -> tuple[np.ndarray, dict]:
+    """FPS core plus points chosen to make ``samples`` visible (module docstring).
+
+    points : (N, 3) float64 — the converged medial set (inside the mesh), N > num_points
+    samples, normals : (S, 3) float64 — surface samples used to find uncovered places, outward unit normals
+    raycaster : ``geometry.raycast`` ray caster of the mesh; tol : visibility tolerance (absolute)
+    num_points : size of the result; start : FPS start index into ``points``
+    k : nearest medial points a sample may be seen from (as in the coverage); budget : share of
+    ``num_points`` that may go to uncovered places (the rest is the FPS core); rounds : add-and-recheck
+    rounds; candidates : nearest candidates tried per uncovered sample
+
+    Each round: the samples not seen from any of their k nearest chosen points; candidates for each are
+    the unused points of the set and the midpoint of the sample's inward chord along −n (on a thin wall,
+    the mid-plane point right under it, which sees it head-on); a candidate covers a sample when it sees it
+    and is nearer than the sample's k-th nearest chosen point (so it enters that sample's k nearest);
+    a greedy set cover picks among them. What the rounds leave of the budget goes to FPS.
+
+    Returns chosen (num_points, 3) float64 — the FPS core in selection order first, then the added
+    points, then the FPS fill — and counts (``core``, ``added_set``, ``added_chord``, ``filled``,
+    ``rounds``).
+    """
+    from .sampling import farthest_point_sample
+
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    x = np.ascontiguousarray(samples, dtype=np.float64)
+    nx = np.ascontiguousarray(normals, dtype=np.float64)
+    if not 0.0 <= budget < 1.0:
+        raise ValueError(f"budget must be in [0, 1), got {budget}")
+    if not 1 <= num_points < len(pts):
+        raise ValueError(f"num_points must be in [1, {len(pts)}) for {len(pts)} points, got {num_points}")
+    if x.shape != nx.shape or x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"samples and normals must both have shape (S, 3), got {x.shape} and {nx.shape}")
+    core = num_points - int(budget * num_points)
+    used = np.zeros(len(pts), dtype=bool)
+    order = farthest_point_sample(pts, core, start=start)
+    used[order] = True
+    chosen = [pts[order]]  # FPS order first: any prefix up to ``core`` is itself an FPS
+    counts = {"core": core, "added_set": 0, "added_chord": 0, "filled": 0, "rounds": 0}
+    cur = chosen[0]
+    # each round brings in a fresh share of the samples: fixes made for the earlier ones are then
+    # tested on places they were not made for (the fixes are local; on one sample set alone they cover
+    # that set and leave gaps between its samples)
+    chunk = np.linspace(0, len(x), rounds + 1).astype(np.int64)
+    seen = np.zeros(len(x), dtype=bool)
+    d_k = np.zeros(len(x))
+    for r in range(rounds):
+        seen[chunk[r]:chunk[r + 1]], d_k[chunk[r]:chunk[r + 1]] = covered(x[chunk[r]:chunk[r + 1]], cur, k,
+                                                                          raycaster, tol)
+        # an even share of what is left per round: picks made together push each other out of the
+        # samples' k nearest, which only the next round's check sees
+        room = -(-(num_points - len(cur)) // (rounds - r))
+        un = np.flatnonzero(~seen[:chunk[r + 1]])
+        if room == 0:
+            break
+        if len(un) == 0:
+            continue
+        counts["rounds"] += 1
+        xu = x[un]
+        # chord midpoints of the uncovered samples (where the inward ray hits: always on a closed mesh)
+        t, hit = raycaster.first_hit(xu - offset * nx[un], -nx[un])
+        chord = xu[hit] - (offset + 0.5 * t[hit])[:, None] * nx[un][hit]
+        free = np.flatnonzero(~used)
+        pool = np.concatenate([pts[free], chord])
+        kc = min(candidates, len(pool))
+        dist, cand = KDTree(pool).query(xu, k=kc)
+        dist = np.asarray(dist, dtype=np.float64).reshape(len(un), kc)
+        cand = np.asarray(cand, dtype=np.int64).reshape(len(un), kc)
+        near = dist < d_k[un, None]
+        valid = np.zeros_like(near)
+        valid[near] = sees(pool[cand[near]], np.repeat(xu[:, None, :], kc, axis=1)[near], raycaster, tol)
+        pick = _greedy_cover(cand, valid, room)
+        if len(pick) == 0:
+            continue
+        from_set = pick[pick < len(free)]
+        used[free[from_set]] = True
+        counts["added_set"] += len(from_set)
+        counts["added_chord"] += len(pick) - len(from_set)
+        chosen.append(pool[pick])
+        cur = np.concatenate(chosen)
+        # only samples with a new point nearer than their k-th nearest can change status
+        d_new, _ = KDTree(pool[pick]).query(x[:chunk[r + 1]], k=1)
+        aff = np.flatnonzero(np.asarray(d_new).reshape(-1) < d_k[:chunk[r + 1]])
+        seen[aff], d_k[aff] = covered(x[aff], cur, k, raycaster, tol)
+    cur = np.concatenate(chosen)
+    free = np.flatnonzero(~used)
+    fill = _fps_continue(pts[free], cur, num_points - len(cur))
+    counts["filled"] = int(len(fill))
+    return np.concatenate([cur, pts[free[fill]]]), counts
