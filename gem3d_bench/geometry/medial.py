@@ -28,8 +28,9 @@ Algorithm (paper constants as defaults):
    ray; a step that would cross the surface is taken back and the point's step halved (as after a
    medial-sheet crossing), so it approaches the surface but stays at its last inside position.
 5. Re-centre (with 4b): a point that ended closer to the surface than ``β/4`` moves to the
-   midpoint of the chord through it along its nearest face's normal (see ``_recentre``: on
-   walls thinner than the kernel the kernel SDF's minimum is not the mid-plane). Drop points
+   midpoint of the chord through it along its sample's normal, or else its nearest sample's
+   (``_recentre``: on walls thinner than the kernel the kernel SDF's minimum is not the
+   mid-plane). Drop points
    that ended outside the mesh (the released ray-target script keeps only SDF < 0; with 4b
    only numerically grazing points remain).
 6. Select ``num_points`` of the converged set: ``selection="coverage"`` (default) keeps an FPS
@@ -431,32 +432,42 @@ def _start_inside(p, n, q0, mesh, raycaster, offset: float = 1e-5) -> tuple[np.n
 NEAR_SURFACE = 0.25  # a point closer to the surface than this times β is re-centred (see _recentre)
 
 
-def _recentre(q, p, beta, tau, mesh, raycaster, nearest) -> tuple[np.ndarray, int]:
-    """Points that ended near the surface move to the midpoint of the chord through them along the
-    normal of their nearest face: the mid-plane of a thin wall.
+def _recentre(q, p, n, beta, tau, raycaster) -> tuple[np.ndarray, int]:
+    """Points that ended near the surface move to the midpoint of the chord through them: the
+    mid-plane of a thin wall.
 
     On walls much thinner than the kernel the kernel SDF's minimum is not the mid-plane (the 20
     neighbours are rarely split evenly between the two faces, and the imbalance outweighs the weak
-    restoring term), so points drift onto a face, where step 4b stops them. A point is moved when its
-    distance to the surface is below ``NEAR_SURFACE · β`` (a medial point is ≈ β/2 deep) and the chord
-    is no longer than the sample's own diameter allows (half-chord ≤ τ β); the midpoint of two first
-    hits from an inside point is inside.
+    restoring term), so points drift onto a face, where step 4b stops them. A point is moved when a
+    chord end is closer than ``NEAR_SURFACE · β`` (a medial point is ≈ β/2 deep) and the chord is no
+    longer than the sample's own diameter allows (half-chord ≤ τ β); the midpoint of two first hits
+    from an inside point is inside. The chord runs along the sample's normal ``±n_i``; points not moved
+    that way (e.g. from a rim sample, whose normal lies in the wall's plane) try the normal of the
+    nearest surface sample. Two rays per try: a closest-point query instead costs seconds for 6000
+    points deep inside a 200k-face mesh.
 
-    q, p : (N, 3) float64 points and their samples; beta : (N,) float64; nearest : :class:`_NearestSurface`
+    q, p, n : (N, 3) float64 points, their samples and outward normals; beta : (N,) float64
     Returns q (N, 3) float64 (a copy when changed) and how many moved.
     """
-    dist, face = nearest(q)
-    ids = np.flatnonzero(dist < NEAR_SURFACE * beta)
-    if len(ids) == 0:
-        return q, 0
-    u = np.asarray(mesh.face_normals, dtype=np.float64)[face[ids]]
+    q = q.copy()
+    moved = _to_chord_midpoint(q, n, beta, tau, raycaster, np.arange(len(q)))
+    rest = np.flatnonzero(~moved)
+    if len(rest):
+        _, j = KDTree(p).query(q[rest], k=1)
+        moved[rest] = _to_chord_midpoint(q, n[np.asarray(j, dtype=np.int64).reshape(-1)], beta, tau, raycaster,
+                                         rest)
+    return q, int(moved.sum())
+
+
+def _to_chord_midpoint(q, u, beta, tau, raycaster, ids) -> np.ndarray:
+    """Move q[ids] (in place) to the midpoint of their chord along ±u (len(ids), 3) where _recentre's
+    rule allows; returns (len(ids),) bool: which of them moved."""
     t_out, h_out = raycaster.first_hit(q[ids], u)
     t_in, h_in = raycaster.first_hit(q[ids], -u)
-    ok = h_out & h_in & (0.5 * (t_out + t_in) <= tau * beta[ids])
-    ids, u, shift = ids[ok], u[ok], 0.5 * (t_out[ok] - t_in[ok])
-    q = q.copy()
-    q[ids] += shift[:, None] * u
-    return q, int(len(ids))
+    ok = (h_out & h_in & (np.minimum(t_out, t_in) < NEAR_SURFACE * beta[ids])
+          & (0.5 * (t_out + t_in) <= tau * beta[ids]))
+    q[ids[ok]] += (0.5 * (t_out[ok] - t_in[ok]))[:, None] * u[ok]
+    return ok
 
 
 class _NearestSurface:
@@ -562,10 +573,9 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
     q, counts = medial_iterations(p, n, beta, q0, k=k, sigma2=sigma2, lam=lam, grad_scale=grad_scale, tau=tau,
                                   iterations=iterations, step_control=step_control, tol=tol, candidates=candidates,
                                   growth=growth, max_mult=max_mult, raycaster=raycaster if keep_inside else None)
-    nearest = _NearestSurface(mesh)
     recentred = 0
     if keep_inside:
-        q, recentred = _recentre(q, p, beta, tau, mesh, raycaster, nearest)
+        q, recentred = _recentre(q, p, n, beta, tau, raycaster)
     t3 = time.perf_counter()
     inside = inside_mask(q, mesh, raycaster) if drop_outside else np.ones(len(q), dtype=bool)
     full = q[inside]
@@ -586,7 +596,7 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
             pts = full[farthest_point_sample(full, num_points, start=start)]
     else:
         pts = full
-    radii = nearest(pts)[0]
+    radii = _NearestSurface(mesh)(pts)[0]
     t5 = time.perf_counter()
     info = dict(counts, num_samples=int(len(p)), dropped_outside=int((~inside).sum()), ray_miss_fraction=miss,
                 reinitialised=reinit, recentred=recentred, **{f"selection_{key}": v for key, v in picked.items()},

@@ -13,6 +13,12 @@ The invisible samples sit on creases, bends and between parallel walls a few vox
 their 8 nearest medial points belong to the neighbouring wall. FPS spacing does not adapt to that;
 :func:`select_for_coverage` keeps an FPS core and spends the rest of the budget where samples are not
 covered.
+
+What it cannot fix: a face of a thick part that faces a thin part across a gap narrower than the thick
+part's half-thickness (a mug's filled inside next to its wall, a rifle's stock): its 8 nearest medial
+points all lie in the thin part, behind the gap, while the thick part's own medial points, which see the
+face, are farther away than that (on those fixtures the face is seen from one of the 32 or 128 nearest).
+Only points that are not medial could enter the 8 nearest there.
 """
 from __future__ import annotations
 
@@ -141,9 +147,12 @@ def select_for_coverage(points, samples, normals, raycaster, *, num_points: int,
     num_points : size of the result; start : FPS start index into ``points``
     k : nearest medial points a sample may be seen from (as in the coverage); budget : share of
     ``num_points`` that may go to uncovered places (the rest is the FPS core); rounds : add-and-recheck
-    rounds; candidates : nearest candidates tried per uncovered sample
+    rounds (measured on a bathtub: 4 → 8 rounds, coverage 0.9952 → 0.9958); candidates : nearest candidates tried
+    per uncovered sample
 
-    Each round: the samples not seen from any of their k nearest chosen points; candidates for each are
+    Round r brings in the r-th of ``rounds`` equal shares of the samples; then, for the samples so far
+    not seen from any of their k nearest chosen points (at most an even share of the remaining budget
+    per round), candidates for each are
     the unused points of the set and the midpoint of the sample's inward chord along −n (on a thin wall,
     the mid-plane point right under it, which sees it head-on); a candidate covers a sample when it sees it
     and is nearer than the sample's k-th nearest chosen point (so it enters that sample's k nearest);
