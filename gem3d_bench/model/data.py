@@ -440,7 +440,7 @@ class ShapeDataset(torch.utils.data.Dataset):
             sel, valid = choose_medial(n_valid, m, rng)
         elif self.options["medial_sampling"] == "random":
             sel, valid = np.sort(rng.choice(n_valid, m, replace=False)), np.ones(m, bool)
-        elif self._prefix_is_fps(row, n_valid):
+        elif self._prefix_is_fps(row, m):
             # greedy FPS is prefix-consistent: the first m of the stored FPS order are an FPS of size m
             sel, valid = np.arange(m), np.ones(m, bool)
         else:
@@ -449,13 +449,16 @@ class ShapeDataset(torch.utils.data.Dataset):
         return {"medial": mp[sel].astype(np.float32), "medial_valid": valid}
 
     @staticmethod
-    def _prefix_is_fps(row, n_valid: int) -> bool:
-        # the medial stage stores an FPS order only when the converged set was larger than what it keeps
-        return int(row["medial_num_full"]) > len(row["medial_points"])
+    def _prefix_is_fps(row, m: int) -> bool:
+        # the medial stage stores an FPS order only when the converged set was larger than what it keeps, and
+        # with its coverage selection only the first half is one (the FPS core at the default coverage_budget
+        # 0.5; the rest fills unseen places)
+        n = len(row["medial_points"])
+        return int(row["medial_num_full"]) > n and m <= n // 2
 
     def _latent_item(self, row, n_valid: int, rng) -> dict:
         m, mp = self.options["num_medial"], row["medial_points"]
-        if n_valid > m and not self._prefix_is_fps(row, n_valid):
+        if n_valid > m and not self._prefix_is_fps(row, m):
             sel = farthest_point_sample(mp[:n_valid], m, start=0)  # deterministic: the skeleton is the condition
             valid = np.ones(m, bool)
         else:
