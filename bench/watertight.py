@@ -15,7 +15,7 @@ Prints, at the given resolution:
   AABB tree vs the narrow-band kernel; libigl's fast winding number on a coarse grid (scaled to
   256^3); pymeshlab's quadric edge collapse vs the numba decimator on one marching-cubes mesh;
 * genus on the ShapeNet fixtures (issue #12 item 1): distribution (bins 0, 1, 2, 3-4, 5-9, 10-19,
-  >=20) and per-shape list before (``close_voxels=0``) and after (the default closing), handles
+  >=20) and per-shape list before (``close_voxels=0, separate_diagonals=False``: the kernel before issue #12) and after (the default closing), handles
   closed per shape, and the mesh-fusion reference (bench/mesh_fusion.py: 100 depth maps fused into
   a 256^3 TSDF with open3d) on the same meshes: genus or "not closed", % closed, mean unsquared
   Chamfer to the input both ways, seconds per mesh, and the ratio of seconds ours / reference.
@@ -43,7 +43,16 @@ from gem3d_bench.geometry.watertight import make_watertight  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from mesh_damage import damage_mesh  # noqa: E402  (test-side helper, shared with the bench)
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # bench/mesh_fusion.py, the reference
+
+
+def _mesh_fusion():
+    """bench/mesh_fusion.py's reference, loaded by path (bench/ on sys.path would shadow packages: bench/ray.py)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_mesh_fusion", Path(__file__).resolve().parent / "mesh_fusion.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.mesh_fusion
 
 
 def _load_norm(path):
@@ -201,9 +210,9 @@ def _genus_or_open(topo):
 
 def bench_genus_shapenet(files, shared, resolution, fusion_resolution, fusion_views):
     """Genus before/after the closing and the mesh-fusion reference on the ShapeNet fixtures (docstring)."""
-    from mesh_fusion import mesh_fusion
+    mesh_fusion = _mesh_fusion()
 
-    print(f"genus on ShapeNet fixtures: ours at res {resolution}, before = close_voxels 0, after = default; "
+    print(f"genus on ShapeNet fixtures: ours at res {resolution}, before = close_voxels 0 and separate_diagonals False (the kernel before issue #12), after = default; "
           f"reference = mesh-fusion ({fusion_views} views, TSDF {fusion_resolution}^3 over the padded cube)")
     rows, unreadable = [], 0
     for p in files:
@@ -213,7 +222,7 @@ def bench_genus_shapenet(files, shared, resolution, fusion_resolution, fusion_vi
             unreadable += 1
             continue
         r = {"name": "/".join(Path(p).parts[-4:-2])}  # synset/model_id
-        for key, kw in (("before", dict(close_voxels=0)), ("after", {})):
+        for key, kw in (("before", dict(close_voxels=0, separate_diagonals=False)), ("after", {})):
             (out, info), wall, cpu = _timed(make_watertight, m, resolution=resolution, **kw)
             topo = mesh_topology(out, merge=False, speck_size=2.0 / resolution)
             r[key] = dict(genus=_genus_or_open(topo), wall=wall, cpu=cpu,

@@ -1,14 +1,24 @@
 """The mesh-fusion reference of bench/mesh_fusion.py (issue #12 item 1) on procedural shapes, small settings."""
-import sys
+import importlib.util
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 
-from mesh_fusion import fibonacci_sphere, mesh_fusion, render_depths, view_rotations  # noqa: E402
+def _bench_module(name):
+    # loaded by path: putting bench/ on sys.path would shadow installed packages (bench/ray.py vs ray)
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", Path(__file__).resolve().parents[1] / "bench"
+                                                  / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+_mf = _bench_module("mesh_fusion")
+fibonacci_sphere, mesh_fusion, render_depths, view_rotations = (_mf.fibonacci_sphere, _mf.mesh_fusion,
+                                                                _mf.render_depths, _mf.view_rotations)
 
 from gem3d_bench.geometry.distance import points_mesh_distance  # noqa: E402
 from gem3d_bench.geometry.sampling import sample_surface  # noqa: E402
@@ -72,7 +82,7 @@ def test_mesh_fusion_rejects_bad_input():
 
 
 def test_genus_bins_of_the_bench():
-    from watertight import genus_histogram  # bench/watertight.py
+    genus_histogram = _bench_module("watertight").genus_histogram
 
     h = genus_histogram([0, 0, 1, 2, 3, 4, 5, 9, 10, 19, 20, 360, -1])
     assert h == {"0": 2, "1": 1, "2": 1, "3-4": 2, "5-9": 2, "10-19": 2, ">=20": 2, "not closed": 1}
