@@ -549,3 +549,27 @@ def test_released_helpers(released):
     pts = rng.uniform(size=(200, 3))
     idx = released.farthest_points(pts, 20, np.random.default_rng(0))
     assert len(set(idx.tolist())) == 20
+
+
+def test_fps_continue_kernel_matches_numpy_loop():
+    from pykdtree.kdtree import KDTree
+
+    from gem3d_bench.geometry.medial_coverage import _fps_continue
+
+    def reference(pool, chosen, m):
+        d, _ = KDTree(np.ascontiguousarray(chosen, dtype=np.float64)).query(pool, k=1)
+        d = np.asarray(d, dtype=np.float64).reshape(-1)
+        out = []
+        for _ in range(min(m, len(pool))):
+            j = int(np.argmax(d))
+            out.append(j)
+            d = np.minimum(d, np.linalg.norm(pool - pool[j], axis=1))
+            d[j] = -1.0
+        return np.array(out)
+
+    rng = np.random.default_rng(5)
+    for n, m in ((500, 100), (300, 300), (50, 80)):
+        pool = rng.random((n, 3))
+        pool[: n // 10] = pool[n // 10: 2 * (n // 10)]  # exact duplicates: ties
+        chosen = rng.random((20, 3))
+        assert np.array_equal(_fps_continue(pool, chosen, m), reference(pool, chosen, m))

@@ -22,6 +22,7 @@ Only points that are not medial could enter the 8 nearest there.
 """
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 from pykdtree.kdtree import KDTree
 
@@ -90,19 +91,37 @@ def visibility_coverage(points, medial, raycaster, tol: float, k: int = 8) -> fl
     return float(np.mean(covered(points, medial, k, raycaster, tol)[0], dtype=np.float64))
 
 
+@nb.njit(cache=True)
+def _fps_continue_kernel(pool, d, m):
+    """Greedy FPS from initial distances d (P,) float64 (modified); ties go to the first index (np.argmax)."""
+    out = np.empty(m, dtype=np.int64)
+    for i in range(m):
+        j = 0
+        best = d[0]
+        for t in range(1, len(d)):
+            if d[t] > best:
+                best = d[t]
+                j = t
+        out[i] = j
+        cx, cy, cz = pool[j, 0], pool[j, 1], pool[j, 2]
+        for t in range(len(d)):
+            dx = pool[t, 0] - cx
+            dy = pool[t, 1] - cy
+            dz = pool[t, 2] - cz
+            e = np.sqrt(dx * dx + dy * dy + dz * dz)  # the same sum order as np.linalg.norm(axis=1)
+            if e < d[t]:
+                d[t] = e
+        d[j] = -1.0  # never again (an exact duplicate of a chosen point has d = 0 > -1)
+    return out
+
+
 def _fps_continue(pool, chosen, m: int) -> np.ndarray:
     """Indices of ``m`` more points of ``pool`` (P, 3), farthest first from ``chosen`` (C, 3) and each other."""
     if m <= 0 or len(pool) == 0:
         return np.zeros(0, dtype=np.int64)
     d, _ = KDTree(np.ascontiguousarray(chosen, dtype=np.float64)).query(pool, k=1)
-    d = np.asarray(d, dtype=np.float64).reshape(-1)
-    out = np.empty(min(m, len(pool)), dtype=np.int64)
-    for i in range(len(out)):
-        j = int(np.argmax(d))
-        out[i] = j
-        d = np.minimum(d, np.linalg.norm(pool - pool[j], axis=1))
-        d[j] = -1.0  # never again (an exact duplicate of a chosen point has d = 0 > -1)
-    return out
+    d = np.array(d, dtype=np.float64).reshape(-1)
+    return _fps_continue_kernel(np.ascontiguousarray(pool, dtype=np.float64), d, min(m, len(pool)))
 
 
 def _greedy_cover(cand_of: np.ndarray, valid: np.ndarray, limit: int) -> np.ndarray:
