@@ -96,6 +96,8 @@ def test_named_variant_keeps_the_earlier_order(clouds):
 def test_full_matrices_orientation(clouds):
     s, r = clouds
     m = emd_full_matrices(s[:3], r[:2], match)
-    assert m["sr"][1, 0] == match(r[0], s[1])  # rows are the queries: sample 1's distance to ref 0
-    assert m["ss"][2, 0] == match(s[0], s[2]) and m["ss"][0, 2] == match(s[2], s[0])
+    # up to the last bits: one full-suite run saw the matcher differ by one ulp between two calls on the same arrays
+    assert m["sr"][1, 0] == pytest.approx(match(r[0], s[1]), rel=1e-12)  # rows are the queries: sample 1 to ref 0
+    assert m["ss"][2, 0] == pytest.approx(match(s[0], s[2]), rel=1e-12)
+    assert m["ss"][0, 2] == pytest.approx(match(s[2], s[0]), rel=1e-12)
     assert m["rr"][0, 0] == 0.0
