@@ -162,6 +162,26 @@ def _t6_fast(out, table, i, j, k, n18):
 
 
 @nb.njit(cache=True)
+def _enqueue(queue, lev, val):
+    """Append val to level lev of the bucket queue (head (L,), tail (L,), values, next links, count)."""
+    head, tail, vals, nxt, n = queue
+    if n == vals.shape[0]:
+        v2 = np.empty(2 * n, np.int64)
+        x2 = np.empty(2 * n, np.int64)
+        v2[:n] = vals
+        x2[:n] = nxt
+        vals, nxt = v2, x2
+    vals[n] = val
+    nxt[n] = -1
+    if tail[lev] >= 0:
+        nxt[tail[lev]] = n
+    else:
+        head[lev] = n
+    tail[lev] = n
+    return head, tail, vals, nxt, n + 1
+
+
+@nb.njit(cache=True)
 def _grow(out, free, udf, lo, hi, blocked, use_blocked, table, n18, face, pairs):
     """Grow ``out`` (in place) into ``free`` nodes with T6 == 1, farthest from the surface first.
 
@@ -174,54 +194,34 @@ def _grow(out, free, udf, lo, hi, blocked, use_blocked, table, n18, face, pairs)
     """
     n0, n1, n2 = out.shape
     L = NUM_LEVELS
-    head = np.full(L, -1, np.int64)
-    tail = np.full(L, -1, np.int64)
-    cap = 1 << 16
-    ent_val = np.empty(cap, np.int64)
-    ent_next = np.empty(cap, np.int64)
-    n_ent = 0
+    queue = (np.full(L, -1, np.int64), np.full(L, -1, np.int64), np.empty(1 << 16, np.int64),
+             np.empty(1 << 16, np.int64), 0)
     scale = (L - 1) / max(hi - lo, 1e-9)
+    # the frontier: free nodes with a face neighbour outside
+    for i in range(n0):
+        for j in range(n1):
+            for k in range(n2):
+                if not free[i, j, k] or out[i, j, k]:
+                    continue
+                if not ((i > 0 and out[i - 1, j, k]) or (i + 1 < n0 and out[i + 1, j, k])
+                        or (j > 0 and out[i, j - 1, k]) or (j + 1 < n1 and out[i, j + 1, k])
+                        or (k > 0 and out[i, j, k - 1]) or (k + 1 < n2 and out[i, j, k + 1])):
+                    continue
+                lev = min(L - 1, max(0, int((udf[i, j, k] - lo) * scale)))
+                queue = _enqueue(queue, lev, (i * n1 + j) * n2 + k)
     top = L - 1
     added = 0
-    first = True
-    i0 = j0 = k0 = 0
     while True:
-        if first:  # the frontier: free nodes with a face neighbour outside
-            for i in range(n0):
-                for j in range(n1):
-                    for k in range(n2):
-                        if not free[i, j, k] or out[i, j, k]:
-                            continue
-                        if not ((i > 0 and out[i - 1, j, k]) or (i + 1 < n0 and out[i + 1, j, k])
-                                or (j > 0 and out[i, j - 1, k]) or (j + 1 < n1 and out[i, j + 1, k])
-                                or (k > 0 and out[i, j, k - 1]) or (k + 1 < n2 and out[i, j, k + 1])):
-                            continue
-                        lev = min(L - 1, max(0, int((udf[i, j, k] - lo) * scale)))
-                        if n_ent == cap:
-                            cap *= 2
-                            v2 = np.empty(cap, np.int64)
-                            x2 = np.empty(cap, np.int64)
-                            v2[:n_ent] = ent_val[:n_ent]
-                            x2[:n_ent] = ent_next[:n_ent]
-                            ent_val, ent_next = v2, x2
-                        ent_val[n_ent] = (i * n1 + j) * n2 + k
-                        ent_next[n_ent] = -1
-                        if tail[lev] >= 0:
-                            ent_next[tail[lev]] = n_ent
-                        else:
-                            head[lev] = n_ent
-                        tail[lev] = n_ent
-                        n_ent += 1
-            first = False
+        head, tail, vals, nxt, _ = queue
         while top >= 0 and head[top] < 0:
             top -= 1
         if top < 0:
             break
         e = head[top]
-        head[top] = ent_next[e]
+        head[top] = nxt[e]
         if head[top] < 0:
             tail[top] = -1
-        idx = ent_val[e]
+        idx = vals[e]
         k = idx % n2
         j = (idx // n2) % n1
         i = idx // (n1 * n2)
@@ -255,21 +255,7 @@ def _grow(out, free, udf, lo, hi, blocked, use_blocked, table, n18, face, pairs)
                 continue
             # a node above the current level joins the current one (the wave never goes back up)
             lev = min(top, max(0, int((udf[a, b, c] - lo) * scale)))
-            if n_ent == cap:
-                cap *= 2
-                v2 = np.empty(cap, np.int64)
-                x2 = np.empty(cap, np.int64)
-                v2[:n_ent] = ent_val[:n_ent]
-                x2[:n_ent] = ent_next[:n_ent]
-                ent_val, ent_next = v2, x2
-            ent_val[n_ent] = (a * n1 + b) * n2 + c
-            ent_next[n_ent] = -1
-            if tail[lev] >= 0:
-                ent_next[tail[lev]] = n_ent
-            else:
-                head[lev] = n_ent
-            tail[lev] = n_ent
-            n_ent += 1
+            queue = _enqueue(queue, lev, (a * n1 + b) * n2 + c)
     return added
 
 
@@ -327,8 +313,8 @@ def close_outside(free: np.ndarray, udf: np.ndarray, close_voxels: float, *, blo
     flood : callable ``flood(free_mask) -> outside_mask`` (the plain fill used for the core)
 
     Returns (outside (n0, n1, n2) bool, info with ``core_nodes``, ``grown_nodes`` and, computed
-    against the plain fill ``plain``, ``sealed_nodes`` and ``handles_closed``). The plain fill is
-    also returned in info["plain"] so the caller need not recompute it.
+    against the plain fill, ``sealed_nodes``, ``handles_closed`` and ``sealed`` (n0, n1, n2) bool: the
+    membrane nodes, free in the plain fill but not outside).
     """
     assert free.shape == udf.shape
     use_blocked = blocked is not None
@@ -336,7 +322,8 @@ def close_outside(free: np.ndarray, udf: np.ndarray, close_voxels: float, *, blo
     plain = flood(free)
     core = flood(free & (udf > np.float32(close_voxels)))
     out = core.copy()
-    lo = float(udf[plain & ~core].min()) if (plain & ~core).any() else 0.0
+    rest = plain & ~core
+    lo = float(udf[rest].min()) if rest.any() else 0.0
     grown = _grow(out, plain, udf, lo, float(close_voxels), bl, use_blocked, t6_table(), _N18, _FACE, _PAIRS)
     assert not (out & ~plain).any()
     sealed = plain & ~out
@@ -350,7 +337,7 @@ def close_outside(free: np.ndarray, udf: np.ndarray, close_voxels: float, *, blo
         merged = ndimage.label(~plain, structure=full)[1] - ndimage.label(~out, structure=full)[1]
         handles = int(_euler_gain(~plain, sealed)) + int(merged)
     return out, {"core_nodes": int(core.sum()), "grown_nodes": int(grown), "sealed_nodes": n_sealed,
-                 "handles_closed": handles, "plain": plain}
+                 "handles_closed": handles, "sealed": sealed}
 
 
 @nb.njit(cache=True)

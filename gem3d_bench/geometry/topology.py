@@ -286,6 +286,22 @@ def _edge_groups(f, n_v):
 
 
 @nb.njit(cache=True)
+def _compact_labels(parent):
+    """Union-find forest (N,) → (count, labels (N,) int64 numbered in order of each set's first element)."""
+    n_all = parent.shape[0]
+    labels = np.empty(n_all, np.int64)
+    root_label = np.full(n_all, -1, np.int64)
+    n = 0
+    for i in range(n_all):
+        r = _find(parent, i)
+        if root_label[r] < 0:
+            root_label[r] = n
+            n += 1
+        labels[i] = root_label[r]
+    return n, labels
+
+
+@nb.njit(cache=True)
 def _face_labels(n_f, slot, estart):
     """Components of faces joined through shared edges: (count, labels (F,) int64 in order of first face)."""
     parent = np.arange(n_f)
@@ -293,16 +309,7 @@ def _face_labels(n_f, slot, estart):
         f0 = slot[estart[e]] // 3
         for s in range(estart[e] + 1, estart[e + 1]):
             _union(parent, f0, slot[s] // 3)
-    labels = np.empty(n_f, np.int64)
-    root_label = np.full(n_f, -1, np.int64)
-    n = 0
-    for i in range(n_f):
-        r = _find(parent, i)
-        if root_label[r] < 0:
-            root_label[r] = n
-            n += 1
-        labels[i] = root_label[r]
-    return n, labels
+    return _compact_labels(parent)
 
 
 @nb.njit(cache=True)
@@ -400,16 +407,7 @@ def _vertex_labels(f, n_v):
     for i in range(f.shape[0]):
         _union(parent, f[i, 0], f[i, 1])
         _union(parent, f[i, 1], f[i, 2])
-    labels = np.empty(n_v, np.int64)
-    root_label = np.full(n_v, -1, np.int64)
-    n = 0
-    for i in range(n_v):
-        r = _find(parent, i)
-        if root_label[r] < 0:
-            root_label[r] = n
-            n += 1
-        labels[i] = root_label[r]
-    return n, labels
+    return _compact_labels(parent)
 
 
 @nb.njit(cache=True)

@@ -394,7 +394,7 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     # a closed input has no cracks (inside and outside are defined): its tunnels are real holes
     if close_voxels > eps and not info["input_closed"]:
         outside, cinfo = close_outside(udf > eps, udf, close_voxels, blocked=blocked if thin else None, flood=flood)
-        sealed = cinfo["plain"] & ~outside
+        sealed = cinfo["sealed"]
         info["handles_closed"], info["sealed_nodes"] = cinfo["handles_closed"], cinfo["sealed_nodes"]
     else:
         outside = flood(udf > eps)
