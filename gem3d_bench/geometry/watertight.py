@@ -362,8 +362,10 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     info["offset_voxels"] = float(offset_voxels)
     h = 2.0 * half_extent / int(resolution)
     eps = offset_voxels  # grid units from here on
+    # a closed input has no cracks (inside and outside are defined): its tunnels are real holes
+    closing = close_voxels > eps and not info["input_closed"]
     # exact distances where a level crossing can involve the voxel, and as far as the closing's core
-    radius = max(eps + 1.0, float(close_voxels)) + 1e-3
+    radius = max(eps + 1.0, float(close_voxels) if closing else 0.0) + 1e-3
     pad = int(np.ceil(radius)) + 2
     lo_b, hi_b = v[np.unique(f)].min(0), v[np.unique(f)].max(0)
     i_lo = np.floor((lo_b + half_extent) / h).astype(np.int64) - pad
@@ -391,8 +393,7 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     info["handles_closed"] = info["sealed_nodes"] = 0
     sealed = None
     flood = (lambda m: _flood_outside(m, blocked)) if thin else _outside_label
-    # a closed input has no cracks (inside and outside are defined): its tunnels are real holes
-    if close_voxels > eps and not info["input_closed"]:
+    if closing:
         outside, cinfo = close_outside(udf > eps, udf, close_voxels, blocked=blocked if thin else None, flood=flood)
         sealed = cinfo["sealed"]
         info["handles_closed"], info["sealed_nodes"] = cinfo["handles_closed"], cinfo["sealed_nodes"]
