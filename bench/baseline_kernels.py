@@ -375,3 +375,18 @@ def decimate_old(v: np.ndarray, f: np.ndarray, max_faces: int, *, min_cos: float
     F = remap[F]
     assert is_closed_consistent(F)
     return V[used], F, "ok" if len(F) <= max_faces else "partial"
+
+
+# -- ray casting before bounded rays (issue #12 item 8, this round) ---------------------------------
+def embree_init_soup(self, mesh, *, nthreads=None):
+    """EmbreeRaycaster.__init__ as before: the (F, 3, 3) triangle soup (about twice the build time)."""
+    from embreex import rtcore_scene
+    from embreex.mesh_construction import TriangleMesh
+
+    from gem3d_bench.geometry import raycast as grc
+
+    grc._Raycaster.__init__(self, nthreads)
+    v, f = grc._mesh_arrays(mesh)
+    self._scene = rtcore_scene.EmbreeScene()
+    TriangleMesh(self._scene, np.ascontiguousarray(v[f], dtype=np.float32))
+

@@ -16,7 +16,9 @@ Old kernels (the baselines): ``mesh_topology_reference`` (numpy/scipy) for the s
 ``bench/baseline_kernels.py`` for the distance queries and the decimator,
 ``sample_surface_reference`` (numpy on ``mesh.triangles``) for every stage that samples, and
 ``ray_targets_reference`` (one ``first_hit`` call over every pair, embree's full-output query)
-for the raycast stage (and embree's full-output query for every ``first_hit``).
+for the raycast stage (and embree's full-output query for every ``first_hit``); embree scenes built from
+the triangle soup, every ray traced to infinity (no ray ends, no occlusion queries; the bounded answer
+taken from the full one) and coverage with the k-nearest query of every sample (``_covered_exact``).
 """
 from __future__ import annotations
 
@@ -34,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import baseline_kernels as old  # noqa: E402
+import gem3d_bench.geometry.medial_coverage as gmc  # noqa: E402
 import gem3d_bench.geometry.raycast as grc  # noqa: E402
 import gem3d_bench.geometry.sampling as gsm  # noqa: E402
 import gem3d_bench.geometry.watertight as gwt  # noqa: E402
@@ -63,6 +66,32 @@ def _old_cast_distance(self, o, d):
     return self._cast(o, d)[0]
 
 
+_FIRST_HIT, _COVERED = grc._Raycaster.first_hit, gmc.covered
+
+
+def _first_hit_unbounded(self, origins, directions, *, max_distance=None, return_index=False):
+    # every ray traced to infinity, a hit not nearer than max_distance dropped afterwards (as the callers did)
+    res = _FIRST_HIT(self, origins, directions, return_index=return_index)
+    if max_distance is not None:
+        far = ~(res[0] < np.asarray(max_distance, dtype=np.float64).astype(np.float32))
+        res[0][far] = np.inf
+        res[1][far] = False
+        if return_index:
+            res[2][far] = -1
+    return res
+
+
+def _any_hit_unbounded(self, origins, directions, max_distance):
+    # the medial take-back test before segment queries: an unbounded first hit against the segment's end
+    t, hit = _first_hit_unbounded(self, origins, directions)
+    return hit & (t <= np.asarray(max_distance, dtype=np.float64))
+
+
+def _covered_exact(points, medial, k, raycaster, tol, *, dist="exact"):
+    # the k-nearest query of every point, whatever the caller asks for
+    return _COVERED(points, medial, k, raycaster, tol, dist="exact")
+
+
 @contextlib.contextmanager
 def patched(mode: str):
     """The package as it is (``new``) or with the previous kernels in its place (``old``)."""
@@ -79,6 +108,10 @@ def patched(mode: str):
         put(gwt, "decimate", old.decimate_old)
         put(src, "ray_targets", src.ray_targets_reference)
         put(grc.EmbreeRaycaster, "_cast_distance", _old_cast_distance)
+        put(grc.EmbreeRaycaster, "__init__", old.embree_init_soup)
+        put(grc._Raycaster, "first_hit", _first_hit_unbounded)
+        put(grc._Raycaster, "any_hit", _any_hit_unbounded)
+        put(gmc, "covered", _covered_exact)
         for mod in (gsm, swt, ssf, sdn):  # medial and raypairs import it from gsm when they run
             put(mod, "sample_surface", gsm.sample_surface_reference)
     try:

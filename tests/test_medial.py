@@ -450,8 +450,21 @@ def test_coverage_matches_naive_reference(two_balls):
         np.testing.assert_array_equal(got, want)
         np.testing.assert_array_equal(got, C.visible_candidates(x, med, k, rc, 1 / 256)[1].any(axis=1))
         assert C.visibility_coverage(x, med, rc, 1 / 256, k=k) == pytest.approx(want.mean(), abs=1e-15)
-        np.testing.assert_allclose(dk, np.sort(np.linalg.norm(x[:, None] - med[None], axis=2), axis=1)[:, k - 1])
+        exact = np.sort(np.linalg.norm(x[:, None] - med[None], axis=2), axis=1)[:, k - 1]
+        np.testing.assert_allclose(dk, exact)
+        # the cheaper modes: the same answer; "bound" is exact where unseen and an upper bound elsewhere
+        got_b, dk_b = C.covered(x, med, k, rc, 1 / 256, dist="bound")
+        got_n, dk_n = C.covered(x, med, k, rc, 1 / 256, dist="none")
+        np.testing.assert_array_equal(got_b, want)
+        np.testing.assert_array_equal(got_n, want)
+        assert np.isnan(dk_n).all()
+        np.testing.assert_allclose(dk_b[~want], exact[~want])
+        assert (dk_b[want] >= exact[want]).all()
+        if k > 1:
+            assert (dk_b[want] > exact[want] * 1.01).any()  # a bound, not the distance itself
     assert 0.4 < want.mean() < 0.6  # both outcomes occur
+    with pytest.raises(ValueError, match="dist must be 'exact', 'bound' or 'none', got 'fast'"):
+        C.covered(x, med, 8, rc, 1 / 256, dist="fast")
 
 
 def test_select_for_coverage_adds_points_where_samples_are_unseen(two_balls):

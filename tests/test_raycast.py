@@ -109,6 +109,34 @@ def test_threads_and_chunks_do_not_change_results(backend, monkeypatch):
     np.testing.assert_array_equal(t1, t2)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_bounded_rays_and_segments_equal_the_full_cast_masked(backend):
+    """first_hit(max_distance=) and any_hit: the unbounded first hit, with hits not nearer than the end dropped."""
+    mesh = trimesh.creation.torus(major_radius=0.3, minor_radius=0.08, major_sections=64, minor_sections=24)
+    rc = R.make_raycaster(mesh, backend)
+    rng = np.random.default_rng(5)
+    o = rng.uniform(-0.5, 0.5, (30000, 3))
+    d = random_directions(30000, rng) * rng.uniform(0.5, 3.0, (30000, 1))  # non-unit: ends are in distance units
+    t_full, hit_full, f_full = rc.first_hit(o, d, return_index=True)
+    end = rng.uniform(0.01, 0.5, 30000)
+    end[:500] = np.where(hit_full[:500], t_full[:500] * (1 + 1e-3), end[:500])  # ends just past a hit: kept
+    end[500:1000] = np.where(hit_full[500:1000], t_full[500:1000] * (1 - 1e-3), end[500:1000])  # just short: dropped
+    near = hit_full & (t_full < end)
+    assert near.sum() > 1500 and (hit_full & ~near).sum() > 1500  # both cases exercised
+    t, hit = rc.first_hit(o, d, max_distance=end)
+    np.testing.assert_array_equal(hit, near)
+    np.testing.assert_array_equal(t[hit], t_full[near])  # the same hit, bit for bit
+    assert np.isinf(t[~hit]).all()
+    t2, hit2, f2 = rc.first_hit(o, d, max_distance=end, return_index=True)
+    np.testing.assert_array_equal(hit2, near)
+    np.testing.assert_array_equal(f2, np.where(near, f_full, -1))
+    np.testing.assert_array_equal(rc.any_hit(o, d, end), near)
+    with pytest.raises(ValueError, match=r"max_distance must have shape \(30000,\), one end per ray, got \(3,\)"):
+        rc.first_hit(o, d, max_distance=np.ones(3))
+    with pytest.raises(ValueError, match="max_distance must be > 0"):
+        rc.any_hit(o[:2], d[:2], np.array([1.0, 0.0]))
+
+
 def test_validation_messages():
     mesh = trimesh.creation.icosphere(1)
     rc = R.make_raycaster(mesh)

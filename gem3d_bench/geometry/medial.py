@@ -379,9 +379,9 @@ def _take_back_crossings(act, q_old, q, g_prev, step_mult, crossed, status, rayc
     moved = np.flatnonzero(length > 0)
     if len(moved) == 0:
         return 0
-    t, hit = raycaster.first_hit(q_old[moved], d[moved])
-    # float32 ray casting: a hit up to a hair beyond the end still counts (the end is then on the surface)
-    back = moved[hit & (t <= length[moved] * (1 + 1e-6) + 1e-7)]
+    # float32 ray casting: a hit up to a hair beyond the end still counts (the end is then on the surface);
+    # a segment query: the traversal stops at its end, and at the first hit
+    back = moved[raycaster.any_hit(q_old[moved], d[moved], length[moved] * (1 + 1e-6) + 1e-7)]
     if len(back) == 0:
         return 0
     ids = act[back]

@@ -57,26 +57,61 @@ def sees(origins, targets, raycaster, tol: float) -> np.ndarray:
     ok = length > 0
     out = np.zeros(len(o), dtype=bool)
     if ok.any():
-        t, hit = raycaster.first_hit(o[ok], v[ok])
+        # the ray may end just past the target: a first hit beyond length + tol never counts
+        t, hit = raycaster.first_hit(o[ok], v[ok], max_distance=(length[ok] + tol) * (1 + 1e-5))
         out[ok] = hit & (np.abs(t - length[ok]) <= tol)
     return out
 
 
-def covered(points, medial, k: int, raycaster, tol: float) -> tuple[np.ndarray, np.ndarray]:
+def covered(points, medial, k: int, raycaster, tol: float, *, dist: str = "exact") -> tuple[np.ndarray, np.ndarray]:
     """Whether each point is visible from one of its k nearest medial points, and its k-th nearest distance.
 
-    points : (S, 3) float; medial : (n, 3) float, n >= 1. Returns covered (S,) bool and dist_k (S,) float64.
-    Same answer as ``visible_candidates(...)[1].any(axis=1)``, with one ray per point and candidate rank
-    only while the point is still unseen (most are seen from their nearest medial point).
+    points : (S, 3) float; medial : (n, 3) float, n >= 1
+    dist : what the second result holds: ``"exact"`` the k-th nearest distance ``d_k`` of every point;
+        ``"bound"`` ``d_k`` where the point is not seen from its nearest medial point, and elsewhere an
+        upper bound ``d_1 + r_k(s_1)`` (``r_k(s_1)``: the radius around the nearest medial point s_1 that
+        holds k medial points, s_1 among them); ``"none"`` NaN. With "bound" and "none" only the points
+        not seen from their nearest medial point, about a tenth, get a k-nearest query (that query is
+        most of the cost).
+
+    Returns covered (S,) bool and dist_k (S,) float64. The same covered as
+    ``visible_candidates(...)[1].any(axis=1)``, with one ray per point and candidate rank only while the
+    point is still unseen (most are seen from their nearest medial point).
     """
+    if dist not in ("exact", "bound", "none"):
+        raise ValueError(f"dist must be 'exact', 'bound' or 'none', got {dist!r}")
     x = np.ascontiguousarray(points, dtype=np.float64)
     s = np.ascontiguousarray(medial, dtype=np.float64)
     kk = min(k, len(s))
-    dist, idx = KDTree(s).query(x, k=kk)
+    tree = KDTree(s)
+    if dist == "exact":
+        return _covered_ranks(x, s, kk, raycaster, tol, tree, 0)
+    d1, nn = tree.query(x, k=1)
+    nn = np.asarray(nn, dtype=np.int64).reshape(-1)
+    seen = sees(s[nn], x, raycaster, tol)
+    d_k = np.full(len(x), np.nan)
+    if dist == "bound":
+        # the kk medial points nearest to s_1 lie within r of s_1, hence within d_1 + r of x (the margin
+        # covers rounding: the bound only decides which points are re-checked, never a result)
+        r = np.asarray(tree.query(s, k=kk)[0], dtype=np.float64).reshape(len(s), kk)[:, -1]
+        d_k = (np.asarray(d1, dtype=np.float64).reshape(-1) + r[nn]) * (1 + 1e-9) + 1e-12
+    rest = np.flatnonzero(~seen)
+    if kk > 1 and len(rest):  # rank 0 is the nearest just tried
+        seen[rest], dk_rest = _covered_ranks(x[rest], s, kk, raycaster, tol, tree, 1)
+        if dist == "bound":
+            d_k[rest] = dk_rest
+    elif dist == "bound" and len(rest):
+        d_k[rest] = np.asarray(d1, dtype=np.float64).reshape(-1)[rest]
+    return seen, d_k
+
+
+def _covered_ranks(x, s, kk, raycaster, tol, tree, first: int) -> tuple[np.ndarray, np.ndarray]:
+    """covered() from candidate rank ``first`` on, with the k-nearest query of every point."""
+    dist, idx = tree.query(x, k=kk)
     idx = np.asarray(idx, dtype=np.int64).reshape(len(x), kk)
     dist = np.asarray(dist, dtype=np.float64).reshape(len(x), kk)
     seen = np.zeros(len(x), dtype=bool)
-    for j in range(kk):
+    for j in range(first, kk):
         todo = np.flatnonzero(~seen)
         if len(todo) == 0:
             break
@@ -88,7 +123,7 @@ def visibility_coverage(points, medial, raycaster, tol: float, k: int = 8) -> fl
     """Share of ``points`` (S, 3) visible from at least one of their k nearest ``medial`` (n, 3) points."""
     if len(medial) == 0 or len(points) == 0:
         return 0.0
-    return float(np.mean(covered(points, medial, k, raycaster, tol)[0], dtype=np.float64))
+    return float(np.mean(covered(points, medial, k, raycaster, tol, dist="none")[0], dtype=np.float64))
 
 
 @nb.njit(cache=True)
@@ -206,8 +241,11 @@ def select_for_coverage(points, samples, normals, raycaster, *, num_points: int,
     seen = np.zeros(len(x), dtype=bool)
     d_k = np.zeros(len(x))
     for r in range(rounds):
+        # d_k exact where a sample is unseen (it decides which candidates would enter its k nearest), an
+        # upper bound where it is seen (only to find the samples a new point may change: a superset, so
+        # the same results as exact distances everywhere, for a tenth of the k-nearest queries)
         seen[chunk[r]:chunk[r + 1]], d_k[chunk[r]:chunk[r + 1]] = covered(x[chunk[r]:chunk[r + 1]], cur, k,
-                                                                          raycaster, tol)
+                                                                          raycaster, tol, dist="bound")
         # an even share of what is left per round: picks made together push each other out of the
         # samples' k nearest, which only the next round's check sees
         room = -(-(num_points - len(cur)) // (rounds - r))
@@ -242,7 +280,7 @@ def select_for_coverage(points, samples, normals, raycaster, *, num_points: int,
         # only samples with a new point nearer than their k-th nearest can change status
         d_new, _ = KDTree(pool[pick]).query(x[:chunk[r + 1]], k=1)
         aff = np.flatnonzero(np.asarray(d_new).reshape(-1) < d_k[:chunk[r + 1]])
-        seen[aff], d_k[aff] = covered(x[aff], cur, k, raycaster, tol)
+        seen[aff], d_k[aff] = covered(x[aff], cur, k, raycaster, tol, dist="bound")
     cur = np.concatenate(chosen)
     free = np.flatnonzero(~used)
     fill = _fps_continue(pts[free], cur, num_points - len(cur))

@@ -2,7 +2,7 @@
 
 Backends (each optional, see :func:`available_backends`):
 
-* ``embree`` — Intel Embree 2 through ``embreex`` (the library trimesh's
+* ``embree`` — Intel Embree through ``embreex`` (the library trimesh's
   ``trimesh.ray.ray_pyembree.RayMeshIntersector`` wraps). Called directly: trimesh's
   ``intersects_first`` returns only triangle ids, and its ``intersects_location`` does
   a multi-hit pass; we need the hit distance, which ``EmbreeScene.run(output=1)``
@@ -87,6 +87,16 @@ def _unit_directions(d) -> np.ndarray:
     return np.ascontiguousarray(d / norm[:, None], dtype=np.float32)
 
 
+def _check_ends(max_distance, n: int) -> np.ndarray:
+    """(n,) float → (n,) float32 ray ends, each > 0 and not NaN."""
+    t = np.asarray(max_distance, dtype=np.float64)
+    if t.shape != (n,):
+        raise ValueError(f"max_distance must have shape ({n},), one end per ray, got {t.shape}")
+    if n and not (t > 0).all():
+        raise ValueError("max_distance must be > 0 (and not NaN) for every ray")
+    return t.astype(np.float32)
+
+
 def _as_origins(o) -> np.ndarray:
     o = np.ascontiguousarray(o, dtype=np.float32)
     if o.ndim != 2 or o.shape[1] != 3:
@@ -106,10 +116,14 @@ class _Raycaster:
             raise ValueError(f"nthreads must be >= 1 or None, got {nthreads}")
         self.nthreads = _default_threads() if nthreads is None else int(nthreads)
 
-    def first_hit(self, origins, directions, *, return_index: bool = False):
+    def first_hit(self, origins, directions, *, max_distance=None, return_index: bool = False):
         """Distance to the first surface hit along each ray.
 
         origins : (N, 3) float, directions : (N, 3) float, non-zero (normalised here)
+        max_distance : None, or (N,) float > 0: rays end there; a first hit that is not nearer than
+            its ray's end counts as a miss. The same answer as the unbounded cast with the far hits
+            masked, but the traversal skips everything beyond the end (segments inside a mesh
+            cost a fraction of a full ray)
         return_index : also return the hit face index
 
         Returns distances (N,) float64 (``inf`` for misses), hit (N,) bool and, with
@@ -117,12 +131,33 @@ class _Raycaster:
         """
         o, d = _check_rays(origins, directions)
         n = len(o)
+        tfar = None if max_distance is None else _check_ends(max_distance, n)
         dist = np.full(n, np.inf, dtype=np.float64)
         face = np.full(n, -1, dtype=np.int64) if return_index else None
         if n:
-            self._run_chunks(o, d, dist, face)
+            self._run_chunks(o, d, dist, face, tfar)
         hit = np.isfinite(dist)
         return (dist, hit, face) if return_index else (dist, hit)
+
+    def any_hit(self, origins, directions, max_distance) -> np.ndarray:
+        """Whether each segment ``origin + t · unit(direction)``, ``0 < t < max_distance``, meets the surface.
+
+        origins : (N, 3) float, directions : (N, 3) float, non-zero; max_distance : (N,) float > 0
+
+        Returns (N,) bool: ``first_hit(..., max_distance=max_distance)[1]``, through an occlusion
+        query (any hit ends the traversal).
+        """
+        o, d = _check_rays(origins, directions)
+        tfar = _check_ends(max_distance, len(o))
+        out = np.zeros(len(o), dtype=bool)
+        for sl in [slice(s, min(s + _CHUNK, len(o))) for s in range(0, len(o), _CHUNK)]:
+            out[sl] = self._occluded(o[sl], d[sl], tfar[sl])
+        return out
+
+    def _occluded(self, o, d, tfar):
+        t = np.full(len(o), np.inf)
+        self._cast_into(o, d, t, None, slice(0, len(o)), tfar)
+        return np.isfinite(t)
 
     def first_hit_grid(self, points, directions):
         """First-hit distances from every point along every direction: ``first_hit`` of all pairs.
@@ -160,23 +195,37 @@ class _Raycaster:
         step = max(1, min(_CHUNK, -(-n // self.nthreads)))
         return [slice(s, min(s + step, n)) for s in range(0, n, step)]
 
-    def _run_chunks(self, o, d, dist, face):
-        """Trace rays o, d (N, 3) float32 into dist (N,) and face (N,), or distances only when face is None."""
+    def _run_chunks(self, o, d, dist, face, tfar=None):
+        """Trace rays o, d (N, 3) float32 (ending at tfar (N,) float32 or at infinity) into dist (N,) and
+        face (N,), or distances only when face is None."""
         for sl in [slice(s, min(s + _CHUNK, len(o))) for s in range(0, len(o), _CHUNK)]:
-            self._cast_into(o[sl], d[sl], dist, face, sl)
+            self._cast_into(o[sl], d[sl], dist, face, sl, tfar)
 
-    def _cast_into(self, o, d, dist, face, sl):
+    def _cast_into(self, o, d, dist, face, sl, tfar=None):
+        tf = None if tfar is None else tfar[sl]
         if face is None:
-            dist[sl] = self._cast_distance(o, d)
+            dist[sl] = self._cast_distance(o, d) if tf is None else self._cast_distance_bounded(o, d, tf)
         else:
-            dist[sl], face[sl] = self._cast(o, d)
+            t, f = self._cast(o, d) if tf is None else self._cast_bounded(o, d, tf)
+            dist[sl], face[sl] = t, f
 
     def _cast_distance(self, o, d):
         return self._cast(o, d)[0]
 
+    def _cast_bounded(self, o, d, tfar):
+        # generic: the full cast, far hits masked (a backend with ray ends overrides it)
+        t, f = self._cast(o, d)
+        far = ~(t < tfar)
+        t[far] = np.inf
+        f[far] = -1
+        return t, f
+
+    def _cast_distance_bounded(self, o, d, tfar):
+        return self._cast_bounded(o, d, tfar)[0]
+
 
 class EmbreeRaycaster(_Raycaster):
-    """Embree 2 via embreex; chunks run on ``nthreads`` Python threads (``run`` drops the GIL)."""
+    """Embree via embreex; chunks run on ``nthreads`` Python threads (``run`` drops the GIL)."""
 
     backend = "embree"
 
@@ -187,12 +236,16 @@ class EmbreeRaycaster(_Raycaster):
 
         v, f = _mesh_arrays(mesh)
         self._scene = rtcore_scene.EmbreeScene()
-        # embreex copies the (F, 3, 3) triangle soup into the scene
-        TriangleMesh(self._scene, np.ascontiguousarray(v[f], dtype=np.float32))
+        # the indexed form builds in about half the time of the (F, 3, 3) triangle soup, with the same
+        # triangles and bit-identical hits (bench/profile_stages.py)
+        TriangleMesh(self._scene, np.ascontiguousarray(v, dtype=np.float32), np.ascontiguousarray(f, dtype=np.int32))
 
-    def _cast(self, o, d):
-        res = self._scene.run(o, d, output=1)
+    def _cast(self, o, d, tfar=None):
+        res = self._scene.run(o, d, output=1) if tfar is None else self._scene.run(o, d, dists=tfar.copy(),
+                                                                                   output=1)
         miss = res["geomID"] < 0
+        if tfar is not None:  # only hits strictly nearer than the ray's end count (as in the other paths)
+            miss |= ~(res["tfar"] < tfar)
         t = res["tfar"].astype(np.float64)
         t[miss] = np.inf
         f = res["primID"].astype(np.int64)
@@ -206,12 +259,24 @@ class EmbreeRaycaster(_Raycaster):
         t[t >= _EMBREE_MISS] = np.inf
         return t
 
-    def _run_chunks(self, o, d, dist, face):
+    def _cast_bounded(self, o, d, tfar):
+        return self._cast(o, d, tfar)
+
+    def _cast_distance_bounded(self, o, d, tfar):
+        # a miss keeps its ray's end: only hits strictly nearer than the end count
+        t = self._scene.run(o, d, dists=tfar.copy(), query="DISTANCE").astype(np.float64)
+        t[~(t < tfar)] = np.inf
+        return t
+
+    def _occluded(self, o, d, tfar):
+        return self._scene.run(o, d, dists=tfar.copy(), query="OCCLUDED") >= 0
+
+    def _run_chunks(self, o, d, dist, face, tfar=None):
         if self.nthreads == 1 or len(o) < 16384:
-            return super()._run_chunks(o, d, dist, face)
+            return super()._run_chunks(o, d, dist, face, tfar)
 
         def work(sl):
-            self._cast_into(o[sl], d[sl], dist, face, sl)
+            self._cast_into(o[sl], d[sl], dist, face, sl, tfar)
 
         with ThreadPoolExecutor(self.nthreads) as ex:
             list(ex.map(work, self._pieces(len(o))))
