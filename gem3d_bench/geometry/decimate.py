@@ -128,13 +128,37 @@ def _normal_ok(V, F, f, k, px, py, pz, min_cos):
     return dot > min_cos * np.sqrt((n0x * n0x + n0y * n0y + n0z * n0z) * (n1x * n1x + n1y * n1y + n1z * n1z))
 
 
+@nb.njit(cache=True, inline="always")
+def _gather_live(x, start, ln, pool, falive, buf):
+    """Live corners of vertex x (its pool run, in order) into buf, compacting the run; -1 when buf is too small."""
+    s = start[x]
+    cnt = 0
+    for i in range(ln[x]):
+        c = pool[s + i]
+        if falive[c // 3]:
+            if cnt == buf.shape[0]:
+                return -1
+            buf[cnt] = c
+            cnt += 1
+    for i in range(cnt):
+        pool[s + i] = buf[i]
+    ln[x] = cnt
+    return cnt
+
+
 @nb.njit(cache=True)
 def _qem_decimate(V, F, target, min_cos):
     """Collapse edges (cheapest quadric error first) of a closed manifold mesh until target faces.
 
-    V : (n, 3) float64 (modified) ; F : (m, 3) int64 (modified). Returns falive (m,) bool, valive (n,) bool.
+    V : (n, 3) float64 (modified) ; F : (m, 3) int64. Returns falive (m,) bool, valive (n,) bool and
+    the collapsed faces G (m, 3) int32 (rows where falive).
     Topology is kept by the link condition (the two edge endpoints share exactly the two
     opposite vertices, which must keep valence >= 3) and fold-overs are refused by a normal test.
+
+    Same collapses, in the same order, as the linked-list kernel it replaced (bench/baseline_decimate.py):
+    the heap sees the same pushes and pops. Faster by locality: each vertex's corners are one run of a
+    pool (a merged vertex gets a new run appended at the end) instead of a linked list walked with one
+    dependent cache miss per corner, and the per-vertex and face arrays are int32.
     """
     n, m = V.shape[0], F.shape[0]
     Q = np.zeros((n, 10))
@@ -144,12 +168,12 @@ def _qem_decimate(V, F, target, min_cos):
         e1x, e1y, e1z = V[i1, 0] - V[i0, 0], V[i1, 1] - V[i0, 1], V[i1, 2] - V[i0, 2]
         e2x, e2y, e2z = V[i2, 0] - V[i0, 0], V[i2, 1] - V[i0, 1], V[i2, 2] - V[i0, 2]
         nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
-        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
-        if ln == 0.0:
+        ln_ = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if ln_ == 0.0:
             continue
-        a, b, c = nx / ln, ny / ln, nz / ln
+        a, b, c = nx / ln_, ny / ln_, nz / ln_
         d = -(a * V[i0, 0] + b * V[i0, 1] + c * V[i0, 2])
-        w = 0.5 * ln  # area weight
+        w = 0.5 * ln_  # area weight
         total_area += w
         for k in range(3):
             x = F[f, k]
@@ -164,19 +188,30 @@ def _qem_decimate(V, F, target, min_cos):
             Q[x, 8] += w * c * d
             Q[x, 9] += w * d * d
     w_len = 0.01 * total_area / max(m, 1)
-    vhead = np.full(n, -1, np.int64)
-    cnext = np.full(3 * m, -1, np.int64)
-    val = np.zeros(n, np.int64)
-    for c in range(3 * m):
-        x = F[c // 3, c % 3]
-        cnext[c] = vhead[x]
-        vhead[x] = c
-        val[x] += 1
+    G = np.empty((m, 3), np.int32)
+    val = np.zeros(n, np.int32)
+    for f in range(m):
+        for k in range(3):
+            G[f, k] = F[f, k]
+            val[F[f, k]] += 1
+    # corner runs: vertex x's corners in decreasing corner order (the linked lists' order)
+    start = np.empty(n, np.int64)
+    ln = np.zeros(n, np.int32)
+    acc = 0
+    for x in range(n):
+        start[x] = acc
+        acc += val[x]
+    pool = np.empty(max(2 * 3 * m, 64), np.int32)
+    top = acc
+    for c in range(3 * m - 1, -1, -1):
+        x = G[c // 3, c % 3]
+        pool[start[x] + ln[x]] = c
+        ln[x] += 1
     falive = np.ones(m, np.bool_)
     valive = val > 0
-    stamp = np.zeros(n, np.int64)
-    mark = np.zeros(n, np.int64)
-    mark2 = np.zeros(n, np.int64)
+    stamp = np.zeros(n, np.int32)
+    mark = np.zeros(n, np.int32)
+    mark2 = np.zeros(n, np.int32)
     token = 0
     # heap of (cost, key), key = u << 40 | v << 16 | (stamp[u] + stamp[v]) & 0xFFFF: a stale key
     # that happens to pass the stamp test only costs a collapse whose cost is recomputed anyway
@@ -195,8 +230,8 @@ def _qem_decimate(V, F, target, min_cos):
                 nh += 1
     for i in range(nh // 2 - 1, -1, -1):  # heapify
         _sift_down(h, i, nh)
-    bufu = np.empty(256, np.int64)
-    bufv = np.empty(256, np.int64)
+    bufu = np.empty(256, np.int32)
+    bufv = np.empty(256, np.int32)
     shared = np.empty(2, np.int64)
     nf = m
     while nf > target and nh > 0:
@@ -205,30 +240,31 @@ def _qem_decimate(V, F, target, min_cos):
         h[0, 0], h[0, 1] = h[nh, 0], h[nh, 1]
         _sift_down(h, 0, nh)
         u, v = e >> 40, (e >> 16) & 0xFFFFFF
-        if not (valive[u] and valive[v]) or ((stamp[u] + stamp[v]) & 0xFFFF) != (e & 0xFFFF):
+        if not (valive[u] and valive[v]) or ((np.int64(stamp[u]) + stamp[v]) & 0xFFFF) != (e & 0xFFFF):
             continue  # stale entry
-        cu = _gather(u, vhead, cnext, falive, bufu)
-        cv = _gather(v, vhead, cnext, falive, bufv)
+        cu = _gather_live(u, start, ln, pool, falive, bufu)
+        cv = _gather_live(v, start, ln, pool, falive, bufv)
         if cu < 0 or cv < 0:
             continue
         token += 1
         for i in range(cu):
             f = bufu[i] // 3
-            for k in range(3):
-                mark[F[f, k]] = token
+            mark[G[f, 0]] = token
+            mark[G[f, 1]] = token
+            mark[G[f, 2]] = token
         ns = 0
         common = 0
         ok = True
         for i in range(cv):
             f = bufv[i] // 3
-            if F[f, 0] == u or F[f, 1] == u or F[f, 2] == u:
+            if G[f, 0] == u or G[f, 1] == u or G[f, 2] == u:
                 if ns == 2:
                     ok = False
                     break
                 shared[ns] = f
                 ns += 1
             for k in range(3):
-                w = F[f, k]
+                w = G[f, k]
                 if w != u and w != v and mark[w] == token and mark2[w] != token:
                     mark2[w] = token
                     common += 1
@@ -239,13 +275,13 @@ def _qem_decimate(V, F, target, min_cos):
         cost, px, py, pz = _collapse_cost(Q, V, u, v, w_len)
         for i in range(cu):
             f = bufu[i] // 3
-            if f != shared[0] and f != shared[1] and not _normal_ok(V, F, f, bufu[i] % 3, px, py, pz, min_cos):
+            if f != shared[0] and f != shared[1] and not _normal_ok(V, G, f, bufu[i] % 3, px, py, pz, min_cos):
                 ok = False
                 break
         if ok:
             for i in range(cv):
                 f = bufv[i] // 3
-                if f != shared[0] and f != shared[1] and not _normal_ok(V, F, f, bufv[i] % 3, px, py, pz, min_cos):
+                if f != shared[0] and f != shared[1] and not _normal_ok(V, G, f, bufv[i] % 3, px, py, pz, min_cos):
                     ok = False
                     break
         if not ok:
@@ -255,29 +291,40 @@ def _qem_decimate(V, F, target, min_cos):
             f = shared[s_]
             falive[f] = False
             for k in range(3):
-                val[F[f, k]] -= 1
+                val[G[f, k]] -= 1
         nf -= 2
-        last = -1
         for i in range(cv):
             c = bufv[i]
-            F[c // 3, c % 3] = u
-        c = vhead[v]
-        while c != -1:
-            last = c
-            c = cnext[c]
-        if last != -1:
-            cnext[last] = vhead[u]
-            vhead[u] = vhead[v]
-        vhead[v] = -1
+            G[c // 3, c % 3] = u
+        # u's new run: v's live corners, then u's (the order the linked lists concatenated them in)
+        if top + cu + cv > pool.shape[0]:
+            pool2 = np.empty(2 * pool.shape[0] + cu + cv, np.int32)
+            pool2[:top] = pool[:top]
+            pool = pool2
+        s0 = top
+        for i in range(cv):
+            c = bufv[i]
+            if falive[c // 3]:
+                pool[top] = c
+                top += 1
+        for i in range(cu):
+            c = bufu[i]
+            if falive[c // 3]:
+                pool[top] = c
+                top += 1
+        start[u] = s0
+        ln[u] = top - s0
+        ln[v] = 0
         val[u] += val[v]
         val[v] = 0
         valive[v] = False
         V[u, 0], V[u, 1], V[u, 2] = px, py, pz
-        Q[u] += Q[v]
+        for k in range(10):
+            Q[u, k] += Q[v, k]
         stamp[u] += 1
         # new costs for the edges around u
-        cu = _gather(u, vhead, cnext, falive, bufu)
-        if cu < 0:
+        cu = top - s0
+        if cu > bufu.shape[0]:
             continue
         if nh + cu + 2 > cap:  # grow the heap
             cap = 2 * cap
@@ -285,15 +332,16 @@ def _qem_decimate(V, F, target, min_cos):
             h2[:nh] = h[:nh]
             h = h2
         token += 1
+        su = np.int64(stamp[u])
         for i in range(cu):
-            f = bufu[i] // 3
-            w = F[f, (bufu[i] % 3 + 1) % 3]  # each neighbour follows u in exactly one face
+            c = pool[s0 + i]
+            w = G[c // 3, (c % 3 + 1) % 3]  # each neighbour follows u in exactly one face
             if mark[w] == token:
                 continue
             mark[w] = token
             cbuf[0], _, _, _ = _collapse_cost(Q, V, u, w, w_len)
             j = nh
-            h[j, 0], h[j, 1] = cbits[0], (u << 40) | (w << 16) | ((stamp[u] + stamp[w]) & 0xFFFF)
+            h[j, 0], h[j, 1] = cbits[0], (u << 40) | (np.int64(w) << 16) | ((su + stamp[w]) & 0xFFFF)
             nh += 1
             while j > 0:  # sift up
                 p = (j - 1) // 2
@@ -303,7 +351,7 @@ def _qem_decimate(V, F, target, min_cos):
                 h[j, 0], h[j, 1] = h[p, 0], h[p, 1]
                 h[p, 0], h[p, 1] = a0, a1
                 j = p
-    return falive, valive
+    return falive, valive, G
 
 
 def decimate(v: np.ndarray, f: np.ndarray, max_faces: int, *, min_cos: float = 0.2):
@@ -318,8 +366,8 @@ def decimate(v: np.ndarray, f: np.ndarray, max_faces: int, *, min_cos: float = 0
         return v, f, "skipped"
     V = np.array(v, dtype=np.float64, order="C")
     F = np.array(f, dtype=np.int64, order="C")
-    falive, _ = _qem_decimate(V, F, int(max_faces), float(min_cos))
-    F = F[falive]
+    falive, _, G = _qem_decimate(V, F, int(max_faces), float(min_cos))
+    F = G[falive].astype(np.int64)
     used = np.zeros(len(V), bool)
     used[F.reshape(-1)] = True
     remap = np.cumsum(used) - 1

@@ -1,0 +1,90 @@
+"""The decimator against the linked-list kernel it replaced (bench/baseline_decimate.py): same output, bit for bit."""
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from gem3d_bench.geometry.decimate import decimate, is_closed_consistent
+from gem3d_bench.geometry.distance import points_mesh_distance
+from gem3d_bench.geometry.topology import mesh_topology
+
+
+def _baseline():
+    # loaded by path: bench/ on sys.path would shadow packages (bench/ray.py)
+    path = Path(__file__).resolve().parents[1] / "bench" / "baseline_decimate.py"
+    spec = importlib.util.spec_from_file_location("bench_baseline_decimate", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.decimate_current
+
+
+def _two_tori(jitter, seed):
+    a = trimesh.creation.torus(major_radius=0.3, minor_radius=0.1, major_sections=60, minor_sections=30)
+    b = trimesh.creation.torus(major_radius=0.2, minor_radius=0.05, major_sections=50, minor_sections=20)
+    v = np.concatenate([a.vertices, b.vertices + [0.0, 0.0, 0.4]])
+    f = np.concatenate([a.faces, b.faces + len(a.vertices)])
+    return v + np.random.default_rng(seed).normal(scale=jitter, size=v.shape), f.astype(np.int64)
+
+
+def _marching_cubes_genus2(n=56):
+    """A genus-2 solid as marching cubes gives it: many exactly equal edge costs (flat runs, one edge length)."""
+    from skimage.measure import marching_cubes
+
+    x = np.linspace(-1.2, 1.2, n)
+    X, Y, Z = np.meshgrid(x, x * 0.6, x * 0.5, indexing="ij")
+    d1 = (np.hypot(X - 0.45, Y) - 0.35) ** 2 + Z**2
+    d2 = (np.hypot(X + 0.45, Y) - 0.35) ** 2 + Z**2
+    vol = np.minimum(d1, d2) - 0.15**2
+    v, f, _, _ = marching_cubes(vol, 0.0)
+    return v.astype(np.float64), f[:, ::-1].astype(np.int64)  # outward-facing
+
+
+@pytest.mark.parametrize("jitter", [0.0, 1e-3])
+def test_same_output_as_the_baseline(jitter):
+    # the same heap pushes and pops in the same order: the baseline's output bit for bit, down to a
+    # coarse mesh (many merged vertices, refused collapses, ties of equal costs without jitter)
+    old = _baseline()
+    v, f = _two_tori(jitter, 0)
+    for target in (4000, 800, 120):
+        ov, of, ost = old(v, f, target)
+        nv, nf, nst = decimate(v, f, target)
+        assert nst == ost
+        np.testing.assert_array_equal(nf, of)
+        np.testing.assert_array_equal(nv, ov)
+
+
+def test_guarantees_on_marching_cubes():
+    # marching cubes: equal costs everywhere (the heap's tie order decides); the baseline's output and
+    # the guarantees: topology, closedness, orientation, no fold-over, close to the input
+    v, f = _marching_cubes_genus2()
+    m0 = trimesh.Trimesh(v, f, process=False)
+    t0 = mesh_topology(m0)
+    assert t0["genus"] == 2 and t0["is_watertight"]
+    target = len(f) // 6
+    nv, nf, st = decimate(v, f, target)
+    ov, of, _ = _baseline()(v, f, target)
+    assert st == "ok" and len(nf) <= target and is_closed_consistent(nf)
+    np.testing.assert_array_equal(nf, of)
+    np.testing.assert_array_equal(nv, ov)
+    out = trimesh.Trimesh(nv, nf, process=False)
+    t = mesh_topology(out)
+    assert t["genus"] == 2 and t["is_watertight"] and t["is_winding_consistent"]
+    assert t["component_genus"] == t0["component_genus"] == (2,)
+    assert out.volume == pytest.approx(m0.volume, rel=0.02)
+    assert np.all(out.area_faces > 0)
+    # no fold-over: every face's normal agrees with the input surface's nearest face
+    _, _, tri = trimesh.proximity.closest_point(m0, out.triangles_center)
+    assert np.min(np.sum(out.face_normals * m0.face_normals[tri], axis=1)) > 0
+    d = points_mesh_distance(out.sample(20_000, seed=np.random.default_rng(0)), v, f)
+    assert d.max() < 1.0  # grid units: within a voxel of the input surface
+
+
+def test_components_kept_and_open_input_refused():
+    v, f = _two_tori(0.0, 0)
+    nv, nf, st = decimate(v, f, 600)
+    t = mesh_topology(trimesh.Trimesh(nv, nf, process=False))
+    assert st == "ok" and t["component_genus"] == (1, 1) and is_closed_consistent(nf)
+    _, f2, st2 = decimate(v, f[1:], 100)
+    assert st2 == "skipped" and len(f2) == len(f) - 1
