@@ -151,26 +151,8 @@ def t6_table() -> np.ndarray:
 
 
 @nb.njit(cache=True, inline="always")
-def _t6_fast(out, table, i, j, k, n18):
-    n0, n1, n2 = out.shape
-    mask = 0
-    for m in range(18):
-        a, b, c = i + n18[m, 0], j + n18[m, 1], k + n18[m, 2]
-        if 0 <= a < n0 and 0 <= b < n1 and 0 <= c < n2 and out[a, b, c]:
-            mask |= 1 << m
-    return table[mask]
-
-
-@nb.njit(cache=True)
-def _enqueue(queue, lev, val):
-    """Append val to level lev of the bucket queue (head (L,), tail (L,), values, next links, count)."""
-    head, tail, vals, nxt, n = queue
-    if n == vals.shape[0]:
-        v2 = np.empty(2 * n, np.int64)
-        x2 = np.empty(2 * n, np.int64)
-        v2[:n] = vals
-        x2[:n] = nxt
-        vals, nxt = v2, x2
+def _push(head, tail, vals, nxt, n, lev, val):
+    """Append val as entry n to level lev of the bucket queue (FIFO linked lists head/tail/nxt (L,), (cap,))."""
     vals[n] = val
     nxt[n] = -1
     if tail[lev] >= 0:
@@ -178,41 +160,55 @@ def _enqueue(queue, lev, val):
     else:
         head[lev] = n
     tail[lev] = n
-    return head, tail, vals, nxt, n + 1
 
 
 @nb.njit(cache=True)
-def _grow(out, free, udf, lo, hi, blocked, use_blocked, table, n18, face, pairs):
+def _grow(out, free, udf, lo, hi, blocked, use_blocked, table, n18, face, pairs, cap):
     """Grow ``out`` (in place) into ``free`` nodes with T6 == 1, farthest from the surface first.
 
-    A bucket queue over ``NUM_LEVELS`` distance levels between lo and hi, first in first out within a
-    level: the growth is a breadth-first wave where the distance is flat (beyond the band the field is
-    clamped to one value). An arbitrary order there grows tendrils that fold back on themselves, and
-    every node between two folds then has T6 = 2 and is refused for good. A node is queued each time a
-    face neighbour joins the outside (at most 6 times); a refused node waits for the next one.
-    Returns the number of nodes added.
+    out, free : (n0, n1, n2) bool, C-contiguous ; udf : (n0, n1, n2) float32 ; cap : queue capacity,
+    at least 7 x the free nodes not in out (each is queued once as frontier and at most once per face
+    neighbour that joins). A bucket queue over ``NUM_LEVELS`` distance levels between lo and hi, first
+    in first out within a level: the growth is a breadth-first wave where the distance is flat (beyond
+    the band the field is clamped to one value). An arbitrary order there grows tendrils that fold back
+    on themselves, and every node between two folds then has T6 = 2 and is refused for good. A node is
+    queued each time a face neighbour joins the outside; a refused node waits for the next one.
+    Flat indices, and T6 read from ``table`` without bounds tests away from the grid border (the
+    order of the queue, hence the result, is that of the per-axis version it replaced,
+    ``bench/baseline_flood.py``). Returns the number of nodes added.
     """
     n0, n1, n2 = out.shape
     L = NUM_LEVELS
-    queue = (np.full(L, -1, np.int64), np.full(L, -1, np.int64), np.empty(1 << 16, np.int64),
-             np.empty(1 << 16, np.int64), 0)
+    of = out.reshape(-1)
+    ff = free.reshape(-1)
+    uf = udf.reshape(-1)
+    s0 = n1 * n2
+    off = np.empty(18, np.int64)
+    for m in range(18):
+        off[m] = n18[m, 0] * s0 + n18[m, 1] * n2 + n18[m, 2]
+    head = np.full(L, -1, np.int64)
+    tail = np.full(L, -1, np.int64)
+    vals = np.empty(cap, np.int64)
+    nxt = np.empty(cap, np.int64)
+    n = 0
     scale = (L - 1) / max(hi - lo, 1e-9)
-    # the frontier: free nodes with a face neighbour outside
+    # the frontier: free nodes with a face neighbour outside, in scan order
     for i in range(n0):
         for j in range(n1):
+            base = i * s0 + j * n2
             for k in range(n2):
-                if not free[i, j, k] or out[i, j, k]:
+                idx = base + k
+                if not ff[idx] or of[idx]:
                     continue
-                if not ((i > 0 and out[i - 1, j, k]) or (i + 1 < n0 and out[i + 1, j, k])
-                        or (j > 0 and out[i, j - 1, k]) or (j + 1 < n1 and out[i, j + 1, k])
-                        or (k > 0 and out[i, j, k - 1]) or (k + 1 < n2 and out[i, j, k + 1])):
+                if not ((i > 0 and of[idx - s0]) or (i + 1 < n0 and of[idx + s0])
+                        or (j > 0 and of[idx - n2]) or (j + 1 < n1 and of[idx + n2])
+                        or (k > 0 and of[idx - 1]) or (k + 1 < n2 and of[idx + 1])):
                     continue
-                lev = min(L - 1, max(0, int((udf[i, j, k] - lo) * scale)))
-                queue = _enqueue(queue, lev, (i * n1 + j) * n2 + k)
+                _push(head, tail, vals, nxt, n, min(L - 1, max(0, int((uf[idx] - lo) * scale))), idx)
+                n += 1
     top = L - 1
     added = 0
     while True:
-        head, tail, vals, nxt, _ = queue
         while top >= 0 and head[top] < 0:
             top -= 1
         if top < 0:
@@ -222,40 +218,49 @@ def _grow(out, free, udf, lo, hi, blocked, use_blocked, table, n18, face, pairs)
         if head[top] < 0:
             tail[top] = -1
         idx = vals[e]
+        if of[idx]:
+            continue
         k = idx % n2
         j = (idx // n2) % n1
-        i = idx // (n1 * n2)
-        if out[i, j, k]:
-            continue
+        i = idx // s0
+        interior = 0 < i < n0 - 1 and 0 < j < n1 - 1 and 0 < k < n2 - 1
         if use_blocked:
             t6 = t6_outside(out, blocked, use_blocked, i, j, k, n18, face, pairs)
         else:
-            t6 = _t6_fast(out, table, i, j, k, n18)
+            mask = 0
+            for m in range(18):
+                if interior:
+                    if of[idx + off[m]]:
+                        mask |= 1 << m
+                else:
+                    a, b, c = i + n18[m, 0], j + n18[m, 1], k + n18[m, 2]
+                    if 0 <= a < n0 and 0 <= b < n1 and 0 <= c < n2 and of[idx + off[m]]:
+                        mask |= 1 << m
+            t6 = table[mask]
         if t6 != 1:
             continue
-        out[i, j, k] = True
+        of[idx] = True
         added += 1
         for d in range(6):
-            a, b, c = i, j, k
             if d == 0:
-                a += 1
+                ok, q = i + 1 < n0, idx + s0
             elif d == 1:
-                a -= 1
+                ok, q = i > 0, idx - s0
             elif d == 2:
-                b += 1
+                ok, q = j + 1 < n1, idx + n2
             elif d == 3:
-                b -= 1
+                ok, q = j > 0, idx - n2
             elif d == 4:
-                c += 1
+                ok, q = k + 1 < n2, idx + 1
             else:
-                c -= 1
-            if not (0 <= a < n0 and 0 <= b < n1 and 0 <= c < n2) or out[a, b, c] or not free[a, b, c]:
+                ok, q = k > 0, idx - 1
+            if not ok or of[q] or not ff[q]:
                 continue
-            if not _link_open(blocked, use_blocked, i, j, k, a, b, c):
+            if use_blocked and not _link_open(blocked, use_blocked, i, j, k, q // s0, (q // n2) % n1, q % n2):
                 continue
             # a node above the current level joins the current one (the wave never goes back up)
-            lev = min(top, max(0, int((udf[a, b, c] - lo) * scale)))
-            queue = _enqueue(queue, lev, (a * n1 + b) * n2 + c)
+            _push(head, tail, vals, nxt, n, min(top, max(0, int((uf[q] - lo) * scale))), q)
+            n += 1
     return added
 
 
@@ -300,6 +305,88 @@ def _euler_gain(solid, sealed):
     return gain
 
 
+@nb.njit(cache=True)
+def _rest_min(plain, core, udf):
+    """Count and smallest udf of the nodes in plain but not in core (all (n0, n1, n2); count 0 → min 0)."""
+    pf, cf, uf = plain.reshape(-1), core.reshape(-1), udf.reshape(-1)
+    n = 0
+    lo = np.float32(np.inf)
+    for x in range(pf.shape[0]):
+        if pf[x] and not cf[x]:
+            n += 1
+            if uf[x] < lo:
+                lo = uf[x]
+    return n, (float(lo) if n else 0.0)
+
+
+@nb.njit(cache=True)
+def _sealed_nodes(plain, out):
+    """sealed = plain & ~out (n0, n1, n2) bool, its count, and whether out has a node outside plain."""
+    sealed = np.zeros(plain.shape, np.bool_)
+    pf, of, sf = plain.reshape(-1), out.reshape(-1), sealed.reshape(-1)
+    n = 0
+    stray = False
+    for x in range(pf.shape[0]):
+        if pf[x]:
+            if not of[x]:
+                sf[x] = True
+                n += 1
+        elif of[x]:
+            stray = True
+    return sealed, n, stray
+
+
+@nb.njit(cache=True)
+def _sealed_merges(lab, n_lab, sealed):
+    """How many 26-components of the solid the sealed nodes merge: b0(solid) − b0(solid ∪ sealed).
+
+    lab : (n0, n1, n2) int32 labels 1..n_lab of the solid's 26-components (0 elsewhere) ; sealed :
+    (n0, n1, n2) bool, disjoint from the solid. Union-find over the labels and the sealed nodes,
+    joined along the 26 neighbours of every sealed node: the merge count is the unions that
+    succeed minus the sealed nodes (each sealed node is one more element).
+    """
+    n0, n1, n2 = sealed.shape
+    sf = sealed.reshape(-1)
+    lf = lab.reshape(-1)
+    ids = np.empty(sf.shape[0], np.int64)  # element of each sealed node (read at sealed nodes only)
+    m = n_lab + 1
+    for x in range(sf.shape[0]):
+        if sf[x]:
+            ids[x] = m
+            m += 1
+    parent = np.arange(m)
+    unions = 0
+    for x in range(sf.shape[0]):
+        if not sf[x]:
+            continue
+        k, j, i = x % n2, (x // n2) % n1, x // (n1 * n2)
+        for di in range(-1, 2):
+            for dj in range(-1, 2):
+                for dk in range(-1, 2):
+                    a, b, c = i + di, j + dj, k + dk
+                    if (di == 0 and dj == 0 and dk == 0) or not (0 <= a < n0 and 0 <= b < n1 and 0 <= c < n2):
+                        continue
+                    y = (a * n1 + b) * n2 + c
+                    if sf[y]:
+                        other = ids[y]
+                    elif lf[y] > 0:
+                        other = lf[y]
+                    else:
+                        continue
+                    ru = ids[x]
+                    while parent[ru] != ru:
+                        parent[ru] = parent[parent[ru]]
+                        ru = parent[ru]
+                    rv = other
+                    while parent[rv] != rv:
+                        parent[rv] = parent[parent[rv]]
+                        rv = parent[rv]
+                    if ru != rv:
+                        parent[max(ru, rv)] = min(ru, rv)
+                        unions += 1
+    return unions - (m - n_lab - 1)
+
+
 def close_outside(free: np.ndarray, udf: np.ndarray, close_voxels: float, *, blocked: np.ndarray | None = None,
                   flood=None) -> tuple[np.ndarray, dict]:
     """Outside nodes after sealing the tunnels narrower than the closing size (module docstring).
@@ -317,47 +404,168 @@ def close_outside(free: np.ndarray, udf: np.ndarray, close_voxels: float, *, blo
     membrane nodes, free in the plain fill but not outside).
     """
     assert free.shape == udf.shape
+    udf = np.ascontiguousarray(udf, dtype=np.float32)
     use_blocked = blocked is not None
     bl = blocked if use_blocked else np.zeros((1, 1, 1), np.uint8)
-    plain = flood(free)
+    plain = np.ascontiguousarray(flood(free), dtype=bool)
     core = flood(free & (udf > np.float32(close_voxels)))
-    out = core.copy()
-    rest = plain & ~core
-    lo = float(udf[rest].min()) if rest.any() else 0.0
-    grown = _grow(out, plain, udf, lo, float(close_voxels), bl, use_blocked, t6_table(), _N18, _FACE, _PAIRS)
-    assert not (out & ~plain).any()
-    sealed = plain & ~out
-    n_sealed = int(sealed.sum())
+    out = np.array(core, dtype=bool, order="C")
+    n_rest, lo = _rest_min(plain, out, udf)
+    grown = _grow(out, plain, udf, lo, float(close_voxels), bl, use_blocked, t6_table(), _N18, _FACE, _PAIRS,
+                  7 * n_rest + 1)
+    sealed, n_sealed, stray = _sealed_nodes(plain, out)
+    assert not stray
     handles = 0
     if n_sealed:
         # handles closed = −Δgenus of the solid = Δχ − Δb0 (genus = b0 − χ for a solid without cavities)
         from scipy import ndimage
 
-        full = np.ones((3, 3, 3), bool)
-        merged = ndimage.label(~plain, structure=full)[1] - ndimage.label(~out, structure=full)[1]
-        handles = int(_euler_gain(~plain, sealed)) + int(merged)
-    return out, {"core_nodes": int(core.sum()), "grown_nodes": int(grown), "sealed_nodes": n_sealed,
+        solid = ~plain
+        lab, n_lab = ndimage.label(solid, structure=np.ones((3, 3, 3), bool))
+        handles = int(_euler_gain(solid, sealed)) + int(_sealed_merges(lab, n_lab, sealed))
+    return out, {"core_nodes": int(core.sum()), "grown_nodes": int(grown), "sealed_nodes": int(n_sealed),
                  "handles_closed": handles, "sealed": sealed}
 
 
-@nb.njit(cache=True)
-def separate_diagonal_outside(phi, ratio=0.25):
-    """Lower positive values so that marching cubes never joins outside nodes across a face diagonal.
+@nb.njit(cache=True, inline="always")
+def sign_class(v):
+    """0 for v > 0, 1 for v < 0, 2 for 0 or NaN."""
+    return 0 if v > 0 else (1 if v < 0 else 2)
 
-    phi : (n0, n1, n2) float32, positive outside, negative solid; modified in place. On a face whose
-    corners alternate in sign (outside a, c on one diagonal, solid b, d on the other) the
-    asymptotic decider of marching cubes joins a and c when ``a·c > b·d``; there the larger of a, c
-    is scaled so that ``a·c = ratio·b·d``. Lowering positive values only shrinks the outside region
-    of the interpolant, so no other face starts joining outside nodes. The outside is then
-    6-connected for marching cubes too, as it is for the flood fill and the closing. Returns the
-    number of values changed.
+
+@nb.njit(cache=True)
+def row_transitions(phi, start):
+    """Fill the transitions of sign_runs: start (R + 1,) int64 already holds the prefix sums of the
+    per-row counts. Returns pos (T,) int64, cls (T,) int8. (A second pass: growing the arrays inside
+    the scan made numba count references at every node, 20x slower.)"""
+    n0, n1, n2 = phi.shape
+    pf = phi.reshape(-1)
+    tpos = np.empty(start[n0 * n1], np.int64)
+    tcls = np.empty(start[n0 * n1], np.int8)
+    for r in range(n0 * n1):
+        base = r * n2
+        n = start[r]
+        prev = sign_class(pf[base])
+        for k in range(1, n2):
+            c = sign_class(pf[base + k])
+            if c != prev:
+                tpos[n] = k - 1
+                tcls[n] = c
+                n += 1
+                prev = c
+    return tpos, tcls
+
+
+@nb.njit(cache=True)
+def _count_runs(phi):
+    """Per-row class at k = 0, prefix sums of the transition counts, max value, min |negative|, any 0/NaN."""
+    n0, n1, n2 = phi.shape
+    pf = phi.reshape(-1)
+    c0 = np.empty(n0 * n1, np.int8)
+    start = np.zeros(n0 * n1 + 1, np.int64)
+    vmax, mneg, zero = np.float32(-np.inf), np.float32(np.inf), False
+    n = 0
+    for r in range(n0 * n1):
+        base = r * n2
+        prev = sign_class(pf[base])
+        c0[r] = prev
+        for k in range(n2):
+            v = pf[base + k]
+            c = sign_class(v)
+            vmax = max(vmax, v)
+            if c == 1:
+                mneg = min(mneg, -v)
+            elif c == 2:
+                zero = True
+            if c != prev:
+                n += 1
+                prev = c
+        start[r + 1] = n
+    return c0, start, float(vmax), float(mneg), zero
+
+
+def sign_runs(phi: np.ndarray):
+    """Where the sign class (sign_class) changes along each grid row, and the value extremes.
+
+    phi : (n0, n1, n2) float32 → ((c0 (R,) int8 class at k = 0 of row r = i * n1 + j, start (R + 1,)
+    int64, pos (T,) int64, cls (T,) int8: row r's transitions start[r] .. start[r + 1] - 1, each at a
+    k whose class differs from k + 1's, which is cls), the largest value, the smallest magnitude of
+    the negative values (inf when there are none, 0 when a value is 0 or NaN)). The diagonal fixes
+    below visit only the cells that are not of one class; the watertight field's assembly counts
+    the same as it goes.
     """
+    phi = np.ascontiguousarray(phi, dtype=np.float32)
+    c0, start, vmax, mneg, zero = _count_runs(phi)
+    tpos, tcls = row_transitions(phi, start)
+    return (c0, start, tpos, tcls), vmax, (0.0 if zero else mneg)
+
+
+@nb.njit(cache=True, inline="always")
+def _mixed_cells(rows, nrows, dk, kmax, c0, start, tpos, tcls, ks, ptr, cls):
+    """Cells k = 0..kmax (nodes k..k + dk) of a group of rows whose nodes are not all of one class.
+
+    rows : (4,) int64, the first nrows used ; writes the cells' k into ks (n2,) in increasing order and
+    returns their count; ptr, cls : (4,) work arrays. Jumps over the stretches where every row keeps
+    one class and all rows share it.
+    """
+    for q in range(nrows):
+        ptr[q] = start[rows[q]]
+        cls[q] = c0[rows[q]]
+    m = 0
+    k = 0
+    while k <= kmax:
+        nxt = 1 << 60  # the next transition at or after k in any row
+        same = True
+        for q in range(nrows):
+            end = start[rows[q] + 1]
+            while ptr[q] < end and tpos[ptr[q]] < k:
+                cls[q] = tcls[ptr[q]]
+                ptr[q] += 1
+            if ptr[q] < end:
+                nxt = min(nxt, tpos[ptr[q]])
+            if cls[q] != cls[0]:
+                same = False
+        if same:
+            k2 = nxt if dk == 1 else nxt + 1  # the first cell whose nodes are not all of the one class
+            if k2 > k:
+                k = k2
+                continue
+        ks[m] = k
+        m += 1
+        k += 1
+    return m
+
+
+@nb.njit(cache=True)
+def _diagonal_kernel(phi, ratio, c0, start, tpos, tcls, full):
     n0, n1, n2 = phi.shape
     changed = 0
+    rows = np.zeros(4, np.int64)
+    ks = np.empty(n2, np.int64)
+    ptr = np.empty(4, np.int64)
+    cls = np.empty(4, np.int8)
     for ax in range(3):
         for i in range(n0 - (ax != 0)):
             for j in range(n1 - (ax != 1)):
-                for k in range(n2 - (ax != 2)):
+                kmax = n2 - 1 - (ax != 2)
+                if full:
+                    m = kmax + 1
+                    for k in range(m):
+                        ks[k] = k
+                else:  # the face's rows: (i, j) and its neighbours along the face's axes other than k
+                    r = i * n1 + j
+                    rows[0] = r
+                    if ax == 0:
+                        rows[1] = r + 1
+                        m = _mixed_cells(rows, 2, 1, kmax, c0, start, tpos, tcls, ks, ptr, cls)
+                    elif ax == 1:
+                        rows[1] = r + n1
+                        m = _mixed_cells(rows, 2, 1, kmax, c0, start, tpos, tcls, ks, ptr, cls)
+                    else:
+                        rows[1], rows[2], rows[3] = r + n1, r + 1, r + n1 + 1
+                        m = _mixed_cells(rows, 4, 0, kmax, c0, start, tpos, tcls, ks, ptr, cls)
+                for q in range(m):
+                    k = ks[q]
                     # the face spanned by the two axes other than ax, at node (i, j, k)
                     if ax == 0:
                         p00, p10, p01, p11 = (i, j, k), (i, j + 1, k), (i, j, k + 1), (i, j + 1, k + 1)
@@ -385,21 +593,27 @@ def separate_diagonal_outside(phi, ratio=0.25):
 
 
 @nb.njit(cache=True)
-def separate_body_diagonal_outside(phi, ratio=0.1):
-    """Lower positive values in cubes where two outside corners are opposite ends of a body diagonal
-    and not joined along the cube's edges: marching cubes' interior test could join them by a tube.
-
-    phi : (n0, n1, n2) float32, modified in place; every positive corner of such a cube is lowered to
-    at most ``ratio`` times the smallest magnitude of its negative corners, which keeps the outside
-    part of the trilinear interpolant within the corners' neighbourhoods. Returns the cube count.
-    """
+def _body_kernel(phi, ratio, c0, start, tpos, tcls, full):
     n0, n1, n2 = phi.shape
     changed = 0
     pos = np.zeros(8, np.bool_)
     lab = np.empty(8, np.int64)
+    rows = np.zeros(4, np.int64)
+    ks = np.empty(n2, np.int64)
+    ptr = np.empty(4, np.int64)
+    cls = np.empty(4, np.int8)
     for i in range(n0 - 1):
         for j in range(n1 - 1):
-            for k in range(n2 - 1):
+            if full:
+                m = n2 - 1
+                for k in range(m):
+                    ks[k] = k
+            else:  # a cube needs corners of two classes
+                r = i * n1 + j
+                rows[0], rows[1], rows[2], rows[3] = r, r + 1, r + n1, r + n1 + 1
+                m = _mixed_cells(rows, 4, 1, n2 - 2, c0, start, tpos, tcls, ks, ptr, cls)
+            for q in range(m):
+                k = ks[q]
                 npos = 0
                 mneg = np.inf
                 for c in range(8):
@@ -436,3 +650,50 @@ def separate_body_diagonal_outside(phi, ratio=0.1):
                             phi[ii, jj, kk] = cap
                 changed += 1
     return changed
+
+
+def _runs_hold(vmax: float, mneg: float, ratio_diag: float, ratio_body: float) -> bool:
+    """Whether no lowered value can round to <= 0 (then the signs, hence the runs, never change).
+
+    The smallest value the fixes write is float32(ratio · mneg² / vmax) (face diagonals; the product
+    of two negatives is formed in float32) or float32(ratio · mneg) (cubes); the watertight field's
+    solid side is <= -1e-3 and its outside below a few voxels, far from underflow.
+    """
+    if mneg == np.inf or vmax <= 0:
+        return True  # one sign only: nothing to fix anywhere
+    sq = np.float32(mneg) * np.float32(mneg)
+    return bool(np.float32(ratio_diag * float(sq) / vmax) > 0 and np.float32(ratio_body * mneg) > 0)
+
+
+def separate_diagonal_outside(phi: np.ndarray, ratio: float = 0.25, runs=None) -> int:
+    """Lower positive values so that marching cubes never joins outside nodes across a face diagonal.
+
+    phi : (n0, n1, n2) float32, positive outside, negative solid; modified in place. On a face whose
+    corners alternate in sign (outside a, c on one diagonal, solid b, d on the other) the
+    asymptotic decider of marching cubes joins a and c when ``a·c > b·d``; there the larger of a, c
+    is scaled so that ``a·c = ratio·b·d``. Lowering positive values only shrinks the outside region
+    of the interpolant, so no other face starts joining outside nodes. The outside is then
+    6-connected for marching cubes too, as it is for the flood fill and the closing. Returns the
+    number of values changed.
+
+    Faces are visited in the order of a scan of the whole grid, but only those whose corners are not
+    all of one sign class (``runs``: :func:`sign_runs`' triple, computed here when None): the fixes
+    keep every sign, so a skipped face could never qualify and the result is the full scan's
+    (``bench/baseline_flood.py``; where a lowered value could round to 0, every face is visited).
+    """
+    (c0, start, tpos, tcls), vmax, mneg = sign_runs(phi) if runs is None else runs
+    return int(_diagonal_kernel(phi, ratio, c0, start, tpos, tcls, not _runs_hold(vmax, mneg, ratio, 0.1)))
+
+
+def separate_body_diagonal_outside(phi: np.ndarray, ratio: float = 0.1, runs=None) -> int:
+    """Lower positive values in cubes where two outside corners are opposite ends of a body diagonal
+    and not joined along the cube's edges: marching cubes' interior test could join them by a tube.
+
+    phi : (n0, n1, n2) float32, modified in place; every positive corner of such a cube is lowered to
+    at most ``ratio`` times the smallest magnitude of its negative corners, which keeps the outside
+    part of the trilinear interpolant within the corners' neighbourhoods. Returns the cube count.
+    Cubes are visited in scan order, only those with corners of two sign classes (``runs``, as in
+    :func:`separate_diagonal_outside`).
+    """
+    (c0, start, tpos, tcls), vmax, mneg = sign_runs(phi) if runs is None else runs
+    return int(_body_kernel(phi, ratio, c0, start, tpos, tcls, not _runs_hold(vmax, mneg, 0.25, ratio)))

@@ -49,7 +49,7 @@ import warnings
 import numba as nb
 import numpy as np
 
-from .closing import close_outside, separate_body_diagonal_outside, separate_diagonal_outside
+from .closing import close_outside, separate_body_diagonal_outside, separate_diagonal_outside, row_transitions, sign_class
 from .decimate import decimate  # noqa: F401  (re-exported: the kernel's decimation step)
 from .topology import (boundary_components, drop_degenerate_faces, drop_small_components, edge_table, face_components,
                        merge_vertices, unique_faces)
@@ -165,74 +165,127 @@ def _clean(vertices: np.ndarray, faces: np.ndarray):
 # ---------------------------------------------------------------------------------------------
 # field → surface
 # ---------------------------------------------------------------------------------------------
-def _outside_label(free: np.ndarray) -> np.ndarray:
-    """Nodes of ``free`` (bool grid) 6-connected to the grid border (scipy labelling)."""
-    from scipy import ndimage
-
-    lab, _ = ndimage.label(free)
-    border = np.unique(np.concatenate([
-        lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(), lab[:, -1].ravel(), lab[:, :, 0].ravel(),
-        lab[:, :, -1].ravel()]))
-    border = border[border > 0]
-    return lab == border[0] if len(border) == 1 else np.isin(lab, border)
+@nb.njit(cache=True, inline="always")
+def _open_between(blocked, use_blocked, x, y, stride, bit):
+    """Grid edge between flat nodes x and y = x ± stride crosses no triangle (blocked: bit of the lower end)."""
+    return not use_blocked or (blocked[min(x, y)] >> bit) & 1 == 0
 
 
 @nb.njit(cache=True)
-def _flood_outside(free, blocked):
+def _fill_runs(free, blocked, use_blocked):
+    """Nodes reachable from the grid border through free nodes (and, with use_blocked, edges that cross
+    no triangle), by runs: maximal stretches of connected free nodes along k.
+
+    free : (n0, n1, n2) bool ; blocked : (n0, n1, n2) uint8 (bit d: the edge to the +d neighbour
+    crosses), read only with use_blocked; both C-contiguous. Returns (n0, n1, n2) bool. A depth-first
+    search over the runs (two runs of neighbouring rows are joined where they overlap through an open
+    edge) touches each node a few times in memory order, where a search over nodes jumps through the
+    grid (~3x faster than scipy's labelling on the fixtures' grids).
+    """
+    n0, n1, n2 = free.shape
+    ff = free.reshape(-1)
+    bf = blocked.reshape(-1)
+    R = n0 * n1
+    start = np.zeros(R + 1, np.int64)  # runs of row r: start[r] .. start[r + 1] - 1
+    for sweep in range(2):
+        if sweep == 1:
+            for r in range(R):
+                start[r + 1] += start[r]
+            rs = np.empty(start[R], np.int64)
+            re = np.empty(start[R], np.int64)
+            row = np.empty(start[R], np.int64)
+        for r in range(R):
+            base = r * n2
+            m = start[r] if sweep else 0
+            prev = False
+            for k in range(n2):
+                cur = ff[base + k]
+                if cur and prev and not _open_between(bf, use_blocked, base + k - 1, base + k, 1, 2):
+                    prev = False  # a crossed edge ends the run
+                    if sweep:
+                        re[m] = k - 1
+                    m += 1
+                if cur and not prev and sweep:
+                    rs[m], row[m] = k, r
+                if prev and not cur:
+                    if sweep:
+                        re[m] = k - 1
+                    m += 1
+                prev = cur
+            if prev:
+                if sweep:
+                    re[m] = n2 - 1
+                m += 1
+            if not sweep:
+                start[r + 1] = m
+    seen = np.zeros(start[R], np.bool_)
+    stack = np.empty(start[R], np.int64)  # each run is pushed once
+    top = 0
+    for r in range(R):
+        i, j = r // n1, r % n1
+        edge = i == 0 or j == 0 or i == n0 - 1 or j == n1 - 1
+        for q in range(start[r], start[r + 1]):
+            if edge or rs[q] == 0 or re[q] == n2 - 1:
+                seen[q] = True
+                stack[top] = q
+                top += 1
+    while top > 0:
+        top -= 1
+        q = stack[top]
+        r = row[q]
+        i, j = r // n1, r % n1
+        a, b = rs[q], re[q]
+        for d in range(4):
+            if d == 0:
+                ok, nb_, bit = i > 0, r - n1, 0
+            elif d == 1:
+                ok, nb_, bit = i < n0 - 1, r + n1, 0
+            elif d == 2:
+                ok, nb_, bit = j > 0, r - 1, 1
+            else:
+                ok, nb_, bit = j < n1 - 1, r + 1, 1
+            if not ok:
+                continue
+            stride = (nb_ - r) * n2
+            for p in range(start[nb_], start[nb_ + 1]):
+                if re[p] < a:
+                    continue
+                if rs[p] > b:
+                    break
+                if seen[p]:
+                    continue
+                joined = not use_blocked
+                for k in range(max(a, rs[p]), min(b, re[p]) + 1):
+                    if joined:
+                        break
+                    x = r * n2 + k
+                    joined = _open_between(bf, use_blocked, x, x + stride, stride, bit)
+                if joined:
+                    seen[p] = True
+                    stack[top] = p
+                    top += 1
+    out = np.zeros(free.shape, np.bool_)
+    of = out.reshape(-1)
+    for q in range(start[R]):
+        if seen[q]:
+            base = row[q] * n2
+            of[base + rs[q]:base + re[q] + 1] = True
+    return out
+
+
+def _outside_label(free: np.ndarray) -> np.ndarray:
+    """Nodes of ``free`` (bool grid) 6-connected to the grid border (the set scipy's labelling of
+    ``free`` gave, ``bench/baseline_flood.py``; here by runs, :func:`_fill_runs`)."""
+    return _fill_runs(np.ascontiguousarray(free, dtype=bool), np.zeros((1, 1, 1), np.uint8), False)
+
+
+def _flood_outside(free: np.ndarray, blocked: np.ndarray) -> np.ndarray:
     """Nodes reachable from the grid border through free nodes and edges that cross no triangle.
 
     free : (n0, n1, n2) bool ; blocked : (n0, n1, n2) uint8 (bit k: edge to the +k neighbour crosses)
-    Returns (n0, n1, n2) bool.
+    Returns (n0, n1, n2) bool (the set of the node-by-node search in ``bench/baseline_flood.py``).
     """
-    n0, n1, n2 = free.shape
-    out = np.zeros(free.shape, np.bool_)
-    stack = np.empty(n0 * n1 * n2, np.int64)  # each node is pushed at most once
-    top = 0
-    for i in range(n0):
-        for j in range(n1):
-            for k in range(n2):
-                if (i == 0 or j == 0 or k == 0 or i == n0 - 1 or j == n1 - 1 or k == n2 - 1) and free[i, j, k]:
-                    out[i, j, k] = True
-                    stack[top] = (i * n1 + j) * n2 + k
-                    top += 1
-    while top > 0:
-        top -= 1
-        idx = stack[top]
-        k = idx % n2
-        j = (idx // n2) % n1
-        i = idx // (n1 * n2)
-        bl = blocked[i, j, k]
-        for d in range(6):
-            ii, jj, kk = i, j, k
-            if d == 0:
-                if i + 1 >= n0 or bl & 1:
-                    continue
-                ii += 1
-            elif d == 1:
-                if i == 0 or blocked[i - 1, j, k] & 1:
-                    continue
-                ii -= 1
-            elif d == 2:
-                if j + 1 >= n1 or bl & 2:
-                    continue
-                jj += 1
-            elif d == 3:
-                if j == 0 or blocked[i, j - 1, k] & 2:
-                    continue
-                jj -= 1
-            elif d == 4:
-                if k + 1 >= n2 or bl & 4:
-                    continue
-                kk += 1
-            else:
-                if k == 0 or blocked[i, j, k - 1] & 4:
-                    continue
-                kk -= 1
-            if free[ii, jj, kk] and not out[ii, jj, kk]:
-                out[ii, jj, kk] = True
-                stack[top] = (ii * n1 + jj) * n2 + kk
-                top += 1
-    return out
+    return _fill_runs(np.ascontiguousarray(free, dtype=bool), np.ascontiguousarray(blocked, dtype=np.uint8), True)
 
 
 def _sheet_nodes(outside: np.ndarray, udf: np.ndarray, blocked: np.ndarray):
@@ -267,15 +320,107 @@ def _sheet_nodes(outside: np.ndarray, udf: np.ndarray, blocked: np.ndarray):
     return seed | (zone & outside & (udf <= 0.5)), zone
 
 
+@nb.njit(cache=True)
+def _has_degenerate(verts, faces):
+    """verts (V, 3) float32, faces (F, 3) int → whether a face has two vertices at the same point."""
+    for t in range(faces.shape[0]):
+        for a, b in ((0, 1), (0, 2), (1, 2)):
+            p, q = faces[t, a], faces[t, b]
+            if verts[p, 0] == verts[q, 0] and verts[p, 1] == verts[q, 1] and verts[p, 2] == verts[q, 2]:
+                return True
+    return False
+
+
 def _marching_cubes(phi: np.ndarray):
-    """Level 0 of phi (positive outside); returns vertices in grid units (M, 3) float64, faces (K, 3) int64."""
+    """Level 0 of phi (positive outside); returns vertices in grid units (M, 3) float64, faces (K, 3) int64.
+
+    scikit-image's Lewiner, without degenerate faces: its removal pass costs ~0.1 s per million faces
+    and changes nothing when no face has two vertices at one point, so it runs (through the same call)
+    only when one has.
+    """
     from skimage.measure import marching_cubes
 
-    verts, faces, _, _ = marching_cubes(phi, level=0.0, allow_degenerate=False)
+    verts, faces, _, _ = marching_cubes(phi, level=0.0, allow_degenerate=True)
+    if _has_degenerate(np.ascontiguousarray(verts), np.ascontiguousarray(faces)):
+        verts, faces, _, _ = marching_cubes(phi, level=0.0, allow_degenerate=False)
     return verts.astype(np.float64), faces.astype(np.int64)
 
 
+@nb.njit(cache=True)
+def _phi_field(udf, outside, zone, sealed, eps, use_zone, use_sealed):
+    """The field marching cubes contours (make_watertight, step 4) and its sign runs, in one pass.
+
+    udf : (n0, n1, n2) float32 ; outside, zone, sealed : (n0, n1, n2) bool (zone / sealed read only
+    when use_zone / use_sealed), all C-contiguous ; eps : float32 offset. phi = udf - eps outside
+    (udf - 0.5 in the sheet zone); on the solid side -udf - eps where udf >= eps, else udf - eps (or
+    udf - 0.5 in the zone), capped at -1e-3, and at -0.5 on sealed nodes (the numpy passes of
+    ``bench/baseline_flood.py``, node by node). Returns phi (n0, n1, n2) float32 and what
+    closing._count_runs returns for it.
+    """
+    n0, n1, n2 = udf.shape
+    uf, of, zf, sf = udf.reshape(-1), outside.reshape(-1), zone.reshape(-1), sealed.reshape(-1)
+    phi = np.empty(udf.shape, np.float32)
+    pf = phi.reshape(-1)
+    c0 = np.empty(n0 * n1, np.int8)
+    start = np.zeros(n0 * n1 + 1, np.int64)
+    half, cap, seal = np.float32(0.5), np.float32(-1e-3), np.float32(-0.5)
+    vmax, mneg, zero = np.float32(-np.inf), np.float32(np.inf), False
+    n = 0
+    for r in range(n0 * n1):
+        base = r * n2
+        prev = -1
+        for k in range(n2):
+            x = base + k
+            u = uf[x]
+            p = u - half if use_zone and zf[x] else u - eps
+            if not of[x]:
+                if u >= eps:
+                    p = -u - eps
+                p = min(p, cap)
+            if use_sealed and sf[x]:
+                p = min(p, seal)
+            pf[x] = p
+            c = sign_class(p)
+            vmax = max(vmax, p)
+            if c == 1:
+                mneg = min(mneg, -p)
+            elif c == 2:
+                zero = True
+            if k == 0:
+                c0[r] = c
+            elif c != prev:
+                n += 1
+            prev = c
+        start[r + 1] = n
+    return phi, c0, start, float(vmax), float(mneg), zero
+
+
+@nb.njit(cache=True)
+def _volume6(v, f):
+    """6 x signed volume of the mesh v (V, 3) float64, f (F, 3) int64, and a bound on its terms' magnitudes."""
+    s = 0.0
+    bound = 0.0
+    for t in range(f.shape[0]):
+        a, b, c = v[f[t, 0]], v[f[t, 1]], v[f[t, 2]]
+        x = b[1] * c[2] - b[2] * c[1]
+        y = b[2] * c[0] - b[0] * c[2]
+        z = b[0] * c[1] - b[1] * c[0]
+        s += a[0] * x + a[1] * y + a[2] * z
+        bound += (abs(a[0]) * (abs(b[1] * c[2]) + abs(b[2] * c[1])) + abs(a[1]) * (abs(b[2] * c[0]) + abs(b[0] * c[2]))
+                  + abs(a[2]) * (abs(b[0] * c[1]) + abs(b[1] * c[0])))
+    return s, bound
+
+
 def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
+    """Signed volume of a closed mesh v (V, 3) float64, f (F, 3) int64 (positive: outward orientation).
+
+    One numba pass (numpy's gather, cross product and einsum cost ~0.2 s per million faces). Only
+    the sign is used: where the sum is within a generous rounding bound of 0, numpy's formula (the
+    previous one, ``bench/baseline_flood.py``) decides, so the decision is always that formula's.
+    """
+    s, bound = _volume6(np.ascontiguousarray(v, dtype=np.float64), np.ascontiguousarray(f, dtype=np.int64))
+    if abs(s) > 1e-6 * bound:
+        return s / 6.0
     t = v[f]
     return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0)
 
@@ -403,21 +548,20 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
         sheet, zone = _sheet_nodes(outside, udf, blocked)
         outside &= ~sheet
         info["sheet_nodes"] = int(sheet.sum())
-    # phi > 0 exactly on the outside; the solid side is < 0 (never exactly 0: no vertices on nodes)
-    phi = udf - np.float32(eps)
-    if thin:  # around sheets the offset is half a voxel: a closed layer of solid nodes on both sides
-        phi[zone] = udf[zone] - np.float32(0.5)
-    # solid nodes farther than the offset are enclosed by the surface: their signed distance is
-    # -udf, so "distance - offset" is -udf - eps (clamping them to ~0 instead pulled the surface
-    # up to one voxel inward on thin closed parts); nodes within the offset keep udf - eps
-    deep = ~outside & (udf >= np.float32(eps))
-    phi[deep] = -udf[deep] - np.float32(eps)
-    np.minimum(phi, np.float32(-1e-3), out=phi, where=~outside)
-    if sealed is not None:  # membranes: half a voxel inside, so the caps over sealed tunnels are plain
-        np.minimum(phi, np.float32(-0.5), out=phi, where=sealed)
-    if separate_diagonals:
-        info["diagonal_fixes"] = separate_diagonal_outside(phi)
-        info["body_fixes"] = separate_body_diagonal_outside(phi)
+    # phi > 0 exactly on the outside; the solid side is < 0 (never exactly 0: no vertices on nodes).
+    # Around sheets the offset is half a voxel: a closed layer of solid nodes on both sides. Solid
+    # nodes farther than the offset are enclosed by the surface: their signed distance is -udf, so
+    # "distance - offset" is -udf - eps (clamping them to ~0 instead pulled the surface up to one
+    # voxel inward on thin closed parts); nodes within the offset keep udf - eps. Membranes: half a
+    # voxel inside, so the caps over sealed tunnels are plain.
+    dummy = np.zeros((1, 1, 1), bool)
+    phi, c0, start, vmax, mneg, zero = _phi_field(udf, np.ascontiguousarray(outside), zone if thin else dummy,
+                                                  sealed if sealed is not None else dummy, np.float32(eps), thin,
+                                                  sealed is not None)
+    runs = ((c0, start) + row_transitions(phi, start), vmax, 0.0 if zero else mneg)
+    if separate_diagonals:  # both visit only the cells with corners of both signs (runs)
+        info["diagonal_fixes"] = separate_diagonal_outside(phi, runs=runs)
+        info["body_fixes"] = separate_body_diagonal_outside(phi, runs=runs)
     info["seconds_flood"] = time.perf_counter() - t
     info["grid_shape"] = shape
 
