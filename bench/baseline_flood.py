@@ -535,3 +535,110 @@ def make_watertight_old(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_exte
         warnings.simplefilter("ignore")
         out = trimesh.Trimesh(mv, mf, process=False, validate=False)
     return out, info
+
+
+# ---------------------------------------------------------------------------------------------
+# the bench: python bench/baseline_flood.py [--shared ../shared/data] [--limit N] [--max-faces 200000]
+# ---------------------------------------------------------------------------------------------
+# parts timed by wrapping the names each make_watertight calls in its own module (CPU seconds);
+# "flood" is the rest of the kernel: fills, closing, sheets, phi, diagonal fixes
+PARTS = {"prepare": ("_validate", "_clean", "_hole_patches", "_no_odd_interior_edges"), "distance": ("band_distance",),
+         "marching_cubes": ("_marching_cubes", "drop_small_components", "_signed_volume"), "decimate": ("decimate",)}
+
+
+def _timed_run(module, fn, mesh, **kw):
+    """Run fn(mesh, **kw) with the PARTS names of module wrapped; returns (mesh, info, CPU seconds by part)."""
+    import contextlib
+
+    acc = {p: 0.0 for p in PARTS}
+    saved = []
+    with contextlib.ExitStack() as stack:
+        for part, names in PARTS.items():
+            for name in names:
+                orig = getattr(module, name)
+
+                def timed(*a, _fn=orig, _part=part, **k):
+                    t = time.process_time()
+                    try:
+                        return _fn(*a, **k)
+                    finally:
+                        acc[_part] += time.process_time() - t
+
+                saved.append((name, orig))
+                setattr(module, name, timed)
+        stack.callback(lambda: [setattr(module, n, o) for n, o in reversed(saved)])
+        t = time.process_time()
+        out, info = fn(mesh, **kw)
+        total = time.process_time() - t
+    acc["flood"] = total - sum(acc.values())
+    acc["total"] = total
+    return out, info, acc
+
+
+def _counts(info: dict) -> dict:
+    return {k: v for k, v in info.items() if not k.startswith("seconds")}
+
+
+def main():
+    import argparse
+    import statistics
+
+    import gem3d_bench.geometry.watertight as gwt
+    from gem3d_bench.datasets.base import list_dataset
+    from gem3d_bench.pipelines.config import resolve_config
+    from gem3d_bench.pipelines.stage import STAGES, ShapeContext
+
+    ap = argparse.ArgumentParser(description="watertight grid parts: previous kernels (this file) vs the package")
+    ap.add_argument("--shared", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
+    ap.add_argument("--limit", type=int, default=None, help="first N ShapeNet fixtures only")
+    ap.add_argument("--max-faces", type=int, default=200_000, help="decimation cap (0 = no decimation)")
+    args = ap.parse_args()
+    root = Path(args.shared) / "shapenet" / "ShapeNetCore.v2"
+    if not root.is_dir():
+        print(f"no ShapeNet fixtures at {root}; nothing to measure")
+        return
+    cfg = resolve_config({"dataset": {"kind": "shapenet", "root": str(root)}})
+    meshes = []
+    for s in list_dataset("shapenet", str(root)).sources[:args.limit]:
+        ctx = ShapeContext(source=s, seed=cfg.seed, dataset_arrays={})
+        for name in ("load", "normalize"):
+            STAGES[name].run(ctx, cfg.stages[name])
+        meshes.append((s.shape_id, ctx.mesh))
+    kw = {"max_faces": args.max_faces or None}
+    this = sys.modules[__name__]
+    runs = {"old": (this, make_watertight_old), "new": (gwt, gwt.make_watertight)}
+    for mod, fn in runs.values():  # numba compiles / loads its caches outside the timings: an open and a closed input
+        for _, m in meshes[:2]:
+            fn(m, **kw)
+    times = {k: [] for k in runs}
+    bad = []
+    for i, (sid, mesh) in enumerate(meshes):
+        res = {}
+        for key in (("old", "new") if i % 2 == 0 else ("new", "old")):
+            res[key] = _timed_run(*runs[key], mesh, **kw)
+            times[key].append(res[key][2])
+        (a, ia, _), (b, ib, _) = res["old"], res["new"]
+        same = (np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+                and a.vertices.dtype == b.vertices.dtype and a.faces.dtype == b.faces.dtype and _counts(ia) == _counts(ib))
+        if not same:
+            bad.append(sid)
+        print(f"{sid:44s} old {res['old'][2]['total'] - res['old'][2]['decimate']:6.3f} s  new "
+              f"{res['new'][2]['total'] - res['new'][2]['decimate']:6.3f} s  faces {len(b.faces):7d}  "
+              f"{'identical' if same else 'DIFFERENT'}", flush=True)
+    n = len(meshes)
+    print(f"\nCPU seconds per shape over {n} ShapeNet fixtures (mean; median, max), old = this file, new = package:")
+    for part in ("prepare", "distance", "flood", "marching_cubes", "decimate", "total"):
+        o = [t[part] for t in times["old"]]
+        w = [t[part] for t in times["new"]]
+        r = sum(o) / max(sum(w), 1e-12)
+        print(f"  {part:15s} old {statistics.mean(o):6.3f} ({statistics.median(o):.3f}, {max(o):.3f})  new "
+              f"{statistics.mean(w):6.3f} ({statistics.median(w):.3f}, {max(w):.3f})  ratio {r:5.2f}")
+    o = sum(t["total"] - t["decimate"] for t in times["old"])
+    w = sum(t["total"] - t["decimate"] for t in times["new"])
+    print(f"  without decimation: old {o / n:.3f} s, new {w / n:.3f} s per shape, ratio old/new {o / w:.2f}")
+    print(f"outputs (vertices, faces, info counts) bit-identical on {n - len(bad)}/{n} fixtures"
+          + (f"; DIFFERENT: {', '.join(bad)}" if bad else ""))
+
+
+if __name__ == "__main__":
+    main()

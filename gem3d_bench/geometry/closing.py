@@ -336,55 +336,89 @@ def _sealed_nodes(plain, out):
     return sealed, n, stray
 
 
+@nb.njit(cache=True, inline="always")
+def _find(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return x
+
+
 @nb.njit(cache=True)
-def _sealed_merges(lab, n_lab, sealed):
+def _sealed_merges(plain, out):
     """How many 26-components of the solid the sealed nodes merge: b0(solid) − b0(solid ∪ sealed).
 
-    lab : (n0, n1, n2) int32 labels 1..n_lab of the solid's 26-components (0 elsewhere) ; sealed :
-    (n0, n1, n2) bool, disjoint from the solid. Union-find over the labels and the sealed nodes,
-    joined along the 26 neighbours of every sealed node: the merge count is the unions that
-    succeed minus the sealed nodes (each sealed node is one more element).
+    plain, out : (n0, n1, n2) bool, C-contiguous, out ⊂ plain; solid = ~plain, sealed = plain & ~out.
+    Union-find over runs along k of solid nodes and of sealed nodes (two runs are 26-adjacent when
+    their rows are neighbours and their k ranges overlap within one): first the solid runs among
+    themselves, then every pair with a sealed run; the merge count is the second phase's successful
+    unions minus the sealed runs (each is one more element). Replaces two scipy labellings of the grid.
     """
-    n0, n1, n2 = sealed.shape
-    sf = sealed.reshape(-1)
-    lf = lab.reshape(-1)
-    ids = np.empty(sf.shape[0], np.int64)  # element of each sealed node (read at sealed nodes only)
-    m = n_lab + 1
-    for x in range(sf.shape[0]):
-        if sf[x]:
-            ids[x] = m
-            m += 1
-    parent = np.arange(m)
-    unions = 0
-    for x in range(sf.shape[0]):
-        if not sf[x]:
-            continue
-        k, j, i = x % n2, (x // n2) % n1, x // (n1 * n2)
-        for di in range(-1, 2):
-            for dj in range(-1, 2):
-                for dk in range(-1, 2):
-                    a, b, c = i + di, j + dj, k + dk
-                    if (di == 0 and dj == 0 and dk == 0) or not (0 <= a < n0 and 0 <= b < n1 and 0 <= c < n2):
-                        continue
-                    y = (a * n1 + b) * n2 + c
-                    if sf[y]:
-                        other = ids[y]
-                    elif lf[y] > 0:
-                        other = lf[y]
-                    else:
-                        continue
-                    ru = ids[x]
-                    while parent[ru] != ru:
-                        parent[ru] = parent[parent[ru]]
-                        ru = parent[ru]
-                    rv = other
-                    while parent[rv] != rv:
-                        parent[rv] = parent[parent[rv]]
-                        rv = parent[rv]
-                    if ru != rv:
-                        parent[max(ru, rv)] = min(ru, rv)
-                        unions += 1
-    return unions - (m - n_lab - 1)
+    n0, n1, n2 = plain.shape
+    pf, of = plain.reshape(-1), out.reshape(-1)
+    R = n0 * n1
+    start = np.zeros(R + 1, np.int64)
+    for r in range(R):  # runs of constant class: 0 solid, 1 sealed (-1: outside, no run)
+        m = 0
+        prev = -1
+        for k in range(n2):
+            x = r * n2 + k
+            c = -1 if of[x] else (1 if pf[x] else 0)
+            if c >= 0 and c != prev:
+                m += 1
+            prev = c
+        start[r + 1] = start[r] + m
+    T = start[R]
+    rs = np.empty(T, np.int64)
+    re = np.empty(T, np.int64)
+    cl = np.empty(T, np.int8)
+    for r in range(R):
+        m = start[r]
+        prev = -1
+        for k in range(n2):
+            x = r * n2 + k
+            c = -1 if of[x] else (1 if pf[x] else 0)
+            if c != prev:
+                if prev >= 0:
+                    re[m] = k - 1
+                    m += 1
+                if c >= 0:
+                    rs[m], cl[m] = k, c
+            prev = c
+        if prev >= 0:
+            re[m] = n2 - 1
+    parent = np.arange(T)
+    n_sealed_runs = 0
+    second = 0
+    for phase in range(2):
+        for r in range(R):
+            i, j = r // n1, r % n1
+            for q in range(start[r], start[r + 1]):
+                if cl[q] != phase:
+                    continue
+                if phase == 1:
+                    n_sealed_runs += 1
+                    for p in (q - 1, q + 1):  # the touching runs of the same row (the other class)
+                        if start[r] <= p < start[r + 1] and (re[p] + 1 == rs[q] or rs[p] == re[q] + 1):
+                            a, b = _find(parent, q), _find(parent, p)
+                            if a != b:
+                                parent[max(a, b)] = min(a, b)
+                                second += 1
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        if (di == 0 and dj == 0) or not (0 <= i + di < n0 and 0 <= j + dj < n1):
+                            continue
+                        r2 = r + di * n1 + dj
+                        for p in range(start[r2], start[r2 + 1]):
+                            if rs[p] > re[q] + 1:
+                                break
+                            if re[p] < rs[q] - 1 or (phase == 0 and cl[p] != 0):
+                                continue
+                            a, b = _find(parent, q), _find(parent, p)
+                            if a != b:
+                                parent[max(a, b)] = min(a, b)
+                                second += phase
+    return second - n_sealed_runs
 
 
 def close_outside(free: np.ndarray, udf: np.ndarray, close_voxels: float, *, blocked: np.ndarray | None = None,
@@ -418,11 +452,7 @@ def close_outside(free: np.ndarray, udf: np.ndarray, close_voxels: float, *, blo
     handles = 0
     if n_sealed:
         # handles closed = −Δgenus of the solid = Δχ − Δb0 (genus = b0 − χ for a solid without cavities)
-        from scipy import ndimage
-
-        solid = ~plain
-        lab, n_lab = ndimage.label(solid, structure=np.ones((3, 3, 3), bool))
-        handles = int(_euler_gain(solid, sealed)) + int(_sealed_merges(lab, n_lab, sealed))
+        handles = int(_euler_gain(~plain, sealed)) + int(_sealed_merges(plain, out))
     return out, {"core_nodes": int(core.sum()), "grown_nodes": int(grown), "sealed_nodes": int(n_sealed),
                  "handles_closed": handles, "sealed": sealed}
 
