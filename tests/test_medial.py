@@ -289,7 +289,8 @@ def test_medial_stage_writes_columns(capsule):
     ctx = ShapeContext(source=ShapeSource("a/b", "procedural", "x"), seed=0, mesh=capsule)
     stage.run(ctx, cfg)
     cols = {c.name: c for c in stage.columns(cfg)}
-    assert set(cols) == {"medial_points", "medial_radii", "medial_num_full"}
+    assert set(cols) == {"medial_points", "medial_radii", "medial_num_full", "medial_num_shallow"}
+    assert ctx.row["medial_num_shallow"] == 0  # a capsule's surface is seen from its axis
     for name in ("medial_points", "medial_radii"):
         cols[name].check(ctx.row[name])
         assert ctx.row[name].dtype == np.float32
@@ -586,3 +587,51 @@ def test_fps_continue_kernel_matches_numpy_loop():
         pool[: n // 10] = pool[n // 10: 2 * (n // 10)]  # exact duplicates: ties
         chosen = rng.random((20, 3))
         assert np.array_equal(_fps_continue(pool, chosen, m), reference(pool, chosen, m))
+
+
+@pytest.fixture(scope="module")
+def box_under_plate():
+    """A thick box whose top face lies 0.02 under a 0.01-thick plate: the face's 8 nearest medial points are
+    the plate's, which cannot see it (the plate's own lower face is in the way); the box's are 0.15 deep."""
+    box = trimesh.creation.box(extents=[0.6, 0.6, 0.3]).apply_translation([0, 0, -0.15])
+    plate = trimesh.creation.box(extents=[0.6, 0.6, 0.01]).apply_translation([0, 0, 0.025])
+    return trimesh.util.concatenate([box, plate])
+
+
+def test_shallow_points_cover_a_face_no_medial_point_can(box_under_plate):
+    rc = make_raycaster(box_under_plate)
+    x = sample_surface(box_under_plate, 20000, np.random.default_rng(3))[0]
+    tol = 0.6 / 256
+    cov, info = {}, {}
+    for shallow in (False, True):
+        r = M.extract_medial(box_under_plate, num_samples=3000, num_points=512, rng=np.random.default_rng(0),
+                             raycaster=rc, coverage_samples=20000, coverage_shallow=shallow)
+        assert M.inside_mask(r.points, box_under_plate, rc).all()
+        cov[shallow], info[shallow] = _coverage(x, r.points, rc, tol), r.info
+    assert info[False]["selection_added_shallow"] == 0
+    assert info[True]["selection_added_shallow"] > 10
+    assert cov[False] < 0.93  # measured 0.894: the box's top face is unseen
+    assert cov[True] > 0.99  # measured 0.996
+
+
+def test_fill_keeps_the_coverage_picks(box_under_plate, monkeypatch):
+    from gem3d_bench.geometry import medial_coverage as C
+
+    rc = make_raycaster(box_under_plate)
+    x = sample_surface(box_under_plate, 20000, np.random.default_rng(3))[0]
+    orig = C.select_for_coverage
+    cov = {}
+    for repairs in (0, 4):
+        monkeypatch.setattr(C, "select_for_coverage", lambda *a, _r=repairs, **k: orig(*a, repairs=_r, **k))
+        r = M.extract_medial(box_under_plate, num_samples=3000, num_points=512, rng=np.random.default_rng(0),
+                             raycaster=rc, coverage_samples=20000)
+        assert len(r.points) == 512 and len(np.unique(r.points, axis=0)) == 512
+        cov[repairs] = (_coverage(x, r.points, rc, 0.6 / 256), r.info["selection_fill_banned"])
+    assert cov[0][1] == 0 and cov[4][1] > 0
+    assert cov[4][0] > cov[0][0] + 0.003  # measured 0.9959 against 0.9901: the plain FPS fill undid picks
+
+
+def _coverage(x, pts, rc, tol):
+    from gem3d_bench.geometry.medial_coverage import visibility_coverage
+
+    return visibility_coverage(x, pts, rc, tol)

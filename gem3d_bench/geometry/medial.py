@@ -29,15 +29,18 @@ Algorithm (paper constants as defaults):
    medial-sheet crossing), so it approaches the surface but stays at its last inside position.
 5. Re-centre (with 4b): a point that ended closer to the surface than ``β/4`` moves to the
    midpoint of the chord through it along its sample's normal, or else its nearest sample's
-   (``_recentre``: on walls thinner than the kernel the kernel SDF's minimum is not the
+   (``medial_inside.recentre``: on walls thinner than the kernel the kernel SDF's minimum is not the
    mid-plane). Drop points
    that ended outside the mesh (the released ray-target script keeps only SDF < 0; with 4b
    only numerically grazing points remain).
 6. Select ``num_points`` of the converged set: ``selection="coverage"`` (default) keeps an FPS
    core of half of them and spends up to the other half on places where surface samples are not
-   visible from any of their 8 nearest medial points, the rest on FPS (``geometry/medial_coverage.py``:
-   on one-voxel shells an FPS of 2048 is too sparse for that); ``"fps"`` = plain FPS. Radii = exact
-   distance to the mesh.
+   visible from any of their 8 nearest medial points, the rest on an FPS fill that does not undo those
+   picks (``geometry/medial_coverage.py``: on one-voxel shells an FPS of 2048 is too sparse for that).
+   Where a thick part's face has its 8 nearest medial points in a thin part across a gap, no medial point
+   can be among them: ``coverage_shallow`` (default) may then pick inside points at depth ``d_8 / 2`` under
+   the face (not medial; ``info["selection_added_shallow"]`` counts them). ``"fps"`` = plain FPS. Radii =
+   exact distance to the mesh.
 
 Step size (why ``λ_eff`` and not ``λ = 0.1``): the paper's ``λ = 0.1`` was tuned on the
 released code's gradient, a Monte-Carlo estimate of a Gaussian-smoothed SDF gradient
@@ -74,6 +77,9 @@ from dataclasses import dataclass, field
 import numba as nb
 import numpy as np
 from pykdtree.kdtree import KDTree
+
+from .medial_inside import (ACTIVE, CONVERGED, FROZEN, REQUERY, inside_mask, recentre, start_inside,
+                            take_back_crossings)
 
 GRAD_SCALE_RELEASED = 2 * 0.003**2 / 0.002  # 2 s² / σ² of the released code (= 0.009)
 
@@ -204,9 +210,6 @@ def kernel_sdf_grad(q, nbr_points, nbr_normals, sigma2: float) -> tuple[np.ndarr
     wf = w * (fj - f[:, None])
     grad = np.einsum("ak,akc->ac", w, nbr_normals) - (2.0 / sigma2) * np.einsum("ak,akc->ac", wf, d)
     return f, grad
-
-
-ACTIVE, CONVERGED, FROZEN, REQUERY = 0, 1, 2, 3  # per-point status in the iterative phase
 
 
 @nb.njit(cache=True, nogil=True)
@@ -360,114 +363,12 @@ def medial_iterations(p, n, beta, q0, *, k: int = 20, sigma2: float = 0.002, lam
             _step_kernel(rq, q, p, n, lim2, cand, cand_c, cand_r, g_prev, step_mult, crossed, status, *args)
             assert not (status == REQUERY).any()
         if raycaster is not None:
-            backtracked += _take_back_crossings(act, q_old, q, g_prev, step_mult, crossed, status, raycaster,
+            backtracked += take_back_crossings(act, q_old, q, g_prev, step_mult, crossed, status, raycaster,
                                                 args[2], args[3])
     counts = {"iterations": it, "converged": int((status == CONVERGED).sum()),
               "frozen": int((status == FROZEN).sum()), "max_iter": int((status == ACTIVE).sum()),
               "requeries": requeries, "backtracked": backtracked}
     return q, counts
-
-
-def _take_back_crossings(act, q_old, q, g_prev, step_mult, crossed, status, raycaster, lam_eff, tol2) -> int:
-    """Undo the steps of points ``act`` whose segment q_old → q meets the mesh (in place).
-
-    A step is a straight segment, so a point that starts inside and never crosses the surface stays
-    inside. Returns the number of steps taken back.
-    """
-    d = q[act] - q_old
-    length = np.sqrt(np.einsum("ij,ij->i", d, d))
-    moved = np.flatnonzero(length > 0)
-    if len(moved) == 0:
-        return 0
-    # float32 ray casting: a hit up to a hair beyond the end still counts (the end is then on the surface);
-    # a segment query: the traversal stops at its end, and at the first hit
-    back = moved[raycaster.any_hit(q_old[moved], d[moved], length[moved] * (1 + 1e-6) + 1e-7)]
-    if len(back) == 0:
-        return 0
-    ids = act[back]
-    q[ids] = q_old[back]
-    step_mult[ids] *= 0.5
-    crossed[ids] = True
-    g2 = np.minimum(1.0, np.einsum("ij,ij->i", g_prev[ids], g_prev[ids]))
-    status[ids] = np.where((lam_eff * step_mult[ids]) ** 2 * g2 < tol2, CONVERGED, ACTIVE)
-    return len(ids)
-
-
-_INSIDE_DIRS = np.array([[0.5774, 0.5774, 0.5774], [-0.8018, 0.2673, 0.5345], [0.2673, -0.8018, -0.5345]])
-
-
-def inside_mask(points, mesh, raycaster) -> np.ndarray:
-    """Points inside a closed, outward-oriented mesh: the first hit along a ray is a back face.
-
-    Three fixed directions, majority vote (one ray grazing an edge cannot flip the answer);
-    a ray that escapes counts as outside.
-
-    points : (N, 3) float. Returns (N,) bool.
-    """
-    pts = np.asarray(points, dtype=np.float64)
-    dirs = _INSIDE_DIRS / np.linalg.norm(_INSIDE_DIRS, axis=1, keepdims=True)
-    o = np.repeat(pts, len(dirs), axis=0)
-    d = np.tile(dirs, (len(pts), 1))
-    _, hit, face = raycaster.first_hit(o, d, return_index=True)
-    fn = np.asarray(mesh.face_normals, dtype=np.float64)
-    back = hit & (np.einsum("ij,ij->i", fn[np.maximum(face, 0)], d) > 0)
-    return back.reshape(len(pts), len(dirs)).sum(axis=1) >= 2
-
-
-def _start_inside(p, n, q0, mesh, raycaster, offset: float = 1e-5) -> tuple[np.ndarray, int]:
-    """Initial points moved inside where ``p − ½ β n`` is outside (the cone's mean chord overshoots
-    thin or curved parts): they restart at the midpoint of the straight inward chord from p along −n,
-    which lies inside a closed mesh. Returns q0 (N, 3) float64 and how many were moved.
-    """
-    out = np.flatnonzero(~inside_mask(q0, mesh, raycaster))
-    if len(out) == 0:
-        return q0, 0
-    t, hit = raycaster.first_hit(p[out] - offset * n[out], -n[out])
-    out, t = out[hit], t[hit]  # a ray escaping a leaky mesh: leave the point (it is dropped at the end)
-    q0 = q0.copy()
-    q0[out] = p[out] - (offset + 0.5 * t)[:, None] * n[out]
-    return q0, int(len(out))
-
-
-NEAR_SURFACE = 0.25  # a point closer to the surface than this times β is re-centred (see _recentre)
-
-
-def _recentre(q, p, n, beta, tau, raycaster) -> tuple[np.ndarray, int]:
-    """Points that ended near the surface move to the midpoint of the chord through them: the
-    mid-plane of a thin wall.
-
-    On walls much thinner than the kernel the kernel SDF's minimum is not the mid-plane (the 20
-    neighbours are rarely split evenly between the two faces, and the imbalance outweighs the weak
-    restoring term), so points drift onto a face, where step 4b stops them. A point is moved when a
-    chord end is closer than ``NEAR_SURFACE · β`` (a medial point is ≈ β/2 deep) and the chord is no
-    longer than the sample's own diameter allows (half-chord ≤ τ β); the midpoint of two first hits
-    from an inside point is inside. The chord runs along the sample's normal ``±n_i``; points not moved
-    that way (e.g. from a rim sample, whose normal lies in the wall's plane) try the normal of the
-    nearest surface sample. Two rays per try: a closest-point query instead costs seconds for 6000
-    points deep inside a 200k-face mesh.
-
-    q, p, n : (N, 3) float64 points, their samples and outward normals; beta : (N,) float64
-    Returns q (N, 3) float64 (a copy when changed) and how many moved.
-    """
-    q = q.copy()
-    moved = _to_chord_midpoint(q, n, beta, tau, raycaster, np.arange(len(q)))
-    rest = np.flatnonzero(~moved)
-    if len(rest):
-        _, j = KDTree(p).query(q[rest], k=1)
-        moved[rest] = _to_chord_midpoint(q, n[np.asarray(j, dtype=np.int64).reshape(-1)], beta, tau, raycaster,
-                                         rest)
-    return q, int(moved.sum())
-
-
-def _to_chord_midpoint(q, u, beta, tau, raycaster, ids) -> np.ndarray:
-    """Move q[ids] (in place) to the midpoint of their chord along ±u (len(ids), 3) where _recentre's
-    rule allows; returns (len(ids),) bool: which of them moved."""
-    t_out, h_out = raycaster.first_hit(q[ids], u)
-    t_in, h_in = raycaster.first_hit(q[ids], -u)
-    ok = (h_out & h_in & (np.minimum(t_out, t_in) < NEAR_SURFACE * beta[ids])
-          & (0.5 * (t_out + t_in) <= tau * beta[ids]))
-    q[ids[ok]] += (0.5 * (t_out[ok] - t_in[ok]))[:, None] * u[ok]
-    return ok
 
 
 class _NearestSurface:
@@ -520,7 +421,8 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
                    step_control: bool = True, growth: float = 1.5, max_mult: float = 16.0, tol: float = 1e-5,
                    candidates: int = 48, drop_outside: bool = True, keep_inside: bool = True,
                    selection: str = "coverage", coverage_samples: int | None = None, coverage_budget: float = 0.5,
-                   coverage_k: int = 8, coverage_tolerance: float = 1.0 / 256) -> MedialResult:
+                   coverage_k: int = 8, coverage_tolerance: float = 1.0 / 256,
+                   coverage_shallow: bool = True) -> MedialResult:
     """Medial points of a closed, outward-oriented triangle mesh (Algorithm 1).
 
     mesh : trimesh.Trimesh, closed, consistently oriented outward (e.g. the watertight stage's)
@@ -537,6 +439,8 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
         2048: on the two thin-shell fixtures worst off, 50k left 0.5% of the dense samples unseen, 100k 0.3%), share
         of ``num_points`` outside the FPS core, nearest medial points a sample may be seen from, and the
         visibility tolerance as a fraction of the mesh's longest side (1/256: one voxel)
+    coverage_shallow : let the coverage selection add non-medial inside points under faces that no
+        medial point can cover (step 6); False = medial points and chord midpoints only
     other parameters : see the module docstring (paper constants by default)
 
     Returns a :class:`MedialResult`: ``points`` (M, 3) float64 and ``radii`` (M,) float64
@@ -568,14 +472,14 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
     q0 = p - 0.5 * beta[:, None] * n
     reinit = 0
     if keep_inside:
-        q0, reinit = _start_inside(p, n, q0, mesh, raycaster)
+        q0, reinit = start_inside(p, n, q0, mesh, raycaster)
     t2 = time.perf_counter()
     q, counts = medial_iterations(p, n, beta, q0, k=k, sigma2=sigma2, lam=lam, grad_scale=grad_scale, tau=tau,
                                   iterations=iterations, step_control=step_control, tol=tol, candidates=candidates,
                                   growth=growth, max_mult=max_mult, raycaster=raycaster if keep_inside else None)
     recentred = 0
     if keep_inside:
-        q, recentred = _recentre(q, p, n, beta, tau, raycaster)
+        q, recentred = recentre(q, p, n, beta, tau, raycaster)
     t3 = time.perf_counter()
     inside = inside_mask(q, mesh, raycaster) if drop_outside else np.ones(len(q), dtype=bool)
     full = q[inside]
@@ -591,7 +495,7 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
             xs, xn = xs[good], xn[good]
             tol = coverage_tolerance * float(np.ptp(np.asarray(mesh.vertices), axis=0).max())
             pts, picked = select_for_coverage(full, xs, xn, raycaster, num_points=num_points, tol=tol, start=start,
-                                              k=coverage_k, budget=coverage_budget)
+                                              k=coverage_k, budget=coverage_budget, shallow=coverage_shallow)
         else:
             pts = full[farthest_point_sample(full, num_points, start=start)]
     else:

@@ -78,6 +78,11 @@ def covered(points, medial, k: int, raycaster, tol: float, *, dist: str = "exact
     ``visible_candidates(...)[1].any(axis=1)``, with one ray per point and candidate rank only while the
     point is still unseen (most are seen from their nearest medial point).
     """
+    return _covered(points, medial, k, raycaster, tol, dist)[:2]
+
+
+def _covered(points, medial, k: int, raycaster, tol: float, dist: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`covered`, plus seer (S,) int64: the nearest medial point that sees each point (-1 if none)."""
     if dist not in ("exact", "bound", "none"):
         raise ValueError(f"dist must be 'exact', 'bound' or 'none', got {dist!r}")
     x = np.ascontiguousarray(points, dtype=np.float64)
@@ -89,6 +94,7 @@ def covered(points, medial, k: int, raycaster, tol: float, *, dist: str = "exact
     d1, nn = tree.query(x, k=1)
     nn = np.asarray(nn, dtype=np.int64).reshape(-1)
     seen = sees(s[nn], x, raycaster, tol)
+    seer = np.where(seen, nn, -1)
     d_k = np.full(len(x), np.nan)
     if dist == "bound":
         # the kk medial points nearest to s_1 lie within r of s_1, hence within d_1 + r of x (the margin
@@ -97,26 +103,29 @@ def covered(points, medial, k: int, raycaster, tol: float, *, dist: str = "exact
         d_k = (np.asarray(d1, dtype=np.float64).reshape(-1) + r[nn]) * (1 + 1e-9) + 1e-12
     rest = np.flatnonzero(~seen)
     if kk > 1 and len(rest):  # rank 0 is the nearest just tried
-        seen[rest], dk_rest = _covered_ranks(x[rest], s, kk, raycaster, tol, tree, 1)
+        seen[rest], dk_rest, seer[rest] = _covered_ranks(x[rest], s, kk, raycaster, tol, tree, 1)
         if dist == "bound":
             d_k[rest] = dk_rest
     elif dist == "bound" and len(rest):
         d_k[rest] = np.asarray(d1, dtype=np.float64).reshape(-1)[rest]
-    return seen, d_k
+    return seen, d_k, seer
 
 
-def _covered_ranks(x, s, kk, raycaster, tol, tree, first: int) -> tuple[np.ndarray, np.ndarray]:
-    """covered() from candidate rank ``first`` on, with the k-nearest query of every point."""
+def _covered_ranks(x, s, kk, raycaster, tol, tree, first: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """_covered() from candidate rank ``first`` on, with the k-nearest query of every point."""
     dist, idx = tree.query(x, k=kk)
     idx = np.asarray(idx, dtype=np.int64).reshape(len(x), kk)
     dist = np.asarray(dist, dtype=np.float64).reshape(len(x), kk)
     seen = np.zeros(len(x), dtype=bool)
+    seer = np.full(len(x), -1, dtype=np.int64)
     for j in range(first, kk):
         todo = np.flatnonzero(~seen)
         if len(todo) == 0:
             break
-        seen[todo] = sees(s[idx[todo, j]], x[todo], raycaster, tol)
-    return seen, dist[:, -1]
+        ok = sees(s[idx[todo, j]], x[todo], raycaster, tol)
+        seen[todo] = ok
+        seer[todo[ok]] = idx[todo[ok], j]
+    return seen, dist[:, -1], seer
 
 
 def visibility_coverage(points, medial, raycaster, tol: float, k: int = 8) -> float:
@@ -192,7 +201,7 @@ def _greedy_cover(cand_of: np.ndarray, valid: np.ndarray, limit: int) -> np.ndar
 
 def select_for_coverage(points, samples, normals, raycaster, *, num_points: int, tol: float, start: int,
                         k: int = 8, budget: float = 0.5, rounds: int = 8, candidates: int = 16,
-                        offset: float = 1e-5) -> tuple[np.ndarray, dict]:
+                        offset: float = 1e-5, shallow: bool = True, repairs: int = 4) -> tuple[np.ndarray, dict]:
     """FPS core plus points chosen to make ``samples`` visible (module docstring).
 
     points : (N, 3) float64 — the converged medial set (inside the mesh), N > num_points
@@ -211,9 +220,13 @@ def select_for_coverage(points, samples, normals, raycaster, *, num_points: int,
     the mid-plane point right under it, which sees it head-on); a candidate covers a sample when it sees it
     and is nearer than the sample's k-th nearest chosen point (so it enters that sample's k nearest);
     a greedy set cover picks among them. What the rounds leave of the budget goes to FPS.
+    ``shallow`` (default): where the chord midpoint is farther from the sample than ``d_k / 2`` (a face of
+    a thick part whose k nearest medial points lie in a thin part across a gap: no medial point can
+    enter them), also the point of the chord at depth ``d_k / 2`` — not a medial point, but inside, it
+    sees the face head-on and enters the k nearest of the samples around it (counted as ``added_shallow``).
 
     Returns chosen (num_points, 3) float64 — the FPS core in selection order first, then the added
-    points, then the FPS fill — and counts (``core``, ``added_set``, ``added_chord``, ``filled``,
+    points, then the FPS fill — and counts (``core``, ``added_set``, ``added_chord``, ``added_shallow``, ``filled``,
     ``rounds``).
     """
     from .sampling import farthest_point_sample
@@ -232,20 +245,21 @@ def select_for_coverage(points, samples, normals, raycaster, *, num_points: int,
     order = farthest_point_sample(pts, core, start=start)
     used[order] = True
     chosen = [pts[order]]  # FPS order first: any prefix up to ``core`` is itself an FPS
-    counts = {"core": core, "added_set": 0, "added_chord": 0, "filled": 0, "rounds": 0}
+    counts = {"core": core, "added_set": 0, "added_chord": 0, "added_shallow": 0, "filled": 0, "rounds": 0}
     cur = chosen[0]
     # each round brings in a fresh share of the samples: fixes made for the earlier ones are then
     # tested on places they were not made for (the fixes are local; on one sample set alone they cover
     # that set and leave gaps between its samples)
     chunk = np.linspace(0, len(x), rounds + 1).astype(np.int64)
     seen = np.zeros(len(x), dtype=bool)
+    seer = np.full(len(x), -1, dtype=np.int64)  # index into cur (which only grows at its end)
     d_k = np.zeros(len(x))
     for r in range(rounds):
         # d_k exact where a sample is unseen (it decides which candidates would enter its k nearest), an
         # upper bound where it is seen (only to find the samples a new point may change: a superset, so
         # the same results as exact distances everywhere, for a tenth of the k-nearest queries)
-        seen[chunk[r]:chunk[r + 1]], d_k[chunk[r]:chunk[r + 1]] = covered(x[chunk[r]:chunk[r + 1]], cur, k,
-                                                                          raycaster, tol, dist="bound")
+        sl = slice(chunk[r], chunk[r + 1])
+        seen[sl], d_k[sl], seer[sl] = _covered(x[sl], cur, k, raycaster, tol, "bound")
         # an even share of what is left per round: picks made together push each other out of the
         # samples' k nearest, which only the next round's check sees
         room = -(-(num_points - len(cur)) // (rounds - r))
@@ -259,6 +273,11 @@ def select_for_coverage(points, samples, normals, raycaster, *, num_points: int,
         # chord midpoints of the uncovered samples (where the inward ray hits: always on a closed mesh)
         t, hit = raycaster.first_hit(xu - offset * nx[un], -nx[un])
         chord = xu[hit] - (offset + 0.5 * t[hit])[:, None] * nx[un][hit]
+        n_chord = len(chord)
+        if shallow:
+            depth = 0.5 * d_k[un][hit]
+            deep = np.flatnonzero(0.5 * t[hit] > depth)
+            chord = np.concatenate([chord, xu[hit][deep] - (offset + depth[deep])[:, None] * nx[un][hit][deep]])
         free = np.flatnonzero(~used)
         pool = np.concatenate([pts[free], chord])
         kc = min(candidates, len(pool))
@@ -274,15 +293,59 @@ def select_for_coverage(points, samples, normals, raycaster, *, num_points: int,
         from_set = pick[pick < len(free)]
         used[free[from_set]] = True
         counts["added_set"] += len(from_set)
-        counts["added_chord"] += len(pick) - len(from_set)
+        n_shallow = int((pick >= len(free) + n_chord).sum())
+        counts["added_chord"] += len(pick) - len(from_set) - n_shallow
+        counts["added_shallow"] += n_shallow
         chosen.append(pool[pick])
         cur = np.concatenate(chosen)
         # only samples with a new point nearer than their k-th nearest can change status
         d_new, _ = KDTree(pool[pick]).query(x[:chunk[r + 1]], k=1)
         aff = np.flatnonzero(np.asarray(d_new).reshape(-1) < d_k[:chunk[r + 1]])
-        seen[aff], d_k[aff] = covered(x[aff], cur, k, raycaster, tol, dist="bound")
+        seen[aff], d_k[aff], seer[aff] = _covered(x[aff], cur, k, raycaster, tol, "bound")
     cur = np.concatenate(chosen)
-    free = np.flatnonzero(~used)
-    fill = _fps_continue(pts[free], cur, num_points - len(cur))
+    fragile = np.flatnonzero(seer >= core)  # samples seen from a pick (and from no nearer point)
+    fill, counts["fill_banned"] = _fill_keeping_coverage(pts, np.flatnonzero(~used), cur, num_points - len(cur),
+                                                          x, fragile, d_k, k, raycaster, tol, repairs)
     counts["filled"] = int(len(fill))
-    return np.concatenate([cur, pts[free[fill]]]), counts
+    return np.concatenate([cur, pts[fill]]), counts
+
+
+def _fill_keeping_coverage(pts, free, cur, m: int, x, fragile, d_k, k: int, raycaster, tol: float,
+                           repairs: int) -> tuple[np.ndarray, int]:
+    """Indices into ``pts`` of ``m`` FPS fill points from ``free`` that do not undo the coverage picks.
+
+    A fill point can push the one point that sees a sample out of that sample's k nearest: on a mug
+    whose filled inside faces its thin wall, the FPS fill put wall points next to the face and undid
+    the picks made for it (coverage 0.9998 before the fill, 0.993 after). The ``fragile`` samples
+    (indices into ``x``: seen from a pick first) that a fill point comes nearer than their k-th nearest
+    (``d_k``, or an upper bound of it) are re-checked with the fill; fill points among the k nearest of a sample that lost
+    its view are banned and the fill is redone, at most ``repairs`` times. Returns (m,) int64 (fewer
+    only if ``free`` is short) and how many were banned.
+    """
+    pool = free
+    fill = pool[_fps_continue(pts[pool], cur, m)]
+    if repairs <= 0 or len(fill) == 0:
+        return fill, 0
+    banned = np.zeros(len(pts), dtype=bool)
+    for _ in range(repairs):
+        if len(fragile) == 0:
+            break
+        tree = KDTree(pts[fill])
+        d_f = np.asarray(tree.query(x[fragile], k=1)[0], dtype=np.float64).reshape(-1)
+        aff = fragile[d_f < d_k[fragile]]
+        if len(aff) == 0:
+            break
+        lost = aff[~covered(x[aff], np.concatenate([cur, pts[fill]]), k, raycaster, tol, dist="none")[0]]
+        if len(lost) == 0:
+            break
+        kk = min(k, len(fill))
+        dd, ii = tree.query(x[lost], k=kk)
+        dd = np.asarray(dd, dtype=np.float64).reshape(len(lost), kk)
+        ii = np.asarray(ii, dtype=np.int64).reshape(len(lost), kk)
+        ban = fill[np.unique(ii[dd < d_k[lost, None]])]
+        if (~banned[pool]).sum() - len(ban) < m:  # not enough points left to fill without them
+            break
+        banned[ban] = True
+        pool = free[~banned[free]]
+        fill = pool[_fps_continue(pts[pool], cur, m)]
+    return fill, int(banned.sum())

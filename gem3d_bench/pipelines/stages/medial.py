@@ -6,7 +6,10 @@ converged set inside the mesh). Points never leave the solid (``keep_inside``), 
 walls keep their share. The stored points are chosen for visibility coverage
 (``selection="coverage"``: an FPS core — the first half, in FPS order, so any prefix up to
 that (1024 of 2048) is an FPS — then points where surface samples were not visible from their 8 nearest,
-then FPS fill; ``"fps"``: a plain FPS order). When the converged set is smaller than
+then an FPS fill that keeps those samples visible; ``"fps"``: a plain FPS order). Where a thick part's face
+has its 8 nearest medial points in a thin part across a gap, the selection may add inside points at
+half the 8th-nearest distance under the face (``coverage_shallow``; counted in ``medial_num_shallow``: on
+the 41 ShapeNet fixtures 0-146 per shape, the most on a mug whose filled inside faces its wall). When the converged set is smaller than
 ``num_points`` (tiny shapes) it is padded by repeating random points of it
 (``medial_num_full`` tells); below ``min_points`` the shape fails.
 
@@ -46,6 +49,7 @@ class MedialConfig:
     selection: str = "coverage"  # coverage | fps (geometry/medial.py, step 6)
     coverage_samples: int = 0  # surface samples the coverage selection checks (its own); 0 = 50 per point
     coverage_budget: float = 0.5  # share of num_points outside the FPS core (used only where needed)
+    coverage_shallow: bool = True  # may add non-medial inside points under faces no medial point covers
     backend: str = "auto"  # ray casting backend: auto | embree | open3d
 
     def __post_init__(self):
@@ -79,7 +83,7 @@ def run(ctx: ShapeContext, cfg: MedialConfig) -> None:
             grad_scale=cfg.grad_scale, tau=cfg.tau, iterations=cfg.iterations, step_control=cfg.step_control,
             growth=cfg.growth, max_mult=cfg.max_mult, tol=cfg.tol,
             keep_inside=cfg.keep_inside, selection=cfg.selection, coverage_samples=cfg.coverage_samples or None,
-            coverage_budget=cfg.coverage_budget)
+            coverage_budget=cfg.coverage_budget, coverage_shallow=cfg.coverage_shallow)
     except ValueError as e:
         raise StageError(f"medial extraction failed: {e}") from None
     pts, radii = res.points, res.radii
@@ -93,6 +97,7 @@ def run(ctx: ShapeContext, cfg: MedialConfig) -> None:
     ctx.row["medial_points"] = pts.astype(np.float32)
     ctx.row["medial_radii"] = radii.astype(np.float32)
     ctx.row["medial_num_full"] = int(res.num_full)
+    ctx.row["medial_num_shallow"] = int(res.info.get("selection_added_shallow", 0))
 
 
 def columns(cfg: MedialConfig) -> list[Column]:
@@ -102,6 +107,8 @@ def columns(cfg: MedialConfig) -> list[Column]:
                f"set ({cfg.selection} selection)"),
         Column("medial_radii", "float32", (n,), doc="distance of each medial point to the surface"),
         Column("medial_num_full", "int64", doc="size of the converged medial set (< num_points: padded by repeats)"),
+        Column("medial_num_shallow", "int64", doc="stored points that are not medial: inside points under faces "
+               "whose 8 nearest medial points cannot see them (coverage selection, geometry/medial_coverage.py)"),
     ]
 
 
