@@ -22,17 +22,25 @@ taken from the full one) and coverage with the k-nearest query of every sample (
 """
 from __future__ import annotations
 
-import argparse
-import contextlib
-import json
-import statistics
+import os
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from gem3d_bench.pipelines.executors import THREAD_ENV  # noqa: E402  (imports neither numpy nor any kernel)
+
+# what a preprocessing worker sets: one thread per kernel. Without it OpenMP (pykdtree) and the ray casters
+# use every core, and idle OpenMP threads spin: their CPU seconds are not what a worker spends
+os.environ.update(THREAD_ENV)
+
+import argparse  # noqa: E402
+import contextlib  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import baseline_kernels as old  # noqa: E402

@@ -137,6 +137,20 @@ def test_bounded_rays_and_segments_equal_the_full_cast_masked(backend):
         rc.any_hit(o[:2], d[:2], np.array([1.0, 0.0]))
 
 
+def test_default_threads_follow_omp_num_threads(monkeypatch):
+    """A preprocessing worker sets OMP_NUM_THREADS=1: its ray casters then run on one thread."""
+    import os
+
+    mesh = trimesh.creation.icosphere(1)
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert R.make_raycaster(mesh).nthreads == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert R.make_raycaster(mesh).nthreads == 3
+    assert R.make_raycaster(mesh, nthreads=2).nthreads == 2  # an explicit count wins
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert R.make_raycaster(mesh).nthreads == len(os.sched_getaffinity(0))
+
+
 def test_validation_messages():
     mesh = trimesh.creation.icosphere(1)
     rc = R.make_raycaster(mesh)

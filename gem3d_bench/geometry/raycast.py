@@ -43,6 +43,10 @@ def available_backends() -> list[str]:
 
 
 def _default_threads() -> int:
+    # a preprocessing worker asks its kernels for one thread through OMP_NUM_THREADS (pipelines/executors.py)
+    env = os.environ.get("OMP_NUM_THREADS", "")
+    if env.isdigit() and int(env) >= 1:
+        return int(env)
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - non-Linux
@@ -318,7 +322,8 @@ def make_raycaster(mesh, backend: str = "auto", *, nthreads: int | None = None) 
 
     mesh : trimesh.Trimesh (or a ``(vertices (V, 3), faces (F, 3) int)`` tuple)
     backend : ``"auto"`` (the faster installed one, see module docstring), ``"embree"`` or ``"open3d"``
-    nthreads : threads per call (None = the cores this process may use)
+    nthreads : threads per call (None = ``OMP_NUM_THREADS`` where set, as in preprocessing workers, else the
+        cores this process may use)
 
     Returns an object with ``backend`` (str) and ``first_hit(origins, directions)``.
     """
