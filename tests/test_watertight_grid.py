@@ -12,6 +12,7 @@ import trimesh
 from scipy import ndimage
 
 from gem3d_bench.geometry import closing as C
+from gem3d_bench.geometry import diagonals as D
 from gem3d_bench.geometry import watertight as W
 
 FACE6 = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]  # _grow's neighbour order
@@ -224,14 +225,14 @@ def test_diagonal_fixes_visit_only_mixed_cells_but_match_the_full_scan():
         want = phi.copy()
         n_want = _naive_fixes(want)
         got = phi.copy()
-        n_got = C.separate_diagonal_outside(got), C.separate_body_diagonal_outside(got)
+        n_got = D.separate_diagonal_outside(got), D.separate_body_diagonal_outside(got)
         assert n_got == n_want and np.array_equal(got, want)
     # where a fix could round a value to 0 (tiny negatives), every cell is visited: still the full scan
     phi = _random_phi(rng, (5, 6, 7))
     phi[phi < 0] *= np.float32(1e-25)
     want, got = phi.copy(), phi.copy()
-    assert not C._runs_hold(*C.sign_runs(phi)[1:], 0.25, 0.1)
-    assert _naive_fixes(want) == (C.separate_diagonal_outside(got), C.separate_body_diagonal_outside(got))
+    assert not D._runs_hold(*D.sign_runs(phi)[1:], 0.25, 0.1)
+    assert _naive_fixes(want) == (D.separate_diagonal_outside(got), D.separate_body_diagonal_outside(got))
     assert np.array_equal(got, want)
 
 
@@ -240,7 +241,7 @@ def test_sign_runs_match_numpy():
     for trial in range(50):
         phi = _random_phi(rng, _random_grid(rng), zeros=trial % 3 == 0)
         phi[rng.random(phi.shape) < 0.02] = np.nan
-        (c0, start, tpos, tcls), vmax, mneg = C.sign_runs(phi)
+        (c0, start, tpos, tcls), vmax, mneg = D.sign_runs(phi)
         cls = np.where(phi > 0, 0, np.where(phi < 0, 1, 2)).reshape(-1, phi.shape[2])
         assert np.array_equal(c0, cls[:, 0])
         for r, row in enumerate(cls):
@@ -272,7 +273,7 @@ def test_phi_field_matches_the_numpy_assembly():
         phi, c0, start, vmax, mneg, zero = W._phi_field(udf, outside, zone, sealed, np.float32(eps), use_zone,
                                                         use_sealed)
         assert phi.dtype == np.float32 and np.array_equal(phi, want)
-        (c0r, startr, _, _), vmaxr, mnegr = C.sign_runs(want)
+        (c0r, startr, _, _), vmaxr, mnegr = D.sign_runs(want)
         assert np.array_equal(c0, c0r) and np.array_equal(start, startr) and vmax == vmaxr
         assert (0.0 if zero else mneg) == mnegr
 
@@ -295,16 +296,33 @@ def test_marching_cubes_as_scikit_image_with_degenerate_faces_removed():
     from skimage.measure import marching_cubes
 
     rng = np.random.default_rng(7)
-    for zeros in (False, True):
-        phi = rng.normal(size=(14, 15, 16)).astype(np.float32)
+    for trial, zeros in enumerate((False, True, False, True)):
+        phi = _random_phi(rng, (14, 15, 16), zeros=zeros, smooth=trial >= 2)
         if zeros:  # nodes exactly on the level: vertices coincide, faces degenerate
             phi[rng.random(phi.shape) < 0.2] = 0.0
         v, f, _, _ = marching_cubes(phi, level=0.0, allow_degenerate=False)
         _, fd, _, _ = marching_cubes(phi, level=0.0, allow_degenerate=True)
         assert (len(fd) > len(f)) == zeros  # the test exercises both branches
-        got_v, got_f = W._marching_cubes(phi)
-        assert got_v.dtype == np.float64 and got_f.dtype == np.int64
-        assert np.array_equal(got_v, v.astype(np.float64)) and np.array_equal(got_f, f.astype(np.int64))
+        (c0, start, tpos, tcls), _, _ = D.sign_runs(phi)
+        mask = D.cells_mask(c0, start, tpos, tcls, phi.shape)
+        assert mask.mean() < 0.9 or trial < 2  # the smooth fields leave cells out
+        for m in (None, mask):
+            got_v, got_f = W._marching_cubes(phi, m)
+            assert got_v.dtype == np.float64 and got_f.dtype == np.int64
+            assert np.array_equal(got_v, v.astype(np.float64)) and np.array_equal(got_f, f.astype(np.int64))
+
+
+def test_cells_mask_marks_the_far_corner_of_the_two_class_cells():
+    rng = np.random.default_rng(8)
+    for trial in range(30):
+        phi = _random_phi(rng, _random_grid(rng, 2, 10), zeros=trial % 3 == 0, smooth=trial % 2 == 0)
+        cls = np.where(phi > 0, 0, np.where(phi < 0, 1, 2))
+        n0, n1, n2 = phi.shape
+        want = np.zeros(phi.shape, bool)
+        for i, j, k in itertools.product(range(n0 - 1), range(n1 - 1), range(n2 - 1)):
+            want[i + 1, j + 1, k + 1] = len(np.unique(cls[i:i + 2, j:j + 2, k:k + 2])) > 1
+        got = D.cells_mask(*D.sign_runs(phi)[0], phi.shape)
+        assert np.array_equal(got, want)
 
 
 # -- the whole kernel against the verbatim previous version ---------------------------------------

@@ -49,7 +49,9 @@ import warnings
 import numba as nb
 import numpy as np
 
-from .closing import close_outside, separate_body_diagonal_outside, separate_diagonal_outside, row_transitions, sign_class
+from .closing import close_outside
+from .diagonals import (_runs_hold, cells_mask, row_transitions, separate_body_diagonal_outside,
+                        separate_diagonal_outside, sign_class, sign_runs)
 from .decimate import decimate  # noqa: F401  (re-exported: the kernel's decimation step)
 from .topology import (boundary_components, drop_degenerate_faces, drop_small_components, edge_table, face_components,
                        merge_vertices, unique_faces)
@@ -331,18 +333,19 @@ def _has_degenerate(verts, faces):
     return False
 
 
-def _marching_cubes(phi: np.ndarray):
+def _marching_cubes(phi: np.ndarray, mask: np.ndarray | None = None):
     """Level 0 of phi (positive outside); returns vertices in grid units (M, 3) float64, faces (K, 3) int64.
 
-    scikit-image's Lewiner, without degenerate faces: its removal pass costs ~0.1 s per million faces
-    and changes nothing when no face has two vertices at one point, so it runs (through the same call)
-    only when one has.
+    scikit-image's Lewiner, without degenerate faces. mask : optional (n0, n1, n2) bool, as
+    diagonals.cells_mask gives it (same output, without the one-sign cells: ~2x faster on the
+    fixtures). The degenerate-face removal pass costs ~0.1 s per million faces and changes nothing
+    when no face has two vertices at one point, so it runs (through the same call) only when one has.
     """
     from skimage.measure import marching_cubes
 
-    verts, faces, _, _ = marching_cubes(phi, level=0.0, allow_degenerate=True)
+    verts, faces, _, _ = marching_cubes(phi, level=0.0, allow_degenerate=True, mask=mask)
     if _has_degenerate(np.ascontiguousarray(verts), np.ascontiguousarray(faces)):
-        verts, faces, _, _ = marching_cubes(phi, level=0.0, allow_degenerate=False)
+        verts, faces, _, _ = marching_cubes(phi, level=0.0, allow_degenerate=False, mask=mask)
     return verts.astype(np.float64), faces.astype(np.int64)
 
 
@@ -355,7 +358,7 @@ def _phi_field(udf, outside, zone, sealed, eps, use_zone, use_sealed):
     (udf - 0.5 in the sheet zone); on the solid side -udf - eps where udf >= eps, else udf - eps (or
     udf - 0.5 in the zone), capped at -1e-3, and at -0.5 on sealed nodes (the numpy passes of
     ``bench/baseline_flood.py``, node by node). Returns phi (n0, n1, n2) float32 and what
-    closing._count_runs returns for it.
+    diagonals._count_runs returns for it.
     """
     n0, n1, n2 = udf.shape
     uf, of, zf, sf = udf.reshape(-1), outside.reshape(-1), zone.reshape(-1), sealed.reshape(-1)
@@ -562,11 +565,14 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     if separate_diagonals:  # both visit only the cells with corners of both signs (runs)
         info["diagonal_fixes"] = separate_diagonal_outside(phi, runs=runs)
         info["body_fixes"] = separate_body_diagonal_outside(phi, runs=runs)
+        if not _runs_hold(runs[1], runs[2], 0.25, 0.1):  # a fix may have zeroed a value (never at these offsets)
+            runs = sign_runs(phi)
+    mc_mask = cells_mask(*runs[0], phi.shape)  # the cells marching cubes must visit
     info["seconds_flood"] = time.perf_counter() - t
     info["grid_shape"] = shape
 
     t = time.perf_counter()
-    mv, mf = _marching_cubes(phi)
+    mv, mf = _marching_cubes(phi, mc_mask)
     if len(mf) == 0:
         raise ValueError("marching cubes found no surface (mesh smaller than a voxel?)")
     mv = mv * h + origin
