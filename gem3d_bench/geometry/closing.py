@@ -431,7 +431,8 @@ def close_outside(free: np.ndarray, udf: np.ndarray, close_voxels: float, *, blo
     close_voxels : the core is the fill through nodes with ``udf > close_voxels`` (> the offset)
     blocked : optional (n0, n1, n2) uint8 edge marks (bit k: edge to +k crosses a triangle), as in
         :func:`gem3d_bench.geometry.distance.band_distance`; the outside never crosses a marked edge
-    flood : callable ``flood(free_mask) -> outside_mask`` (the plain fill used for the core)
+    flood : callable ``flood(free_mask) -> outside_mask`` (the plain fill used for the core), returning
+        a new array (the core's is grown in place)
 
     Returns (outside (n0, n1, n2) bool, info with ``core_nodes``, ``grown_nodes`` and, computed
     against the plain fill, ``sealed_nodes``, ``handles_closed`` and ``sealed`` (n0, n1, n2) bool: the
@@ -442,8 +443,10 @@ def close_outside(free: np.ndarray, udf: np.ndarray, close_voxels: float, *, blo
     use_blocked = blocked is not None
     bl = blocked if use_blocked else np.zeros((1, 1, 1), np.uint8)
     plain = np.ascontiguousarray(flood(free), dtype=bool)
-    core = flood(free & (udf > np.float32(close_voxels)))
-    out = np.array(core, dtype=bool, order="C")
+    inner = udf > np.float32(close_voxels)
+    inner &= free
+    out = np.ascontiguousarray(flood(inner), dtype=bool)  # the core, grown in place below
+    n_core = int(out.sum())
     n_rest, lo = _rest_min(plain, out, udf)
     grown = _grow(out, plain, udf, lo, float(close_voxels), bl, use_blocked, t6_table(), _N18, _FACE, _PAIRS,
                   7 * n_rest + 1)
@@ -453,7 +456,7 @@ def close_outside(free: np.ndarray, udf: np.ndarray, close_voxels: float, *, blo
     if n_sealed:
         # handles closed = −Δgenus of the solid = Δχ − Δb0 (genus = b0 − χ for a solid without cavities)
         handles = int(_euler_gain(~plain, sealed)) + int(_sealed_merges(plain, out))
-    return out, {"core_nodes": int(core.sum()), "grown_nodes": int(grown), "sealed_nodes": int(n_sealed),
+    return out, {"core_nodes": n_core, "grown_nodes": int(grown), "sealed_nodes": int(n_sealed),
                  "handles_closed": handles, "sealed": sealed}
 
 
