@@ -88,3 +88,26 @@ def test_components_kept_and_open_input_refused():
     assert st == "ok" and t["component_genus"] == (1, 1) and is_closed_consistent(nf)
     _, f2, st2 = decimate(v, f[1:], 100)
     assert st2 == "skipped" and len(f2) == len(f) - 1
+
+
+def test_closed_consistent_matches_the_sorting_reference():
+    from gem3d_bench.geometry.decimate import is_closed_consistent_reference
+
+    v, f = _two_tori(0.0, 0)
+    mc_v, mc_f = _marching_cubes_genus2(40)
+    rng = np.random.default_rng(1)
+    cases = {"tori": f, "marching cubes": mc_f}
+    flipped = f.copy()
+    flipped[7] = flipped[7, ::-1]
+    cases["one face flipped"] = flipped
+    cases["one face missing"] = np.delete(f, 11, axis=0)
+    cases["one face twice"] = np.concatenate([f, f[:1]])
+    cases["two copies of a closed mesh sharing vertices"] = np.concatenate([f, f])
+    cases["renumbered, shuffled rows"] = rng.permutation(rng.permutation(f.max() + 1)[f])
+    cases["an open strip"] = mc_f[: len(mc_f) // 2]
+    want = {"tori": True, "marching cubes": True, "renumbered, shuffled rows": True}
+    for name, faces in cases.items():
+        assert is_closed_consistent(faces) == is_closed_consistent_reference(faces) == want.get(name, False), name
+    assert not is_closed_consistent(np.zeros((0, 3), np.int64))
+    # a face repeating a vertex is never part of a closed consistent mesh (the sorting test let a lone one pass)
+    assert not is_closed_consistent(np.array([[0, 0, 1]])) and is_closed_consistent_reference(np.array([[0, 0, 1]]))
