@@ -1,12 +1,20 @@
 """Verbatim copies of the watertight kernel's grid parts before their speed-up (issue #12 item 8): the
-same-run timing baseline of ``python bench/baseline_flood.py`` and the reference its outputs are compared
-with, bit for bit (vertices, faces, info counts); not used by the package.
+same-run timing baseline of this bench and the reference its outputs are compared with, bit for bit
+(vertices, faces, info counts); not used by the package.
+
+Usage: .venv/bin/python bench/baseline_flood.py [--shared ../shared/data] [--limit N] [--max-faces 200000]
+
+Runs ``make_watertight_old`` (below) and the package's ``make_watertight`` on the normalised ShapeNet
+fixtures, alternating which goes first, and prints per shape the CPU seconds without decimation and
+whether the outputs are identical, then per part (prepare, band distance, flood = fills, closing,
+sheets, phi, diagonal fixes, marching-cubes mask; marching cubes with specks and orientation;
+decimation) the mean / median / max CPU seconds of both and the ratio old / new.
 
 Copied unchanged from ``gem3d_bench/geometry/watertight.py`` (``_outside_label``, ``_flood_outside``,
-``_sheet_nodes``, ``_marching_cubes``, ``_signed_volume``, ``make_watertight`` as ``make_watertight_old``) and
-``gem3d_bench/geometry/closing.py`` (``_t6_fast``, ``_enqueue``, ``_grow``, ``close_outside``, ``separate_diagonal_outside``,
-``separate_body_diagonal_outside``) at commit 49400e4; the helpers they call that did not change are
-imported from the package. Numba kernels compile here with ``cache=False``.
+``_sheet_nodes``, ``_marching_cubes``, ``_signed_volume``, ``make_watertight`` as ``make_watertight_old``)
+and ``gem3d_bench/geometry/closing.py`` (``_t6_fast``, ``_enqueue``, ``_grow``, ``close_outside``,
+``separate_diagonal_outside``, ``separate_body_diagonal_outside``) at commit 49400e4; the helpers they call
+that did not change are imported from the package. Numba kernels compile here with ``cache=False``.
 """
 from __future__ import annotations
 
@@ -619,7 +627,8 @@ def main():
             times[key].append(res[key][2])
         (a, ia, _), (b, ib, _) = res["old"], res["new"]
         same = (np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
-                and a.vertices.dtype == b.vertices.dtype and a.faces.dtype == b.faces.dtype and _counts(ia) == _counts(ib))
+                and a.vertices.dtype == b.vertices.dtype and a.faces.dtype == b.faces.dtype
+                and _counts(ia) == _counts(ib))
         if not same:
             bad.append(sid)
         print(f"{sid:44s} old {res['old'][2]['total'] - res['old'][2]['decimate']:6.3f} s  new "

@@ -209,7 +209,8 @@ def _naive_fixes(phi, ratio_diag=0.25, ratio_body=0.1):
 def _random_phi(rng, shape, zeros=False, smooth=False):
     if smooth:  # a smooth field: one-sign stretches along rows, saddles where its surfaces come close
         coarse = rng.normal(size=tuple(max(2, n // 3) for n in shape))
-        phi = ndimage.zoom(coarse, [n / c for n, c in zip(shape, coarse.shape)], order=1)[:shape[0], :shape[1], :shape[2]]
+        phi = ndimage.zoom(coarse, [n / c for n, c in zip(shape, coarse.shape)], order=1)
+        phi = phi[:shape[0], :shape[1], :shape[2]]
         phi = (phi + 0.3).astype(np.float32)
     else:
         phi = rng.normal(size=shape).astype(np.float32)
