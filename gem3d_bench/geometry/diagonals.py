@@ -125,6 +125,25 @@ def mixed_cells(rows, nrows, dk, kmax, c0, start, tpos, tcls, ks, ptr, cls):
     return m
 
 
+@nb.njit(cache=True, inline="always")
+def _common_transitions(r1, r2, start, tpos, ks):
+    """Positions k where both rows r1 and r2 have a transition (sign_runs), increasing, into ks; returns the count."""
+    a, a_end = start[r1], start[r1 + 1]
+    b, b_end = start[r2], start[r2 + 1]
+    m = 0
+    while a < a_end and b < b_end:
+        if tpos[a] < tpos[b]:
+            a += 1
+        elif tpos[b] < tpos[a]:
+            b += 1
+        else:
+            ks[m] = tpos[a]
+            m += 1
+            a += 1
+            b += 1
+    return m
+
+
 @nb.njit(cache=True)
 def _diagonal_kernel(phi, ratio, c0, start, tpos, tcls, full):
     n0, n1, n2 = phi.shape
@@ -141,18 +160,15 @@ def _diagonal_kernel(phi, ratio, c0, start, tpos, tcls, full):
                     m = kmax + 1
                     for k in range(m):
                         ks[k] = k
-                else:  # the face's rows: (i, j) and its neighbours along the face's axes other than k
+                else:
+                    # the faces that can alternate: along k (ax 0, 1) both rows change class between k
+                    # and k + 1; across rows (ax 2) rows (i, j) and (i + 1, j) differ at k
                     r = i * n1 + j
-                    rows[0] = r
-                    if ax == 0:
-                        rows[1] = r + 1
-                        m = mixed_cells(rows, 2, 1, kmax, c0, start, tpos, tcls, ks, ptr, cls)
-                    elif ax == 1:
-                        rows[1] = r + n1
-                        m = mixed_cells(rows, 2, 1, kmax, c0, start, tpos, tcls, ks, ptr, cls)
+                    if ax != 2:
+                        m = _common_transitions(r, r + 1 if ax == 0 else r + n1, start, tpos, ks)
                     else:
-                        rows[1], rows[2], rows[3] = r + n1, r + 1, r + n1 + 1
-                        m = mixed_cells(rows, 4, 0, kmax, c0, start, tpos, tcls, ks, ptr, cls)
+                        rows[0], rows[1] = r, r + n1
+                        m = mixed_cells(rows, 2, 0, kmax, c0, start, tpos, tcls, ks, ptr, cls)
                 for q in range(m):
                     k = ks[q]
                     # the face spanned by the two axes other than ax, at node (i, j, k)
@@ -265,9 +281,9 @@ def separate_diagonal_outside(phi: np.ndarray, ratio: float = 0.25, runs=None) -
     6-connected for marching cubes too, as it is for the flood fill and the closing. Returns the
     number of values changed.
 
-    Faces are visited in the order of a scan of the whole grid, but only those whose corners are not
-    all of one sign class (``runs``: :func:`sign_runs`' triple, computed here when None): the fixes
-    keep every sign, so a skipped face could never qualify and the result is the full scan's
+    Faces are visited in the order of a scan of the whole grid, but only those whose corners can
+    alternate (from ``runs``: :func:`sign_runs`' triple, computed here when None): the fixes keep
+    every sign, so a skipped face could never qualify and the result is the full scan's
     (``bench/baseline_flood.py``; where a lowered value could round to 0, every face is visited).
     """
     (c0, start, tpos, tcls), vmax, mneg = sign_runs(phi) if runs is None else runs
