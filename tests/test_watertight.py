@@ -333,6 +333,7 @@ def test_stage_writes_declared_columns():
     assert r["chamfer_l1_sym"] == pytest.approx(0.5 * (r["chamfer_to_input_l1_mean"]
                                                        + r["chamfer_from_input_l1_mean"]))
     assert r["volume"] == pytest.approx(m.volume, rel=0.1)
+    assert r["volume"] == pytest.approx(ctx.mesh.volume, rel=1e-12)  # trimesh's mass properties, to rounding
     # keep_if_closed: a clean torus is kept as it is
     ctx2 = ShapeContext(ShapeSource("t", "procedural", "-"), seed=0)
     ctx2.mesh = ctx2.source_mesh = m

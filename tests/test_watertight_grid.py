@@ -286,11 +286,11 @@ def test_signed_volume_sign_and_value_as_numpy():
 
     box = trimesh.creation.box(extents=[1.0, 0.6, 0.4])
     v, f = np.asarray(box.vertices, float) + 0.3, np.asarray(box.faces, np.int64)
-    assert W._signed_volume(v, f) == pytest.approx(0.24, rel=1e-12)
-    assert W._signed_volume(v, f[:, ::-1].copy()) == pytest.approx(-0.24, rel=1e-12)
+    assert W.signed_volume(v, f) == pytest.approx(0.24, rel=1e-12)
+    assert W.signed_volume(v, f[:, ::-1].copy()) == pytest.approx(-0.24, rel=1e-12)
     flat = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], float)  # zero volume: numpy's formula decides
     ff = np.array([[0, 1, 2], [0, 2, 1]])
-    assert W._signed_volume(flat, ff) == numpy_volume(flat, ff)
+    assert W.signed_volume(flat, ff) == numpy_volume(flat, ff)
 
 
 def test_marching_cubes_as_scikit_image_with_degenerate_faces_removed():

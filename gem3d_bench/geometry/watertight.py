@@ -414,12 +414,13 @@ def _volume6(v, f):
     return s, bound
 
 
-def _signed_volume(v: np.ndarray, f: np.ndarray) -> float:
+def signed_volume(v: np.ndarray, f: np.ndarray) -> float:
     """Signed volume of a closed mesh v (V, 3) float64, f (F, 3) int64 (positive: outward orientation).
 
-    One numba pass (numpy's gather, cross product and einsum cost ~0.2 s per million faces). Only
-    the sign is used: where the sum is within a generous rounding bound of 0, numpy's formula (the
-    previous one, ``bench/baseline_flood.py``) decides, so the decision is always that formula's.
+    One numba pass (numpy's gather, cross product and einsum cost ~0.2 s per million faces; trimesh's
+    ``volume``, the full mass properties, ~0.08 s per 200k faces). Where the sum is within a generous
+    rounding bound of 0, numpy's formula (the previous one, ``bench/baseline_flood.py``) decides, so the
+    sign is always that formula's; elsewhere the value agrees with it to rounding (float64 sums).
     """
     s, bound = _volume6(np.ascontiguousarray(v, dtype=np.float64), np.ascontiguousarray(f, dtype=np.int64))
     if abs(s) > 1e-6 * bound:
@@ -578,7 +579,7 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     mv = mv * h + origin
     mv, mf, n_specks = drop_small_components(mv, mf, speck_voxels * h)
     info["specks_dropped"] = n_specks
-    if _signed_volume(mv, mf) < 0:
+    if signed_volume(mv, mf) < 0:
         mf = mf[:, ::-1].copy()
     info["seconds_marching_cubes"] = time.perf_counter() - t
     info["faces_marching_cubes"] = int(len(mf))

@@ -33,7 +33,7 @@ from ...geometry.sampling import sample_surface
 from ...geometry.topology import merge_vertices, mesh_topology
 from ...geometry.decimate import decimate
 from ...geometry.distance import points_mesh_distance
-from ...geometry.watertight import DEFAULT_CLOSE_VOXELS, DEFAULT_RESOLUTION, make_watertight
+from ...geometry.watertight import DEFAULT_CLOSE_VOXELS, DEFAULT_RESOLUTION, make_watertight, signed_volume
 from ...store.schema import Column
 from ..stage import ShapeContext, StageError, StageSpec, register_stage
 
@@ -137,7 +137,7 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
     out = trimesh.Trimesh(np.clip(np.asarray(out.vertices, np.float64), -half, half), out.faces, process=False,
                           validate=False)
     topo = mesh_topology(out, merge=False, speck_size=cfg.speck_voxels * voxel)
-    volume = float(out.volume)
+    volume = float(signed_volume(out.vertices, out.faces))  # trimesh's volume: mass properties, 10x the cost
     if not (topo["is_watertight"] and topo["is_winding_consistent"] and volume > 0):
         raise StageError(f"watertight result is not closed and outward oriented (watertight="
                          f"{topo['is_watertight']}, consistent={topo['is_winding_consistent']}, volume={volume:.3g})")
