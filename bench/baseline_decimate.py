@@ -1,6 +1,7 @@
 """The quadric edge-collapse decimator before the speed work of issue #12 item 8 (linked-list corners),
-gem3d_bench/geometry/decimate.py at commit 49400e4 copied verbatim, except that numba does not cache
-(the bench and tests load this file by path) and the entry is ``decimate_current``: the timing baseline
+gem3d_bench/geometry/decimate.py at commit 49400e4 copied verbatim where it has changed since (``_gather``,
+``_qem_decimate``), the rest imported from the package, numba without caching (the bench and tests load this
+file by path), the entry named ``decimate_current``: the timing baseline
 of the bench below and the reference of tests/test_decimate.py; not used by the package.
 
 Usage: .venv/bin/python bench/baseline_decimate.py [--mc DIR] [--heaviest 10] [--small 4] [--repeats 1]
@@ -15,54 +16,9 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-
-def is_closed_consistent(f: np.ndarray) -> bool:
-    """f : (F, 3) int → whether the mesh is closed, edge-manifold and consistently oriented.
-
-    That holds exactly when each directed edge occurs once and so does its reverse.
-    """
-    if len(f) == 0:
-        return False
-    f = np.asarray(f, dtype=np.int64)
-    n = int(f.max()) + 1
-    a, b = f.reshape(-1), np.roll(f, -1, axis=1).reshape(-1)
-    key = np.sort(a * n + b)
-    rkey = np.sort(b * n + a)
-    return bool(np.all(key[1:] != key[:-1]) and np.array_equal(key, rkey))
-
-
-@nb.njit(cache=False, inline="always")
-def _collapse_cost(Q, V, u, v, w_len):
-    """Quadric cost and position of collapsing edge (u, v); regularised towards the midpoint.
-
-    ``w_len * length²`` is added so that flat regions (zero quadric error) collapse short edges
-    first instead of piling up fans of high valence. The cost is >= +0.0 (never -0.0): its bits,
-    read as int64, order like the float (the heap compares them so).
-    """
-    # q: the summed upper triangle of the 4x4 quadrics: a2 ab ac ad b2 bc bd c2 cd d2
-    q0, q1, q2, q3, q4 = Q[u, 0] + Q[v, 0], Q[u, 1] + Q[v, 1], Q[u, 2] + Q[v, 2], Q[u, 3] + Q[v, 3], Q[u, 4] + Q[v, 4]
-    q5, q6, q7, q8, q9 = Q[u, 5] + Q[v, 5], Q[u, 6] + Q[v, 6], Q[u, 7] + Q[v, 7], Q[u, 8] + Q[v, 8], Q[u, 9] + Q[v, 9]
-    mx, my, mz = 0.5 * (V[u, 0] + V[v, 0]), 0.5 * (V[u, 1] + V[v, 1]), 0.5 * (V[u, 2] + V[v, 2])
-    lam = 1e-3 * (q0 + q4 + q7) / 3.0 + 1e-300
-    a00, a01, a02, a11, a12, a22 = q0 + lam, q1, q2, q4 + lam, q5, q7 + lam
-    r0, r1, r2 = -q3 + lam * mx, -q6 + lam * my, -q8 + lam * mz
-    c00 = a11 * a22 - a12 * a12
-    c01 = a02 * a12 - a01 * a22
-    c02 = a01 * a12 - a02 * a11
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    if det > 0.0:
-        c11 = a00 * a22 - a02 * a02
-        c12 = a01 * a02 - a00 * a12
-        c22 = a00 * a11 - a01 * a01
-        px = (c00 * r0 + c01 * r1 + c02 * r2) / det
-        py = (c01 * r0 + c11 * r1 + c12 * r2) / det
-        pz = (c02 * r0 + c12 * r1 + c22 * r2) / det
-    else:
-        px, py, pz = mx, my, mz
-    cost = (q0 * px * px + 2 * q1 * px * py + 2 * q2 * px * pz + 2 * q3 * px + q4 * py * py
-            + 2 * q5 * py * pz + 2 * q6 * py + q7 * pz * pz + 2 * q8 * pz + q9)
-    ex, ey, ez = V[u, 0] - V[v, 0], V[u, 1] - V[v, 1], V[u, 2] - V[v, 2]
-    return (max(cost, 0.0) + w_len * (ex * ex + ey * ey + ez * ez)) + 0.0, px, py, pz
+# unchanged since 49400e4: taken from the package (the sorting closedness test was its version then)
+from gem3d_bench.geometry.decimate import _collapse_cost, _normal_ok, _sift_down
+from gem3d_bench.geometry.decimate import is_closed_consistent_reference as is_closed_consistent
 
 
 @nb.njit(cache=False)
@@ -85,50 +41,6 @@ def _gather(x, vhead, cnext, falive, buf):
             cnext[prev] = nxt
         c = nxt
     return cnt
-
-
-@nb.njit(cache=False, inline="always")
-def _sift_down(h, j, nh):
-    """Restore the min-heap h (nh rows of (cost bits, payload) int64) below position j.
-
-    Bottom-up (Floyd): the hole at j follows the smaller child down to a leaf, then the
-    element that was at j climbs back while its parent is >= it. That ends where the plain
-    sift-down (stop at the first child >= the element) ends, ties included, with one
-    comparison per level instead of two. Cost and payload share a row: one cache line a level.
-    """
-    x0, x1 = h[j, 0], h[j, 1]
-    top = j
-    while True:
-        l = 2 * j + 1
-        if l >= nh:
-            break
-        r = l + 1
-        s = r if r < nh and h[r, 0] < h[l, 0] else l
-        h[j, 0], h[j, 1] = h[s, 0], h[s, 1]
-        j = s
-    while j > top:
-        p = (j - 1) // 2
-        if h[p, 0] < x0:
-            break
-        h[j, 0], h[j, 1] = h[p, 0], h[p, 1]
-        j = p
-    h[j, 0], h[j, 1] = x0, x1
-
-
-@nb.njit(cache=False)
-def _normal_ok(V, F, f, k, px, py, pz, min_cos):
-    """Whether moving corner k of face f to p keeps the face's normal within min_cos of the old one."""
-    a = F[f, k]
-    b = F[f, (k + 1) % 3]
-    c = F[f, (k + 2) % 3]
-    bx, by, bz = V[b, 0], V[b, 1], V[b, 2]
-    e2x, e2y, e2z = V[c, 0] - bx, V[c, 1] - by, V[c, 2] - bz
-    e1x, e1y, e1z = V[a, 0] - bx, V[a, 1] - by, V[a, 2] - bz  # old corner, relative to b
-    g1x, g1y, g1z = px - bx, py - by, pz - bz  # new corner
-    n0x, n0y, n0z = e2y * e1z - e2z * e1y, e2z * e1x - e2x * e1z, e2x * e1y - e2y * e1x
-    n1x, n1y, n1z = e2y * g1z - e2z * g1y, e2z * g1x - e2x * g1z, e2x * g1y - e2y * g1x
-    dot = n0x * n1x + n0y * n1y + n0z * n1z
-    return dot > min_cos * np.sqrt((n0x * n0x + n0y * n0y + n0z * n0z) * (n1x * n1x + n1y * n1y + n1z * n1z))
 
 
 @nb.njit(cache=False)

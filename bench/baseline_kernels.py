@@ -13,7 +13,9 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from gem3d_bench.geometry.decimate import _gather, _normal_ok, is_closed_consistent
+from baseline_decimate import _gather  # the linked-list corners (bench/ is on sys.path)
+from gem3d_bench.geometry.decimate import _normal_ok
+from gem3d_bench.geometry.decimate import is_closed_consistent_reference as is_closed_consistent
 from gem3d_bench.geometry.distance import point_triangle_sq
 
 

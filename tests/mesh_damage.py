@@ -26,3 +26,23 @@ def damage_mesh(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generato
     f[fl] = f[fl][:, ::-1]
     dup = f[rng.choice(len(f), count(duplicate), replace=False)]
     return np.asarray(vertices, dtype=np.float64), np.concatenate([f, dup])
+
+
+def cracked_tub(gap: float):
+    """An open box (5 single-sheet walls, in the frame [-0.5, 0.5]^3) built from separate panels with
+    slits ``gap`` (frame units) wide between them: the bottom is two halves, and each wall stops that far
+    short of the bottom. A person sees one cup, genus 0. Returns a trimesh.Trimesh (unmerged panels)."""
+    import trimesh
+
+    a, z0, z1 = 0.45, -0.25, 0.25
+
+    def quad(p0, p1, p2, p3):
+        return trimesh.Trimesh([p0, p1, p2, p3], [[0, 1, 2], [0, 2, 3]], process=False)
+
+    parts = [quad((-a, -a, z0), (-gap / 2, -a, z0), (-gap / 2, a, z0), (-a, a, z0)),
+             quad((gap / 2, -a, z0), (a, -a, z0), (a, a, z0), (gap / 2, a, z0))]
+    for x in (-a, a):
+        parts.append(quad((x, -a, z0 + gap), (x, a, z0 + gap), (x, a, z1), (x, -a, z1)))
+    for y in (-a, a):
+        parts.append(quad((-a, y, z0 + gap), (a, y, z0 + gap), (a, y, z1), (-a, y, z1)))
+    return trimesh.util.concatenate(parts)

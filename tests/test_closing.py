@@ -5,6 +5,7 @@ import itertools
 import numpy as np
 import pytest
 import trimesh
+from mesh_damage import cracked_tub
 from scipy import ndimage
 
 from gem3d_bench.geometry.closing import (_FACE, _N18, _PAIRS, _euler_gain, separate_body_diagonal_outside,
@@ -124,22 +125,8 @@ def test_diagonal_fixes_leave_no_joining_face_and_only_lower_positives():
 
 # -- the watertight kernel on cracked shells ------------------------------------------------------
 def _cracked_tub(gap_voxels: float) -> trimesh.Trimesh:
-    """An open box (5 single-sheet walls, in the frame [-0.5, 0.5]^3) built from separate panels with
-    slits ``gap_voxels`` voxels (of a RES grid) wide between them: the bottom is two halves, and each wall
-    stops that far short of the bottom. A person sees one cup, genus 0."""
-    g = gap_voxels / RES
-    a, z0, z1 = 0.45, -0.25, 0.25
-
-    def quad(p0, p1, p2, p3):
-        return trimesh.Trimesh([p0, p1, p2, p3], [[0, 1, 2], [0, 2, 3]], process=False)
-
-    parts = [quad((-a, -a, z0), (-g / 2, -a, z0), (-g / 2, a, z0), (-a, a, z0)),
-             quad((g / 2, -a, z0), (a, -a, z0), (a, a, z0), (g / 2, a, z0))]
-    for x in (-a, a):
-        parts.append(quad((x, -a, z0 + g), (x, a, z0 + g), (x, a, z1), (x, -a, z1)))
-    for y in (-a, a):
-        parts.append(quad((-a, y, z0 + g), (a, y, z0 + g), (a, y, z1), (-a, y, z1)))
-    return trimesh.util.concatenate(parts)
+    """mesh_damage.cracked_tub with slits ``gap_voxels`` voxels of a RES grid wide."""
+    return cracked_tub(gap_voxels / RES)
 
 
 @pytest.mark.parametrize("gap_voxels", [1.3, 2.2])

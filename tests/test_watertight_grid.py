@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from mesh_damage import cracked_tub
 from scipy import ndimage
 
 from gem3d_bench.geometry import closing as C
@@ -337,17 +338,7 @@ def _baseline():
 
 def _open_cup():
     """An open box of single-sheet panels with slits between them (an open input: the closing runs)."""
-    def quad(p0, p1, p2, p3):
-        return trimesh.Trimesh([p0, p1, p2, p3], [[0, 1, 2], [0, 2, 3]], process=False)
-
-    a, z0, z1, g = 0.45, -0.25, 0.25, 1.7 / 64
-    parts = [quad((-a, -a, z0), (-g / 2, -a, z0), (-g / 2, a, z0), (-a, a, z0)),
-             quad((g / 2, -a, z0), (a, -a, z0), (a, a, z0), (g / 2, a, z0))]
-    for x in (-a, a):
-        parts.append(quad((x, -a, z0 + g), (x, a, z0 + g), (x, a, z1), (x, -a, z1)))
-    for y in (-a, a):
-        parts.append(quad((-a, y, z0 + g), (a, y, z0 + g), (a, y, z1), (-a, y, z1)))
-    return trimesh.util.concatenate(parts)
+    return cracked_tub(1.7 / 64)
 
 
 def test_kernel_bit_identical_to_the_previous_version():

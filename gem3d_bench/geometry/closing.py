@@ -37,6 +37,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from .topology import _find  # union-find root with path halving
+
 # the 18 neighbours (6 face + 12 edge) of a node, and the 6-adjacent pairs among them
 _N18 = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
                  if 0 < abs(a) + abs(b) + abs(c) <= 2], np.int64)
@@ -80,12 +82,7 @@ def t6_outside(out, blocked, use_blocked, i, j, k, n18, face, pairs):
         u, v = pairs[p, 0], pairs[p, 1]
         if inn[u] and inn[v] and _link_open(blocked, use_blocked, i + n18[u, 0], j + n18[u, 1], k + n18[u, 2],
                                              i + n18[v, 0], j + n18[v, 1], k + n18[v, 2]):
-            ru = u
-            while parent[ru] != ru:
-                ru = parent[ru]
-            rv = v
-            while parent[rv] != rv:
-                rv = parent[rv]
+            ru, rv = _find(parent, u), _find(parent, v)
             if ru != rv:
                 parent[max(ru, rv)] = min(ru, rv)
     seen = np.zeros(18, np.bool_)
@@ -93,9 +90,7 @@ def t6_outside(out, blocked, use_blocked, i, j, k, n18, face, pairs):
     for m in range(18):
         if inn[m] and face[m] and _link_open(blocked, use_blocked, i, j, k, i + n18[m, 0], j + n18[m, 1],
                                              k + n18[m, 2]):
-            r = m
-            while parent[r] != r:
-                r = parent[r]
+            r = _find(parent, m)
             if not seen[r]:
                 seen[r] = True
                 count += 1
@@ -117,21 +112,14 @@ def _t6_table(n18, face, pairs):
         for p in range(pairs.shape[0]):
             u, v = pairs[p, 0], pairs[p, 1]
             if (mask >> u) & 1 and (mask >> v) & 1:
-                ru = u
-                while parent[ru] != ru:
-                    ru = parent[ru]
-                rv = v
-                while parent[rv] != rv:
-                    rv = parent[rv]
+                ru, rv = _find(parent, u), _find(parent, v)
                 if ru != rv:
                     parent[max(ru, rv)] = min(ru, rv)
         seen[:] = False
         count = 0
         for m in range(18):
             if (mask >> m) & 1 and face[m]:
-                r = m
-                while parent[r] != r:
-                    r = parent[r]
+                r = _find(parent, m)
                 if not seen[r]:
                     seen[r] = True
                     count += 1
@@ -334,14 +322,6 @@ def _sealed_nodes(plain, out):
         elif of[x]:
             stray = True
     return sealed, n, stray
-
-
-@nb.njit(cache=True, inline="always")
-def _find(parent, x):
-    while parent[x] != x:
-        parent[x] = parent[parent[x]]
-        x = parent[x]
-    return x
 
 
 @nb.njit(cache=True)

@@ -108,28 +108,6 @@ def _collapse_cost(Q, V, u, v, w_len):
     return (max(cost, 0.0) + w_len * (ex * ex + ey * ey + ez * ez)) + 0.0, px, py, pz
 
 
-@nb.njit(cache=True)
-def _gather(x, vhead, cnext, falive, buf):
-    """Live corners of vertex x into buf (dead ones are unlinked); -1 when buf is too small."""
-    cnt = 0
-    prev = -1
-    c = vhead[x]
-    while c != -1:
-        nxt = cnext[c]
-        if falive[c // 3]:
-            if cnt == buf.shape[0]:
-                return -1
-            buf[cnt] = c
-            cnt += 1
-            prev = c
-        elif prev == -1:
-            vhead[x] = nxt
-        else:
-            cnext[prev] = nxt
-        c = nxt
-    return cnt
-
-
 @nb.njit(cache=True, inline="always")
 def _sift_down(h, j, nh):
     """Restore the min-heap h (nh rows of (cost bits, payload) int64) below position j.

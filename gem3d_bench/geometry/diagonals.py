@@ -15,6 +15,10 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+# how far the fixes lower positive values (the defaults of the two passes; make_watertight uses them)
+DIAGONAL_RATIO = 0.25  # face diagonals: a·c lowered to this times b·d
+BODY_RATIO = 0.1  # body diagonals: positive corners lowered to this times the smallest negative magnitude
+
 
 @nb.njit(cache=True, inline="always")
 def sign_class(v):
@@ -270,7 +274,7 @@ def _runs_hold(vmax: float, mneg: float, ratio_diag: float, ratio_body: float) -
     return bool(np.float32(ratio_diag * float(sq) / vmax) > 0 and np.float32(ratio_body * mneg) > 0)
 
 
-def separate_diagonal_outside(phi: np.ndarray, ratio: float = 0.25, runs=None) -> int:
+def separate_diagonal_outside(phi: np.ndarray, ratio: float = DIAGONAL_RATIO, runs=None) -> int:
     """Lower positive values so that marching cubes never joins outside nodes across a face diagonal.
 
     phi : (n0, n1, n2) float32, positive outside, negative solid; modified in place. On a face whose
@@ -287,10 +291,10 @@ def separate_diagonal_outside(phi: np.ndarray, ratio: float = 0.25, runs=None) -
     (``bench/baseline_flood.py``; where a lowered value could round to 0, every face is visited).
     """
     (c0, start, tpos, tcls), vmax, mneg = sign_runs(phi) if runs is None else runs
-    return int(_diagonal_kernel(phi, ratio, c0, start, tpos, tcls, not _runs_hold(vmax, mneg, ratio, 0.1)))
+    return int(_diagonal_kernel(phi, ratio, c0, start, tpos, tcls, not _runs_hold(vmax, mneg, ratio, BODY_RATIO)))
 
 
-def separate_body_diagonal_outside(phi: np.ndarray, ratio: float = 0.1, runs=None) -> int:
+def separate_body_diagonal_outside(phi: np.ndarray, ratio: float = BODY_RATIO, runs=None) -> int:
     """Lower positive values in cubes where two outside corners are opposite ends of a body diagonal
     and not joined along the cube's edges: marching cubes' interior test could join them by a tube.
 
@@ -301,7 +305,7 @@ def separate_body_diagonal_outside(phi: np.ndarray, ratio: float = 0.1, runs=Non
     :func:`separate_diagonal_outside`).
     """
     (c0, start, tpos, tcls), vmax, mneg = sign_runs(phi) if runs is None else runs
-    return int(_body_kernel(phi, ratio, c0, start, tpos, tcls, not _runs_hold(vmax, mneg, 0.25, ratio)))
+    return int(_body_kernel(phi, ratio, c0, start, tpos, tcls, not _runs_hold(vmax, mneg, DIAGONAL_RATIO, ratio)))
 
 
 @nb.njit(cache=True)

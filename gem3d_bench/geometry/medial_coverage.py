@@ -271,13 +271,15 @@ def select_for_coverage(points, samples, normals, raycaster, *, num_points: int,
         counts["rounds"] += 1
         xu = x[un]
         # chord midpoints of the uncovered samples (where the inward ray hits: always on a closed mesh)
-        t, hit = raycaster.first_hit(xu - offset * nx[un], -nx[un])
-        chord = xu[hit] - (offset + 0.5 * t[hit])[:, None] * nx[un][hit]
+        nu = nx[un]
+        t, hit = raycaster.first_hit(xu - offset * nu, -nu)
+        xh, nh, half = xu[hit], nu[hit], 0.5 * t[hit]
+        chord = xh - (offset + half)[:, None] * nh
         n_chord = len(chord)
         if shallow:
             depth = 0.5 * d_k[un][hit]
-            deep = np.flatnonzero(0.5 * t[hit] > depth)
-            chord = np.concatenate([chord, xu[hit][deep] - (offset + depth[deep])[:, None] * nx[un][hit][deep]])
+            deep = np.flatnonzero(half > depth)
+            chord = np.concatenate([chord, xh[deep] - (offset + depth[deep])[:, None] * nh[deep]])
         free = np.flatnonzero(~used)
         pool = np.concatenate([pts[free], chord])
         kc = min(candidates, len(pool))

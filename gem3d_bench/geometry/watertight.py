@@ -50,8 +50,8 @@ import numba as nb
 import numpy as np
 
 from .closing import close_outside
-from .diagonals import (_runs_hold, cells_mask, row_transitions, separate_body_diagonal_outside,
-                        separate_diagonal_outside, sign_class, sign_runs)
+from .diagonals import (BODY_RATIO, DIAGONAL_RATIO, _runs_hold, cells_mask, row_transitions,
+                        separate_body_diagonal_outside, separate_diagonal_outside, sign_class, sign_runs)
 from .decimate import decimate  # noqa: F401  (re-exported: the kernel's decimation step)
 from .topology import (boundary_components, drop_degenerate_faces, drop_small_components, edge_table, face_components,
                        merge_vertices, unique_faces)
@@ -566,7 +566,7 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     if separate_diagonals:  # both visit only the cells with corners of both signs (runs)
         info["diagonal_fixes"] = separate_diagonal_outside(phi, runs=runs)
         info["body_fixes"] = separate_body_diagonal_outside(phi, runs=runs)
-        if not _runs_hold(runs[1], runs[2], 0.25, 0.1):  # a fix may have zeroed a value (never at these offsets)
+        if not _runs_hold(runs[1], runs[2], DIAGONAL_RATIO, BODY_RATIO):  # a fix may have zeroed a value (never at these offsets)
             runs = sign_runs(phi)
     mc_mask = cells_mask(*runs[0], phi.shape)  # the cells marching cubes must visit
     info["seconds_flood"] = time.perf_counter() - t
