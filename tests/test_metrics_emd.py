@@ -111,3 +111,38 @@ def test_bad_input():
         earth_movers_distance(np.zeros((10, 4)), x, method="approx")
     with pytest.raises(ValueError, match=r"y is an empty point cloud"):
         earth_movers_distance(x, np.zeros((0, 3)), method="approx")
+
+
+@pytest.mark.parametrize("gap", [0, 1, 16, 4096])
+def test_approx_rows_do_not_depend_on_buffer_addresses(gap):
+    """The row kernels' sums must not depend on where their scratch buffers lie in memory.
+
+    LLVM guards a vectorised loop that stores by address checks; when buffers lie close
+    together the scalar fallback runs, and a reduction in that loop would sum in another order.
+    The first-level sum once lived in such a loop: its last bits then followed the heap layout
+    (a Ray worker and the driver disagreed on ``mmd_emd`` in the 17th digit). Adjacent views of
+    one buffer (gap 0, 1, 16 float64) trip those checks; a gap of 4096 does not.
+    """
+    from gem3d_bench.metrics.chamfer import build_index
+    from gem3d_bench.metrics.emd import _first_rows, _fused_rows
+
+    rng = np.random.default_rng(5)
+    n = m = 37
+    xp = build_index(rng.normal(size=(1, n, 3)), np.array([n])).pts[0]
+    yp = build_index(rng.normal(size=(1, m, 3)), np.array([m])).pts[0]
+    runs = np.array([[0, m]], np.int64)
+
+    def rows(g):
+        buf = np.zeros(4 * (m + g))
+        remain_r, e, col, ratio_r = (buf[i * (m + g): i * (m + g) + m] for i in range(4))
+        remain_r[:] = np.linspace(0.5, 1.5, m)
+        ratio_r[:] = np.linspace(0.2, 0.9, m)
+        ratio_l, remain_l = np.zeros(n), np.ones(n)
+        _first_rows(xp, 0, n, yp, runs, 1, 0.5, remain_l, remain_r, ratio_l, col, e)
+        first = np.concatenate([ratio_l, col])
+        nxt = np.zeros(n)
+        cost = _fused_rows(xp, 0, n, yp, runs, 1, 2.0, 0.5, True, remain_l, remain_r, ratio_l, ratio_r, nxt, col, e)
+        return np.concatenate([first, [cost], remain_l, nxt, col])
+
+    far = rows(100_000)
+    assert np.array_equal(rows(gap), far)  # bit for bit, not approximately

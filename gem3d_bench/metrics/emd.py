@@ -144,7 +144,25 @@ def _finish_columns(col, remain_r, ratio_r, m):
 
 # Reassociation lets LLVM vectorise the row sums; contraction gives FMAs. No finite-math
 # assumptions: inf/NaN semantics are kept. Results agree with a plain float64 evaluation to ~1e-13.
+# Every reassociated sum sits in a loop that only loads (``_row_sum``), so that the result never
+# depends on where the buffers lie in memory (tests/test_metrics_emd.py).
 _FM = {"reassoc", "contract"}
+
+
+@nb.njit(cache=True, nogil=True, fastmath=_FM)
+def _row_sum(a, b, runs, nr):
+    """sum over the runs' columns l of a[l] * b[l].
+
+    A loop with loads only: LLVM vectorises it without runtime alias checks, so the
+    reassociated sum is the same whatever the buffers' addresses. Fused into a loop that also
+    stores, the vector body would be guarded by address checks whose scalar fallback sums in
+    another order: the last bits would then depend on the heap layout of the process.
+    """
+    s = 0.0
+    for r in range(nr):
+        for l in range(runs[r, 0], runs[r, 1]):
+            s += a[l] * b[l]
+    return s
 
 
 @nb.njit(cache=True, nogil=True, fastmath=_FM)
@@ -154,16 +172,13 @@ def _first_rows(xp, a0, a1, yp, runs, nr, lam, remain_l, remain_r, ratio_l, col,
         x0 = xp[0, k]
         x1 = xp[1, k]
         x2 = xp[2, k]
-        s = 0.0
-        for r in range(nr):
+        for r in range(nr):  # elementwise: the same values on the vector and scalar paths
             for l in range(runs[r, 0], runs[r, 1]):
                 d0 = yp[0, l] - x0
                 d1 = yp[1, l] - x1
                 d2 = yp[2, l] - x2
-                w = exp_neg(lam * (d0 * d0 + d1 * d1 + d2 * d2))
-                e[l] = w
-                s += w * remain_r[l]
-        rl = remain_l[k] / (s + 1e-9)
+                e[l] = exp_neg(lam * (d0 * d0 + d1 * d1 + d2 * d2))
+        rl = remain_l[k] / (_row_sum(e, remain_r, runs, nr) + 1e-9)
         ratio_l[k] = rl
         for r in range(nr):
             for l in range(runs[r, 0], runs[r, 1]):
@@ -177,6 +192,8 @@ def _fused_rows(xp, a0, a1, yp, runs, nr, lam, lam_next, has_next, remain_l, rem
 
     The next level's weight is computed once and the current one derived from it,
     exp(lam q) = exp(lam_next q)^4 (lam = 4 lam_next), so each level costs one exp per pair.
+    The row's sums run in a loop that only loads (see ``_row_sum``): the weights are stored by
+    an elementwise loop first, and the squared distances recomputed (cheaper than storing them).
     Returns the cost accumulated over these rows.
     """
     cost = 0.0
@@ -187,25 +204,38 @@ def _fused_rows(xp, a0, a1, yp, runs, nr, lam, lam_next, has_next, remain_l, rem
         t = 0.0
         c = 0.0
         s = 0.0
-        for r in range(nr):
-            for l in range(runs[r, 0], runs[r, 1]):
-                d0 = yp[0, l] - x0
-                d1 = yp[1, l] - x1
-                d2 = yp[2, l] - x2
-                q = d0 * d0 + d1 * d1 + d2 * d2
-                if has_next:
-                    en = exp_neg(lam_next * q)
-                    e[l] = en
+        if has_next:
+            for r in range(nr):
+                for l in range(runs[r, 0], runs[r, 1]):
+                    d0 = yp[0, l] - x0
+                    d1 = yp[1, l] - x1
+                    d2 = yp[2, l] - x2
+                    e[l] = exp_neg(lam_next * (d0 * d0 + d1 * d1 + d2 * d2))
+            for r in range(nr):
+                for l in range(runs[r, 0], runs[r, 1]):
+                    d0 = yp[0, l] - x0
+                    d1 = yp[1, l] - x1
+                    d2 = yp[2, l] - x2
+                    q = d0 * d0 + d1 * d1 + d2 * d2
+                    en = e[l]
                     s += en * remain_r[l]
                     ec = en * en
                     ec = ec * ec
                     ec = ec if lam * q >= CUTOFF else 0.0
-                else:
-                    ec = exp_neg(lam * q)
-                w = ec * ratio_r[l]
-                t += w
-                # float32 sqrt: relative error < 6e-8 on each distance, hence on the cost
-                c += w * np.float64(np.sqrt(np.float32(q)))
+                    w = ec * ratio_r[l]
+                    t += w
+                    # float32 sqrt: relative error < 6e-8 on each distance, hence on the cost
+                    c += w * np.float64(np.sqrt(np.float32(q)))
+        else:
+            for r in range(nr):
+                for l in range(runs[r, 0], runs[r, 1]):
+                    d0 = yp[0, l] - x0
+                    d1 = yp[1, l] - x1
+                    d2 = yp[2, l] - x2
+                    q = d0 * d0 + d1 * d1 + d2 * d2
+                    w = exp_neg(lam * q) * ratio_r[l]
+                    t += w
+                    c += w * np.float64(np.sqrt(np.float32(q)))
         remain_l[k] = max(0.0, remain_l[k] - ratio_l[k] * t)
         cost += ratio_l[k] * c
         if has_next:
