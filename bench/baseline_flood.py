@@ -549,9 +549,11 @@ def make_watertight_old(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_exte
 # the bench: python bench/baseline_flood.py [--shared ../shared/data] [--limit N] [--max-faces 200000]
 # ---------------------------------------------------------------------------------------------
 # parts timed by wrapping the names each make_watertight calls in its own module (CPU seconds);
-# "flood" is the rest of the kernel: fills, closing, sheets, phi, diagonal fixes
+# "flood" is the rest of the kernel: fills, closing, sheets, phi, diagonal fixes. A name one module lacks
+# is skipped: the volume is ``_signed_volume`` here and ``signed_volume`` in the package
 PARTS = {"prepare": ("_validate", "_clean", "_hole_patches", "_no_odd_interior_edges"), "distance": ("band_distance",),
-         "marching_cubes": ("_marching_cubes", "drop_small_components", "_signed_volume"), "decimate": ("decimate",)}
+         "marching_cubes": ("_marching_cubes", "drop_small_components", "_signed_volume", "signed_volume"),
+         "decimate": ("decimate",)}
 
 
 def _timed_run(module, fn, mesh, **kw):
@@ -563,7 +565,9 @@ def _timed_run(module, fn, mesh, **kw):
     with contextlib.ExitStack() as stack:
         for part, names in PARTS.items():
             for name in names:
-                orig = getattr(module, name)
+                orig = getattr(module, name, None)
+                if orig is None:
+                    continue
 
                 def timed(*a, _fn=orig, _part=part, **k):
                     t = time.process_time()
