@@ -1,5 +1,5 @@
 """gem3d-bench: preprocessing, metrics and reports for 3D generative modelling (GEM3D and friends)."""
-__version__ = "0.1.0"
+from .common.version import __version__
 
 
 def open_dataset(path):

@@ -1,23 +1,8 @@
-"""The toolkit's user-facing error classes.
+"""The toolkit's user-facing error classes (defined in :mod:`gem3d_bench.common.errors`, re-exported here).
 
-``UserError`` marks a mistake of the user's (a bad path, an unknown category, a dataset that lacks a stage,
-a checkpoint of another config): the CLI prints its message on one line and exits with code 2. It subclasses
-``ValueError`` so that the public Python API still raises a ``ValueError`` for user mistakes. Any other
-exception that reaches the CLI is a bug and keeps its traceback.
+``UserError`` (a ``ValueError``): one line, exit code 2 in the CLI; ``ConfigError`` and ``DatasetError`` subclass
+it; ``MachineError``: the machine stopped a run (one line, exit 2); ``Interrupted``: Ctrl-C (exit 130).
 """
-from __future__ import annotations
+from .common.errors import ConfigError, Interrupted, MachineError, UserError
 
-
-class UserError(ValueError):
-    """A mistake of the user's: one line, exit code 2 in the CLI."""
-
-
-class MachineError(UserError):
-    """The machine, not the data, stopped a run: disk full, read-only or unwritable output, an I/O error,
-    a lost output lock. One line and exit code 2 in the CLI, like a user mistake (the user fixes the machine
-    and re-runs the same command to resume); the shapes it hit are not recorded as failures."""
-
-
-class Interrupted(BaseException):
-    """Ctrl-C (SIGINT) during a CLI command: a BaseException like KeyboardInterrupt, so that no
-    ``except Exception`` swallows it, but not one (click turns KeyboardInterrupt into its own "Aborted!")."""
+__all__ = ["ConfigError", "Interrupted", "MachineError", "UserError"]

@@ -71,7 +71,7 @@ def test_a_bug_keeps_its_traceback(tmp_path, monkeypatch):
 
     (tmp_path / "pred").mkdir()
     monkeypatch.setattr(recon, "score_recon", lambda *a, **k: (_ for _ in ()).throw(ValueError("internal bug")))
-    monkeypatch.setattr("gem3d_bench.open_dataset", lambda p: None)
+    monkeypatch.setattr("gem3d_bench.store.reader.open_dataset", lambda p: None)
     with pytest.raises(ValueError, match="internal bug"):
         main(["score", "recon", "--pred", str(tmp_path / "pred"), "--ref", str(tmp_path)])
 

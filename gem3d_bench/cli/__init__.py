@@ -7,6 +7,8 @@ Each sub-command lives in its own module with a ``register(app)`` function, list
   ``DatasetError`` are subclasses): one ``error: ...`` line on stderr, exit code 2;
 * a usage mistake (unknown option or command, missing option, bad value, no arguments) is click's:
   the usage line and the error, exit code 2;
+* a machine error (disk full, read-only output, EIO, ``ulimit -f``) is a ``MachineError`` (one line, exit 2);
+  an ``OSError`` of those kinds that no command wrapped is printed the same way;
 * Ctrl-C (SIGINT) raises :class:`~gem3d_bench.errors.Interrupted` in this process (workers ignore it;
   their parent stops them): "interrupted — re-run the same command to resume", exit code 130;
 * anything else is a bug and keeps its traceback.
@@ -45,7 +47,7 @@ _registered = False
 
 def _version(value: bool) -> None:
     if value:
-        from .. import __version__
+        from ..common.version import __version__
 
         typer.echo(f"gem3d-bench {__version__}")
         raise typer.Exit()
@@ -88,6 +90,13 @@ def main(argv: list[str] | None = None) -> int:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a machine error no command wrapped (each should): still one line, not a traceback
+        from ..common.machine import FALLBACK_ERRNOS, machine_error
+
+        if e.errno not in FALLBACK_ERRNOS:
+            raise
+        print(f"error: {machine_error(e)}", file=sys.stderr)
         return 2
     except (Interrupted, KeyboardInterrupt):
         print(INTERRUPTED_MESSAGE, file=sys.stderr)

@@ -19,7 +19,7 @@ import typer
 def run_demo(out: str, workers: int | None = None, progress: bool = True, model: bool = True) -> dict:
     from ..datasets.procedural import make_demo_shapes
     from ..pipelines import run_preprocess
-    from .. import open_dataset
+    from ..store.reader import open_dataset
 
     out_p = Path(out)
     meshes = make_demo_shapes(out_p / "meshes")

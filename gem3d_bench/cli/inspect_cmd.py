@@ -33,7 +33,7 @@ def _seconds_by_stage(df) -> dict:
 
 
 def dataset_report(path: str) -> dict:
-    from .. import open_dataset
+    from ..store.reader import open_dataset
 
     ds = open_dataset(path)
     scalar = [c for c in ("shape_id", "category", "split", "genus", "source_genus", "is_watertight")

@@ -93,7 +93,7 @@ def register(score_app: typer.Typer) -> None:
         from rich.console import Console
         from rich.markup import escape as esc
 
-        from .. import open_dataset
+        from ..store.reader import open_dataset
         from ..scoring.recon import BASE, score_recon
         from ..scoring.results import metadata, write_results
 

@@ -5,7 +5,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import UserError
-from ..pipelines.stage import ShapeSource
+
+
+@dataclass
+class ShapeSource:
+    """One input shape as a dataset reader found it (before any processing)."""
+
+    shape_id: str
+    dataset: str
+    source_path: str
+    category: str | None = None
+    synset: str | None = None
+    split: str | None = None
+    source_genus: int = -1
+    license: str | None = None
 
 
 class DatasetError(UserError):

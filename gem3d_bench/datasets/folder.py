@@ -21,7 +21,7 @@ import os
 from pathlib import Path
 
 from ..geometry.io import MESH_SUFFIXES
-from ..pipelines.stage import ShapeSource
+from .base import ShapeSource
 from .base import DatasetError, DatasetListing
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..pipelines.stage import ShapeSource
+from .base import ShapeSource
 from .base import DatasetError, DatasetListing
 from .synsets import SYNSETS, resolve_category
 

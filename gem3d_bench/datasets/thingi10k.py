@@ -9,7 +9,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from ..pipelines.stage import ShapeSource
+from .base import ShapeSource
 from .base import DatasetError, DatasetListing
 
 SUFFIXES = (".stl", ".obj", ".ply", ".off")

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-FRAMES = {"unit_cube": 0.5, "sym_unit_cube": 1.0}  # half extent of the target cube
+from ..common.frames import FRAMES  # half extent of the target cube
 
 
 def normalization(vertices: np.ndarray, frame: str = "unit_cube", padding: float = 0.0):

@@ -25,7 +25,7 @@ import torch
 from ..datasets.synsets import SYNSETS
 from ..errors import UserError
 from ..geometry.sampling import farthest_point_sample
-from ..pipelines.stage import derive_seed
+from ..common.seeds import derive_seed
 from ..store.reader import Dataset, open_dataset
 from ..store.schema import decode_array_column
 

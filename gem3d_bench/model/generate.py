@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from ..errors import UserError
-from ..pipelines.stage import derive_seed
+from ..common.seeds import derive_seed
 from ..store.writer import atomic_file
 from . import checkpoints as ck
 from .diffusion import EDMSettings, heun_sample
@@ -171,7 +171,7 @@ def reconstruct(autoencoder_run, data, out, *, split: str | None = "test", categ
         2048 as in the paper's evaluation); bound_dirs : Fibonacci directions per medial point for the bound
         radii (released 1000). Both trade accuracy for speed on CPU.
     """
-    from .. import open_dataset
+    from ..store.reader import open_dataset
     from .data import ShapeDataset, column_shape, require_columns
     from .training import pick_device
 

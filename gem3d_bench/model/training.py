@@ -30,8 +30,8 @@ from pathlib import Path
 import torch
 
 from ..errors import UserError
-from ..pipelines.config import _coerce, set_by_path
-from ..pipelines.stage import derive_seed
+from ..common.config import coerce as _coerce, set_by_path
+from ..common.seeds import derive_seed
 from ..store.writer import atomic_file
 from . import checkpoints as ck
 from .tasks import DATA_CLASSES, TASKS, data_to_dict
@@ -236,7 +236,7 @@ def param_checksum(model: torch.nn.Module) -> str:
 def _versions() -> dict:
     import numpy
 
-    from .. import __version__
+    from ..common.version import __version__
 
     return {"gem3d_bench": __version__, "torch": torch.__version__, "numpy": numpy.__version__,
             "python": platform.python_version()}
@@ -252,7 +252,7 @@ def train(kind: str, data, out, *, config="paper", overrides=(), autoencoder=Non
     autoencoder : the trained autoencoder run (needed by ``latent``)
     stop_after : end after this many steps of this call without finishing (tests of resume)
     """
-    from .. import open_dataset
+    from ..store.reader import open_dataset
     from . import build
     from torch.utils.data import DataLoader
     from torch.utils.data import default_collate as collate

@@ -16,15 +16,15 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import typing
 from dataclasses import dataclass, field
 
-from ..errors import UserError
+from ..common.config import check_type as _check_type, coerce as _coerce, plain as _plain, set_by_path
+from ..common.errors import ConfigError
 from .stage import STAGE_ORDER, STAGES
 
-
-class ConfigError(UserError):
-    """Invalid configuration (unknown key, wrong type, bad value): a user mistake."""
+__all__ = ["ConfigError", "DatasetConfig", "RunConfig", "RunnerConfig", "resolve_config", "set_by_path"]
 
 
 @dataclass(frozen=True)
@@ -74,87 +74,6 @@ class RunConfig:
         """Hash of everything that affects the output (not runner settings)."""
         blob = json.dumps(self.to_dict(runner=False), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def _plain(x):
-    if isinstance(x, tuple):
-        return [_plain(v) for v in x]
-    if isinstance(x, list):
-        return [_plain(v) for v in x]
-    if isinstance(x, dict):
-        return {k: _plain(v) for k, v in x.items()}
-    return x
-
-
-def _coerce(cls, values: dict, where: str):
-    """Build dataclass ``cls`` from ``values``, rejecting unknown keys and checking types."""
-    if values is None:
-        values = {}
-    if not isinstance(values, dict):
-        raise ConfigError(f"{where}: expected a table of settings, got {type(values).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - set(fields))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(fields)}")
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for k, v in values.items():
-        kwargs[k] = _check_type(v, hints[k], f"{where}.{k}")
-    try:
-        return cls(**kwargs)
-    except TypeError as e:
-        raise ConfigError(f"{where}: {e}") from None
-    except (ValueError, AssertionError) as e:
-        raise ConfigError(f"{where}: {e}") from None
-
-
-def _check_type(v, hint, where):
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
-        if v is None and type(None) in args:
-            return None
-        errs = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _check_type(v, a, where)
-            except ConfigError as e:
-                errs.append(str(e))
-        raise ConfigError(errs[0] if errs else f"{where}: bad value {v!r}")
-    if origin is tuple:
-        if isinstance(v, str):
-            v = [s for s in v.split(",") if s]
-        if not isinstance(v, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {v!r}")
-        inner = args[0] if args else str
-        return tuple(_check_type(x, inner, where) for x in v)
-    if hint is bool:
-        if isinstance(v, bool):
-            return v
-        if isinstance(v, str) and v.lower() in ("true", "false", "1", "0", "yes", "no"):
-            return v.lower() in ("true", "1", "yes")
-        raise ConfigError(f"{where}: expected true/false, got {v!r}")
-    if hint is int:
-        if isinstance(v, bool) or not isinstance(v, (int, str)):
-            raise ConfigError(f"{where}: expected an integer, got {v!r}")
-        try:
-            return int(v)
-        except ValueError:
-            raise ConfigError(f"{where}: expected an integer, got {v!r}") from None
-    if hint is float:
-        if isinstance(v, bool) or not isinstance(v, (int, float, str)):
-            raise ConfigError(f"{where}: expected a number, got {v!r}")
-        try:
-            return float(v)
-        except ValueError:
-            raise ConfigError(f"{where}: expected a number, got {v!r}") from None
-    if hint is str:
-        if not isinstance(v, str):
-            raise ConfigError(f"{where}: expected a string, got {v!r}")
-        return v
-    return v
 
 
 def load_stage_modules() -> None:
@@ -211,6 +130,10 @@ def resolve_config(raw: dict) -> RunConfig:
         raise ConfigError(f"shard_size: must be >= 1, got {shard_size}")
     if runner.workers < 0:
         raise ConfigError(f"runner.workers: must be >= 0, got {runner.workers}")
+    if not (runner.timeout > 0 and math.isfinite(runner.timeout)):  # -5: every shape "times out"; inf: none
+        raise ConfigError(f"runner.timeout (--timeout): must be a positive number of seconds, got {runner.timeout}")
+    if runner.max_memory_mb < 1:
+        raise ConfigError(f"runner.max_memory_mb (--max-memory-mb): must be >= 1, got {runner.max_memory_mb}")
     if runner.executor not in ("local", "inline", "ray"):
         raise ConfigError(f"runner.executor: expected local, inline or ray, got {runner.executor!r}")
     _check_executor(runner)
@@ -228,18 +151,3 @@ def _check_executor(runner: RunnerConfig) -> None:
     if runner.executor not in available_executors():
         raise ConfigError(f"runner.executor: {runner.executor!r} is not available in this environment "
                           f"(available: {', '.join(available_executors())}); for ray: pip install 'gem3d-bench[ray]'")
-
-
-def set_by_path(raw: dict, dotted: str, value) -> None:
-    """Apply a ``--set stages.watertight.resolution=128`` style override to a raw config."""
-    keys = dotted.split(".")
-    d = raw
-    for k in keys[:-1]:
-        d = d.setdefault(k, {})
-        if not isinstance(d, dict):
-            raise ConfigError(f"--set {dotted}: {k} is not a table")
-    try:
-        value = json.loads(value)
-    except (json.JSONDecodeError, TypeError):
-        pass
-    d[keys[-1]] = value

@@ -16,6 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.ipc as ipc
 
+from ..store.writer import work_file, write_ipc_atomic  # noqa: F401 (re-exported)
 from ..store.schema import BASE_COLUMNS, FAILURE_COLUMNS, Column, arrow_schema
 from .config import RunConfig, resolve_config
 from .failures import describe_os_error, is_retryable, is_stage_machine_error
@@ -132,18 +133,6 @@ def current_rss_mb() -> float:
 def _short_tb(limit: int = 3) -> str:
     tb = traceback.format_exc(limit=-limit).strip().splitlines()
     return " | ".join(line.strip() for line in tb[-2 * limit:])
-
-
-def work_file(out: Path, shard: int, index: int, ok: bool) -> Path:
-    return out / ".work" / f"part-{shard:05d}" / f"{index:06d}.{'ok' if ok else 'fail'}.arrow"
-
-
-def write_ipc_atomic(table: pa.Table, path: Path) -> None:
-    from ..store.writer import atomic_file
-
-    with atomic_file(path) as tmp:
-        with pa.OSFile(str(tmp), "wb") as sink, ipc.new_file(sink, table.schema) as w:
-            w.write_table(table)
 
 
 # ---- worker entry points (module level: picklable for spawn/ray) ------------------------------

@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
+from ..common.version import __version__
 from ..datasets import list_dataset
-from ..store.lock import OutputLock
+from ..common.runfolder import RunFolder
 from ..store.manifest import (MANIFEST, CorruptDatasetError, dependency_versions, encode_array, provenance,
                               read_manifest, write_json_atomic)
 from ..store.schema import FAILURE_COLUMNS, SCHEMA_VERSION, arrow_schema
@@ -117,20 +117,27 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
     ds = cfg.dataset
     listing = list_dataset(ds.kind, ds.root, splits=ds.splits, categories=list(ds.categories or []) or None,
                            split=list(ds.split or []) or None, metadata=ds.metadata, category=ds.category)
+    inputs = [ds.root, ds.splits, ds.metadata]
+    folder = dataset_folder(out, inputs, log).open()
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        lock = OutputLock(out, log).acquire()
-    except OSError as e:
-        raise machine_error(e, f"creating the output folder {out}") from None
-    try:
-        return _locked(cfg, out, listing, overwrite, retry_failed, progress, log, lock, t_start)
+        return _locked(cfg, out, listing, overwrite, retry_failed, progress, log, folder, t_start)
     except OSError as e:  # the output or the machine, never a shape (those are failure rows)
         raise machine_error(e) from None
     finally:
-        lock.release()
+        folder.close()
 
 
-def _locked(cfg, out, listing, overwrite, retry_failed, progress, log, lock, t_start) -> RunSummary:
+DATASET_OWNED = (MANIFEST, "shapes", "failures", ".work")
+
+
+def dataset_folder(out, inputs=(), log=None) -> RunFolder:
+    """The output folder of ``preprocess`` (lock, marker, owned entries; see :mod:`gem3d_bench.common.runfolder`);
+    a dataset written before markers is recognised by its manifest."""
+    return RunFolder(out, "dataset", command="preprocess", owned=DATASET_OWNED, inputs=inputs,
+                     legacy=lambda p: (p / MANIFEST).is_file(), log=log)
+
+
+def _locked(cfg, out, listing, overwrite, retry_failed, progress, log, folder, t_start) -> RunSummary:
     sources = listing.sources
     lhash = _listing_hash(sources)
     chash = cfg.hash()
@@ -149,9 +156,7 @@ def _locked(cfg, out, listing, overwrite, retry_failed, progress, log, lock, t_s
                               "use --overwrite to replace it or another --out")
         if old.get("config_hash") is not None:
             log(f"overwriting {out} (config changed)")
-        for sub in ("shapes", "failures", ".work"):
-            shutil.rmtree(out / sub, ignore_errors=True)
-        (out / MANIFEST).unlink(missing_ok=True)
+        folder.clear()  # only what preprocess wrote: unrelated files in --out stay
         old = None
 
     arrays = dataset_arrays_for(cfg)
@@ -162,7 +167,7 @@ def _locked(cfg, out, listing, overwrite, retry_failed, progress, log, lock, t_s
         ray_started = connect(cfg.runner.address)
     try:
         return _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_start,
-                    retry_failed=retry_failed, log=log, lock=lock)
+                    retry_failed=retry_failed, log=log, lock=folder.lock)
     finally:
         if ray_started:
             import ray

@@ -12,31 +12,21 @@ Adding a stage = one module in ``gem3d_bench/pipelines/stages/`` that calls
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
 
+from ..common.seeds import derive_seed
+from ..datasets.base import ShapeSource
 from ..store.schema import Column
+
+__all__ = ["STAGES", "STAGE_ORDER", "ShapeContext", "ShapeSource", "StageError", "StageSpec", "derive_seed",
+           "register_stage"]
 
 
 class StageError(Exception):
     """A per-shape failure with a readable reason (becomes a failures row)."""
-
-
-@dataclass
-class ShapeSource:
-    """One input shape as a dataset reader found it (before any processing)."""
-
-    shape_id: str
-    dataset: str
-    source_path: str
-    category: str | None = None
-    synset: str | None = None
-    split: str | None = None
-    source_genus: int = -1
-    license: str | None = None
 
 
 @dataclass
@@ -61,11 +51,6 @@ class ShapeContext:
     def rng(self, stage: str) -> np.random.Generator:
         """A generator seeded from (run seed, shape_id, stage): independent of order and workers."""
         return np.random.default_rng(derive_seed(self.seed, self.source.shape_id, stage))
-
-
-def derive_seed(seed: int, shape_id: str, salt: str = "") -> int:
-    h = hashlib.blake2b(f"{seed}\x00{shape_id}\x00{salt}".encode(), digest_size=8).digest()
-    return int.from_bytes(h, "little") >> 1  # non-negative int63
 
 
 @dataclass(frozen=True)

@@ -168,7 +168,7 @@ def open_gallery_dataset(dataset):
     """A dataset object with ``.shapes(columns=...)``: returned as is, or opened from a path."""
     if dataset is None or hasattr(dataset, "shapes"):
         return dataset
-    from gem3d_bench import open_dataset
+    from gem3d_bench.store.reader import open_dataset
 
     return open_dataset(Path(dataset))
 
@@ -303,7 +303,7 @@ def gallery_html(dataset, tables: list[Table], results: list, n: int = 6, genus_
 def to_html(tables: list[Table], results: list, *, dataset=None, gallery: int = 6, layout: str | None = None,
             genus_column: str = "source_genus", title: str = "gem3d-bench report") -> str:
     """The whole report page as a string."""
-    from gem3d_bench import __version__
+    from gem3d_bench.common.version import __version__
 
     sections, nav = [], []
     for i, t in enumerate(tables):

@@ -124,7 +124,7 @@ def _versions() -> dict:
     import scipy
     import sklearn
 
-    from .. import __version__
+    from ..common.version import __version__
 
     return {"gem3d_bench": __version__, "numpy": np.__version__, "scipy": scipy.__version__,
             "scikit_learn": sklearn.__version__, "python": sys.version.split()[0]}
@@ -182,7 +182,7 @@ def score_generation(cfg: GenConfig, dataset=None, *, executor: str = "local", r
     log = cfg.log or (lambda msg: print(msg, file=sys.stderr))
     t_all = time.perf_counter()
     if dataset is None:
-        from .. import open_dataset
+        from ..store.reader import open_dataset
 
         if cfg.ref is None:
             raise UserError("--ref DATASET_DIR is required")

@@ -213,7 +213,7 @@ def load_prediction(path: str | Path) -> Prediction:
 
 def prediction_rng(seed: int, key: str, purpose: str) -> np.random.Generator:
     """The generator for sampling one prediction: ``default_rng(derive_seed(seed, key, purpose))``."""
-    from ..pipelines.stage import derive_seed
+    from ..common.seeds import derive_seed
 
     return np.random.default_rng(derive_seed(int(seed), str(key), purpose))
 

@@ -88,7 +88,7 @@ def score_recon(cfg: ReconConfig, dataset=None, log=None) -> tuple[pd.DataFrame,
     """
     cfg.validate()
     if dataset is None:
-        from .. import open_dataset
+        from ..store.reader import open_dataset
 
         dataset = open_dataset(cfg.ref)
     log = log or (lambda msg: None)

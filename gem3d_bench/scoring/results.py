@@ -24,7 +24,7 @@ def metadata(cfg: ReconConfig, summary: dict) -> dict[str, Any]:
     import numba
     import scipy
 
-    from .. import __version__
+    from ..common.version import __version__
     from ..metrics.fscore import NAMING_NOTE
     from ..metrics.occupancy import DEFAULT_PADDING
     from .recon_metrics import metric_names

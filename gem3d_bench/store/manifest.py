@@ -2,13 +2,13 @@
 from __future__ import annotations
 
 import json
-import os
 import platform
 from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
+from ..common.atomic import write_json_atomic  # noqa: F401 (re-exported)
 from ..errors import UserError
 from .schema import SCHEMA_VERSION
 
@@ -41,19 +41,6 @@ def decode_array(d: dict) -> np.ndarray:
     return np.asarray(d["data"], dtype=d["dtype"]).reshape(d["shape"])
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=1, sort_keys=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def read_manifest(out: Path) -> dict | None:

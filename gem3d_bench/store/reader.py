@@ -21,7 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import UserError
-from ..geometry.normalize import FRAMES
+from ..common.frames import FRAMES
 from .manifest import MANIFEST, CorruptDatasetError, decode_array, read_manifest
 from .schema import SCHEMA_VERSION, decode_array_column
 

@@ -5,15 +5,16 @@ its shapes), :func:`reopen_shard` turns a finished shard back into per-shape wor
 """
 from __future__ import annotations
 
-import os
 import shutil
-from contextlib import contextmanager
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.ipc as ipc
 import pyarrow.parquet as pq
+
+from ..common.atomic import atomic_file
+from .failures import is_retryable
 
 ROW_GROUP_SIZE = 8  # shapes per row group: iterating a shard never holds more than this many in memory
 
@@ -22,26 +23,16 @@ def shard_name(i: int, n: int) -> str:
     return f"part-{i:05d}-of-{n:05d}.parquet"
 
 
-@contextmanager
-def atomic_file(path: Path):
-    """Yield a temporary path beside ``path``; on success rename it onto ``path``, on any error remove it.
+def work_file(out: Path, shard: int, index: int, ok: bool) -> Path:
+    """The per-shape work file of shape ``index`` of shard ``shard`` (a row or a failure row)."""
+    return out / ".work" / f"part-{shard:05d}" / f"{index:06d}.{'ok' if ok else 'fail'}.arrow"
 
-    OSErrors without a file name (pyarrow's carry the errno only) are re-raised naming ``path``; a kill -9
-    can still leave a temp file behind: the runner removes those on resume.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except OSError as e:
-        tmp.unlink(missing_ok=True)
-        if e.filename is None:
-            raise OSError(e.errno, e.strerror or str(e), str(path)) from None
-        raise
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+
+def write_ipc_atomic(table: pa.Table, path: Path) -> None:
+    """One table as an Arrow IPC file, atomically (a work file of one shape)."""
+    with atomic_file(path) as tmp:
+        with pa.OSFile(str(tmp), "wb") as sink, ipc.new_file(sink, table.schema) as w:
+            w.write_table(table)
 
 
 def write_parquet_atomic(table: pa.Table, path: Path) -> None:
@@ -96,8 +87,6 @@ def with_retryable(t: pa.Table) -> pa.Table:
     """A failures table with the ``retryable`` column (derived from ``error_type`` where it predates it)."""
     if "retryable" in t.column_names:
         return t
-    from ..pipelines.failures import is_retryable
-
     flags = [is_retryable(e) for e in t.column("error_type").to_pylist()]
     return t.append_column(pa.field("retryable", pa.bool_()), pa.array(flags, pa.bool_()))
 
@@ -126,8 +115,6 @@ def reopen_shard(out: Path, i: int, n: int, index_of: dict[str, int], drop_failu
     any point leaves either the finished shard or work files that a resume completes. Returns the
     shape ids left out (to be re-run).
     """
-    from ..pipelines.process import work_file, write_ipc_atomic
-
     shapes = pq.read_table(out / "shapes" / shard_name(i, n))
     failures = with_retryable(pq.read_table(out / "failures" / shard_name(i, n)))
     for t, ok in ((shapes.replace_schema_metadata(None), True), (failures.replace_schema_metadata(None), False)):
