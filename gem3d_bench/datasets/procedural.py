@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from ..common.atomic import atomic_file
+
 
 def plate_with_holes(holes: int, *, cells: tuple[int, int] | None = None, thickness: float = 0.15,
                      rng: np.random.Generator | None = None) -> trimesh.Trimesh:
@@ -151,10 +153,8 @@ def make_demo_shapes(folder: str | Path, seed: int = 0) -> Path:
         else:
             mesh = box_chair(back_hole=genus == 1, rng=rng)
         path = folder / cat / f"{name}.ply"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        mesh.export(tmp, file_type="ply")
-        tmp.replace(path)
+        with atomic_file(path) as tmp:
+            mesh.export(tmp, file_type="ply")
         rows.append({"shape_id": f"{cat}/{name}", "genus": genus, "category": cat, "split": split})
     with open(folder / "metadata.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["shape_id", "genus", "category", "split"])

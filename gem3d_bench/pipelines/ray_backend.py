@@ -25,6 +25,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.ipc as ipc
 
+from ..common.atomic import write_bytes_atomic
 from ..errors import UserError
 from .failures import describe_os_error
 from .process import work_file
@@ -90,23 +91,11 @@ def ipc_bytes(table: pa.Table) -> bytes:
     return sink.getvalue().to_pybytes()
 
 
-def write_bytes_atomic(data: bytes, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def store_result(out: Path, task: dict, res: dict) -> dict:
     """Driver side: write a worker's IPC bytes as the shape's work file; returns ``res`` without them."""
     data = res.pop("ipc", None)
     if data is not None:
-        write_bytes_atomic(data, work_file(out, task["shard"], task["index"], res["ok"]))
+        write_bytes_atomic(work_file(out, task["shard"], task["index"], res["ok"]), data, fsync=False)
     return res
 
 
