@@ -169,13 +169,19 @@ def test_foreign_files_and_other_kinds_are_refused(tmp_path):
 def test_inputs_are_never_the_output(tmp_path):
     ds = tmp_path / "ds"
     ds.mkdir()
-    for out, rel in ((ds, "is"), (tmp_path, "contains"), (ds / "sub", "lies inside")):
+    for out, rel in ((ds, "is"), (ds / "sub", "lies inside")):
         with pytest.raises(UserError, match=f"{rel} the input"):
             folder(out, inputs=[ds]).open(overwrite=True)
+    with pytest.raises(UserError, match="contains the input"):
+        runfolder.check_not_input(tmp_path, [ds])
     (tmp_path / "link").symlink_to(ds)
     with pytest.raises(UserError, match="is the input"):
         runfolder.check_not_input(tmp_path / "link", [ds])
     runfolder.check_not_input(tmp_path / "other", [ds, None])
+    # an input inside the output folder under a name the folder does not write is never touched
+    folder(tmp_path, inputs=[ds]).open().close()
+    with pytest.raises(UserError, match="contains the input"):
+        folder(tmp_path, inputs=[tmp_path / "checkpoints" / "x"]).open()
     (tmp_path / "file").write_text("x")
     with pytest.raises(UserError, match="exists and is not a folder"):
         folder(tmp_path / "file").open()

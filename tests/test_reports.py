@@ -425,8 +425,9 @@ def test_cli_writes_every_format(tmp_path, capsys):
     assert rc == 0
     printed = capsys.readouterr().out
     assert "Reconstruction by category" in printed and "wrote tex:" in printed
-    assert sorted(p.name for p in out.iterdir()) == ["category.csv", "category.tex", "genus.csv", "genus.tex",
-                                                     "report.json", "report.md"]
+    # (the run folder's marker .gem3d-bench.json is hidden; the lock is gone after the run)
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == [
+        "category.csv", "category.tex", "genus.csv", "genus.tex", "report.json", "report.md"]
     md = (out / "report.md").read_text()
     assert "· Ours" in md and "· Base" in md and "F1" not in md
     doc = json.loads((out / "report.json").read_text())

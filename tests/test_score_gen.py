@@ -255,10 +255,11 @@ def test_device_option(fake):
     for k in ("mmd_cd", "cov_cd", "1nna_cd"):
         assert res["categories"]["table"]["metrics"][k] == pytest.approx(base["categories"]["table"]["metrics"][k],
                                                                           rel=1e-9)
-    with pytest.raises(UserError, match="--device: not a torch device: 'gpu0'"):
+    # the one device vocabulary of common.device (auto | cpu | cuda | cuda:I)
+    with pytest.raises(UserError, match=r"--device must be auto \| cpu \| cuda \| cuda:I .*got 'gpu0'"):
         score_generation(cfg(samples, ["table"], device="gpu0")[0], dataset=ds)
     if not torch.cuda.is_available():
-        with pytest.raises(UserError, match="--device cuda: CUDA is not available"):
+        with pytest.raises(UserError, match="--device cuda: no CUDA device is available"):
             score_generation(cfg(samples, ["table"], device="cuda")[0], dataset=ds)
         pytest.skip("no CUDA device here: the cuda path of the pairwise Chamfer matrices was not run")
     c, _ = cfg(samples, ["table"], emd="none", device="cuda")

@@ -3,6 +3,10 @@
     gem3d-bench report ours.parquet 3ds2vs.parquet --names Ours,3DS2VS --by category \\
         --out reports/recon --format md,csv,tex,html
     gem3d-bench report a_thingi.parquet b_thingi.parquet --by genus --bins 0,5,10,20 --out reports/thingi
+
+``--out`` is a run folder of kind ``report`` (:class:`gem3d_bench.common.runfolder.RunFolder`, opened by
+:func:`gem3d_bench.reports.build.make_report`); every file is written atomically, a full disk or a read-only
+folder is one line (exit 2).
 """
 from __future__ import annotations
 
@@ -17,7 +21,9 @@ def register(app: typer.Typer) -> None:
     def report(
         files: List[Path] = typer.Argument(..., help="results files of one kind, one per method: "
                                                      "'score recon' Parquet/CSV or 'score gen' JSON"),
-        out: Path = typer.Option(..., "--out", help="folder for the report files"),
+        out: Path = typer.Option(..., "--out", help="folder for the report files (a report folder: locked while "
+                                                    "written, re-run into it to update; never a dataset's or "
+                                                    "another command's folder)"),
         names: Optional[str] = typer.Option(None, "--names", help="method names, comma separated, in file order "
                                                                  "(default: each file's method)"),
         by: str = typer.Option("category", "--by", help="category, genus, or both: category,genus"),

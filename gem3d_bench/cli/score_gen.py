@@ -1,26 +1,20 @@
 """``gem3d-bench score gen``: MMD / COV / 1-NNA, FID / KID, precision / recall of generated shapes.
 
 Option defaults and checks are :class:`~gem3d_bench.scoring.config.GenConfig`'s (one definition).
+``--out`` is the result JSON (never a folder or an input), checked before scoring and written atomically in
+the toolkit's one JSON format; a full disk or a read-only output is one line (exit 2) and leaves no partial
+or temp file.
 """
 from __future__ import annotations
 
-import json
-import os
-import tempfile
+import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 
+from ..common.device import DEVICE_HELP
 from ..scoring.config import CHAMFER_CHOICES, EMD_CHOICES, EMD_ORDER_CHOICES, NORMALIZE_MODES, GenConfig, default
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def register(score_app: typer.Typer) -> None:
@@ -63,7 +57,7 @@ def register(score_app: typer.Typer) -> None:
             help="refuse PRD on unequal sample and reference counts (the reference code's enforce_balance; "
                  "default: warn and record)"),
         device: Optional[str] = typer.Option(default(D, "device"), "--device",
-                                             help="torch device for the pairwise Chamfer matrices, e.g. cuda "
+                                             help=f"torch device for the pairwise Chamfer matrices: {DEVICE_HELP} "
                                                   "(default: CPU kernels; EMD always runs on the CPU)"),
         executor: str = typer.Option("local", "--executor", help="local | ray: the pairwise CD/EMD matrices "
                                      "as tiles of Ray tasks (same results)"),
@@ -73,7 +67,10 @@ def register(score_app: typer.Typer) -> None:
         out: Optional[Path] = typer.Option(None, "--out", help="write the result JSON here"),
     ) -> None:
         """Score generated shapes of one or more categories against a dataset's references."""
+        from ..common.atomic import dumps_json, write_text_atomic
+        from ..common.machine import machine_errors
         from ..scoring.gen import score_generation
+        from ..scoring.results import check_output_file
 
         cats = [c.strip() for c in category.split(",") if c.strip()]
         cfg = GenConfig(samples=samples, ref=ref, categories=cats, split=split, chamfer=chamfer, emd=emd,
@@ -81,13 +78,16 @@ def register(score_app: typer.Typer) -> None:
                         method=method, seed=seed, dense_points=dense_points, feature_cache=feature_cache,
                         with_1nna=not no_1nna, kid_subset_size=kid_subset_size, kid_strict=kid_strict,
                         prd_enforce_balance=prd_enforce_balance, device=device)
-        # validates cfg (UserError) before any work
+        cfg.validate()  # option mistakes first (UserError), before any work
+        if out is not None:  # an --out that cannot be written fails now, not after scoring
+            check_output_file(out, [samples, ref, feature_cache])
         result = score_generation(cfg, executor=executor, ray_address=ray_address)
-        text = json.dumps(result, indent=2, sort_keys=False)
+        text = dumps_json(result)
         if out is not None:
-            _write_atomic(out, text + "\n")
+            with machine_errors(f"writing the results {out}"):
+                write_text_atomic(out, text)
         if as_json:
-            print(text)
+            sys.stdout.write(text)
         elif out is None:
             for name, c in result["categories"].items():
                 vals = ", ".join(f"{k}={v:.4g}" for k, v in c["metrics"].items())

@@ -1,10 +1,11 @@
 """``gem3d-bench score recon``: CD / F1 / IoU (/ EMD) of reconstructions against a dataset.
 
 Option defaults and checks are :class:`~gem3d_bench.scoring.config.ReconConfig`'s (one definition).
+``--out`` is a results file (never a folder or an input), checked before scoring and written atomically;
+a full disk or a read-only output is one line (exit 2) and leaves no partial or temp file.
 """
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Optional
@@ -93,9 +94,11 @@ def register(score_app: typer.Typer) -> None:
         from rich.console import Console
         from rich.markup import escape as esc
 
+        from ..common.atomic import dumps_json
+        from ..common.machine import machine_errors
         from ..store.reader import open_dataset
         from ..scoring.recon import BASE, score_recon
-        from ..scoring.results import metadata, write_results
+        from ..scoring.results import check_output_file, metadata, sidecars, write_results
 
         cfg = ReconConfig(pred=str(pred), ref=str(ref), points=points, eval_frame=eval_frame, pred_frame=pred_frame,
                           fscore_threshold=threshold, iou_resolution=iou_resolution, emd=emd, seed=seed,
@@ -104,12 +107,15 @@ def register(score_app: typer.Typer) -> None:
         cfg.validate()  # before opening the dataset: option mistakes first
         console = Console(stderr=True) if as_json else Console()
         ds = open_dataset(ref)
+        # an --out that cannot be written fails now, not after scoring every shape
+        check_output_file(out, [pred, ref], also=sidecars(out)[1:])
         with console.status("scoring…"):
             df, summary = score_recon(cfg, ds)
-        written = write_results(df, out, metadata(cfg, summary))
+        with machine_errors(f"writing the results {out}"):
+            written = write_results(df, out, metadata(cfg, summary))
         summary["out"] = str(written)
         names = [c for c in df.columns if c not in ("pred_file", "seconds_total") and c not in BASE]
         _print_table(summary, names, console)
         console.print(f"per-shape results written to [bold]{esc(str(written))}[/bold]")
         if as_json:
-            sys.stdout.write(json.dumps(summary, indent=1, default=str) + "\n")
+            sys.stdout.write(dumps_json(summary))

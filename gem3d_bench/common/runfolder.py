@@ -150,9 +150,15 @@ def _resolved(p) -> Path:
     return Path(os.path.abspath(os.path.expanduser(str(p)))).resolve(strict=False)
 
 
-def check_not_input(out: str | os.PathLike, inputs: Iterable, what: str = "--out") -> None:
-    """UserError when ``out`` is one of ``inputs``, contains one or lies inside one (symlinks resolved)."""
+def check_not_input(out: str | os.PathLike, inputs: Iterable, what: str = "--out",
+                    owned: Iterable[str] | None = None) -> None:
+    """UserError when ``out`` is one of ``inputs``, contains one or lies inside one (symlinks resolved).
+
+    owned : for an output folder, the names it writes: an input inside ``out`` under another name is never
+        touched (``report results/*.parquet --out results``), so it is allowed
+    """
     o = _resolved(out)
+    owned = None if owned is None else set(owned)
     for inp in inputs:
         if inp is None:
             continue
@@ -160,6 +166,8 @@ def check_not_input(out: str | os.PathLike, inputs: Iterable, what: str = "--out
         if o == i:
             rel = "is"
         elif i.is_relative_to(o):
+            if owned is not None and i.relative_to(o).parts[0] not in owned:
+                continue
             rel = "contains"
         elif o.is_relative_to(i):
             rel = "lies inside"
@@ -196,7 +204,7 @@ class RunFolder:
         out = self.path
         if out.is_symlink() and not out.is_dir() or (out.exists() and not out.is_dir()):
             raise UserError(f"--out {out} exists and is not a folder")
-        check_not_input(out, self.inputs)
+        check_not_input(out, self.inputs, owned=self.owned)
         with machine_errors(f"creating the output folder {out}"):
             out.mkdir(parents=True, exist_ok=True)
             self.lock = OutputLock(out, self.log, command=self.command).acquire()

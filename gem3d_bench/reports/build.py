@@ -1,13 +1,37 @@
-"""One call from result files to the report files (used by ``gem3d-bench report`` and the demo)."""
+"""One call from result files to the report files (used by ``gem3d-bench report`` and the demo).
+
+The output folder is a :class:`~gem3d_bench.common.runfolder.RunFolder` of kind ``report``: locked while
+the report is written, refused when it holds another kind of output (a dataset, a training run) or report
+files the toolkit did not write, never one of the inputs. Each file is written atomically
+(:func:`gem3d_bench.common.atomic.atomic_file`), all of them renamed into place together once every one is
+written: a full disk or a read-only folder stops with one line
+(:class:`~gem3d_bench.common.errors.MachineError`) and leaves the previous report as it was, and no temp file.
+Re-running a report into its folder replaces it: report files of the earlier run that this one does not
+write (another ``--format`` or ``--by``) are removed, other files in the folder are kept.
+"""
 from __future__ import annotations
 
+import json
+import os
+from contextlib import ExitStack
 from pathlib import Path
 
+from gem3d_bench.common.atomic import atomic_file, dumps_json
+from gem3d_bench.common.machine import machine_errors
+from gem3d_bench.common.runfolder import RunFolder
 from gem3d_bench.reports import formats
 from gem3d_bench.reports.load import load_many, select_metrics
 from gem3d_bench.reports.tables import DEFAULT_BINS, Table, build_tables
 
 FORMATS = ("md", "csv", "tex", "html", "json")
+TABLE_BYS = ("category", "genus")  # the tables' ``by``: one csv/tex file each
+# every name a report writes into its folder (what a re-run may replace or remove)
+OWNED = ("report.md", "report.json", "report.html", *(f"{b}.{f}" for b in TABLE_BYS for f in ("csv", "tex")))
+
+
+def is_legacy_report(folder: Path) -> bool:
+    """A report folder written before run-folder markers (it has a report.json)."""
+    return (Path(folder) / "report.json").is_file()
 
 
 def parse_list(text: str | None, what: str) -> list[str] | None:
@@ -54,6 +78,7 @@ def make_report(files: list[str | Path], out: str | Path, *, names: list[str] | 
 
         load_published(published)  # an unknown source fails before anything is read or written
     by = list(dict.fromkeys(by))
+    dataset_path = dataset  # an input: never the output folder
     if dataset is not None and "html" in formats_ and gallery > 0:
         from gem3d_bench.reports.html import open_gallery_dataset
 
@@ -71,33 +96,56 @@ def make_report(files: list[str | Path], out: str | Path, *, names: list[str] | 
         for t in tables:
             t.title = f"{title}: {t.title}"
     out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out}: exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    written: dict[str, Path] = {}
     inputs = [{"path": str(r.path), "method": r.method, "kind": r.kind, "meta": r.meta} for r in results]
     if published is not None:
         inputs.append({"published": published})
+    read = [*files, *([dataset_path] if isinstance(dataset_path, (str, os.PathLike)) else [])]
+    folder = RunFolder(out, "report", command="report", owned=OWNED, inputs=read, legacy=is_legacy_report).open()
+    try:
+        texts = _render(tables, results, inputs, formats_, layout, dataset, gallery, genus_column)
+        folder.verify()  # the lock is still ours: no other report writes here
+        written: dict[str, Path] = {}
+        with machine_errors(f"writing the report into {out}"), ExitStack() as stack:
+            # every file to a temp first, renamed together at the end: a failed write leaves the previous
+            # report as it was (and no temp file), never a mix of this run's files and the last one's
+            for name, (fmt, doc) in texts.items():
+                p = out / name
+                tmp = stack.enter_context(atomic_file(p))
+                with machine_errors(f"writing the report file {p}"):
+                    _write_synced(tmp, dumps_json(doc) if name.endswith(".json") else doc)
+                written.setdefault(fmt, p)  # csv/tex: the first table's file
+        if texts:  # (no format asked: the tables were only printed, the folder is left as it was)
+            with machine_errors(f"removing report files of an earlier run from {out}"):
+                # an earlier report here may have had other formats or tables: they would not match these inputs
+                folder.clear([n for n in OWNED if n not in texts])
+    finally:
+        folder.close()
+    return tables, written
+
+
+def _write_synced(path: Path, text: str) -> None:
+    with open(path, "wb") as f:
+        f.write(text.encode("utf-8"))
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _render(tables, results, inputs, formats_, layout, dataset, gallery, genus_column) -> dict[str, tuple]:
+    """``{file name: (format, text or JSON document)}`` of every requested format, in writing order."""
+    texts: dict[str, tuple] = {}
     if "md" in formats_:
-        p = out / "report.md"
-        p.write_text("\n".join(formats.to_markdown(t, layout) for t in tables))
-        written["md"] = p
+        texts["report.md"] = ("md", "\n".join(formats.to_markdown(t, layout) for t in tables))
     for fmt, fn in (("csv", formats.to_csv), ("tex", lambda t: formats.to_latex(t, layout))):
         if fmt in formats_:
-            for i, t in enumerate(tables):
-                p = out / f"{t.by}.{fmt}"
-                p.write_text(fn(t))
-                if i == 0:
-                    written[fmt] = p
+            for t in tables:
+                assert t.by in TABLE_BYS, t.by  # OWNED lists every file a report may write
+                texts[f"{t.by}.{fmt}"] = (fmt, fn(t))
     if "json" in formats_:
-        p = out / "report.json"
-        p.write_text(formats.to_json(tables, inputs))
-        written["json"] = p
+        # to_json checks the document is strict JSON (no NaN); the file is written in the one JSON format
+        texts["report.json"] = ("json", json.loads(formats.to_json(tables, inputs)))
     if "html" in formats_:
         from gem3d_bench.reports.html import to_html
 
-        p = out / "report.html"
-        p.write_text(to_html(tables, results, dataset=dataset, gallery=gallery, layout=layout,
-                             genus_column=genus_column))
-        written["html"] = p
-    return tables, written
+        texts["report.html"] = ("html", to_html(tables, results, dataset=dataset, gallery=gallery, layout=layout,
+                                                genus_column=genus_column))
+    return texts

@@ -6,6 +6,15 @@
 
 The kind is detected from the file's own metadata, never from its name. Every problem with a
 file is one ``ValueError`` line that names the file and the problem.
+
+Schema versions (``schema_version``; a file without one is version 1). A version this module does not
+know — written by a newer gem3d-bench — is refused with a :class:`~gem3d_bench.common.errors.UserError`
+naming the file, its version and the versions read here, instead of being misread silently:
+
+* recon (:data:`RECON_VERSIONS`), in ``gem3d_bench.meta`` of the Parquet file or in the CSV's
+  ``<file>.meta.json``: 1 — one row per reference shape, the columns of CONTRACTS.md.
+* gen (:data:`GEN_VERSIONS`), the JSON's top-level key: 1 — the first layout; 2 — timing keys named
+  ``seconds_<what>``, ``normalize`` spelled ``unit_cube`` / ``unit_sphere`` (the metrics read here are the same).
 """
 from __future__ import annotations
 
@@ -16,12 +25,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from gem3d_bench.common.errors import UserError
 from gem3d_bench.metrics import registry
 
 RECON_KIND = "recon_results"
 GEN_KIND = "gen_results"
 KIND_KEY = b"gem3d_bench.kind"
 META_KEY = b"gem3d_bench.meta"
+# the schema versions read here (module docstring); scoring writes the newest of each
+RECON_VERSIONS = (1,)
+GEN_VERSIONS = (1, 2)
 
 # Non-metric columns of a recon results file (CONTRACTS.md); everything else is a metric candidate.
 BASE_COLUMNS = ("shape_id", "dataset", "category", "synset", "split", "genus", "source_genus", "status", "reason")
@@ -88,6 +101,20 @@ def load_results(path: str | Path, name: str | None = None) -> Results:
     raise ValueError(f"{p}: unknown results file type {suffix!r} (expected .parquet, .csv or .json)")
 
 
+def check_schema_version(p: Path, doc: dict, known: tuple[int, ...], what: str) -> int:
+    """The ``schema_version`` of ``doc`` (1 when absent); a UserError naming ``p`` when it is not one of
+    ``known``."""
+    v = doc.get("schema_version", 1) if isinstance(doc, dict) else 1
+    if v in known and not isinstance(v, bool):
+        return int(v)
+    newest = max(known)
+    read = ", ".join(map(str, known))
+    if isinstance(v, int) and not isinstance(v, bool) and v > newest:
+        raise UserError(f"{p}: {what} schema_version {v} is newer than this gem3d-bench reads ({read}); "
+                        "upgrade gem3d-bench to report it")
+    raise UserError(f"{p}: {what} schema_version {v!r} is not one this gem3d-bench reads ({read})")
+
+
 def _load_parquet(p: Path, name: str | None) -> ReconResults:
     import pyarrow.parquet as pq
 
@@ -107,10 +134,18 @@ def _load_parquet(p: Path, name: str | None) -> ReconResults:
             meta = json.loads(kv[META_KEY].decode())
         except json.JSONDecodeError:
             raise ValueError(f"{p}: metadata 'gem3d_bench.meta' is not valid JSON") from None
+    check_schema_version(p, meta, RECON_VERSIONS, "recon results")
     return _recon_from_frame(p, table.to_pandas(), meta, name)
 
 
 def _load_csv(p: Path, name: str | None) -> ReconResults:
+    side = p.with_name(p.name + ".meta.json")  # score recon's metadata of a CSV (absent: a hand-made CSV)
+    if side.is_file():
+        try:
+            side_meta = json.loads(side.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ValueError(f"{side}: metadata of {p.name} is not valid JSON ({_first_line(e)})") from None
+        check_schema_version(side, side_meta, RECON_VERSIONS, "recon results")
     try:
         df = pd.read_csv(p, dtype={"shape_id": str, "category": str, "synset": str, "split": str,
                                    "status": str, "reason": str, "dataset": str})
@@ -170,6 +205,7 @@ def _load_json(p: Path, name: str | None) -> GenResults:
         got = repr(kind) if kind else "no 'kind' key"
         raise ValueError(f"{p}: not a gen results file (kind {got}, expected {GEN_KIND!r}; "
                          f"write it with 'gem3d-bench score gen')")
+    check_schema_version(p, doc, GEN_VERSIONS, "gen results")
     cats = doc.get("categories")
     if not isinstance(cats, dict) or not cats:
         raise ValueError(f"{p}: gen results have no 'categories' (expected a non-empty object)")

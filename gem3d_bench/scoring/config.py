@@ -36,17 +36,17 @@ def _choice(value, option: str, choices) -> None:
         raise UserError(f"{option} must be one of {', '.join(choices)}, got {value!r}")
 
 
-def _device(value) -> None:
-    if value is None or value == "cpu":
-        return
-    import torch
+def _device(value) -> str | None:
+    """The device of ``--device`` in the one vocabulary of :mod:`gem3d_bench.common.device`, resolved
+    (``auto`` → ``cuda`` or ``cpu``); None stays None (the CPU kernels, not torch on the CPU)."""
+    if value is None:
+        return None
+    from ..common.device import check_device, pick_device
 
-    try:
-        dev = torch.device(value)
-    except (RuntimeError, TypeError) as e:
-        raise UserError(f"--device: not a torch device: {value!r} ({e})") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"--device {value}: CUDA is not available in this environment (torch {torch.__version__})")
+    text = check_device(value)  # vocabulary first, without importing torch
+    if text == "cpu":
+        return text
+    return str(pick_device(text))  # imports torch: a CUDA request without CUDA is a UserError here
 
 
 @dataclass
@@ -129,7 +129,7 @@ class GenConfig:
     kid_subset_size: int = 1000
     kid_strict: bool = False  # refuse (like torch-fidelity) when a set is smaller than kid_subset_size
     prd_enforce_balance: bool = False  # refuse (like the PRD reference) samples and references of unequal count
-    device: str | None = None  # torch device for the pairwise Chamfer matrices; None = CPU kernels
+    device: str | None = None  # auto | cpu | cuda | cuda:I for the pairwise Chamfer matrices; None = CPU kernels
     log: object = field(default=None, repr=False)
 
     def validate(self) -> None:
@@ -152,7 +152,7 @@ class GenConfig:
         if isinstance(self.kid_subset_size, bool) or not isinstance(self.kid_subset_size, int) \
                 or self.kid_subset_size < 2:
             raise UserError(f"--kid-subset-size must be an integer >= 2, got {self.kid_subset_size!r}")
-        _device(self.device)
+        self.device = _device(self.device)
 
     def as_dict(self) -> dict:
         """The settings as JSON-able values (paths as strings, without the log callback)."""

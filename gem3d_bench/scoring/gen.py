@@ -11,8 +11,9 @@ Frames: ``normalize="unit_cube"`` (default) puts every cloud of both sides into 
 datasets in [-0.5, 0.5]³ are compared in one frame; ``unit_sphere`` centres at the centroid with max
 radius 1; ``none`` keeps both as they are (the samples must already be in the dataset's frame).
 
-``device`` (a torch device such as ``cuda``) moves the pairwise Chamfer matrices there (float64 brute
-force); EMD always runs on the CPU kernels. Settings: :class:`~gem3d_bench.scoring.config.GenConfig`.
+``device`` (``auto | cpu | cuda | cuda:I``, :mod:`gem3d_bench.common.device`) moves the pairwise Chamfer
+matrices there (float64 brute force; None, the default, keeps the CPU kernels); EMD always runs on the CPU
+kernels. Settings: :class:`~gem3d_bench.scoring.config.GenConfig`.
 
 Result: the ``gen_results`` JSON of docs/CONTRACTS.md (``schema_version`` :data:`GEN_SCHEMA_VERSION`).
 """

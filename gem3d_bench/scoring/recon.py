@@ -19,6 +19,10 @@ otherwise IoU is NaN with the reason in the ``reason`` column, as the paper does
 (optional) runs on farthest-point samples of 2048 points of each side. Every number comes from the
 metrics package (:mod:`gem3d_bench.scoring.recon_metrics`).
 
+Memory: the references' metadata is read at once (for matching), their meshes one shape at a time through
+the dataset's ``iter_shapes``, so peak memory does not grow with the number of references. Results do not
+depend on it: every shape's samples come from its own seeded generator.
+
 Failure policy
 --------------
 A shape without a prediction (``missing``), with a prediction that cannot be read or holds non-finite
@@ -47,17 +51,40 @@ from .surfaces import ReferenceUnusable, dataset_half_extent, prediction_to_eval
 
 BASE = ["shape_id", "dataset", "category", "synset", "split", "genus", "source_genus", "status", "reason"]
 STATUSES = ("ok", "missing", "unreadable", "empty", "ref_unreadable")
+_MESH_COLUMNS = ["mesh_vertices", "mesh_faces"]
 _REF_COLUMNS = ["shape_id", "dataset", "category", "synset", "split", "genus", "source_genus", "source_path",
-                "center", "scale", "mesh_vertices", "mesh_faces"]
+                "center", "scale"]  # everything of a reference but its mesh: small, held for all references
 
 
 def _ref_rows(dataset, cfg: ReconConfig) -> pd.DataFrame:
+    """The selected references without their meshes (matching and coverage need only these)."""
     have = [c for c in _REF_COLUMNS if c in dataset.columns]
     df = dataset.shapes(columns=have, categories=cfg.categories, splits=cfg.splits)
     for c in _REF_COLUMNS:
         if c not in df.columns:
             df[c] = None
     return df
+
+
+def _iter_references(dataset, refs: pd.DataFrame, cfg: ReconConfig):
+    """Yield the rows of ``refs`` in order, each with its ``mesh_vertices``/``mesh_faces`` (None when the
+    dataset has none), read one shape at a time: a reference mesh is alive only while it is scored, so
+    memory does not grow with the number of references (200k-face ShapeNet meshes are ~20 MB each)."""
+    mesh_cols = [c for c in _MESH_COLUMNS if c in dataset.columns]
+    records = refs.to_dict("records")
+    if not mesh_cols:
+        for r in records:
+            yield {**r, "mesh_vertices": None, "mesh_faces": None}
+        return
+    cols = ["shape_id", *mesh_cols]
+    if hasattr(dataset, "iter_shapes"):
+        meshes = dataset.iter_shapes(columns=cols, categories=cfg.categories, splits=cfg.splits, batch_size=1)
+    else:  # a dataset-like object without streaming holds its meshes in memory anyway
+        meshes = iter(dataset.shapes(columns=cols, categories=cfg.categories, splits=cfg.splits).to_dict("records"))
+    for r, m in zip(records, meshes, strict=True):  # both read the shards in order with the same filters
+        assert str(m["shape_id"]) == str(r["shape_id"]), (m["shape_id"], r["shape_id"])
+        # a new dict: ``records`` must not keep the meshes alive after their shape is scored
+        yield {**r, "mesh_vertices": m.get("mesh_vertices"), "mesh_faces": m.get("mesh_faces")}
 
 
 def _int_or(v, default: int) -> int:
@@ -101,7 +128,7 @@ def score_recon(cfg: ReconConfig, dataset=None, log=None) -> tuple[pd.DataFrame,
     names = metric_names(cfg)
     rows = []
     t_all = time.monotonic()
-    for r in refs.to_dict("records"):
+    for r in _iter_references(dataset, refs, cfg):
         t0 = time.monotonic()
         sid = str(r["shape_id"])
         row = {"shape_id": sid, "dataset": r.get("dataset"), "category": r.get("category"),
@@ -124,6 +151,7 @@ def score_recon(cfg: ReconConfig, dataset=None, log=None) -> tuple[pd.DataFrame,
         row["seconds_total"] = time.monotonic() - t0
         rows.append(row)
         log(f"{sid}: {row['status']}" + (f" ({row['reason']})" if row["status"] != "ok" else ""))
+        del r  # drop this reference's mesh before the next one is read
     df = pd.DataFrame(rows, columns=BASE + list(names.values()) + ["pred_file", "seconds_total"])
     summary = summarize(df, list(names.values()), cfg, match, len(files), time.monotonic() - t_all)
     return df, summary

@@ -3,10 +3,17 @@
 The metadata (``gem3d_bench.meta``) records the protocol: method, paths, frames, Chamfer/F-score/EMD
 conventions, thresholds, IoU grid, points, seed, the failure policy, status counts and versions, and
 ``naming_note`` / ``columns``: what ``precision`` and ``recall`` mean (3DShape2VecSet swaps the names).
+
+``schema_version`` (:data:`RECON_SCHEMA_VERSION`) is the version of this layout; files written before it was
+recorded are version 1 (``reports.load`` reads the versions it knows and refuses newer ones).
+
+Both files are written atomically (:mod:`gem3d_bench.common.atomic`): a reader, or a run stopped by a full
+disk, sees the previous file or the new one, never half of one, and no temp file stays behind.
 """
 from __future__ import annotations
 
-import json
+import os
+import secrets
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -14,9 +21,46 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from ..common.atomic import atomic_file, dumps_json
+from ..common.errors import UserError
+from ..common.machine import machine_errors
+from ..common.runfolder import check_not_input
 from .config import EMD_POINTS, ReconConfig
 
 RESULTS_KIND = "recon_results"
+RECON_SCHEMA_VERSION = 1  # 1: the layout of docs/CONTRACTS.md (files without the key are version 1 too)
+
+
+def sidecars(out: str | Path) -> list[Path]:
+    """The files :func:`write_results` writes for ``out`` (a CSV has its ``.meta.json``)."""
+    out = Path(out)
+    return [out, out.with_name(out.name + ".meta.json")] if out.suffix.lower() == ".csv" else [out]
+
+
+def check_output_file(out: str | Path, inputs, *, also=(), what: str = "--out") -> Path:
+    """Check a results file can be written at ``out`` before any scoring (hours, for a large split).
+
+    A UserError (one line) when ``out`` (or one of ``also``) is an existing folder, or is, contains or lies
+    inside one of ``inputs``; a MachineError when its folder (or, while that does not exist yet, the nearest
+    existing folder above it) cannot be written (read-only, no permission). Leaves nothing behind.
+    """
+    out = Path(out)
+    for p in (out, *also):
+        if p.is_dir():
+            raise UserError(f"{what} {p} is an existing folder, not a results file: give a file path "
+                            f"such as {p / 'results.parquet'}")
+    check_not_input(out, inputs, what)
+    parent = out.parent
+    while not parent.exists() and parent != parent.parent:  # folders the writer will create: not yet
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UserError(f"{what} {out}: {parent} exists and is not a folder")
+    with machine_errors(f"preparing {what} {out}"):
+        # an empty probe file, named like the atomic writer's temp files (cleared the same way)
+        probe = parent / f".{out.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644))
+        probe.unlink()
+    return out
 
 
 def metadata(cfg: ReconConfig, summary: dict) -> dict[str, Any]:
@@ -33,6 +77,7 @@ def metadata(cfg: ReconConfig, summary: dict) -> dict[str, Any]:
     half = cfg.eval_half_extent
     emd = None if cfg.emd == "none" else f"{cfg.emd}, FPS-{EMD_POINTS}, mean per point"
     return {
+        "schema_version": RECON_SCHEMA_VERSION,
         "method": summary["method"], "pred": str(cfg.pred), "ref": str(cfg.ref),
         "eval_frame": cfg.eval_frame, "eval_half_extent": half, "pred_frame": cfg.pred_frame,
         "conventions": {"chamfer_3ds2vs": "mean min|x-y| + mean min|y-x| (unsquared, summed)",
@@ -56,23 +101,37 @@ def metadata(cfg: ReconConfig, summary: dict) -> dict[str, Any]:
     }
 
 
+def _write_synced(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
 def write_results(df: pd.DataFrame, out: str | Path, meta: dict) -> Path:
-    """Write the per-shape frame; ``.csv`` writes CSV plus ``<out>.meta.json``, anything else Parquet."""
+    """Write the per-shape frame; ``.csv`` writes CSV plus ``<out>.meta.json``, anything else Parquet.
+
+    Every file is written atomically; OSErrors (disk full, read-only, ``ulimit -f``) propagate naming the
+    file, for the caller's :func:`~gem3d_bench.common.machine.machine_errors`.
+    """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix.lower() == ".csv":
-        df.to_csv(out, index=False)
-        out.with_suffix(out.suffix + ".meta.json").write_text(json.dumps(meta, indent=1, default=str))
+        # both written to temp files before either is renamed: a failed write leaves the previous pair
+        # (or nothing), never a CSV without its metadata
+        with atomic_file(sidecars(out)[1]) as tmp_meta, atomic_file(out) as tmp_csv:
+            _write_synced(tmp_csv, df.to_csv(index=False).encode("utf-8"))
+            _write_synced(tmp_meta, dumps_json(meta).encode("utf-8"))
         return out
     table = pa.Table.from_pandas(df, preserve_index=False)
     md = dict(table.schema.metadata or {})
     md[b"gem3d_bench.kind"] = RESULTS_KIND.encode()
-    md[b"gem3d_bench.meta"] = json.dumps(meta, default=str).encode()
+    md[b"gem3d_bench.meta"] = dumps_json(meta).encode()
     table = table.replace_schema_metadata(md)
-    tmp = out.with_name(out.name + ".tmp")  # readers never see a half-written file
-    pq.write_table(table, tmp)
-    tmp.replace(out)
+    buf = pa.BufferOutputStream()  # one row per shape: small; written and fsync'ed like every other file
+    pq.write_table(table, buf)
+    with atomic_file(out) as tmp:
+        _write_synced(tmp, buf.getvalue().to_pybytes())
     return out

@@ -2,19 +2,23 @@
 
 Key = SHA-256 of (extractor name, version, parameter hash, cloud array shape and
 little-endian float32 bytes). A hit needs the exact same clouds and extractor; any
-change of either misses. Files are written to a temporary name in the same folder
-and renamed into place (``os.replace`` is atomic), so a crash or a concurrent
-writer never leaves a half-written entry.
+change of either misses. Entries are written by the toolkit's one atomic writer
+(:func:`gem3d_bench.common.atomic.write_bytes_atomic`: a temporary name in the same folder,
+renamed into place, removed on any error), so a crash, a full disk or a concurrent
+writer never leaves a half-written entry; a full disk or an unwritable cache folder is a
+one-line :class:`~gem3d_bench.common.errors.MachineError` naming the entry.
 """
 from __future__ import annotations
 
 import hashlib
+import io
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from ...common.atomic import write_bytes_atomic
+from ...common.machine import machine_errors
 from . import FeatureExtractor, validate_clouds
 
 
@@ -32,20 +36,6 @@ def cache_key(extractor: FeatureExtractor, clouds) -> str:
     h.update(f"{extractor.name}\0{extractor.version}\0{extractor.params_hash}\0".encode())
     h.update(clouds_hash(clouds).encode())
     return h.hexdigest()[:32]
-
-
-def _atomic_save(path: Path, arr: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.save(f, arr, allow_pickle=False)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 class FeatureCache:
@@ -77,5 +67,13 @@ class FeatureCache:
             return got
         self.misses += 1
         feats = extractor.extract(clouds)
-        _atomic_save(self.path_for(key), feats)
+        self.put(key, feats)
         return feats
+
+    def put(self, key: str, feats: np.ndarray) -> Path:
+        """Store one entry atomically; returns its path."""
+        buf = io.BytesIO()
+        np.save(buf, feats, allow_pickle=False)
+        p = self.path_for(key)
+        with machine_errors(f"writing the feature cache entry {p}"):
+            return write_bytes_atomic(p, buf.getvalue())
