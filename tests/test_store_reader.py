@@ -67,3 +67,19 @@ def test_newer_schema_and_bad_paths_are_user_errors(tmp_path):
         open_dataset(tmp_path / "nope")
     with pytest.raises(UserError, match=r"not a gem3d-bench dataset \(no manifest.json\)"):
         open_dataset(tmp_path)
+
+
+def test_filters_that_empty_a_batch_give_no_phantom_rows(tmp_path):
+    # a row group the filters empty once decoded as one row with shape_id NaN (score recon then
+    # paired it with the wrong reference)
+    import pyarrow as pa
+
+    from gem3d_bench.store.reader import table_to_frame
+    from gem3d_bench.store.schema import Column, arrow_schema
+
+    schema = arrow_schema([Column("shape_id", "string"), Column("points", "float32", (4, 3)),
+                           Column("mesh_vertices", "float32", (-1, 3))])
+    empty = schema.empty_table()
+    df = table_to_frame(empty)
+    assert len(df) == 0 and list(df.columns) == ["shape_id", "points", "mesh_vertices"]
+    assert isinstance(empty, pa.Table)

@@ -167,6 +167,8 @@ class Dataset:
                         m = pc.is_in(t.column(col), value_set=pa.array(vals))
                         mask = m if mask is None else pc.and_(mask, m)
                     t = t.filter(mask).drop(extra)
+                if t.num_rows == 0:  # a batch the filters emptied: no rows (an empty array column decodes oddly)
+                    continue
                 df = table_to_frame(t)
                 yield from df.to_dict("records")
 
@@ -197,6 +199,9 @@ def table_to_frame(t: pa.Table) -> pd.DataFrame:
         field = t.schema.field(name)
         col = t.column(name)
         if field.metadata and b"gem3d.shape" in field.metadata:
+            if t.num_rows == 0:  # nothing to decode (the decoder would give one empty array)
+                data[name] = pd.Series([], dtype=object)
+                continue
             dec = decode_array_column(col, field)
             data[name] = pd.Series(list(dec) if isinstance(dec, np.ndarray) else dec, dtype=object)
         else:
