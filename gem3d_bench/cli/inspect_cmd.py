@@ -41,6 +41,7 @@ def dataset_report(path: str) -> dict:
     scalar += [c for c in ds.columns if c.startswith("seconds_")]
     df = ds.shapes(columns=scalar) if len(ds) else None
     fails = ds.failures()
+    listing = ds.manifest.get("listing", {})
     rep = {
         "path": str(ds.path), "status": ds.manifest.get("status"), "config_hash": ds.manifest["config_hash"],
         "schema_version": ds.manifest["schema_version"], "toolkit_version": ds.manifest["toolkit_version"],
@@ -49,7 +50,13 @@ def dataset_report(path: str) -> dict:
         "stages": list(ds.config["stages"]), "config": ds.config,
         "columns": _columns(ds), "seconds_by_stage": {},
         "by_category_split": {}, "by_genus": {}, "failures_by_stage": {},
-        "missing_from_disk": ds.manifest.get("listing", {}).get("missing_from_disk", {}),
+        "missing_from_disk": listing.get("missing_from_disk", {}),
+        # what the listing left out or decided (absent from datasets written before they were counted)
+        "unreadable_folders": listing.get("unreadable_folders", []),
+        "broken_links": listing.get("broken_links", []),
+        "split_overlaps": listing.get("split_overlaps", {}),
+        "split_overlap_models": int(listing.get("split_overlap_models", 0)),
+        "split_overlap_examples": listing.get("split_overlap_examples", []),
     }
     if df is not None and len(df):
         g = df.fillna({"split": "(none)"}).groupby(["category", "split"], dropna=False).size()
@@ -131,5 +138,16 @@ def register(app: typer.Typer) -> None:
             from .preprocess import missing_from_disk_line
 
             con.print(esc(missing_from_disk_line(rep["missing_from_disk"], verbose)), soft_wrap=True)
+        for key, what in (("unreadable_folders", "unreadable folder(s)"), ("broken_links", "broken symlink(s)")):
+            if rep[key]:
+                shown = rep[key] if verbose else rep[key][:3]
+                con.print(esc(f"{len(rep[key])} {what} not listed: "
+                              + "; ".join(f"{p} ({why})" for p, why in shown)
+                              + ("" if verbose or len(rep[key]) <= 3 else "; …")), soft_wrap=True)
+        if rep["split_overlap_models"]:
+            from ..datasets.shapenet import split_overlap_line
+
+            con.print(esc(split_overlap_line(rep["split_overlap_models"], rep["split_overlaps"],
+                                             rep["split_overlap_examples"])), soft_wrap=True)
         if show_config:
             con.print_json(json.dumps(rep["config"]))

@@ -18,7 +18,7 @@ def _split_list(s: str | None) -> list[str] | None:
 def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, split=None, metadata=None,
                      category=None, stages=None, config_file=None, sets=(), seed=None, shard_size=None,
                      workers=None, timeout=None, max_memory_mb=None, executor=None, ray_address=None,
-                     ship_inputs=None) -> dict:
+                     ship_inputs=None, strict_splits=None) -> dict:
     from ..pipelines.config import set_by_path
 
     raw: dict = {}
@@ -37,8 +37,8 @@ def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, s
     ds.update({"kind": dataset, "root": str(Path(root).resolve())})
     for k, v in [("splits", str(Path(splits).resolve()) if splits else None), ("categories", _split_list(categories)),
                  ("split", _split_list(split)), ("metadata", str(Path(metadata).resolve()) if metadata else None),
-                 ("category", category)]:
-        if v is not None:
+                 ("category", category), ("strict_splits", strict_splits or None)]:
+        if v is not None:  # (an unset flag keeps what the config file says)
             ds[k] = v
     if stages:
         raw["stages"] = {name: raw.get("stages", {}).get(name, {}) if isinstance(raw.get("stages"), dict) else {}
@@ -78,6 +78,29 @@ def missing_from_disk_line(missing: dict[str, int], verbose: bool) -> str:
     return f"split entries with no model on disk: {total} (not fatal; --verbose shows them per split)"
 
 
+def _list(cfg, strict: bool):
+    from ..datasets import list_dataset
+
+    ds = cfg.dataset
+    return list_dataset(ds.kind, ds.root, splits=ds.splits, categories=list(ds.categories or []) or None,
+                        split=list(ds.split or []) or None, metadata=ds.metadata, category=ds.category,
+                        strict_splits=strict)
+
+
+def _listing_warnings(listing, console) -> None:
+    """Dry run: what the listing left out or had to decide (a real run prints these in its summary)."""
+    from rich.markup import escape
+
+    from ..datasets.shapenet import split_overlap_line
+
+    if listing.broken_links:
+        console.print(f"[yellow]warning[/yellow]: {len(listing.broken_links)} broken symlink(s), not listed, e.g. "
+                      + escape("; ".join(f"{p} ({why})" for p, why in listing.broken_links[:3])), soft_wrap=True)
+    if listing.split_overlap_models:
+        console.print("[yellow]warning[/yellow]: " + escape(split_overlap_line(
+            listing.split_overlap_models, listing.split_overlaps, listing.split_overlap_examples)), soft_wrap=True)
+
+
 def print_summary(summary, console, manifest, verbose: bool = False) -> None:
     from rich.markup import escape
     from rich.table import Table
@@ -91,6 +114,12 @@ def print_summary(summary, console, manifest, verbose: bool = False) -> None:
     t.add_row("already done (resumed)", str(summary.skipped))
     if summary.retried:
         t.add_row("retried failures (--retry-failed)", str(summary.retried))
+    if summary.unreadable_folders:
+        t.add_row("unreadable folders (not listed)", str(len(summary.unreadable_folders)))
+    if summary.broken_links:
+        t.add_row("broken symlinks (not listed)", str(len(summary.broken_links)))
+    if summary.split_overlap_models:
+        t.add_row("models in two splits (kept in the held-out one)", str(summary.split_overlap_models))
     t.add_row("in dataset: shapes / failures",
               f"{manifest['counts'].get('shapes', 0)} / {manifest['counts'].get('failures', 0)}")
     t.add_row("workers", str(summary.workers))
@@ -119,6 +148,16 @@ def print_summary(summary, console, manifest, verbose: bool = False) -> None:
                       f"{escape(path)} ({escape(why)})")
     if summary.unreadable_folders:
         console.print(f"[yellow]warning[/yellow]: {len(summary.unreadable_folders)} unreadable folder(s) in total")
+    for path, why in summary.broken_links[:10]:
+        console.print(f"[yellow]warning[/yellow]: symlink leads nowhere, not listed: {escape(path)} ({escape(why)})")
+    if summary.broken_links:
+        console.print(f"[yellow]warning[/yellow]: {len(summary.broken_links)} broken symlink(s) in total")
+    if summary.split_overlap_models:
+        from ..datasets.shapenet import split_overlap_line
+
+        console.print("[yellow]warning[/yellow]: " + escape(split_overlap_line(
+            summary.split_overlap_models, summary.split_overlaps, summary.split_overlap_examples)) +
+            " (--strict-splits refuses such lists)", soft_wrap=True)
     for name in summary.rebuilt_shards:
         console.print(f"rebuilt shard {escape(name)} (it could not be read)")
 
@@ -157,6 +196,10 @@ def register(app: typer.Typer) -> None:
         json_out: bool = typer.Option(False, "--json", help="machine-readable summary on stdout"),
         verbose: bool = typer.Option(False, "--verbose", help="also list split entries with no model on disk "
                                      "per split"),
+        strict_splits: bool = typer.Option(False, "--strict-splits",
+                                           help="ShapeNet: refuse split lists that name a model in two splits "
+                                                "(default: count them and keep each in the most held-out "
+                                                "split, test > val > train)"),
     ):
         """Preprocess a dataset into sharded Parquet (resumable: re-run the same command to finish)."""
         from rich.console import Console
@@ -170,19 +213,18 @@ def register(app: typer.Typer) -> None:
                                metadata=metadata, category=category, stages=stages, config_file=config,
                                sets=set_, seed=seed, shard_size=shard_size, workers=workers, timeout=timeout,
                                max_memory_mb=max_memory_mb, executor=executor, ray_address=ray_address,
-                               ship_inputs=ship_inputs)
+                               ship_inputs=ship_inputs, strict_splits=strict_splits)
         cfg = resolve_config(raw)
         err.print("[bold]resolved config[/bold] (hash " + cfg.hash() + ")")
         err.print_json(json.dumps(cfg.to_dict()))
         if dry_run:
-            from ..datasets import list_dataset
-
-            ds = cfg.dataset
-            listing = list_dataset(ds.kind, ds.root, splits=ds.splits, categories=list(ds.categories or []) or None,
-                                   split=list(ds.split or []) or None, metadata=ds.metadata, category=ds.category)
+            listing = _list(cfg, cfg.dataset.strict_splits)
+            _listing_warnings(listing, err)
             print(json.dumps({"config": cfg.to_dict(), "config_hash": cfg.hash(), "shapes": len(listing.sources)})
                   if json_out else f"{len(listing.sources)} shapes would be processed")
             return
+        if cfg.dataset.strict_splits:
+            _list(cfg, True)  # refuse before --out is created (the runner lists again; only with the flag)
         summary = run_preprocess(cfg, out, overwrite=overwrite, retry_failed=retry_failed)
         manifest = read_manifest(Path(out))
         print_summary(summary, err, manifest, verbose)

@@ -36,6 +36,21 @@ class DatasetConfig:
     split: tuple[str, ...] | None = None  # shapenet: keep only these splits
     metadata: str | None = None  # thingi10k: metadata folder; folder: metadata.csv
     category: str | None = None  # folder: one category for all shapes
+    # shapenet: refuse split lists that name a model in two splits. It only refuses or does nothing, never
+    # changes the output, so it is kept out of the hashed (and saved) config: existing datasets keep their
+    # hash and a resume may add or drop the flag
+    strict_splits: bool = False
+
+    UNHASHED = ("strict_splits",)
+
+    def to_dict(self, *, hashed: bool = False) -> dict:
+        """Plain dict; ``hashed`` leaves out the checks that do not change results, the printed form
+        leaves them out only at their default (so old configs print as before)."""
+        d = _plain(dataclasses.asdict(self))
+        for k in self.UNHASHED:
+            if hashed or d[k] == getattr(DatasetConfig, k):
+                d.pop(k)
+        return d
 
 
 @dataclass(frozen=True)
@@ -61,7 +76,7 @@ class RunConfig:
 
     def to_dict(self, *, runner: bool = True) -> dict:
         d = {
-            "dataset": _plain(dataclasses.asdict(self.dataset)),
+            "dataset": self.dataset.to_dict(hashed=not runner),
             "seed": self.seed,
             "shard_size": self.shard_size,
             "stages": {k: _plain(dataclasses.asdict(v)) for k, v in self.stages.items()},
@@ -106,6 +121,10 @@ def resolve_config(raw: dict) -> RunConfig:
     ds = _coerce(DatasetConfig, raw["dataset"], "dataset")
     if ds.kind not in ("shapenet", "thingi10k", "folder"):
         raise ConfigError(f"dataset.kind: expected shapenet, thingi10k or folder, got {ds.kind!r}")
+    if ds.strict_splits and (ds.kind != "shapenet" or not ds.splits):
+        raise ConfigError("dataset.strict_splits (--strict-splits) checks ShapeNet split lists: it needs "
+                          + (f"dataset.kind shapenet, not {ds.kind!r}" if ds.kind != "shapenet" else
+                             "dataset.splits (--splits)"))
     runner = _coerce(RunnerConfig, raw.get("runner", {}), "runner")
     stages_raw = raw.get("stages")
     if stages_raw is None:

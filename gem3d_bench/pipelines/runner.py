@@ -62,6 +62,10 @@ class RunSummary:
     nodes: dict[str, int] = field(default_factory=dict)  # ray: shapes finished per cluster node id
     missing_from_disk: dict[str, int] = field(default_factory=dict)
     unreadable_folders: list[list[str]] = field(default_factory=list)  # [path, reason] the listing could not read
+    broken_links: list[list[str]] = field(default_factory=list)  # [path, reason] symlinks that lead nowhere
+    split_overlaps: dict[str, int] = field(default_factory=dict)  # shapenet: models in two split lists, per pair
+    split_overlap_models: int = 0
+    split_overlap_examples: list[str] = field(default_factory=list)
     retried: int = 0  # failures re-queued by retry_failed
     rebuilt_shards: list[str] = field(default_factory=list)  # finished shards that did not open, rebuilt
     removed_temp_files: int = 0  # stale temp files of a killed run, removed
@@ -138,6 +142,10 @@ def dataset_folder(out, inputs=(), log=None) -> RunFolder:
 
 
 def _locked(cfg, out, listing, overwrite, retry_failed, progress, log, folder, t_start) -> RunSummary:
+    if cfg.dataset.strict_splits:  # (the CLI checks before --out exists; this covers the Python API)
+        from ..datasets.shapenet import check_strict_splits
+
+        check_strict_splits(listing, cfg.dataset.splits)
     sources = listing.sources
     lhash = _listing_hash(sources)
     chash = cfg.hash()
@@ -273,12 +281,19 @@ def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_star
         "listing": {"dataset": listing.dataset, "root": listing.root, "num_sources": len(sources),
                     "missing_from_disk": listing.missing_from_disk,
                     "missing_examples": listing.missing_examples, "notes": listing.notes,
-                    "unreadable_folders": [list(u) for u in listing.unreadable]},
+                    "unreadable_folders": [list(u) for u in listing.unreadable],
+                    "broken_links": [list(b) for b in listing.broken_links],
+                    "split_overlaps": listing.split_overlaps, "split_overlap_models": listing.split_overlap_models,
+                    "split_overlap_examples": listing.split_overlap_examples},
         "status": "running",
         "counts": (old or {}).get("counts", {}),
     }
     summary = RunSummary(out=str(out), total=len(sources), missing_from_disk=listing.missing_from_disk,
-                         notes=list(listing.notes), unreadable_folders=[list(u) for u in listing.unreadable])
+                         notes=list(listing.notes), unreadable_folders=[list(u) for u in listing.unreadable],
+                         broken_links=[list(b) for b in listing.broken_links],
+                         split_overlaps=dict(listing.split_overlaps),
+                         split_overlap_models=listing.split_overlap_models,
+                         split_overlap_examples=list(listing.split_overlap_examples))
     summary.removed_temp_files = remove_stale_temp_files(out)
     if summary.removed_temp_files:
         log(f"removed {summary.removed_temp_files} temp file(s) left by an interrupted run")
