@@ -16,6 +16,7 @@ Extras beyond MODEL.md (same batch layout, fixed shapes): ``autoencoder`` items 
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -228,7 +229,9 @@ class ShapeDataset(torch.utils.data.Dataset):
     """Items for one training task over a preprocessed dataset (docs/MODEL.md, "Data interface").
 
     dataset_or_path : a :class:`gem3d_bench.store.reader.Dataset` or its folder
-    task : ``autoencoder`` | ``skeleton`` | ``latent``
+    task : ``autoencoder`` | ``skeleton`` | ``latent``, or a data dataclass of :mod:`.tasks`
+        (``AutoencoderData`` ...): then its kind is the task and its fields give ``split``, ``categories`` and
+        every option below it has (keyword arguments given here still win)
     split, categories : keep only these (str or list; categories match the stored name or the synset id)
     seed : base of the per-shape, per-epoch seeds
     vocabulary : list of category keys (see :func:`category_vocabulary`; None = that function's result)
@@ -249,6 +252,13 @@ class ShapeDataset(torch.utils.data.Dataset):
 
     def __init__(self, dataset_or_path, task: str, *, split=None, categories=None, seed: int = 0,
                  vocabulary=None, **options):
+        if dataclasses.is_dataclass(task) and not isinstance(task, type):  # a data dataclass of tasks.py
+            data, task = task, getattr(task, "kind", None)
+            if task not in TASKS:
+                raise UserError(f"{type(data).__name__} is not a data config of a task {list(TASKS)}")
+            options = {**{k: getattr(data, k) for k in DEFAULTS[task] if hasattr(data, k)}, **options}
+            split = (getattr(data, "split", "") or None) if split is None else split
+            categories = (list(getattr(data, "categories", ())) or None) if categories is None else categories
         if task not in TASKS:
             raise UserError(f"unknown task {task!r}; expected one of {list(TASKS)}")
         unknown = sorted(set(options) - set(DEFAULTS[task]))

@@ -1,6 +1,11 @@
-"""What each network trains on: data options, presets and the loss of one batch.
+"""What each network trains on: data options and the loss of one batch.
 
-One class per network kind, used by the one training loop in :mod:`training`:
+One data dataclass and one task class per network kind (the registry of :mod:`.kinds` pairs them with the
+network config and the presets), used by the one training loop in :mod:`.training`. A task answers what the
+loop would otherwise branch on the kind for: whether it needs an autoencoder (``needs_autoencoder``), uses
+the category vocabulary (``conditional``), leaves parameters without gradient in some steps
+(``unused_parameters``, for DDP), which parameter groups it optimises and at which learning rate
+(``optimizer_groups``, ``group_lr``).
 
 * ``autoencoder`` — L1 on sampled rays + the ray-pair consistency term (released rule:
   ``mean|r̂ − r| + min(200 · mean‖p₁ − p₂‖², 0.005)``).
@@ -11,10 +16,12 @@ One class per network kind, used by the one training loop in :mod:`training`:
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import ClassVar
 
 import torch
 
 from ..errors import UserError
+from .data import DEFAULTS as DATASET_OPTIONS
 from .autoencoder import ray_l1_loss, ray_pair_loss
 from .checkpoints import unwrap
 from .diffusion import EDMSettings, edm_loss
@@ -24,6 +31,7 @@ from .diffusion import EDMSettings, edm_loss
 class AutoencoderData:
     """Data and loss options of the autoencoder (released defaults)."""
 
+    kind: ClassVar[str] = "autoencoder"
     split: str = "train"
     categories: tuple[str, ...] = ()
     num_medial: int = 512
@@ -45,9 +53,13 @@ class AutoencoderData:
 
 @dataclass(frozen=True)
 class SkeletonData:
+    """Data and loss options of the skeleton diffusion (released defaults)."""
+
+    kind: ClassVar[str] = "skeleton"
     split: str = "train"
     categories: tuple[str, ...] = ()
     num_medial: int = 1024  # released: trains on 1024 FPS points, samples 2048
+    medial_sampling: str = "fps"  # fps (released) | random (a random subset of the converged set)
     scale: float = 2.0  # released: skeletons ×2 (3DILG scale) during training, ÷2 after sampling
     p_mean: float = -1.2
     p_std: float = 1.2
@@ -55,14 +67,20 @@ class SkeletonData:
     def __post_init__(self):
         if self.num_medial < 1 or self.scale <= 0:
             raise ValueError(f"num_medial must be >= 1 and scale > 0, got {self.num_medial}, {self.scale}")
+        if self.medial_sampling not in ("fps", "random"):
+            raise ValueError(f"medial_sampling must be fps or random, got {self.medial_sampling!r}")
 
 
 @dataclass(frozen=True)
 class LatentData:
+    """Data and loss options of the latent diffusion and its latent-VAE fit (released defaults)."""
+
+    kind: ClassVar[str] = "latent"
     split: str = "train"
     categories: tuple[str, ...] = ()
     num_medial: int = 2048
     num_surface: int = 2048
+    surface_source: str = "surface"  # surface (stored FPS points) | dense (random subset of dense_points)
     p_mean: float = -1.2
     p_std: float = 1.2
     vae_steps: int = 2000  # steps of the latent-VAE fit before the diffusion steps
@@ -71,29 +89,52 @@ class LatentData:
     def __post_init__(self):
         if self.num_medial < 1 or self.num_surface < 1 or self.vae_steps < 0:
             raise ValueError(f"num_medial/num_surface must be >= 1 and vae_steps >= 0, got {self}")
+        if self.surface_source not in ("surface", "dense"):
+            raise ValueError(f"surface_source must be surface or dense, got {self.surface_source!r}")
+        if not self.vae_lr > 0:
+            raise ValueError(f"vae_lr must be > 0, got {self.vae_lr}")
 
 
-DATA_CLASSES = {"autoencoder": AutoencoderData, "skeleton": SkeletonData, "latent": LatentData}
+def dataset_options(data) -> dict:
+    """The :class:`~.data.ShapeDataset` options a data dataclass carries (every one it has a field for)."""
+    return {k: getattr(data, k) for k in DATASET_OPTIONS[data.kind] if hasattr(data, k)}
 
 
 def _move(batch: dict, device) -> dict:
     return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
-class AutoencoderTask:
-    kind = "autoencoder"
+class Task:
+    """What the loop asks a network kind (see the module docstring); subclasses set the class attributes."""
 
-    def __init__(self, data: AutoencoderData, *, device, context: dict | None = None):
+    kind: ClassVar[str] = ""
+    needs_autoencoder: ClassVar[bool] = False  # trains on a frozen autoencoder's latents (``--autoencoder``)
+    conditional: ClassVar[bool] = False  # items carry ``category_index`` of the category vocabulary
+    unused_parameters: ClassVar[bool] = False  # some steps leave parameters without gradient (DDP must know)
+
+    def __init__(self, data, *, device, context: dict | None = None):
         self.data = data
         self.device = device
 
     def dataset_options(self) -> dict:
-        d = self.data
-        return {"num_medial": d.num_medial, "num_surface": d.num_surface, "num_rays": d.num_rays,
-                "num_pairs": d.num_pairs, "surface_source": d.surface_source, "ray_quantile": d.ray_quantile}
+        """Keyword options of :class:`~.data.ShapeDataset` for this task (all from the data dataclass)."""
+        return dataset_options(self.data)
 
     def optimizer_groups(self, model) -> dict[str, list]:
+        """Parameters of each optimiser, by name; ``main`` follows the learning-rate schedule."""
         return {"main": [p for p in model.parameters() if p.requires_grad]}
+
+    def group_lr(self, name: str, scheduled: float) -> float:
+        """The learning rate of optimiser ``name`` in a step whose scheduled rate is ``scheduled``."""
+        return scheduled
+
+    @staticmethod
+    def check_autoencoder(ae_network: dict, network) -> None:
+        """UserError when the autoencoder of ``ae_network`` (its run config's network table) does not fit."""
+
+
+class AutoencoderTask(Task):
+    kind = "autoencoder"
 
     def loss(self, model, batch: dict, step: int, generator: torch.Generator) -> tuple[torch.Tensor, dict, str]:
         """Returns (loss, float metrics, optimiser name)."""
@@ -115,20 +156,14 @@ class AutoencoderTask:
         return loss, metrics
 
 
-class SkeletonTask:
+class SkeletonTask(Task):
     kind = "skeleton"
+    conditional = True
 
     def __init__(self, data: SkeletonData, *, device, context: dict | None = None):
-        self.data = data
-        self.device = device
+        super().__init__(data, device=device)
         self.edm = EDMSettings(p_mean=data.p_mean, p_std=data.p_std,
                                sigma_data=float((context or {}).get("sigma_data", 1.0)))
-
-    def dataset_options(self) -> dict:
-        return {"num_medial": self.data.num_medial}
-
-    def optimizer_groups(self, model) -> dict[str, list]:
-        return {"main": [p for p in model.parameters() if p.requires_grad]}
 
     def targets(self, batch: dict) -> tuple[torch.Tensor, dict]:
         b = _move(batch, self.device)
@@ -141,14 +176,16 @@ class SkeletonTask:
         return loss, {"edm": float(loss.detach())}, "main"
 
 
-class LatentTask:
+class LatentTask(Task):
     """Latent diffusion with a frozen autoencoder encoder (``context['autoencoder']``)."""
 
     kind = "latent"
+    needs_autoencoder = True
+    conditional = True
+    unused_parameters = True  # VAE steps leave the denoiser without gradients, diffusion steps the VAE
 
     def __init__(self, data: LatentData, *, device, context: dict | None = None):
-        self.data = data
-        self.device = device
+        super().__init__(data, device=device)
         ctx = context or {}
         self.autoencoder = ctx.get("autoencoder")
         if self.autoencoder is None:
@@ -157,15 +194,22 @@ class LatentTask:
             p.requires_grad_(False)
         self.edm = EDMSettings(p_mean=data.p_mean, p_std=data.p_std, sigma_data=float(ctx.get("sigma_data", 1.0)))
 
-    def dataset_options(self) -> dict:
-        return {"num_medial": self.data.num_medial, "num_surface": self.data.num_surface}
-
     def optimizer_groups(self, model) -> dict[str, list]:
         vae = set(id(p) for p in model.latent_encoder.parameters())
         groups = {"main": [p for p in model.parameters() if id(p) not in vae]}
         if self.data.vae_steps > 0:
             groups["vae"] = list(model.latent_encoder.parameters())
         return groups
+
+    def group_lr(self, name: str, scheduled: float) -> float:
+        return self.data.vae_lr if name == "vae" else scheduled
+
+    @staticmethod
+    def check_autoencoder(ae_network: dict, network) -> None:
+        have, want = ae_network.get("width"), getattr(network, "latent_dim", None)
+        if have is not None and want is not None and int(have) != int(want):
+            raise UserError(f"the autoencoder has latents of width {have}, the latent config expects {want} "
+                            "(set network.latent_dim)")
 
     @torch.no_grad()
     def encode(self, batch: dict) -> tuple[torch.Tensor, dict]:
@@ -187,9 +231,15 @@ class LatentTask:
         return loss, {"edm": float(loss.detach())}, "main"
 
 
-TASKS = {"autoencoder": AutoencoderTask, "skeleton": SkeletonTask, "latent": LatentTask}
-
-
 def data_to_dict(d) -> dict:
     out = asdict(d)
     return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+
+
+def __getattr__(name: str):
+    # DATA_CLASSES and TASKS (kind -> class) are views of the one registry in kinds.py
+    if name in ("DATA_CLASSES", "TASKS"):
+        from .kinds import KINDS
+
+        return {k: (v.data if name == "DATA_CLASSES" else v.task) for k, v in KINDS.items()}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

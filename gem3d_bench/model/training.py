@@ -1,219 +1,62 @@
 """The one training loop of the three GEM3D networks.
 
-``train(kind, data, out, config=...)`` resolves and validates the run config (network, ``train``, ``data``
-sections; unknown keys rejected), prints and saves it, then trains with checkpoints that ``resume=True``
-continues. Seeds: the initial weights come from ``derive_seed(seed, "", "init")``, every optimiser step's
-noise from a generator seeded by ``(seed, rank, step)`` and every shape's data choices from
-``(seed, shape_id, epoch)`` — so a resumed CPU run continues the loss curve of an uninterrupted one exactly.
+``train(kind, data, out, config=...)`` resolves the run config (:mod:`.runconfig`), the inputs (dataset,
+autoencoder), the run folder and its start (:mod:`.resume`), builds the resolved objects of one run
+(:class:`Run`: network, optimisers, task, batches) and hands them to :func:`training_loop`, which knows no
+kind: what it would branch on, it asks the task (:mod:`.tasks`, registry :mod:`.kinds`).
 
-Multi-GPU / multi-node: start it under ``torchrun`` (``RANK``/``WORLD_SIZE`` set): DDP over NCCL on GPUs,
-gloo on CPU; rank 0 writes the log and checkpoints, every rank writes ``ranks/rank-R.json`` with a checksum of
-its parameters at the end.
+Seeds: the initial weights come from ``derive_seed(seed, "", "init")``, every optimiser step's noise from a
+generator seeded by ``(seed, rank, step)`` and every shape's data choices from ``(seed, shape_id, epoch)`` —
+so a resumed CPU run continues the loss curve of an uninterrupted one exactly.
 
-Released settings (``paper``): autoencoder Adam, lr 7e-5, batch 20; diffusions AdamW with
-lr = base_lr · batch / 256 (base 2e-4 skeleton, 1e-4 latent), one warm-up epoch, half-cycle cosine to 1e-6,
-fp32, no EMA, no gradient clipping.
+Multi-GPU / multi-node: under ``torchrun`` (``RANK``/``WORLD_SIZE`` set) DDP over NCCL on GPUs, gloo on CPU
+(:mod:`.distributed`); rank 0 opens the run folder and writes the log and checkpoints, every rank writes
+``ranks/rank-R.json`` with a checksum of its parameters at the end.
+
+Stops: Ctrl-C (SIGINT to the process or its whole group, DataLoader workers ignore it) ends the run at the
+next step boundary: a checkpoint of that step is written (the state is consistent there and one checkpoint
+costs about one ``checkpoint_every`` save), then :class:`~gem3d_bench.errors.Interrupted` (the CLI prints
+the resume line, exit 130); a second Ctrl-C stops at once (the newest checkpoint stays). A non-finite loss
+is a UserError naming the step and ``train.lr``, before the step is applied (the checkpoints on disk are of
+good steps). Disk full, read-only output, ``ulimit -f`` while writing: a one-line MachineError, no
+temporary folder left.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
-import os
-import platform
-import shutil
+import signal
 import sys
+import threading
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
-from ..errors import UserError
-from ..common.config import coerce as _coerce, set_by_path
+from ..common.device import pick_device
+from ..common.machine import machine_errors
+from ..common.progress import Progress
 from ..common.seeds import derive_seed
-from ..store.writer import atomic_file
+from ..common.version import core_versions
+from ..errors import Interrupted, UserError
 from . import checkpoints as ck
-from .tasks import DATA_CLASSES, TASKS, data_to_dict
+from . import distributed as D
+from . import kinds as K
+from .resume import RESUME_HINT, Start, open_run
+from .runconfig import CADENCE, RunSpec, TrainConfig, describe, dry_run, open_data, resolve_run_config, run_record
 
-KINDS = ("autoencoder", "skeleton", "latent")
+KINDS = K.NAMES
+TRAIN_PRESETS = {k: v.train_presets for k, v in K.KINDS.items()}  # views of the registry (kinds.py)
+DATA_PRESETS = {k: v.data_presets for k, v in K.KINDS.items()}
 
-
-@dataclass(frozen=True)
-class TrainConfig:
-    steps: int = 200_000
-    batch_size: int = 20  # per process and micro-batch
-    grad_accum: int = 1
-    optimizer: str = "adam"  # adam | adamw
-    lr: float = 7e-5
-    lr_batch_scaling: bool = False  # lr · (batch · grad_accum · world) / 256 (released rule of the diffusions)
-    weight_decay: float = 0.0
-    betas: tuple[float, ...] = (0.9, 0.999)
-    schedule: str = "constant"  # constant | cosine (half cycle to min_lr after the warm-up)
-    warmup_steps: int = 0  # -1: one epoch
-    min_lr: float = 1e-6
-    ema_decay: float = 0.0  # 0 = no EMA
-    grad_clip: float = 0.0  # 0 = none
-    precision: str = "fp32"  # fp32 | bf16 (autocast, CUDA only)
-    seed: int = 0
-    log_every: int = 50
-    checkpoint_every: int = 5000
-    keep_checkpoints: int = 2
-    num_workers: int = 0  # DataLoader worker processes (batches are identical for any count)
-
-    def __post_init__(self):
-        if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
-            raise ValueError(f"steps, batch_size and grad_accum must be >= 1, got {self.steps}, "
-                             f"{self.batch_size}, {self.grad_accum}")
-        if self.optimizer not in ("adam", "adamw"):
-            raise ValueError(f"optimizer must be adam or adamw, got {self.optimizer!r}")
-        if self.schedule not in ("constant", "cosine"):
-            raise ValueError(f"schedule must be constant or cosine, got {self.schedule!r}")
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be fp32 or bf16, got {self.precision!r}")
-        if not (self.lr > 0 and 0 <= self.ema_decay < 1 and self.grad_clip >= 0 and len(self.betas) == 2):
-            raise ValueError("need lr > 0, 0 <= ema_decay < 1, grad_clip >= 0 and two betas")
-        if self.log_every < 1 or self.checkpoint_every < 1 or self.warmup_steps < -1 or self.num_workers < 0:
-            raise ValueError("log_every and checkpoint_every must be >= 1, warmup_steps >= -1, num_workers >= 0")
+__all__ = ["CADENCE", "DATA_PRESETS", "KINDS", "Run", "RunSpec", "TRAIN_PRESETS", "TrainConfig", "dry_run",
+           "lr_at", "param_checksum", "pick_device", "resolve_run_config", "train", "training_loop"]
 
 
-_DIFFUSION_PAPER = dict(optimizer="adamw", lr_batch_scaling=True, weight_decay=0.01, schedule="cosine",
-                        warmup_steps=-1, min_lr=1e-6, batch_size=32, steps=400_000)
-TRAIN_PRESETS: dict[str, dict[str, dict]] = {
-    "autoencoder": {
-        "paper": {},
-        "tiny": dict(steps=300, batch_size=4, lr=2e-3, log_every=25, checkpoint_every=100),
-    },
-    "skeleton": {
-        "paper": dict(_DIFFUSION_PAPER, lr=2e-4),
-        "tiny": dict(optimizer="adamw", steps=300, batch_size=4, lr=1e-3, log_every=25, checkpoint_every=100),
-    },
-    "latent": {
-        "paper": dict(_DIFFUSION_PAPER, lr=1e-4),
-        "tiny": dict(optimizer="adamw", steps=300, batch_size=4, lr=1e-3, log_every=25, checkpoint_every=100),
-    },
-}
-DATA_PRESETS: dict[str, dict[str, dict]] = {
-    "autoencoder": {"paper": {}, "tiny": dict(num_medial=128, num_surface=512, num_rays=1024, num_pairs=128)},
-    "skeleton": {"paper": {}, "tiny": dict(num_medial=256)},
-    "latent": {"paper": {}, "tiny": dict(num_medial=256, num_surface=512, vae_steps=50, vae_lr=1e-3)},
-}
-
-
-@dataclass(frozen=True)
-class RunSpec:
-    kind: str
-    preset: str
-    network: object  # the network config dataclass of configs.py
-    train: TrainConfig
-    data: object  # AutoencoderData | SkeletonData | LatentData
-
-    def to_dict(self) -> dict:
-        t = asdict(self.train)
-        t["betas"] = list(t["betas"])
-        return {"kind": self.kind, "preset": self.preset, "network": self.network.to_dict(), "train": t,
-                "data": data_to_dict(self.data)}
-
-    def hash(self) -> str:
-        d = self.to_dict()
-        d["train"] = {k: v for k, v in d["train"].items() if k not in ("log_every", "num_workers")}
-        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def resolve_run_config(kind: str, config: str | dict | os.PathLike = "paper", overrides=()) -> RunSpec:
-    """Validate a run config: a preset name (``paper``/``tiny``), a JSON/TOML file, or a dict.
-
-    A dict/file has sections ``preset`` (str), ``network``, ``train``, ``data``; each section overrides the
-    preset's values; ``overrides`` are ``section.key=value`` strings (``--set``). Unknown keys → UserError.
-    """
-    from .configs import network_config
-
-    if kind not in KINDS:
-        raise UserError(f"unknown network kind {kind!r}; expected one of {list(KINDS)}")
-    raw = _read_config(config)
-    for ov in overrides:
-        if "=" not in ov:
-            raise UserError(f"--set expects section.key=value, got {ov!r}")
-        key, value = ov.split("=", 1)
-        set_by_path(raw, key, value)
-    unknown = sorted(set(raw) - {"preset", "network", "train", "data", "kind"})
-    if unknown:
-        raise UserError(f"run config: unknown section(s) {unknown}; allowed: data, network, preset, train")
-    if raw.get("kind", kind) != kind:
-        raise UserError(f"run config is for {raw['kind']!r}, not {kind!r}")
-    preset = raw.get("preset", "paper")
-    if preset not in TRAIN_PRESETS[kind]:
-        raise UserError(f"unknown preset {preset!r}; expected one of {sorted(TRAIN_PRESETS[kind])}")
-    try:
-        net = network_config(kind, {"preset": preset, **(raw.get("network") or {})})
-    except UserError:
-        raise
-    except ValueError as e:
-        raise UserError(f"network: {e}") from None
-    train = _coerce(TrainConfig, {**TRAIN_PRESETS[kind][preset], **(raw.get("train") or {})}, "train")
-    data = _coerce(DATA_CLASSES[kind], {**DATA_PRESETS[kind][preset], **(raw.get("data") or {})}, "data")
-    return RunSpec(kind, preset, net, train, data)
-
-
-def _read_config(config) -> dict:
-    if isinstance(config, dict):
-        return json.loads(json.dumps(config))
-    s = str(config)
-    if s in ("paper", "tiny"):
-        return {"preset": s}
-    p = Path(s)
-    if not p.is_file():
-        raise UserError(f"--config: {s!r} is neither a preset (paper, tiny) nor a file")
-    text = p.read_text()
-    try:
-        if p.suffix.lower() == ".toml":
-            import tomllib
-
-            return tomllib.loads(text)
-        return json.loads(text)
-    except Exception as e:
-        raise UserError(f"cannot parse config file {p}: {e}") from None
-
-
-# -- distributed ------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class DistInfo:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device_kind: str) -> DistInfo:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return DistInfo()
-    import torch.distributed as dist
-
-    rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
-    return DistInfo(rank, world, local)
-
-
-def pick_device(device: str, dist: DistInfo | None = None) -> torch.device:
-    if device not in ("auto", "cpu", "cuda") and not device.startswith("cuda:"):
-        raise UserError(f"--device must be auto, cpu or cuda, got {device!r}")
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise UserError("--device cuda: no CUDA device is available (this torch build: "
-                            f"{torch.__version__})")
-        if device == "cuda" and dist is not None and dist.world_size > 1:
-            device = f"cuda:{dist.local_rank}"
-    return torch.device(device)
-
-
-# -- schedule, EMA ----------------------------------------------------------------------------------
+# -- schedule, EMA, small helpers ---------------------------------------------------------------------
 def lr_at(step: int, train: TrainConfig, base_lr: float, warmup: int) -> float:
     """Learning rate of optimiser step ``step`` (0-based): linear warm-up, then constant or half cosine."""
     if warmup > 0 and step < warmup:
@@ -234,239 +77,7 @@ def param_checksum(model: torch.nn.Module) -> str:
 
 
 def _versions() -> dict:
-    import numpy
-
-    from ..common.version import __version__
-
-    return {"gem3d_bench": __version__, "torch": torch.__version__, "numpy": numpy.__version__,
-            "python": platform.python_version()}
-
-
-# -- the loop ---------------------------------------------------------------------------------------
-def train(kind: str, data, out, *, config="paper", overrides=(), autoencoder=None, resume: bool = False,
-          overwrite: bool = False, device: str = "auto", progress: bool = True, stop_after: int | None = None,
-          log=None) -> dict:
-    """Train one network; returns a summary dict (final losses, steps, seconds, paths).
-
-    data : a preprocessed dataset folder (or ``Dataset``); out : the run folder
-    autoencoder : the trained autoencoder run (needed by ``latent``)
-    stop_after : end after this many steps of this call without finishing (tests of resume)
-    """
-    from ..store.reader import open_dataset
-    from . import build
-    from torch.utils.data import DataLoader
-    from torch.utils.data import default_collate as collate
-
-    from .data import RowGroupSampler, ShapeDataset, category_vocabulary, require_columns
-
-    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
-    spec = resolve_run_config(kind, config, overrides)
-    dev = pick_device(device)
-    dist = init_distributed(dev.type)
-    dev = pick_device(device, dist)
-    tr = spec.train
-    if tr.precision == "bf16" and dev.type != "cuda":
-        raise UserError("precision bf16 needs a CUDA device (autocast); use fp32 on CPU")
-    try:
-        ds = data if hasattr(data, "manifest") else open_dataset(data)
-    except ValueError as e:
-        raise UserError(str(e)) from None
-
-    context: dict = {"sigma_data": getattr(spec.network, "sigma_data", 1.0)}
-    ae_info = None
-    if kind == "latent":
-        if autoencoder is None:
-            raise UserError("train latent needs --autoencoder RUN (a trained autoencoder run folder)")
-        ae_model, ae_cfg = ck.load_trained(autoencoder, "autoencoder", dev)
-        ae_width, want = _latent_width(ae_cfg["network"]), _latent_width(spec.network.to_dict())
-        if ae_width is not None and want is not None and ae_width != want:
-            raise UserError(f"the autoencoder run {autoencoder} has latents of width {ae_width}, the latent "
-                            f"config expects {want} (set network.latent_dim)")
-        context["autoencoder"] = ae_model
-        ae_info = {"path": str(Path(autoencoder).resolve()), "config_hash": ae_cfg.get("config_hash")}
-
-    task = TASKS[kind](spec.data, device=dev, context=context)
-    require_columns(ds, kind, **({"num_pairs": spec.data.num_pairs} if kind == "autoencoder" else {}))
-    vocab = category_vocabulary(ds, spec.network.num_categories) if kind != "autoencoder" else None
-    categories = list(spec.data.categories) or None
-    dataset = ShapeDataset(ds, kind, split=spec.data.split or None, categories=categories, seed=tr.seed,
-                           vocabulary=vocab, **task.dataset_options())
-
-    out = Path(out)
-    run_cfg = {**spec.to_dict(), "config_hash": spec.hash(), "dataset": {"path": str(Path(ds.path).resolve()),
-               "config_hash": ds.manifest.get("config_hash"), "frame": ds.frame,
-               "frame_half_extent": ds.frame_half_extent, "num_shapes": len(dataset)},
-               "vocabulary": vocab, "autoencoder": ae_info, "world_size": dist.world_size, "versions": _versions()}
-    _prepare_run_folder(out, run_cfg, resume=resume, overwrite=overwrite, main=dist.main)
-    if dist.main:
-        log(json.dumps({"run_config": run_cfg}, indent=1, default=str))
-    if kind == "latent" and dist.main:
-        _copy_autoencoder(Path(autoencoder), out / "autoencoder")
-
-    torch.manual_seed(derive_seed(tr.seed, "", "init"))
-    model = build(kind, spec.network, device="cpu").to(dev)
-    groups = task.optimizer_groups(model)
-    eff_batch = tr.batch_size * tr.grad_accum * dist.world_size
-    base_lr = tr.lr * eff_batch / 256 if tr.lr_batch_scaling else tr.lr
-    opts = {name: _make_optimizer(tr, params, base_lr if name == "main" else spec.data.vae_lr)
-            for name, params in groups.items() if params}
-    ema = None
-    start = 0
-    latest = ck.latest_checkpoint(out) if resume else None
-    if latest is not None:
-        state, ema = ck.load_checkpoint(latest, model=model, optimizers=opts, device=dev)
-        start = int(state["step"])
-        log(f"resuming {out} from step {start}")
-        if dist.main:
-            _truncate_log(out / "log.jsonl", start)
-    if tr.ema_decay > 0 and ema is None:
-        ema = {k: v.detach().clone().float() for k, v in model.state_dict().items() if v.dtype.is_floating_point}
-    if dist.world_size > 1:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        model = DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None,
-                    find_unused_parameters=(kind == "latent"))
-
-    sampler = RowGroupSampler(dataset, shuffle=True, seed=tr.seed, rank=dist.rank, world_size=dist.world_size,
-                              drop_last=len(dataset) >= dist.world_size)
-    per_epoch_items = len(sampler)
-    per_step = tr.batch_size * tr.grad_accum
-    steps_per_epoch = max(1, per_epoch_items // per_step)
-    if per_epoch_items < per_step:
-        log(f"note: {per_epoch_items} shapes per process per epoch < batch {per_step}: batches repeat shapes")
-    warmup = steps_per_epoch if tr.warmup_steps == -1 else tr.warmup_steps
-
-    log_f = open(out / "log.jsonl", "a") if dist.main else None
-    tb = _tensorboard(out) if dist.main else None
-    autocast = torch.autocast(device_type="cuda", dtype=torch.bfloat16) if tr.precision == "bf16" else None
-    t0, last_t, last_step = time.monotonic(), time.monotonic(), start
-    epoch_cached, order, batches = -1, [], iter(())
-    end = tr.steps if stop_after is None else min(tr.steps, start + stop_after)
-    metrics_hist: list[dict] = []
-    step = start
-    model.train()
-    for step in range(start, end):
-        epoch, pos = divmod(step, steps_per_epoch)
-        if epoch != epoch_cached:
-            sampler.set_epoch(epoch)
-            dataset.set_epoch(epoch)
-            order = list(sampler)
-            while len(order) < per_step * steps_per_epoch:  # fewer shapes than one batch: repeat them
-                order += order
-            epoch_cached = epoch
-            # this epoch's micro-batches from the current position on (a resumed run starts mid-epoch);
-            # items depend only on (seed, shape, epoch), so any number of loader workers gives the same batches
-            micro = [order[k * tr.batch_size:(k + 1) * tr.batch_size]
-                     for k in range(pos * tr.grad_accum, steps_per_epoch * tr.grad_accum)]
-            batches = iter(DataLoader(dataset, batch_sampler=micro, num_workers=tr.num_workers,
-                                      collate_fn=collate, pin_memory=dev.type == "cuda"))
-        lr = lr_at(step, tr, base_lr, warmup)
-        gen = torch.Generator(device=dev).manual_seed(derive_seed(tr.seed, f"rank{dist.rank}", f"step:{step}"))
-        total, agg, opt_name = 0.0, {}, "main"
-        for micro in range(tr.grad_accum):
-            batch = next(batches)
-            sync = micro == tr.grad_accum - 1 or dist.world_size == 1
-            ctx = model.no_sync() if (not sync and hasattr(model, "no_sync")) else _Null()
-            with ctx:
-                if autocast is not None:
-                    with autocast:
-                        loss, mets, opt_name = task.loss(model, batch, step, gen)
-                else:
-                    loss, mets, opt_name = task.loss(model, batch, step, gen)
-                (loss / tr.grad_accum).backward()
-            total += float(loss.detach()) / tr.grad_accum
-            for k, v in mets.items():
-                agg[k] = agg.get(k, 0.0) + v / tr.grad_accum
-        opt = opts[opt_name]
-        for g in opt.param_groups:
-            g["lr"] = lr if opt_name == "main" else spec.data.vae_lr
-        if tr.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], tr.grad_clip)
-        if not math.isfinite(total):
-            raise FloatingPointError(f"loss is {total} at step {step}: lower the learning rate or check the data")
-        opt.step()
-        for o in opts.values():
-            o.zero_grad(set_to_none=True)
-        if ema is not None:
-            _ema_update(ema, ck.unwrap(model), tr.ema_decay)
-        rec = {"step": step + 1, "loss": total, "lr": lr, "optimizer": opt_name, **agg}
-        metrics_hist.append(rec)
-        done = step + 1
-        if dist.main and (done % tr.log_every == 0 or done == end or done == start + 1):
-            now = time.monotonic()
-            rate = (done - last_step) / max(now - last_t, 1e-9)
-            rec.update(steps_per_s=rate, seconds_eta=(tr.steps - done) / rate if rate > 0 else None,
-                       seconds_elapsed=now - t0)
-            log_f.write(json.dumps(rec) + "\n")
-            log_f.flush()
-            if tb is not None:
-                for k, v in rec.items():
-                    if isinstance(v, float):
-                        tb.add_scalar(k, v, done)
-            if progress:
-                extra = " ".join(f"{k} {v:.4g}" for k, v in agg.items())
-                eta = "?" if rec["seconds_eta"] is None else f"{rec['seconds_eta']:.0f}s"
-                log(f"[{kind}] step {done}/{tr.steps} loss {total:.5g} {extra} lr {lr:.3g} "
-                    f"{rate:.2f} steps/s ETA {eta}")
-            last_t, last_step = now, done
-        if dist.main and (done % tr.checkpoint_every == 0 or done == end):
-            ck.save_checkpoint(out, done, model=model, optimizers=opts, ema=ema, keep=tr.keep_checkpoints,
-                               state={"epoch": epoch, "config_hash": spec.hash(), "versions": _versions(),
-                                      "seed": tr.seed, "config": run_cfg})
-        if dist.world_size > 1 and (done % tr.checkpoint_every == 0 or done == end):
-            import torch.distributed as tdist
-
-            tdist.barrier()
-    finished = end >= tr.steps
-    final_path = None
-    if dist.main and finished:
-        weights = ema if ema is not None else ck.model_state(model)
-        if ema is not None:  # non-float buffers are not averaged: take them from the model
-            weights = {**ck.model_state(model), **ema}
-        final_path = ck.save_final(out, weights, run_cfg)
-    checksum = param_checksum(model)
-    (out / "ranks").mkdir(exist_ok=True)
-    ck.atomic_write_json(out / "ranks" / f"rank-{dist.rank}.json", {"rank": dist.rank, "step": end,
-                                                                    "param_sha256": checksum})
-    if log_f is not None:
-        log_f.close()
-    if tb is not None:
-        tb.close()
-    summary = {"kind": kind, "run": str(out), "steps": end, "finished": finished, "start_step": start,
-               "seconds_total": time.monotonic() - t0, "first": metrics_hist[0] if metrics_hist else None,
-               "last": metrics_hist[-1] if metrics_hist else None, "model": str(final_path) if final_path else None,
-               "num_parameters": sum(p.numel() for p in ck.unwrap(model).parameters()),
-               "world_size": dist.world_size, "device": str(dev), "param_sha256": checksum}
-    if dist.world_size > 1:
-        import torch.distributed as tdist
-
-        tdist.barrier()
-        tdist.destroy_process_group()
-    return summary
-
-
-def _truncate_log(path: Path, step: int) -> None:
-    """Drop log records past ``step`` (written after the checkpoint a resumed run restarts from)."""
-    if not path.is_file():
-        return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
-    with atomic_file(path) as tmp:
-        tmp.write_text("".join(ln + "\n" for ln in keep))
-
-
-def _latent_width(net: dict):
-    for key in ("latent_dim", "width"):  # the latent network's, else the autoencoder's
-        if key in net:
-            return int(net[key])
-    return None
-
-
-class _Null:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
+    return {**core_versions(), "torch": torch.__version__}
 
 
 def _make_optimizer(tr: TrainConfig, params, lr: float) -> torch.optim.Optimizer:
@@ -489,42 +100,345 @@ def _tensorboard(out: Path):
     return SummaryWriter(str(out / "tensorboard"))
 
 
-def _prepare_run_folder(out: Path, run_cfg: dict, *, resume: bool, overwrite: bool, main: bool) -> None:
-    """Rank 0 checks and creates the run folder; the other ranks wait for it (and never judge it)."""
-    if not main:
-        if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-            import torch.distributed as tdist
-
-            tdist.barrier()
-        return
-    existing = out / "config.json"
-    if existing.is_file() and not overwrite:
-        old = ck.read_run_config(out)
-        if not resume:
-            raise UserError(f"{out} already holds a training run: pass --resume to continue it or --overwrite "
-                            "to start again")
-        if old.get("config_hash") != run_cfg["config_hash"] or old.get("kind") != run_cfg["kind"]:
-            raise UserError(f"--resume: {out} was trained with another config (hash {old.get('config_hash')}, "
-                            f"now {run_cfg['config_hash']}); use the same --config/--set or --overwrite")
-    else:
-        if overwrite and out.exists():
-            shutil.rmtree(out)
-        out.mkdir(parents=True, exist_ok=True)
-        ck.atomic_write_json(existing, run_cfg)
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        import torch.distributed as tdist
-
-        tdist.barrier()
+def ignore_sigint(worker_id: int = 0) -> None:
+    """DataLoader ``worker_init_fn``: a terminal's Ctrl-C reaches the workers too; only the loop decides."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _copy_autoencoder(src: Path, dst: Path) -> None:
-    """Keep the autoencoder a latent run was trained on inside the run (sampling needs its decoder)."""
-    dst.mkdir(parents=True, exist_ok=True)
-    weights = src / "model.safetensors"
-    if not weights.is_file():
-        latest = ck.latest_checkpoint(src)
-        if latest is None:
-            raise UserError(f"autoencoder run {src} has no weights yet")
-        weights = latest / "model.safetensors"
-    shutil.copyfile(src / "config.json", dst / "config.json")
-    shutil.copyfile(weights, dst / "model.safetensors")
+class StopFlag:
+    """``with StopFlag() as stop:`` — the first SIGINT sets ``stop.set`` (the loop stops at the next step
+    boundary), a second raises Interrupted at once. Installed only in the main thread."""
+
+    def __init__(self):
+        self.set = False
+        self._previous = None
+
+    def _handler(self, signum, frame):
+        if self.set:
+            raise Interrupted()
+        self.set = True
+
+    def __enter__(self) -> "StopFlag":
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+
+
+# -- batches ---------------------------------------------------------------------------------------
+class EpochBatches:
+    """The micro-batches of a run in step order: one DataLoader per epoch, from a step's position on.
+
+    Items depend only on (seed, shape, epoch), so any number of loader workers gives the same batches; with
+    fewer shapes per process than one step's batch, the epoch order repeats.
+    """
+
+    def __init__(self, dataset, sampler, tr: TrainConfig, pin_memory: bool):
+        self.dataset, self.sampler, self.tr, self.pin = dataset, sampler, tr, pin_memory
+        self.per_step = tr.batch_size * tr.grad_accum
+        self.steps_per_epoch = max(1, len(sampler) // self.per_step)
+        self.epoch, self._it = -1, None
+
+    def __call__(self, step: int):
+        """The iterator of micro-batches that holds ``step``'s ``grad_accum`` batches next."""
+        epoch, pos = divmod(step, self.steps_per_epoch)
+        if epoch != self.epoch:
+            from torch.utils.data import DataLoader, default_collate
+
+            self.close()
+            self.sampler.set_epoch(epoch)
+            self.dataset.set_epoch(epoch)
+            order = list(self.sampler)
+            while len(order) < self.per_step * self.steps_per_epoch:
+                order += order
+            b, ga = self.tr.batch_size, self.tr.grad_accum
+            micro = [order[k * b:(k + 1) * b] for k in range(pos * ga, self.steps_per_epoch * ga)]
+            self._it = iter(DataLoader(self.dataset, batch_sampler=micro, num_workers=self.tr.num_workers,
+                                       collate_fn=default_collate, pin_memory=self.pin,
+                                       worker_init_fn=ignore_sigint if self.tr.num_workers else None))
+            self.epoch = epoch
+        return self._it
+
+    def close(self) -> None:
+        self._it = None  # the iterator's workers shut down when it goes
+
+
+# -- the resolved run ------------------------------------------------------------------------------
+@dataclass
+class Run:
+    """Everything :func:`training_loop` needs, resolved: no config reading, no folder decisions in the loop."""
+
+    spec: RunSpec
+    task: object
+    model: torch.nn.Module
+    optimizers: dict
+    batches: EpochBatches
+    dist: D.DistInfo
+    device: torch.device
+    out: Path
+    run_cfg: dict
+    start: int
+    end: int
+    base_lr: float
+    warmup: int
+    ema: dict | None = None
+    folder: object = None  # the open RunFolder on rank 0 (its lock is checked before each checkpoint)
+    log: object = print
+    progress: bool = True
+    history: list = field(default_factory=list)
+    last_checkpoint: int = -1
+
+    @property
+    def tr(self) -> TrainConfig:
+        return self.spec.train
+
+    def checkpoint(self, done: int, epoch: int) -> None:
+        """Rank 0 writes the checkpoint of step ``done``; every rank waits for it."""
+        if self.dist.main:
+            if self.folder is not None:
+                self.folder.verify()
+            with machine_errors(f"writing the checkpoint of step {done} in {self.out}", resume=RESUME_HINT):
+                ck.save_checkpoint(self.out, done, model=self.model, optimizers=self.optimizers, ema=self.ema,
+                                   keep=self.tr.keep_checkpoints,
+                                   state={"epoch": epoch, "config_hash": self.spec.hash(), "versions": _versions(),
+                                          "seed": self.tr.seed, "config": self.run_cfg})
+        D.barrier(self.dist)
+        self.last_checkpoint = done
+
+
+# -- the loop --------------------------------------------------------------------------------------
+def _one_step(run: Run, step: int, batches, gen, autocast) -> tuple[float, dict, str]:
+    """Forward and backward of one optimiser step's micro-batches: (loss, metrics, optimiser name)."""
+    tr, model = run.tr, run.model
+    total, agg, opt_name = 0.0, {}, "main"
+    for micro in range(tr.grad_accum):
+        batch = next(batches)
+        sync = micro == tr.grad_accum - 1 or not run.dist.distributed
+        with (model.no_sync() if not sync and hasattr(model, "no_sync") else contextlib.nullcontext()):
+            with autocast if autocast is not None else contextlib.nullcontext():
+                loss, mets, opt_name = run.task.loss(model, batch, step, gen)
+            (loss / tr.grad_accum).backward()
+        total += float(loss.detach()) / tr.grad_accum
+        for k, v in mets.items():
+            agg[k] = agg.get(k, 0.0) + v / tr.grad_accum
+    return total, agg, opt_name
+
+
+def _apply(run: Run, opt_name: str, lr: float) -> None:
+    """The optimiser step of ``opt_name`` at the scheduled ``lr`` (the task picks each group's rate)."""
+    opt = run.optimizers[opt_name]
+    for g in opt.param_groups:
+        g["lr"] = run.task.group_lr(opt_name, lr)
+    if run.tr.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], run.tr.grad_clip)
+    opt.step()
+    for o in run.optimizers.values():
+        o.zero_grad(set_to_none=True)
+    if run.ema is not None:
+        _ema_update(run.ema, ck.unwrap(run.model), run.tr.ema_decay)
+
+
+class _Logs:
+    """log.jsonl, TensorBoard and the progress line of rank 0 (records as before: every ``log_every``
+    steps, the first and the last step of a call, with rate, ETA and elapsed seconds)."""
+
+    def __init__(self, run: Run):
+        self.run = run
+        self.main = run.dist.main
+        with machine_errors(f"opening {run.out / 'log.jsonl'}", resume=RESUME_HINT):
+            self.f = open(run.out / "log.jsonl", "a") if self.main else None
+        self.tb = _tensorboard(run.out) if self.main else None
+        self.progress = Progress(run.tr.steps, already=run.start, label="steps", enabled=run.progress and self.main)
+        self.t0 = self.last_t = time.monotonic()
+        self.last_step = run.start
+
+    def step(self, rec: dict, metrics: dict) -> None:
+        done, run = rec["step"], self.run
+        extra = " ".join([f"loss {rec['loss']:.5g}"] + [f"{k} {v:.4g}" for k, v in metrics.items()]
+                         + [f"lr {rec['lr']:.3g}"])
+        self.progress.update(True, extra=extra)
+        if not self.main or not (done % run.tr.log_every == 0 or done == run.end or done == run.start + 1):
+            return
+        now = time.monotonic()
+        rate = (done - self.last_step) / max(now - self.last_t, 1e-9)
+        rec.update(steps_per_s=rate, seconds_eta=(run.tr.steps - done) / rate if rate > 0 else None,
+                   seconds_elapsed=now - self.t0)
+        with machine_errors(f"writing {run.out / 'log.jsonl'}", resume=RESUME_HINT):
+            self.f.write(json.dumps(rec) + "\n")
+            self.f.flush()
+        if self.tb is not None:
+            for k, v in rec.items():
+                if isinstance(v, float):
+                    self.tb.add_scalar(k, v, done)
+        self.last_t, self.last_step = now, done
+
+    def close(self) -> None:
+        self.progress.close()
+        for h in (self.f, self.tb):
+            if h is not None:
+                with contextlib.suppress(OSError):
+                    h.close()
+
+
+def training_loop(run: Run) -> None:
+    """Train ``run`` from ``run.start`` to ``run.end`` (module docstring: stops, errors, checkpoints)."""
+    tr, dist, dev = run.tr, run.dist, run.device
+    autocast = torch.autocast(device_type="cuda", dtype=torch.bfloat16) if tr.precision == "bf16" else None
+    logs = _Logs(run)
+    run.model.train()
+    try:
+        with StopFlag() as stop:
+            for step in range(run.start, run.end):
+                epoch = step // run.batches.steps_per_epoch
+                lr = lr_at(step, tr, run.base_lr, run.warmup)
+                gen = torch.Generator(device=dev).manual_seed(derive_seed(tr.seed, f"rank{dist.rank}", f"step:{step}"))
+                total, metrics, opt_name = _one_step(run, step, run.batches(step), gen, autocast)
+                bad, stopping = D.any_rank(dist, [not math.isfinite(total), stop.set], dev)
+                if bad:
+                    raise _diverged(run, step + 1)
+                _apply(run, opt_name, lr)
+                done = step + 1
+                rec = {"step": done, "loss": total, "lr": lr, "optimizer": opt_name, **metrics}
+                run.history.append(rec)
+                logs.step(rec, metrics)
+                if done % tr.checkpoint_every == 0 or done == run.end:
+                    run.checkpoint(done, epoch)
+                if stopping:
+                    _interrupted(run, done, epoch)
+    finally:
+        logs.close()
+        run.batches.close()
+
+
+def _diverged(run: Run, step: int) -> UserError:
+    tr = run.tr
+    scaled = f", {run.base_lr:g} after batch scaling" if tr.lr_batch_scaling else ""
+    kept = f"; the checkpoint of step {run.last_checkpoint} is kept" if run.last_checkpoint > 0 else ""
+    return UserError(f"loss became non-finite at step {step}: lower train.lr (now {tr.lr:g}{scaled}){kept}")
+
+
+def _interrupted(run: Run, done: int, epoch: int) -> None:
+    if run.last_checkpoint != done:
+        run.checkpoint(done, epoch)
+    if run.dist.main:
+        run.log(f"stopped at step {done}/{run.tr.steps} (Ctrl-C); checkpoint step-{done:08d} kept: re-run the "
+                "same command with --resume to continue")
+    raise Interrupted()
+
+
+# -- setting a run up ------------------------------------------------------------------------------
+def _autoencoder(entry: K.Kind, spec: RunSpec, autoencoder, dev):
+    """(module, config.json record, copy source) of a latent run's autoencoder, or None for other kinds."""
+    if not entry.needs_autoencoder:
+        return None
+    if autoencoder is None:
+        raise UserError(f"train {entry.name} needs --autoencoder RUN (a trained autoencoder run folder)")
+    model, cfg, path, sha = ck.load_trained_source(autoencoder, "autoencoder", dev)
+    try:
+        entry.task.check_autoencoder(cfg["network"], spec.network)
+    except UserError as e:
+        raise UserError(f"--autoencoder {autoencoder}: {e}") from None
+    info = {"path": str(Path(autoencoder).resolve()), "config_hash": cfg.get("config_hash"),
+            "weights": str(path), "weights_sha256": sha}
+    return model, info, (path, sha, Path(autoencoder) / "config.json")
+
+
+def _build(spec: RunSpec, task, dataset, dist: D.DistInfo, dev, start: Start, **kw) -> Run:
+    """Network (seeded), optimisers, the checkpoint of ``start``, EMA, DDP and batches of one run."""
+    from .data import RowGroupSampler
+
+    tr, entry = spec.train, K.get(spec.kind)
+    torch.manual_seed(derive_seed(tr.seed, "", "init"))
+    model = entry.build(spec.network, device="cpu").to(dev)
+    base_lr = tr.lr * tr.batch_size * tr.grad_accum * dist.world_size / 256 if tr.lr_batch_scaling else tr.lr
+    opts = {name: _make_optimizer(tr, params, task.group_lr(name, base_lr))
+            for name, params in task.optimizer_groups(model).items() if params}
+    ema = None
+    if start.checkpoint is not None:
+        _, ema = ck.load_checkpoint(Path(start.checkpoint), model=model, optimizers=opts, device=dev,
+                                    max_step=tr.steps, config_hash=spec.hash())
+    if tr.ema_decay > 0 and ema is None:
+        ema = {k: v.detach().clone().float() for k, v in model.state_dict().items() if v.dtype.is_floating_point}
+    if dist.distributed:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        model = DDP(model, device_ids=[dev.index] if dev.type == "cuda" else None,
+                    find_unused_parameters=task.unused_parameters)
+    sampler = RowGroupSampler(dataset, shuffle=True, seed=tr.seed, rank=dist.rank, world_size=dist.world_size,
+                              drop_last=len(dataset) >= dist.world_size)
+    batches = EpochBatches(dataset, sampler, tr, pin_memory=dev.type == "cuda")
+    if len(sampler) < batches.per_step and dist.main:
+        kw["log"](f"note: {len(sampler)} shapes per process per epoch < batch {batches.per_step}: batches "
+                  "repeat shapes")
+    warmup = batches.steps_per_epoch if tr.warmup_steps == -1 else tr.warmup_steps
+    return Run(spec=spec, task=task, model=model, optimizers=opts, batches=batches, dist=dist, device=dev,
+               start=start.step, base_lr=base_lr, warmup=warmup, ema=ema, last_checkpoint=start.step, **kw)
+
+
+def _finish(run: Run, t0: float) -> dict:
+    """Final weights (rank 0, finished runs), ``ranks/rank-R.json`` and the summary of one call."""
+    finished = run.end >= run.tr.steps
+    final_path = None
+    with machine_errors(f"writing the final weights of {run.out}", resume=RESUME_HINT):
+        if run.dist.main and finished:
+            weights = ck.model_state(run.model)
+            if run.ema is not None:  # non-float buffers are not averaged: take them from the model
+                weights = {**weights, **run.ema}
+            final_path = ck.save_final(run.out, weights, run.run_cfg, step=run.end)
+        checksum = param_checksum(run.model)
+        ck.write_json_atomic(run.out / "ranks" / f"rank-{run.dist.rank}.json",
+                             {"rank": run.dist.rank, "step": run.end, "param_sha256": checksum})
+    h = run.history
+    return {"kind": run.spec.kind, "run": str(run.out), "steps": run.end, "finished": finished,
+            "start_step": run.start, "seconds_total": time.monotonic() - t0, "first": h[0] if h else None,
+            "last": h[-1] if h else None, "model": str(final_path) if final_path else None,
+            "num_parameters": sum(p.numel() for p in ck.unwrap(run.model).parameters()),
+            "world_size": run.dist.world_size, "device": str(run.device), "param_sha256": checksum}
+
+
+def train(kind: str, data, out, *, config="paper", overrides=(), autoencoder=None, resume: bool = False,
+          overwrite: bool = False, device: str = "auto", progress: bool = True, stop_after: int | None = None,
+          log=None) -> dict:
+    """Train one network; returns a summary dict (final losses, steps, seconds, paths).
+
+    data : a preprocessed dataset folder (or ``Dataset``); out : the run folder
+    autoencoder : the trained autoencoder run (needed by ``latent``)
+    stop_after : end after this many steps of this call without finishing (tests of resume)
+    """
+    t0 = time.monotonic()
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    spec = resolve_run_config(kind, config, overrides)
+    entry, tr = K.get(kind), spec.train
+    dist = D.init_distributed(pick_device(device).type)
+    dev = pick_device(device, local_rank=dist.local_rank if dist.distributed else None)
+    if tr.precision == "bf16" and dev.type != "cuda":
+        raise UserError("precision bf16 needs a CUDA device (autocast); use fp32 on CPU")
+    ae = _autoencoder(entry, spec, autoencoder, dev)
+    ds, vocab, dataset = open_data(spec, data)
+    task = entry.task(spec.data, device=dev, context={"sigma_data": getattr(spec.network, "sigma_data", 1.0),
+                                                      "autoencoder": ae[0] if ae else None})
+    run_cfg = run_record(spec, ds, num_shapes=len(dataset), vocabulary=vocab, autoencoder=ae[1] if ae else None,
+                         world_size=dist.world_size, versions=_versions())
+    out, held = Path(out), {}
+
+    def open_folder() -> Start:
+        held["folder"], start = open_run(out, run_cfg, resume=resume, overwrite=overwrite, max_step=tr.steps,
+                                         inputs=[ds.path, autoencoder], log=log, autoencoder=ae[2] if ae else None)
+        log(describe(run_cfg))
+        return start
+
+    start = D.main_decides(dist, open_folder, device=dev if dev.type == "cuda" else None)
+    try:
+        run = _build(spec, task, dataset, dist, dev, start, out=out, run_cfg=run_cfg, folder=held.get("folder"),
+                     log=log, progress=progress,
+                     end=tr.steps if stop_after is None else min(tr.steps, start.step + stop_after))
+        training_loop(run)
+        summary = _finish(run, t0)
+        D.shutdown(dist)
+        return summary
+    finally:
+        if held.get("folder") is not None:
+            held["folder"].close()
