@@ -18,19 +18,9 @@ def build(kind: str, config="paper", device=None):
     ``device="meta"`` builds without allocating memory (parameter counts, shape checks); ``None`` builds on
     torch's default device.
     """
-    import torch
+    from .kinds import get  # the one per-kind registry (imports torch: not at package import)
 
-    cfg = network_config(kind, config)
-    if kind == "autoencoder":
-        from .autoencoder import SkeletalRayAutoencoder as cls
-    elif kind == "skeleton":
-        from .denoisers import SkeletonDiffusion as cls
-    else:
-        from .denoisers import LatentDiffusion as cls
-    if device is None:
-        return cls(cfg)
-    with torch.device(device):
-        return cls(cfg)
+    return get(kind).build(network_config(kind, config), device)
 
 
 def load_released(path, kind: str, config="paper"):
