@@ -1,4 +1,8 @@
-"""``gem3d-bench sample`` and ``gem3d-bench reconstruct``: run trained GEM3D networks, write meshes."""
+"""``gem3d-bench sample`` and ``gem3d-bench reconstruct``: run trained GEM3D networks, write meshes.
+
+The option defaults are the settings dataclasses' (one definition); the options become a settings object
+that checks every value before anything is loaded (a bad value: one line, exit 2).
+"""
 from __future__ import annotations
 
 import json
@@ -7,7 +11,20 @@ from typing import Optional
 
 import typer
 
+from ..common.device import DEVICE_HELP
 from ..errors import UserError
+from ..model.generate_settings import MAX_NUM, RESOLUTION_RANGE, ReconstructSettings as R, SampleSettings as S
+
+_RES = f"marching-cubes grid, {RESOLUTION_RANGE[0]}..{RESOLUTION_RANGE[1]} (the paper: 128 or 256)"
+
+
+def _parse_seeds(text: str | None):
+    if text is None or not text.strip():
+        return None
+    try:
+        return tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise UserError(f"--seeds must be comma-separated integers, got {text!r}") from None
 
 
 def register(app: typer.Typer) -> None:
@@ -16,32 +33,32 @@ def register(app: typer.Typer) -> None:
         skeleton: Path = typer.Option(..., "--skeleton", help="trained skeleton-diffusion run"),
         latent: Path = typer.Option(..., "--latent", help="trained latent-diffusion run"),
         category: str = typer.Option(..., "--category", help="category name or synset id"),
-        num: int = typer.Option(1, "--num", help="number of skeletons (seeds seed .. seed+num-1)"),
+        num: int = typer.Option(S.num, "--num",
+                                help=f"number of skeletons (seeds seed .. seed+num-1), 1..{MAX_NUM:,}"),
         out: Path = typer.Option(..., "--out", help="output folder (<out>/<category>/...)"),
-        seed: int = typer.Option(0, "--seed", help="first seed"),
-        seeds: Optional[str] = typer.Option(None, "--seeds", help="explicit comma-separated seeds (overrides --num)"),
-        per_skeleton: int = typer.Option(1, "--per-skeleton", help="surfaces per skeleton (the k in <synset>-<seed>-<k>)"),
-        num_points: int = typer.Option(2048, "--num-points", help="medial points per skeleton"),
-        skeleton_steps: int = typer.Option(100, "--skeleton-steps", help="Heun steps of the skeleton sampler"),
-        latent_steps: int = typer.Option(50, "--latent-steps", help="Heun steps of the latent sampler"),
-        resolution: int = typer.Option(128, "--resolution", help="marching-cubes grid (128 or 256)"),
-        bound_dirs: int = typer.Option(1000, "--bound-dirs", help="directions per medial point for the bound radii"),
-        batch_size: int = typer.Option(8, "--batch-size", help="skeletons sampled together"),
-        device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+        seed: int = typer.Option(S.seed, "--seed", help="first seed (>= 0)"),
+        seeds: Optional[str] = typer.Option(S.seeds, "--seeds",
+                                            help="explicit comma-separated seeds (overrides --num)"),
+        per_skeleton: int = typer.Option(S.per_skeleton, "--per-skeleton",
+                                         help="surfaces per skeleton (the k in <synset>-<seed>-<k>)"),
+        num_points: int = typer.Option(S.num_points, "--num-points", help="medial points per skeleton"),
+        skeleton_steps: int = typer.Option(S.skeleton_steps, "--skeleton-steps",
+                                           help="Heun steps of the skeleton sampler"),
+        latent_steps: int = typer.Option(S.latent_steps, "--latent-steps", help="Heun steps of the latent sampler"),
+        resolution: int = typer.Option(S.resolution, "--resolution", help=_RES),
+        bound_dirs: int = typer.Option(S.bound_dirs, "--bound-dirs",
+                                       help="directions per medial point for the bound radii"),
+        batch_size: int = typer.Option(S.batch_size, "--batch-size", help="skeletons sampled together"),
+        device: str = typer.Option(S.device, "--device", help=DEVICE_HELP),
         as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
     ) -> None:
         """Generate shapes of a category: skeleton → latents → envelope mesh."""
-        from ..model.generate import sample as run_sample
+        settings = S(num=num, seed=seed, seeds=_parse_seeds(seeds), per_skeleton=per_skeleton,
+                     num_points=num_points, skeleton_steps=skeleton_steps, latent_steps=latent_steps,
+                     resolution=resolution, bound_dirs=bound_dirs, batch_size=batch_size, device=device)
+        from ..model.generate import sample as run_sample  # torch loads only once the options are good
 
-        try:
-            seed_list = [int(s) for s in seeds.split(",") if s.strip()] if seeds else None
-        except ValueError:
-            raise UserError(f"--seeds must be comma-separated integers, got {seeds!r}") from None
-        if resolution < 8 or batch_size < 1 or per_skeleton < 1 or num_points < 1:
-            raise UserError("--resolution must be >= 8 and --batch-size, --per-skeleton, --num-points >= 1")
-        s = run_sample(skeleton, latent, category, num, out, seed=seed, seeds=seed_list, per_skeleton=per_skeleton,
-                       num_points=num_points, skeleton_steps=skeleton_steps, latent_steps=latent_steps,
-                       resolution=resolution, bound_dirs=bound_dirs, batch_size=batch_size, device=device)
+        s = run_sample(skeleton, latent, category, out=out, settings=settings)
         print(json.dumps(s, indent=2, default=str) if as_json else
               f"{s['meshes']} meshes of {s['category']} in {s['folder']} ({len(s['failures'])} failed, "
               f"{s['seconds_total']:.1f} s)")
@@ -51,26 +68,24 @@ def register(app: typer.Typer) -> None:
         autoencoder: Path = typer.Option(..., "--autoencoder", help="trained autoencoder run"),
         data: Path = typer.Option(..., "--data", help="preprocessed dataset folder"),
         out: Path = typer.Option(..., "--out", help="output folder (<out>/<shape_id>.ply)"),
-        split: str = typer.Option("test", "--split", help="split to reconstruct ('all' for every split)"),
+        split: str = typer.Option(R.split, "--split", help="split to reconstruct ('all' for every split)"),
         category: Optional[str] = typer.Option(None, "--category", help="comma-separated categories"),
-        resolution: int = typer.Option(128, "--resolution", help="marching-cubes grid (128 or 256)"),
-        limit: Optional[int] = typer.Option(None, "--limit", help="at most this many shapes"),
-        num_medial: Optional[int] = typer.Option(None, "--num-medial", help="first N stored medial points "
+        resolution: int = typer.Option(R.resolution, "--resolution", help=_RES),
+        limit: Optional[int] = typer.Option(R.limit, "--limit", help="at most this many shapes (>= 1)"),
+        num_medial: Optional[int] = typer.Option(R.num_medial, "--num-medial", help="first N stored medial points "
                                                  "(an FPS prefix; default all, 2048 as in the paper)"),
-        bound_dirs: int = typer.Option(1000, "--bound-dirs", help="directions per medial point for the bound radii"),
-        device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+        bound_dirs: int = typer.Option(R.bound_dirs, "--bound-dirs",
+                                       help="directions per medial point for the bound radii"),
+        device: str = typer.Option(R.device, "--device", help=DEVICE_HELP),
         as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
     ) -> None:
         """Auto-encode each shape (surface points + its medial points) and mesh the envelope."""
-        from ..model.generate import reconstruct as run_reconstruct
+        cats = [c.strip() for c in category.split(",") if c.strip()] if category is not None else None
+        settings = R(split=None if split == "all" else split, categories=cats, resolution=resolution,
+                     num_medial=num_medial, bound_dirs=bound_dirs, device=device, limit=limit)
+        from ..model.generate import reconstruct as run_reconstruct  # torch loads only once the options are good
 
-        if resolution < 8 or bound_dirs < 1 or (num_medial is not None and num_medial < 1):
-            raise UserError(f"--resolution must be >= 8, --bound-dirs and --num-medial >= 1, got {resolution}, "
-                            f"{bound_dirs}, {num_medial}")
-        cats = [c.strip() for c in category.split(",") if c.strip()] if category else None
-        s = run_reconstruct(autoencoder, data, out, split=None if split == "all" else split, categories=cats,
-                            resolution=resolution, num_medial=num_medial, bound_dirs=bound_dirs, device=device,
-                            limit=limit)
+        s = run_reconstruct(autoencoder, data, out, settings=settings)
         print(json.dumps(s, indent=2, default=str) if as_json else
-              f"{s['written']} reconstructions in {out} ({s['kept_existing']} kept, {len(s['failures'])} failed, "
-              f"{s['seconds_total']:.1f} s)")
+              f"{s['written']} reconstructions in {out} ({s['kept_existing']} kept, "
+              f"{s['redone_incomplete']} incomplete redone, {len(s['failures'])} failed, {s['seconds_total']:.1f} s)")

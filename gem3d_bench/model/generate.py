@@ -10,26 +10,40 @@ Output naming follows what ``score`` reads:
   Skeleton noise of seed ``s`` comes from ``derive_seed(s, synset, "skeleton")``, latent noise of surface
   ``k`` from ``derive_seed(s, synset, f"latent:{k}")``: a seed's sample does not depend on the others.
 * ``reconstruct`` writes ``<out>/<shape_id>.ply`` (ShapeNet: ``<synset>/<model_id>.ply``), matched by
-  ``score recon``'s first rule, and ``<out>/reconstruct.json``; existing files are kept (a re-run resumes),
-  and a shape that fails (e.g. an envelope without a zero crossing) is listed in ``failures`` and skipped.
+  ``score recon``'s first rule, and ``<out>/reconstruct.json``; a re-run resumes: a file that is a whole mesh
+  is kept, one that a killed run left empty or truncated is redone (``redone_incomplete``), and a shape that
+  fails (e.g. an envelope without a zero crossing) is listed in ``failures`` and skipped.
+
+Both take their settings as :class:`~.generate_settings.SampleSettings` /
+:class:`~.generate_settings.ReconstructSettings` or as keyword arguments, validated before any work (a bad
+value is a UserError naming the option). ``--out`` is a :class:`~gem3d_bench.common.runfolder.RunFolder`
+(kind ``samples`` / ``reconstruct``): locked while the command runs, never one of the command's inputs.
+Every file is written atomically; a machine error (disk full, read-only, ``ulimit -f``) stops the run with
+one line and leaves no partial file.
 
 Meshes are in the dataset's frame (GEM3D's [−0.5, 0.5]³).
 """
 from __future__ import annotations
 
-import json
 import sys
 import time
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
-import numpy as np
 import torch
 
-from ..errors import UserError
+from ..common.atomic import remove_stale_temps
+from ..common.device import pick_device
+from ..common.errors import UserError
+from ..common.machine import machine_errors
+from ..common.progress import Progress
+from ..common.runfolder import RunFolder
 from ..common.seeds import derive_seed
-from ..store.writer import atomic_file
 from . import checkpoints as ck
 from .diffusion import EDMSettings, heun_sample
+from .generate_settings import SEEDS_LISTED, ReconstructSettings, SampleSettings, resolve
+from .mesh_files import export_mesh, mesh_file_complete, save_npy, save_summary
+
+__all__ = ["ReconstructSettings", "SampleSettings", "decode_mesh", "radius_function", "reconstruct", "sample"]
 
 
 def radius_function(decoder, medial: torch.Tensor, latents: torch.Tensor):
@@ -57,16 +71,6 @@ def decode_mesh(decoder, medial: torch.Tensor, latents: torch.Tensor, *, resolut
     return mesh_envelope(fn, medial, resolution=resolution, half_extent=half_extent, **mesh_options)
 
 
-def _export(mesh, path: Path) -> None:
-    with atomic_file(path) as tmp:
-        mesh.export(tmp, file_type=path.suffix.lstrip("."))
-
-
-def _save_npy(arr: np.ndarray, path: Path) -> None:
-    with atomic_file(path) as tmp, open(tmp, "wb") as f:  # a file object: np.save adds no suffix
-        np.save(f, arr)
-
-
 def _resolve_category(name: str, vocabulary: list[str]) -> tuple[int, str, str]:
     """(index, synset-or-name used in file names, category folder name) of a category in the vocabulary."""
     from ..datasets.synsets import SYNSETS, resolve_category
@@ -85,18 +89,36 @@ def _resolve_category(name: str, vocabulary: list[str]) -> tuple[int, str, str]:
                     f"{', '.join(shown[:12])}{' …' if len(shown) > 12 else ''}")
 
 
-def sample(skeleton_run, latent_run, category: str, num: int, out, *, seed: int = 0, seeds=None,
-           per_skeleton: int = 1, num_points: int = 2048, skeleton_steps: int = 100, latent_steps: int = 50,
-           resolution: int = 128, bound_dirs: int = 1000, batch_size: int = 8, device: str = "auto",
-           progress: bool = True, log=None) -> dict:
-    """Generate ``num`` shapes of ``category``: skeleton diffusion, latent diffusion, envelope meshing.
+def _stderr(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
 
-    seeds : explicit skeleton seeds (default ``seed, seed+1, …, seed+num-1``). Returns a summary dict.
+
+def _decode_or_reason(decoder, medial, latents, resolution, half_extent, bound_dirs):
+    """(mesh, None), or (None, reason) when the field has no surface: that item fails, the run goes on."""
+    try:
+        return decode_mesh(decoder, medial, latents, resolution=resolution, half_extent=half_extent,
+                           num_dirs=bound_dirs), None
+    except UserError:  # a UserError is a ValueError too, but it stops the run
+        raise
+    except ValueError as e:
+        return None, str(e)
+
+
+def sample(skeleton_run, latent_run, category: str, num: int | None = None, out=None, *,
+           settings: SampleSettings | None = None, progress: bool = True, log=None, **options) -> dict:
+    """Generate shapes of ``category``: skeleton diffusion, latent diffusion, envelope meshing.
+
+    settings : a :class:`SampleSettings`; ``num`` and keyword ``options`` (its field names: ``seed``,
+        ``seeds``, ``per_skeleton``, ``num_points``, ``skeleton_steps``, ``latent_steps``, ``resolution``,
+        ``bound_dirs``, ``batch_size``, ``device``) override it. Returns the summary (``samples.json``).
     """
-    from .training import pick_device
-
-    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
-    dev = pick_device(device)
+    if num is not None:
+        options["num"] = num
+    st = resolve(SampleSettings, settings, options)  # before anything is loaded or created
+    if out is None:
+        raise TypeError("sample() needs an output folder (out)")
+    log = log or _stderr
+    dev = pick_device(st.device)
     skel, skel_cfg = ck.load_trained(skeleton_run, "skeleton", dev)
     lat, lat_cfg = ck.load_trained(latent_run, "latent", dev)
     ae_dir = Path(latent_run) / "autoencoder"
@@ -109,116 +131,171 @@ def sample(skeleton_run, latent_run, category: str, num: int, out, *, seed: int 
         raise UserError(f"the skeleton run ({len(vocab_s)} categories) and the latent run ({len(vocab_l)}) were "
                         "trained with different category vocabularies")
     cat_idx, file_key, cat_name = _resolve_category(category, vocab_s)
-    if num < 1 and not seeds:
-        raise UserError(f"--num must be >= 1, got {num}")
-    seed_list = [int(s) for s in seeds] if seeds else list(range(seed, seed + num))
+    cat_dir = cat_name.replace("/", "_")
+    run = RunFolder(out, "samples", command="sample", owned=(cat_dir,), inputs=(skeleton_run, latent_run),
+                    legacy=lambda p: (p / cat_dir / "samples.json").is_file(), log=log).open()
+    try:
+        with machine_errors(f"preparing {Path(out) / cat_dir}"):
+            (Path(out) / cat_dir).mkdir(exist_ok=True)
+            remove_stale_temps(out, ("", cat_dir))  # temps of a killed run: we hold the lock, nobody owns them
+        return _sample_locked(st, run, skel, lat, ae, skel_cfg, lat_cfg, cat_idx, file_key, cat_name,
+                              Path(out) / cat_dir, dev, skeleton_run, latent_run, progress)
+    finally:
+        run.close()
+
+
+def _sample_locked(st, run, skel, lat, ae, skel_cfg, lat_cfg, cat_idx, file_key, cat_name, folder, dev,
+                   skeleton_run, latent_run, progress) -> dict:
+    seeds = st.seed_sequence()  # a range for --seed/--num: sliced batch by batch, never listed whole
     half = float(lat_cfg.get("dataset", {}).get("frame_half_extent", 0.5))
     scale = float(skel_cfg["data"].get("scale", 1.0))
-    sd_skel = getattr(skel, "sigma_data", 1.0)
-    sd_lat = getattr(lat, "sigma_data", 1.0)
-    s_set = EDMSettings(sigma_data=float(sd_skel), num_steps=skeleton_steps)
-    l_set = EDMSettings(sigma_data=float(sd_lat), num_steps=latent_steps)
+    s_set = EDMSettings(sigma_data=float(getattr(skel, "sigma_data", 1.0)), num_steps=st.skeleton_steps)
+    l_set = EDMSettings(sigma_data=float(getattr(lat, "sigma_data", 1.0)), num_steps=st.latent_steps)
     latent_dim = int(lat.model.proj_in.in_features)
-    folder = Path(out) / cat_name.replace("/", "_")
-    folder.mkdir(parents=True, exist_ok=True)
-    written, failures = [], []
+    written, failures = 0, []
     t0 = time.monotonic()
-    for b0 in range(0, len(seed_list), batch_size):
-        chunk = seed_list[b0:b0 + batch_size]
-        noise = torch.stack([torch.randn(num_points, 3, generator=torch.Generator().manual_seed(
-            derive_seed(s, file_key, "skeleton"))) for s in chunk])
-        cats = torch.full((len(chunk),), cat_idx, dtype=torch.long, device=dev)
-        with torch.no_grad():
-            skels = heun_sample(skel, noise.shape, s_set, noise=noise.to(dev), category=cats) / scale
-        for k in range(per_skeleton):
-            lnoise = torch.stack([torch.randn(num_points, latent_dim, generator=torch.Generator().manual_seed(
-                derive_seed(s, file_key, f"latent:{k}"))) for s in chunk])
+    prog = Progress(len(seeds) * st.per_skeleton, label="meshes", enabled=progress)
+    try:
+        for b0 in range(0, len(seeds), st.batch_size):
+            run.verify()  # stop, rather than race, when another run took the folder
+            chunk = [int(s) for s in seeds[b0:b0 + st.batch_size]]
+            noise = torch.stack([torch.randn(st.num_points, 3, generator=torch.Generator().manual_seed(
+                derive_seed(s, file_key, "skeleton"))) for s in chunk])
+            cats = torch.full((len(chunk),), cat_idx, dtype=torch.long, device=dev)
             with torch.no_grad():
-                zs = heun_sample(lat, lnoise.shape, l_set, noise=lnoise.to(dev), category=cats, skeleton=skels)
-                z = lat.latent_encoder.decode(zs)
+                skels = heun_sample(skel, noise.shape, s_set, noise=noise.to(dev), category=cats) / scale
+            for k in range(st.per_skeleton):
+                lnoise = torch.stack([torch.randn(st.num_points, latent_dim, generator=torch.Generator().manual_seed(
+                    derive_seed(s, file_key, f"latent:{k}"))) for s in chunk])
+                with torch.no_grad():
+                    zs = heun_sample(lat, lnoise.shape, l_set, noise=lnoise.to(dev), category=cats, skeleton=skels)
+                    z = lat.latent_encoder.decode(zs)
+                for j, s in enumerate(chunk):
+                    mesh, reason = _decode_or_reason(ae.decoder, skels[j], z[j], st.resolution, half, st.bound_dirs)
+                    path = folder / f"{file_key}-{s}-{k}.ply"
+                    if mesh is None:  # no surface in the field: record, go on
+                        failures.append({"seed": s, "k": k, "reason": reason})
+                        with machine_errors("removing an earlier run's mesh"):
+                            path.unlink(missing_ok=True)  # else score would read a mesh this run did not make
+                    else:
+                        export_mesh(mesh, path)
+                        written += 1
+                    prog.update(mesh is not None)
             for j, s in enumerate(chunk):
-                path = folder / f"{file_key}-{s}-{k}.ply"
-                try:
-                    mesh = decode_mesh(ae.decoder, skels[j], z[j], resolution=resolution, half_extent=half,
-                                       num_dirs=bound_dirs)
-                    _export(mesh, path)
-                    written.append(path.name)
-                except ValueError as e:  # no surface in the field: record, go on
-                    failures.append({"seed": s, "k": k, "reason": str(e)})
-        for j, s in enumerate(chunk):
-            _save_npy(skels[j].float().cpu().numpy(), folder / f"{file_key}_gen_skel_seed_{s}.npy")
-        if progress:
-            done = min(b0 + batch_size, len(seed_list))
-            rate = done / max(time.monotonic() - t0, 1e-9)
-            log(f"[sample] {done}/{len(seed_list)} skeletons, {rate:.2f}/s, ETA {(len(seed_list) - done) / rate:.0f}s")
-    summary = {"category": cat_name, "synset": file_key, "category_index": cat_idx, "seeds": seed_list,
-               "per_skeleton": per_skeleton, "num_points": num_points, "skeleton_steps": skeleton_steps,
-               "latent_steps": latent_steps, "resolution": resolution, "bound_dirs": bound_dirs,
-               "batch_size": batch_size,
+                save_npy(skels[j].float().cpu().numpy(), folder / f"{file_key}_gen_skel_seed_{s}.npy")
+    finally:
+        prog.close()
+    listed = len(seeds) <= SEEDS_LISTED or st.seeds is not None
+    summary = {"category": cat_name, "synset": file_key, "category_index": cat_idx,
+               "seeds": [int(s) for s in seeds] if listed else None, "seed_count": len(seeds),
+               "seed_range": [st.seed, st.seed + st.num] if st.seeds is None else None,
+               "per_skeleton": st.per_skeleton, "num_points": st.num_points, "skeleton_steps": st.skeleton_steps,
+               "latent_steps": st.latent_steps, "resolution": st.resolution, "bound_dirs": st.bound_dirs,
+               "batch_size": st.batch_size,
                "device": str(dev), "skeleton_run": str(Path(skeleton_run).resolve()),
-               "latent_run": str(Path(latent_run).resolve()), "meshes": len(written), "failures": failures,
+               "latent_run": str(Path(latent_run).resolve()), "meshes": written, "failures": failures,
                "seconds_total": time.monotonic() - t0, "folder": str(folder)}
-    ck.atomic_write_json(folder / "samples.json", summary)
+    run.verify()
+    save_summary(folder / "samples.json", summary)
     return summary
 
 
-def reconstruct(autoencoder_run, data, out, *, split: str | None = "test", categories=None, resolution: int = 128,
-                num_surface: int = 2048, num_medial: int | None = None, bound_dirs: int = 1000,
-                device: str = "auto", limit: int | None = None, progress: bool = True, log=None) -> dict:
+def _unsafe_shape_id(sid: str) -> bool:
+    """A shape id that would not name a file inside ``--out`` (absolute, ``..``, empty parts)."""
+    p = PurePosixPath(sid)
+    return not sid or p.is_absolute() or "\\" in sid or any(part in ("", ".", "..") for part in sid.split("/"))
+
+
+def reconstruct(autoencoder_run, data, out=None, *, settings: ReconstructSettings | None = None,
+                progress: bool = True, log=None, **options) -> dict:
     """Encode each shape's surface points with its stored medial points, decode and mesh it.
 
-    num_medial : use the first ``num_medial`` stored medial points (an FPS prefix; None = every distinct one,
-        2048 as in the paper's evaluation); bound_dirs : Fibonacci directions per medial point for the bound
-        radii (released 1000). Both trade accuracy for speed on CPU.
+    settings : a :class:`ReconstructSettings`; keyword ``options`` (its field names: ``split``,
+        ``categories``, ``resolution``, ``num_surface``, ``num_medial``, ``bound_dirs``, ``device``,
+        ``limit``) override it. num_medial : use the first ``num_medial`` stored medial points (an FPS prefix;
+        None = every distinct one, 2048 as in the paper's evaluation); bound_dirs : Fibonacci directions per
+        medial point for the bound radii (released 1000). Both trade accuracy for speed on CPU.
     """
     from ..store.reader import open_dataset
     from .data import ShapeDataset, column_shape, require_columns
-    from .training import pick_device
 
-    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
-    dev = pick_device(device)
+    st = resolve(ReconstructSettings, settings, options)  # before anything is loaded or created
+    if out is None:
+        raise TypeError("reconstruct() needs an output folder (out)")
+    log = log or _stderr
+    dev = pick_device(st.device)
     ae, cfg = ck.load_trained(autoencoder_run, "autoencoder", dev)
     try:
         ds = data if hasattr(data, "manifest") else open_dataset(data)
     except ValueError as e:
         raise UserError(str(e)) from None
     require_columns(ds, "latent")
-    cats = [categories] if isinstance(categories, str) else (list(categories) if categories else None)
-    items = ShapeDataset(ds, "latent", split=split, categories=cats, seed=int(cfg["train"]["seed"]),
+    cats = list(st.categories) if st.categories is not None else None
+    items = ShapeDataset(ds, "latent", split=st.split, categories=cats, seed=int(cfg["train"]["seed"]),
                          num_medial=column_shape(ds, "medial_points")[0],
-                         num_surface=min(num_surface, column_shape(ds, "surface_points")[0]))
+                         num_surface=min(st.num_surface, column_shape(ds, "surface_points")[0]))
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    n = len(items) if limit is None else min(limit, len(items))
-    written, skipped, failures = [], 0, []
+    n = len(items) if st.limit is None else min(st.limit, len(items))
+    ids = items.shape_ids[:n]
+    safe = [sid for sid in ids if not _unsafe_shape_id(sid)]
+    owned = sorted({"reconstruct.json"} | {sid.split("/")[0] + ("" if "/" in sid else ".ply") for sid in safe})
+    run = RunFolder(out, "reconstruct", command="reconstruct", owned=owned, inputs=(autoencoder_run, ds.path),
+                    legacy=lambda p: (p / "reconstruct.json").is_file(), log=log).open()
+    try:
+        return _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, progress, log)
+    finally:
+        run.close()
+
+
+def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, progress, log) -> dict:
     t0 = time.monotonic()
-    for i in range(n):
-        item = items[i]
-        sid = item["shape_id"]
-        path = out / f"{sid}.ply"
-        if path.is_file():
-            skipped += 1
+    failures, todo, kept, incomplete = [], [], 0, 0
+    with machine_errors(f"preparing {out}"):
+        subs = {""} | {str(PurePosixPath(sid).parent) for sid in ids if "/" in sid and not _unsafe_shape_id(sid)}
+        remove_stale_temps(out, sorted(subs))  # temps of a killed run: we hold the lock, nobody owns them
+    for i, sid in enumerate(ids):
+        if _unsafe_shape_id(sid):
+            failures.append({"shape_id": sid, "reason": "the shape id does not name a file inside --out"})
             continue
-        valid = item["medial_valid"]
-        medial = item["medial"][valid]
-        medial = (medial if num_medial is None else medial[:num_medial]).to(dev)
-        surface = item["surface"].to(dev)
-        try:
+        path = out / f"{sid}.ply"
+        if mesh_file_complete(path):
+            kept += 1
+        else:
+            # a file a killed run left empty or truncated (or no file): (re)do it
+            incomplete += path.exists() or path.is_symlink()
+            todo.append(i)
+    if incomplete:
+        log(f"[reconstruct] redoing {incomplete} incomplete mesh file(s) left by an interrupted run")
+    written = 0
+    prog = Progress(len(ids), already=kept, label="shapes", enabled=progress)
+    try:
+        if failures:
+            prog.update(False, n=len(failures))
+        for i in todo:
+            run.verify()  # stop, rather than race, when another run took the folder
+            item = items[i]
+            sid = item["shape_id"]
+            medial = item["medial"][item["medial_valid"]]
+            medial = (medial if st.num_medial is None else medial[:st.num_medial]).to(dev)
+            surface = item["surface"].to(dev)
             with torch.no_grad():
                 z = ae.encode(surface[None], medial[None])[0]
-            mesh = decode_mesh(ae.decoder, medial, z, resolution=resolution, half_extent=ds.frame_half_extent,
-                               num_dirs=bound_dirs)
-            _export(mesh, path)
-            written.append(sid)
-        except ValueError as e:
-            failures.append({"shape_id": sid, "reason": str(e)})
-        if progress and ((i + 1) % 10 == 0 or i + 1 == n):
-            rate = (i + 1) / max(time.monotonic() - t0, 1e-9)
-            log(f"[reconstruct] {i + 1}/{n} shapes, {rate:.2f}/s, ETA {(n - i - 1) / rate:.0f}s")
+            mesh, reason = _decode_or_reason(ae.decoder, medial, z, st.resolution, ds.frame_half_extent,
+                                             st.bound_dirs)
+            if mesh is None:
+                failures.append({"shape_id": sid, "reason": reason})
+            else:
+                export_mesh(mesh, out / f"{sid}.ply")
+                written += 1
+            prog.update(mesh is not None)
+    finally:
+        prog.close()
     summary = {"autoencoder_run": str(Path(autoencoder_run).resolve()), "dataset": str(Path(ds.path).resolve()),
-               "split": split, "categories": cats, "resolution": resolution, "shapes": n,
-               "num_medial": num_medial, "bound_dirs": bound_dirs,
-               "written": len(written), "kept_existing": skipped, "failures": failures,
+               "split": st.split, "categories": list(st.categories) if st.categories is not None else None,
+               "resolution": st.resolution, "shapes": len(ids), "num_medial": st.num_medial,
+               "num_surface": st.num_surface, "bound_dirs": st.bound_dirs,
+               "written": written, "kept_existing": kept, "redone_incomplete": incomplete, "failures": failures,
                "frame": ds.frame, "seconds_total": time.monotonic() - t0, "device": str(dev)}
-    ck.atomic_write_json(out / "reconstruct.json", summary)
+    run.verify()
+    save_summary(out / "reconstruct.json", summary)
     return summary
