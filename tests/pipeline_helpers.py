@@ -1,4 +1,5 @@
 """Shared helpers for pipeline tests (small, fast configs)."""
+import resource
 import sys
 
 import pyarrow as pa
@@ -17,3 +18,19 @@ def read_all(out, sub="shapes", drop_timing=True) -> pa.Table:
     if drop_timing:
         t = t.drop([c for c in t.column_names if c.startswith("seconds")])
     return t.replace_schema_metadata(None)
+
+
+def one_error_line(r) -> str:
+    """The CLI's one ``error:`` line of a finished process: exit 2, no traceback, exactly one such line."""
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert "Traceback" not in r.stderr, r.stderr[-2000:]
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, r.stderr[-2000:]
+    return lines[0]
+
+
+def fsize_limit(nbytes: int):
+    """A ``preexec_fn`` that caps the files a child process may write at ``nbytes`` (``ulimit -f``)."""
+    def set_limit():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
+    return set_limit

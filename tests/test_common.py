@@ -15,18 +15,12 @@ import pytest
 
 from gem3d_bench.common import atomic, config, device, machine, progress, runfolder
 from gem3d_bench.common.errors import ConfigError, MachineError, UserError
-from pipeline_helpers import cli
+from pipeline_helpers import cli, one_error_line
 
 CHEAP = ["--stages", "load,normalize,surface", "--set", "stages.surface.num_points=64",
          "--set", "stages.surface.dense_points=2000", "--executor", "inline"]
 
 
-def one_error_line(r) -> str:
-    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
-    assert "Traceback" not in r.stderr, r.stderr[-2000:]
-    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1, r.stderr[-2000:]
-    return lines[0]
 
 
 def boxes(root: Path, n: int = 2) -> Path:

@@ -10,7 +10,7 @@ import subprocess
 import pytest
 import trimesh
 
-from pipeline_helpers import cli
+from pipeline_helpers import cli, one_error_line
 
 from gem3d_bench.cli import main
 from gem3d_bench.datasets import list_dataset
@@ -32,13 +32,6 @@ def run(*args):
     return subprocess.run(cli(*args), capture_output=True, text=True, timeout=300)
 
 
-def one_error_line(r) -> str:
-    """The CLI's one ``error:`` line (exit 2, no traceback)."""
-    assert r.returncode == 2, r.stderr
-    assert "Traceback" not in r.stderr
-    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1, r.stderr
-    return lines[0]
 
 
 # -- Thingi10K metadata -----------------------------------------------------------------------------

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import signal
 import socket
 import subprocess
@@ -17,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 import trimesh
 
-from pipeline_helpers import cli, read_all
+from pipeline_helpers import cli, fsize_limit, read_all
 
 CHEAP = ["--stages", "load,normalize,surface", "--set", "stages.surface.num_points=64",
          "--set", "stages.surface.dense_points=2000"]
@@ -117,10 +116,6 @@ def test_lock_without_flock_decides_by_pid(tmp_path, monkeypatch):
 
 
 # -- 2 and 4. machine errors ------------------------------------------------------------------------
-def _fsize_limit(nbytes):
-    def set_limit():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
-    return set_limit
 
 
 @pytest.mark.parametrize("executor,limit,where", [
@@ -132,7 +127,7 @@ def test_file_too_large_stops_the_run_and_resume_retries(tmp_path, executor, lim
     out = tmp_path / "o"
     args = ["preprocess", "--dataset", "folder", "--root", src, "--out", out, "--workers", "2",
             "--executor", executor, *BIG]
-    r = run(*args, preexec_fn=_fsize_limit(limit))
+    r = run(*args, preexec_fn=fsize_limit(limit))
     assert r.returncode == 2
     line = one_error_line(r)
     assert "machine error" in line and "File too large" in line and "re-run the same command" in line
@@ -145,16 +140,6 @@ def test_file_too_large_stops_the_run_and_resume_retries(tmp_path, executor, lim
     assert counts(out) == (6, 0)
 
 
-@pytest.fixture
-def tmpfs(tmp_path):
-    """A 1 MiB tmpfs (needs mount rights: root in a container)."""
-    mnt = tmp_path / "tmpfs"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def test_disk_full_and_read_only_output_are_one_line(tmp_path, tmpfs):

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import shutil
 import signal
 import subprocess
@@ -17,7 +16,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline_helpers import cli
+from pipeline_helpers import cli, fsize_limit
 
 SAMPLE = ["--num-points", "256", "--skeleton-steps", "4", "--latent-steps", "4", "--resolution", "32",
           "--bound-dirs", "64", "--device", "cpu"]
@@ -57,22 +56,8 @@ def no_partial_files(out: Path) -> None:
         assert mesh_file_complete(p), p
 
 
-def _fsize_limit(nbytes):
-    def set_limit():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
-    return set_limit
 
 
-@pytest.fixture
-def tmpfs(tmp_path):
-    """A small tmpfs (needs mount rights: root in a container)."""
-    mnt = tmp_path / "tmpfs"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def fill(mnt: Path, leave: int) -> None:
@@ -238,7 +223,7 @@ def test_file_size_limit_stops_sample_and_reconstruct_with_one_line(tiny_runs, m
     for args in (sample_args(tiny_runs, tmp_path / "gen", "--num", "2"),
                  recon_args(tiny_runs, model_dataset, tmp_path / "recon")):
         out = Path(args[args.index("--out") + 1])
-        r = run(*args, preexec_fn=_fsize_limit(2048))
+        r = run(*args, preexec_fn=fsize_limit(2048))
         line = one_line_error(r, "machine error", "File too large", "ulimit -f", "re-run the same command")
         assert str(out) in line
         no_partial_files(out)

@@ -29,7 +29,7 @@ from gem3d_bench.scoring.config import GenConfig, ReconConfig
 from gem3d_bench.scoring.gen import GEN_SCHEMA_VERSION
 from gem3d_bench.scoring.recon import score_recon
 from gem3d_bench.scoring.results import RECON_SCHEMA_VERSION
-from pipeline_helpers import cli
+from pipeline_helpers import cli, one_error_line
 
 FAST = ["--points", "2000", "--emd", "none", "--iou-resolution", "32"]
 FEW = ["--points", "2000", "--emd", "none", "--iou-resolution", "32", "--min-coverage", "0"]
@@ -43,13 +43,6 @@ def run(*args, limit: int | None = None, **kw):
     return subprocess.run(cli(*args), capture_output=True, text=True, timeout=300, preexec_fn=pre, **kw)
 
 
-def one_error_line(r) -> str:
-    assert r.returncode == 2, r.stderr[-2000:]
-    assert "Traceback" not in r.stderr, r.stderr[-2000:]
-    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    errors = [ln for ln in lines if ln.startswith("error:")]
-    assert len(errors) == 1, r.stderr[-2000:]
-    return errors[0]
 
 
 def main_error(capsys, *argv) -> str:
@@ -111,16 +104,6 @@ def small(tmp_path_factory):
             "results": results}
 
 
-@pytest.fixture
-def tmpfs(tmp_path):
-    """A 1 MiB tmpfs (needs mount rights: root in a container)."""
-    mnt = tmp_path / "tmpfs"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def fill(mnt: Path, leave: int = 0) -> None:

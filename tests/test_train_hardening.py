@@ -7,7 +7,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import resource
 import shutil
 import signal
 import subprocess
@@ -20,7 +19,7 @@ import torch
 from gem3d_bench.errors import ConfigError, Interrupted, MachineError, UserError
 from gem3d_bench.model import checkpoints as ck
 from gem3d_bench.model.training import resolve_run_config, train
-from pipeline_helpers import cli
+from pipeline_helpers import cli, fsize_limit
 
 torch.set_num_threads(1)
 
@@ -245,10 +244,6 @@ def test_resume_falls_back_to_the_newest_complete_checkpoint(model_dataset, smal
 
 
 # -- defect 7: machine errors while training -------------------------------------------------------------
-def _fsize_limit(nbytes):
-    def set_limit():
-        resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
-    return set_limit
 
 
 def test_file_size_limit_is_one_line_and_leaves_no_temp_folder(model_dataset, tmp_path):
@@ -256,23 +251,13 @@ def test_file_size_limit_is_one_line_and_leaves_no_temp_folder(model_dataset, tm
     sets = [x for s in AE for x in ("--set", s)]
     r = subprocess.run(cli("train", "autoencoder", "--data", model_dataset, "--out", out, "--config", "tiny",
                            "--device", "cpu", *sets), capture_output=True, text=True, timeout=180, env=ENV,
-                       preexec_fn=_fsize_limit(300_000))  # the config fits, a checkpoint does not
+                       preexec_fn=fsize_limit(300_000))  # the config fits, a checkpoint does not
     line = _cli_error(r)
     assert "machine error" in line and "File too large" in line and "ulimit -f" in line and "--resume" in line
     assert not [p for p in out.rglob("*") if "tmp" in p.name], list(out.rglob("*"))
     assert _train(model_dataset, out, resume=True)["finished"]  # without the limit it resumes
 
 
-@pytest.fixture
-def tmpfs(tmp_path):
-    """A 1 MiB tmpfs (needs mount rights: root in a container)."""
-    mnt = tmp_path / "tmpfs"
-    mnt.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 def test_disk_full_and_read_only_are_machine_errors(model_dataset, tmpfs):

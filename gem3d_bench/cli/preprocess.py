@@ -21,19 +21,10 @@ def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, s
                      ship_inputs=None, strict_splits=None) -> dict:
     from ..pipelines.config import set_by_path
 
-    raw: dict = {}
-    if config_file:
-        p = Path(config_file)
-        if not p.is_file():
-            raise UserError(f"config file does not exist: {config_file}")
-        text = p.read_text()
-        if p.suffix == ".toml":
-            import tomllib
+    from ..common.config import read_config_file, require_table
 
-            raw = tomllib.loads(text)
-        else:
-            raw = json.loads(text)
-    ds = raw.setdefault("dataset", {})
+    raw: dict = read_config_file(config_file) if config_file else {}
+    ds = raw["dataset"] = require_table(raw.get("dataset"), "dataset")
     ds.update({"kind": dataset, "root": str(Path(root).resolve())})
     for k, v in [("splits", str(Path(splits).resolve()) if splits else None), ("categories", _split_list(categories)),
                  ("split", _split_list(split)), ("metadata", str(Path(metadata).resolve()) if metadata else None),
@@ -47,7 +38,7 @@ def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, s
         raw["seed"] = seed
     if shard_size is not None:
         raw["shard_size"] = shard_size
-    runner = raw.setdefault("runner", {})
+    runner = raw["runner"] = require_table(raw.get("runner"), "runner")
     if ray_address is not None and executor is None and runner.get("executor", "ray") == "ray":
         executor = "ray"  # an address only makes sense for the ray executor
     for k, v in [("workers", workers), ("timeout", timeout), ("max_memory_mb", max_memory_mb),

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.ipc as ipc
 
 from ..store.writer import work_file, write_ipc_atomic  # noqa: F401 (re-exported)
 from ..store.schema import BASE_COLUMNS, FAILURE_COLUMNS, Column, arrow_schema
