@@ -19,7 +19,7 @@ import torch
 from gem3d_bench.errors import ConfigError, Interrupted, MachineError, UserError
 from gem3d_bench.model import checkpoints as ck
 from gem3d_bench.model.training import resolve_run_config, train
-from pipeline_helpers import cli, fsize_limit
+from pipeline_helpers import cli, fsize_limit, one_error_line
 
 torch.set_num_threads(1)
 
@@ -46,12 +46,6 @@ def _one_line(e: BaseException, *needles) -> str:
     return text
 
 
-def _cli_error(r) -> str:
-    assert r.returncode == 2, (r.returncode, r.stderr[-3000:])
-    assert "Traceback" not in r.stderr, r.stderr[-3000:]
-    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
-    assert len(lines) == 1, r.stderr[-3000:]
-    return lines[0]
 
 
 def _main(capsys, *args) -> tuple[int, str, str]:
@@ -140,7 +134,7 @@ def test_lock_refuses_a_second_resume_and_an_overwrite_then_ctrl_c_keeps_a_check
         for flag in ("--resume", "--overwrite"):
             r = subprocess.run(cli("train", "autoencoder", "--data", model_dataset, "--out", out, *LONG, flag),
                                capture_output=True, text=True, timeout=120, env=ENV)
-            line = _cli_error(r)
+            line = one_error_line(r)
             assert "in use by another train run" in line, line
             assert (out / "config.json").is_file() and a.poll() is None  # the live run is untouched
         os.killpg(a.pid, signal.SIGINT)  # a terminal's Ctrl-C: the loader workers get it too
@@ -252,7 +246,7 @@ def test_file_size_limit_is_one_line_and_leaves_no_temp_folder(model_dataset, tm
     r = subprocess.run(cli("train", "autoencoder", "--data", model_dataset, "--out", out, "--config", "tiny",
                            "--device", "cpu", *sets), capture_output=True, text=True, timeout=180, env=ENV,
                        preexec_fn=fsize_limit(300_000))  # the config fits, a checkpoint does not
-    line = _cli_error(r)
+    line = one_error_line(r)
     assert "machine error" in line and "File too large" in line and "ulimit -f" in line and "--resume" in line
     assert not [p for p in out.rglob("*") if "tmp" in p.name], list(out.rglob("*"))
     assert _train(model_dataset, out, resume=True)["finished"]  # without the limit it resumes
