@@ -11,7 +11,6 @@ $(STAMP): pyproject.toml
 		echo "installing Debian package libusb-1.0-0 (needed by open3d)"; \
 		(apt-get update -qq && apt-get install -y -qq libusb-1.0-0) || echo "warning: could not install libusb-1.0-0"; \
 	fi
-	@$(MAKE) --no-print-directory browser
 	@command -v $(PY) >/dev/null 2>&1 || { echo "need $(PY) on PATH"; exit 2; }
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
@@ -21,11 +20,12 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# Headless Chromium renders the HTML report in the tests (screenshots, WebGL viewer). Installed as
-# root like libusb-1.0-0; with CI=true the browser tests fail, not skip, when it is still missing.
+# Headless Chromium renders the HTML report in the tests (screenshots, WebGL viewer). Only `make test` installs
+# it (as root, like libusb-1.0-0, and only when it is missing): the demo never opens a browser. With CI=true the
+# browser tests fail, not skip, when it is still missing.
 browser:
 	@if [ "$$(id -u)" = "0" ] && ! command -v chromium >/dev/null 2>&1; then \
-		echo "installing Debian package chromium (headless report tests)"; \
+		echo "installing Debian package chromium: the HTML report tests render pages in a headless browser"; \
 		(apt-get update -qq && apt-get install -y -qq chromium) || echo "warning: could not install chromium"; \
 	fi
 
