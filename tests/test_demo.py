@@ -24,3 +24,7 @@ def test_demo_end_to_end(tmp_path):
     html = Path(res["report"]["html"]).read_text()
     assert "<table" in html and "data:image/png;base64" in html
     assert "genus kept on" in r.stderr and "report.html" in r.stderr
+    # the terminal summary fits 100 columns (tables as metric blocks); the files keep the wide table
+    tables = [ln for ln in r.stderr.splitlines() if ln[:1] in "|┃│┏┡└━┌"]
+    assert len(tables) > 20 and max(map(len, tables)) <= 100, max(tables, key=len)
+    assert "CD (3DS2VS) ×10² ↓ · GEM3D-tiny" in Path(res["report"]["md"]).read_text()

@@ -65,7 +65,7 @@ def train_and_reconstruct(out_p: Path, progress: bool = True) -> dict:
 
 def score_and_report(out_p: Path, meshes: Path, recon: Path | None = None) -> dict:
     """The raw procedural meshes (and the GEM3D-tiny reconstructions) scored against the dataset, a report."""
-    from ..reports import make_report
+    from ..reports import formats, make_report
     from ..scoring.recon import ReconConfig, score_recon
     from ..scoring.results import metadata, write_results
 
@@ -83,11 +83,17 @@ def score_and_report(out_p: Path, meshes: Path, recon: Path | None = None) -> di
         names.append("GEM3D-tiny")
         out["gem3d_tiny_results"] = str(inputs[-1])
         out["gem3d_tiny_summary"] = msummary
-    _, files = make_report(inputs, out_p / "report", names=names, by=["genus", "category"],
-                           bins=(0, 1, 2, 3, 5), genus_column="source_genus", dataset=out_p / "dataset",
-                           formats_=["md", "csv", "tex", "html", "json"], title="gem3d-bench demo")
+    tables, files = make_report(inputs, out_p / "report", names=names, by=["genus", "category"],
+                                bins=(0, 1, 2, 3, 5), genus_column="source_genus", dataset=out_p / "dataset",
+                                formats_=["md", "csv", "tex", "html", "json"], title="gem3d-bench demo")
+    # the terminal gets methods as columns and metrics as row blocks (fits TERMINAL_WIDTH); the files keep
+    # the paper's wide layout
+    terminal = "\n".join(formats.to_markdown(t, "stacked") for t in tables)
     return {"results": str(results), "report": {k: str(v) for k, v in files.items()},
-            "recon_summary": summary, **out}
+            "report_terminal": terminal, "recon_summary": summary, **out}
+
+
+TERMINAL_WIDTH = 100  # columns of the summary printed when stdout is not a terminal
 
 
 def register(app: typer.Typer) -> None:
@@ -100,7 +106,7 @@ def register(app: typer.Typer) -> None:
         from rich.markup import escape as esc  # paths, ids and messages are not markup
         from rich.table import Table
 
-        con = Console(stderr=json_out, width=None if sys.stdout.isatty() else 130)
+        con = Console(stderr=json_out, width=None if sys.stdout.isatty() else TERMINAL_WIDTH)
         res = run_demo(out, workers)
         t = Table(title=f"demo dataset: {esc(str(res['dataset']))}")
         for c in ("shape", "split", "genus (known)", "genus (processed)", "kept", "watertight", "medial pts",
@@ -116,9 +122,8 @@ def register(app: typer.Typer) -> None:
             con.print(f"genus kept on {res['genus_kept']}/{res['genus_known']} shapes")
         for f in res["failures"]:
             con.print(f"[red]failed[/red] {esc(f['shape_id'])} {esc('[' + f['stage'] + ']')}: {esc(f['message'])}")
-        md = res["report"].get("md")
-        if md and Path(md).is_file():
-            con.print(Path(md).read_text(), markup=False)
+        con.print(res["report_terminal"], markup=False)
+        con.print(f"full tables (wide layout, every format): {esc(str(Path(res['report'].get('md', '')).parent))}")
         con.print(f"dataset written to [bold]{esc(str(res['dataset']))}[/bold] — inspect it with "
                   f"`gem3d-bench inspect {esc(str(res['dataset']))}`")
         con.print(f"per-shape scores: {esc(str(res['results']))}")
