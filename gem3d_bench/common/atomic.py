@@ -8,6 +8,7 @@ name (pyarrow's) are re-raised naming the target.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import secrets
@@ -72,6 +73,19 @@ def write_text_atomic(path: str | os.PathLike, text: str, *, fsync: bool = True)
     return write_bytes_atomic(path, text.encode("utf-8"), fsync=fsync)
 
 
+def write_npy_atomic(path: str | os.PathLike, arr, *, fsync: bool = True) -> Path:
+    """``arr`` as ``.npy`` (no pickles) at ``path`` atomically. Serialised in memory, then one Python write:
+    ``np.save`` onto a real file goes through C stdio, which loses the short write of a full disk or
+    ``ulimit -f`` and leaves a truncated file without an error."""
+    import io
+
+    import numpy as np
+
+    buf = io.BytesIO()
+    np.save(buf, arr, allow_pickle=False)
+    return write_bytes_atomic(path, buf.getvalue(), fsync=fsync)
+
+
 def write_json_atomic(path: str | os.PathLike, obj, *, fsync: bool = True) -> Path:
     """Write ``obj`` as JSON in the toolkit's one format (:data:`JSON_FORMAT`) atomically."""
     return write_text_atomic(path, dumps_json(obj), fsync=fsync)
@@ -98,6 +112,15 @@ def atomic_dir(path: str | os.PathLike):
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """The SHA-256 hex digest of a file, read in ``chunk``-byte blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def open_regular(path: str | os.PathLike, flags: int = os.O_RDONLY, mode: int = 0o644) -> int:

@@ -7,29 +7,19 @@ triangulated by trimesh) or raises; it never returns an empty mesh.
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import warnings
 from pathlib import Path
 
 import numpy as np
 
+from ..common.atomic import file_sha256  # noqa: F401 (re-exported: the load stage's source_sha256)
+
 MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
 
 
 class MeshLoadError(Exception):
     """The file could not be turned into a usable triangle mesh (reason in the message)."""
-
-
-def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while True:
-            b = f.read(chunk)
-            if not b:
-                break
-            h.update(b)
-    return h.hexdigest()
 
 
 def load_mesh(path: str | os.PathLike, *, max_faces: int | None = None, max_bytes: int | None = None):

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import torch
 
-from ..common.atomic import (atomic_dir, atomic_file, dumps_json, write_bytes_atomic, write_json_atomic,
+from ..common.atomic import (atomic_dir, atomic_file, dumps_json, file_sha256, write_bytes_atomic, write_json_atomic,
                              write_text_atomic)
 from ..common.runfolder import MARKER
 from ..errors import UserError
@@ -48,12 +48,7 @@ def sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+sha256_file = file_sha256  # the one file hasher (common.atomic)
 
 
 def _json_checksum(obj: dict) -> str:

@@ -7,14 +7,13 @@ raise a one-line :class:`~gem3d_bench.common.errors.MachineError` and leave no t
 """
 from __future__ import annotations
 
-import io
 import os
 import stat
 from pathlib import Path
 
 import numpy as np
 
-from ..common.atomic import atomic_file, write_bytes_atomic, write_json_atomic
+from ..common.atomic import atomic_file, write_json_atomic, write_npy_atomic
 from ..common.machine import machine_errors
 
 # byte sizes of the PLY scalar types (both spellings)
@@ -31,13 +30,9 @@ def export_mesh(mesh, path: Path) -> None:
 
 
 def save_npy(arr: np.ndarray, path: Path) -> None:
-    """``arr`` to ``path`` as ``.npy``, atomically."""
-    buf = io.BytesIO()
-    # serialised in memory, then one Python write: np.save on a real file goes through C stdio, which loses
-    # the short write of a full disk or ``ulimit -f`` and leaves a truncated file without an error
-    np.save(buf, arr)
+    """``arr`` to ``path`` as ``.npy``, atomically (see :func:`~gem3d_bench.common.atomic.write_npy_atomic`)."""
     with machine_errors("writing an array"):
-        write_bytes_atomic(path, buf.getvalue(), fsync=False)
+        write_npy_atomic(path, arr, fsync=False)
 
 
 def save_summary(path: Path, summary: dict) -> None:

@@ -33,6 +33,7 @@ import numpy as np
 
 from ..common.version import __version__
 from ..datasets import list_dataset
+from ..common.atomic import remove_stale_temps
 from ..common.runfolder import RunFolder
 from ..store.manifest import (MANIFEST, CorruptDatasetError, dependency_versions, encode_array, provenance,
                               read_manifest, write_json_atomic)
@@ -188,12 +189,8 @@ def remove_stale_temp_files(out: Path) -> int:
 
     Only called under the output lock, so no live writer owns them. Returns how many were removed.
     """
-    n = 0
-    for pattern in (".*.tmp", "shapes/.*.tmp", "failures/.*.tmp", ".work/part-*/.*.tmp"):
-        for f in out.glob(pattern):
-            f.unlink(missing_ok=True)
-            n += 1
-    return n
+    work = [str(d.relative_to(out)) for d in sorted(out.glob(".work/part-*")) if d.is_dir()]
+    return remove_stale_temps(out, ("", "shapes", "failures", *work))
 
 
 def _failure_is_retryable(row: dict) -> bool:

@@ -3,7 +3,7 @@
 Key = SHA-256 of (extractor name, version, parameter hash, cloud array shape and
 little-endian float32 bytes). A hit needs the exact same clouds and extractor; any
 change of either misses. Entries are written by the toolkit's one atomic writer
-(:func:`gem3d_bench.common.atomic.write_bytes_atomic`: a temporary name in the same folder,
+(:func:`gem3d_bench.common.atomic.write_npy_atomic`: a temporary name in the same folder,
 renamed into place, removed on any error), so a crash, a full disk or a concurrent
 writer never leaves a half-written entry; a full disk or an unwritable cache folder is a
 one-line :class:`~gem3d_bench.common.errors.MachineError` naming the entry.
@@ -11,13 +11,12 @@ one-line :class:`~gem3d_bench.common.errors.MachineError` naming the entry.
 from __future__ import annotations
 
 import hashlib
-import io
 import os
 from pathlib import Path
 
 import numpy as np
 
-from ...common.atomic import write_bytes_atomic
+from ...common.atomic import write_npy_atomic
 from ...common.machine import machine_errors
 from . import FeatureExtractor, validate_clouds
 
@@ -72,8 +71,6 @@ class FeatureCache:
 
     def put(self, key: str, feats: np.ndarray) -> Path:
         """Store one entry atomically; returns its path."""
-        buf = io.BytesIO()
-        np.save(buf, feats, allow_pickle=False)
         p = self.path_for(key)
         with machine_errors(f"writing the feature cache entry {p}"):
-            return write_bytes_atomic(p, buf.getvalue())
+            return write_npy_atomic(p, feats)
