@@ -20,7 +20,7 @@ def run(*args, timeout=600):
     (["--dataset", "shapenet", "--root", "{shapenet}", "--categories", "table"], "no shapes found"),
     (["--dataset", "folder", "--root", "{empty}"], "no shapes found"),
     (["--dataset", "folder", "--root", "{empty}", "--set", "stages.surface.bogus=1"], "unknown key"),
-    (["--dataset", "thingi", "--root", "{empty}"], "expected shapenet, thingi10k or folder"),
+    (["--dataset", "thingi", "--root", "{empty}"], "expected shapenet, thingi10k, folder or objaverse"),
 ])
 def test_user_errors_exit_2_one_line(shared_data, tmp_path, args, msg):
     (tmp_path / "empty").mkdir()

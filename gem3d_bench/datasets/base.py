@@ -22,7 +22,25 @@ class ShapeSource:
     synset: str | None = None
     split: str | None = None
     source_genus: int = -1
-    license: str | None = None
+    license: str | None = None  # SPDX-like (datasets/licenses.py)
+    # attribution (Objaverse metadata or a glTF's asset.extras); None where the dataset does not say
+    source_title: str | None = None
+    source_author: str | None = None
+    source_url: str | None = None
+
+    # fields added after datasets were first written: left out of the listing hash while None, so
+    # existing datasets keep their hash
+    HASH_OPTIONAL = ("source_title", "source_author", "source_url")
+
+    def hash_dict(self) -> dict:
+        """The fields the runner's listing hash covers."""
+        from dataclasses import asdict
+
+        d = asdict(self)
+        for k in self.HASH_OPTIONAL:
+            if d.get(k) is None:
+                d.pop(k, None)
+        return d
 
 
 class DatasetError(UserError):
@@ -107,13 +125,20 @@ class CsvFile:
 def list_dataset(kind: str, root: str, **opts) -> DatasetListing:
     """List the shapes of a dataset.
 
-    kind : "shapenet" | "thingi10k" | "folder"
+    kind : "shapenet" | "thingi10k" | "folder" | "objaverse"
     root : the dataset's root folder
     opts : reader options (shapenet: splits, categories, split, strict_splits; thingi10k: metadata;
-           folder: category, metadata)
+           folder: category, metadata; objaverse: uids, metadata (an Objaverse-XL annotation table));
+           every reader: ``licenses`` (a ``--licenses`` rule, datasets/licenses.py)
 
     Sources are sorted by shape_id; raises DatasetError for user mistakes.
     """
+    from .licenses import LicenseFilter, license_counts
+
+    try:
+        lic_rule = LicenseFilter.parse(opts.pop("licenses", None))
+    except ValueError as e:
+        raise DatasetError(str(e)) from None
     rootp = Path(root)
     if not rootp.is_dir():
         raise DatasetError(f"dataset root does not exist or is not a folder: {root}")
@@ -123,9 +148,18 @@ def list_dataset(kind: str, root: str, **opts) -> DatasetListing:
         from .thingi10k import list_thingi10k as fn
     elif kind == "folder":
         from .folder import list_folder as fn
+    elif kind == "objaverse":
+        from .objaverse import list_objaverse as fn
     else:
-        raise DatasetError(f"unknown dataset kind {kind!r}; expected shapenet, thingi10k or folder")
+        raise DatasetError(f"unknown dataset kind {kind!r}; expected shapenet, thingi10k, folder or objaverse")
     listing = fn(rootp, **opts)
+    if lic_rule is not None:
+        kept = [s for s in listing.sources if lic_rule.allows(s.license)]
+        left = license_counts(s.license for s in listing.sources if not lic_rule.allows(s.license))
+        if left:
+            listing.notes.append(f"--licenses left out {sum(left.values())} shape(s): "
+                                 + ", ".join(f"{k} {v}" for k, v in left.items()))
+        listing.sources = kept
     if not listing.sources:
         raise DatasetError(f"no shapes found for dataset {kind!r} under {root}" +
                            (f" ({'; '.join(listing.notes)})" if listing.notes else ""))

@@ -9,7 +9,9 @@ Full relative paths are unique on disk, so the rule always ends with unique ids.
 The category is the first folder level (files directly in the root get the root's name), or the
 one given. An optional ``metadata.csv`` in the root (columns ``shape_id`` and any of ``genus``,
 ``category``, ``split``, ``license``) adds what a folder cannot say by itself — the procedural
-demo uses it to record the known genus of each shape.
+demo uses it to record the known genus of each shape. A ``.glb`` / ``.gltf`` file's ``asset.extras``
+(Sketchfab: license, title, author, source) fills the licence and attribution where the CSV does not;
+only its JSON is read. Licences are normalised to SPDX-like names (:mod:`.licenses`).
 
 Folders that cannot be read (permissions, I/O errors) are not skipped silently: each is listed in
 ``DatasetListing.unreadable`` with its reason, and the run summary counts them.
@@ -29,8 +31,9 @@ import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..geometry.io import MESH_SUFFIXES
+from ..geometry.io import GLTF_SUFFIXES, MESH_SUFFIXES
 from .base import ShapeSource
+from .licenses import gltf_attribution, normalize_license
 from .base import CsvFile, DatasetError, DatasetListing
 
 
@@ -191,8 +194,12 @@ def list_folder(root: Path, *, category: str | None = None, metadata: str | None
         m = meta.get(sid, {})
         cat = category or m.get("category") or (rel.parts[0] if len(rel.parts) > 1 else root.name)
         g = m.get("genus")
+        # a glTF names its licence and author in asset.extras (Sketchfab): read its JSON, never its geometry
+        extra = gltf_attribution(p) if p.suffix.lower() in GLTF_SUFFIXES else {}
         listing.sources.append(ShapeSource(
             shape_id=sid, dataset="folder", source_path=str(p), category=cat,
             split=m.get("split") or None, source_genus=g if isinstance(g, int) else -1,
-            license=m.get("license") or None))
+            license=normalize_license(m.get("license")) or extra.get("license"),
+            source_title=extra.get("source_title"), source_author=extra.get("source_author"),
+            source_url=extra.get("source_url")))
     return listing

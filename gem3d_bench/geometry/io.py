@@ -3,7 +3,9 @@
 Real datasets contain empty files, truncated files, out-of-range or negative
 indices, NaN attributes, point clouds without faces and multi-object scenes.
 ``load_mesh`` returns one triangle mesh (scenes are flattened, polygons are
-triangulated by trimesh) or raises; it never returns an empty mesh.
+triangulated by trimesh) or raises; it never returns an empty mesh. ``.gltf`` / ``.glb`` files go
+through the scene loader of :mod:`.gltf` (node transforms, instancing, sparse accessors, quantisation,
+Draco, meshopt), never through trimesh's.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import numpy as np
 from ..common.atomic import file_sha256  # noqa: F401 (re-exported: the load stage's source_sha256)
 
 MESH_SUFFIXES = (".obj", ".off", ".ply", ".stl", ".glb", ".gltf")
+GLTF_SUFFIXES = (".glb", ".gltf")
 
 
 class MeshLoadError(Exception):
@@ -48,6 +51,8 @@ def load_mesh(path: str | os.PathLike, *, max_faces: int | None = None, max_byte
     suffix = p.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise MeshLoadError(f"unsupported file type {suffix!r}")
+    if suffix in GLTF_SUFFIXES:
+        return _load_gltf(p, max_faces)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -64,8 +69,45 @@ def load_mesh(path: str | os.PathLike, *, max_faces: int | None = None, max_byte
         loaded = trimesh.util.concatenate(geoms)
     if isinstance(loaded, trimesh.PointCloud) or not hasattr(loaded, "faces"):
         raise MeshLoadError("file has no faces (a point cloud, not a mesh)")
-    v = np.asarray(loaded.vertices, dtype=np.float64)
-    f = np.asarray(loaded.faces)
+    return _checked_mesh(np.asarray(loaded.vertices, dtype=np.float64), np.asarray(loaded.faces), max_faces)
+
+
+def _load_gltf(p: Path, max_faces: int | None):
+    """A glTF scene as one mesh; ``metadata`` adds the scene counts, dropped primitives and ``asset.extras``."""
+    from .gltf import GltfError, load_gltf
+
+    try:
+        scene = load_gltf(p, max_faces=max_faces)
+    except GltfError as e:
+        raise MeshLoadError(f"glTF: {e}") from None
+    except OSError as e:
+        if e.errno is not None and e.errno in _machine_errnos():
+            raise  # the machine's fault (disk, memory), not the shape's
+        raise MeshLoadError(f"could not read {p.name}: {e.strerror or type(e).__name__}") from None
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError) as e:  # a malformed JSON field
+        raise MeshLoadError(f"glTF: malformed document ({type(e).__name__}: {e})") from None
+    if len(scene.faces) == 0:
+        what = (f"only {', '.join(scene.dropped_by_mode)} primitives (dropped)" if scene.dropped_primitives
+                else "no triangle primitives")
+        raise MeshLoadError(f"glTF scene has {what}: no triangle geometry")
+    mesh = _checked_mesh(scene.vertices, scene.faces, max_faces)
+    mesh.metadata.update({"num_dropped_primitives": scene.dropped_primitives,
+                          "dropped_by_mode": scene.dropped_by_mode, "scene_nodes": scene.num_nodes,
+                          "scene_meshes": scene.num_meshes, "scene_placements": scene.num_placements,
+                          "gltf_extras": scene.extras, "gltf_notes": scene.notes})
+    return mesh
+
+
+def _machine_errnos():
+    from ..common.machine import MACHINE_ERRNOS
+
+    return MACHINE_ERRNOS
+
+
+def _checked_mesh(v: np.ndarray, f: np.ndarray, max_faces: int | None):
+    """The shared checks (sizes, index range, non-finite vertices, area) → ``trimesh.Trimesh``."""
+    import trimesh
+
     if v.size == 0:
         raise MeshLoadError("mesh has no vertices and no faces")
     if f.size == 0 or len(f) == 0:

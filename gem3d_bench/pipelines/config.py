@@ -40,8 +40,12 @@ class DatasetConfig:
     # changes the output, so it is kept out of the hashed (and saved) config: existing datasets keep their
     # hash and a resume may add or drop the flag
     strict_splits: bool = False
+    uids: str | None = None  # objaverse: file of uids to keep (--uids)
+    licenses: tuple[str, ...] | None = None  # any kind: licence names / patterns to keep, !pattern to drop
 
     UNHASHED = ("strict_splits",)
+    # added later: left out of the dict (and so the hash) at their default, so older datasets keep their hash
+    OPTIONAL = ("uids", "licenses")
 
     def to_dict(self, *, hashed: bool = False) -> dict:
         """Plain dict; ``hashed`` leaves out the checks that do not change results, the printed form
@@ -50,7 +54,16 @@ class DatasetConfig:
         for k in self.UNHASHED:
             if hashed or d[k] == getattr(DatasetConfig, k):
                 d.pop(k)
+        for k in self.OPTIONAL:
+            if d[k] is None:
+                d.pop(k)
         return d
+
+    def reader_options(self) -> dict:
+        """The options of :func:`gem3d_bench.datasets.list_dataset` beyond kind and root."""
+        return {"splits": self.splits, "categories": list(self.categories or []) or None,
+                "split": list(self.split or []) or None, "metadata": self.metadata, "category": self.category,
+                "uids": self.uids, "licenses": list(self.licenses) if self.licenses else None}
 
 
 @dataclass(frozen=True)
@@ -119,8 +132,11 @@ def resolve_config(raw: dict) -> RunConfig:
     if "dataset" not in raw:
         raise ConfigError("config: missing 'dataset'")
     ds = _coerce(DatasetConfig, raw["dataset"], "dataset")
-    if ds.kind not in ("shapenet", "thingi10k", "folder"):
-        raise ConfigError(f"dataset.kind: expected shapenet, thingi10k or folder, got {ds.kind!r}")
+    if ds.kind not in ("shapenet", "thingi10k", "folder", "objaverse"):
+        raise ConfigError(f"dataset.kind: expected shapenet, thingi10k, folder or objaverse, got {ds.kind!r}")
+    if ds.uids and ds.kind != "objaverse":
+        raise ConfigError(f"dataset.uids (--uids) selects Objaverse objects: it needs dataset.kind objaverse, "
+                          f"not {ds.kind!r}")
     if ds.strict_splits and (ds.kind != "shapenet" or not ds.splits):
         raise ConfigError("dataset.strict_splits (--strict-splits) checks ShapeNet split lists: it needs "
                           + (f"dataset.kind shapenet, not {ds.kind!r}" if ds.kind != "shapenet" else

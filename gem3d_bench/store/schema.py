@@ -53,18 +53,22 @@ class Column:
         None, else the element dtype of an array column (``float32``, ``float16``, ``int32``, ``bits``)
     shape : None for scalars; a tuple for arrays, ``-1`` allowed only as the first entry
     doc : one line for ``inspect`` and the docs
+    encoding : Parquet encoding of an array column's values ("" = the writer's rule for its dtype,
+        ``store.writer.ARRAY_ENCODINGS``); kept in the field metadata (``gem3d.encoding``) for the writer
     """
 
     name: str
     dtype: str
     shape: tuple[int, ...] | None = None
     doc: str = ""
+    encoding: str = ""
 
     def __post_init__(self):
         if self.shape is None:
             assert self.dtype in _SCALARS, (self.name, self.dtype)
         else:
             assert self.dtype in _ARRAY_DTYPES, (self.name, self.dtype)
+            assert self.encoding in ("", "PLAIN", "BYTE_STREAM_SPLIT", "DELTA_BINARY_PACKED"), self.encoding
             assert all(s > 0 for s in self.shape[1:]), self.shape
             assert self.shape[0] == -1 or self.shape[0] > 0, self.shape
 
@@ -86,6 +90,8 @@ class Column:
         child = _ARRAY_DTYPES[self.dtype]
         typ = pa.list_(child, self.stored_inner()) if self.fixed else pa.list_(child)
         meta = {b"gem3d.shape": json.dumps(list(self.shape)).encode(), b"gem3d.dtype": self.dtype.encode()}
+        if self.encoding:
+            meta[b"gem3d.encoding"] = self.encoding.encode()
         return pa.field(self.name, typ, nullable=True, metadata=meta)
 
     # -- encoding ---------------------------------------------------------------------
@@ -195,7 +201,12 @@ BASE_COLUMNS = [
     Column("source_path", "string", doc="input file, as given"),
     Column("source_sha256", "string", doc="sha256 of the input file's bytes"),
     Column("source_genus", "int64", doc="genus from dataset metadata, -1 where undefined"),
-    Column("license", "string", doc="license from metadata (Thingi10K), else null"),
+    Column("license", "string", doc="licence, SPDX-like (metadata: Thingi10K, Objaverse; else a glTF's "
+                                    "asset.extras), else null"),
+    # attribution (Objaverse metadata or a glTF's asset.extras), null where the dataset does not say
+    Column("source_title", "string", doc="title of the source object (attribution), else null"),
+    Column("source_author", "string", doc="author of the source object (attribution), else null"),
+    Column("source_url", "string", doc="where the source object is published (attribution), else null"),
 ]
 
 FAILURE_COLUMNS = [
