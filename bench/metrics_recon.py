@@ -8,7 +8,7 @@ Prints throughput and ratios for
 3. approximate EMD at 2048 points vs a direct numpy port of Fan et al.'s matcher (goal: >= 20
    pairs/s, aim 50).
 Uses the ShapeNet fixtures in ../shared/data when present, procedural shapes otherwise.
-Run: .venv/bin/python bench/metrics_recon.py [--quick]
+Run: .venv/bin/python bench/metrics_recon.py [--quick] [--no-occupancy]
 """
 from __future__ import annotations
 
@@ -118,6 +118,17 @@ def bench_chamfer(meshes):
           f"-> ratio {ours_pps * t_scipy / len(pairs):.1f}x")
     print(f"    pykdtree prebuilt  {len(pairs) / t_pykd:,.0f} pairs/s  -> ratio {ours_pps * t_pykd / len(pairs):.1f}x")
     print(f"    goal >= 3,000 pairs/s: {'met' if ours_pps >= 3000 else 'NOT met'}; max |diff| vs scipy {err:.2e}")
+    # the float32 kernel against the float64 one (the reference), alternating, medians of 3 runs each
+    t64s, t32s = [], []
+    for _ in range(3):
+        t64s.append(timed(lambda: pairwise_chamfer(S, R, convention="3ds2vs"), label="float64 matrix")[0])
+        t32, mat32 = timed(lambda: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32"),
+                           label="float32 matrix")
+        t32s.append(t32)
+    t64, t32 = float(np.median(t64s)), float(np.median(t32s))
+    print(f"    precision=float32: {k * k / t32:,.0f} pairs/s vs float64 {k * k / t64:,.0f} pairs/s (medians of 3, "
+          f"alternating) -> ratio {t64 / t32:.2f}x; max rel diff {np.max(np.abs(mat32 - mat) / mat):.1e}; "
+          f"goal >= 12,000 pairs/s: {'met' if k * k / t32 >= 12000 else 'NOT met'}")
     t_b, _ = timed(lambda: chamfer_distance(S, R, convention="3ds2vs"), reps=3)
     print(f"    batched chamfer_distance (paired, builds included) {k / t_b:,.0f} pairs/s")
 
@@ -183,7 +194,8 @@ def main():
     print(f"numba threads: {numba.config.NUMBA_NUM_THREADS}, cpu count: {os.cpu_count()}")
     meshes = shapes(8)
     bench_chamfer(meshes)
-    bench_occupancy(meshes)
+    if "--no-occupancy" not in sys.argv:
+        bench_occupancy(meshes)
     bench_emd(meshes)
     print("timings (wall vs this process's CPU; CPU > wall means parallel, CPU << wall means a busy machine):")
     for line in CPU_LOG:

@@ -380,3 +380,49 @@ def earth_movers_distance(x, y, *, method: str, x_lengths=None, y_lengths=None) 
     else:
         out, _ = _approx(xa, ya, xl, yl)
     return finish(out, batched)
+
+
+# ----------------------------------------------------------------------------------------
+# approx on a torch device (dense, batched; bench/gpu.py)
+# ----------------------------------------------------------------------------------------
+def emd_approx_torch(x, y, *, device=None, dtype=None) -> np.ndarray:
+    """Fan et al. approximate EMD of B pairs on a torch device, dense (the plan of a level is formed whole).
+
+    x : (B, N, 3), y : (B, M, 3) float (numpy or torch), no padding; device : a torch device (default: the
+    inputs' device, else CPU); dtype : torch dtype of the computation (default float64).
+
+    Returns (B,) float64, mean per point. The same levels, masses and 1e-9 guards as ``method="approx"``
+    (the numba kernel) and ``metrics.reference.numpy_approxmatch``; in float64 it agrees with both to ~1e-9
+    relative (tests/test_metrics_emd_torch.py; the numba kernel drops weights below 4e-44, this one keeps
+    them). Memory: a few (B, N, M) tensors, so batch the pairs to fit the device.
+    """
+    import torch
+
+    from ._validate import is_torch
+
+    if dtype is None:
+        dtype = torch.float64
+    xa, ya, xl, yl, batched = as_point_pair(x, y)
+    if np.any(xl != xa.shape[1]) or np.any(yl != ya.shape[1]):
+        raise ValueError(f"emd_approx_torch takes unpadded clouds, got x {describe(xa)} and y {describe(ya)}")
+    dev = torch.device(device) if device is not None else next((a.device for a in (x, y) if is_torch(a)),
+                                                                torch.device("cpu"))
+    xt = torch.as_tensor(xa, dtype=dtype, device=dev)
+    yt = torch.as_tensor(ya, dtype=dtype, device=dev)
+    n, m = xt.shape[1], yt.shape[1]
+    big = max(n, m)
+    d2 = ((xt[:, :, None, :] - yt[:, None, :, :]) ** 2).sum(-1)  # (B, N, M)
+    d = d2.sqrt()
+    rl = torch.full((len(xt), n), big / n, dtype=dtype, device=dev)
+    rr = torch.full((len(xt), m), big / m, dtype=dtype, device=dev)
+    cost = torch.zeros(len(xt), dtype=dtype, device=dev)
+    for lam in LEVELS:
+        w = torch.exp(lam * d2)
+        ratio_l = rl / (1e-9 + torch.einsum("bnm,bm->bn", w, rr))
+        sumr = rr * torch.einsum("bn,bnm->bm", ratio_l, w)
+        ratio_r = torch.clamp(rr / (sumr + 1e-9), max=1.0) * rr
+        rr = torch.clamp(rr - sumr, min=0.0)
+        plan = w * ratio_l[:, :, None] * ratio_r[:, None, :]
+        rl = torch.clamp(rl - plan.sum(2), min=0.0)
+        cost = cost + (plan * d).sum((1, 2))
+    return finish((cost / big).double().cpu().numpy(), batched)

@@ -20,9 +20,11 @@ import numba as nb
 import numpy as np
 
 from ._validate import as_batched_points, check_choice, describe
-from .chamfer import CONVENTIONS, build_index, combine, pair_sums
+from .chamfer import CONVENTIONS, LEAF_SIZE, build_index, combine, pair_sums
+from .chamfer_f32 import F32_LEAF_SIZE, pair_sums32
 from .emd import METHODS, approx_match_cost, emd_exact_pair
 
+PRECISIONS = ("float64", "float32")
 TILE = 64  # clouds per tile side: a tile's indices stay in the L2/L3 caches
 
 
@@ -43,6 +45,29 @@ def _tile_sums(si, sp, ss, snl, sb, sbt, sl, ri, rp, rs, rnl, rb, rbt, rl, out):
         cd = np.empty(lmax)
         r = pair_sums(sp[i], ss[i], snl[i], sb[i], sbt[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rbt[j], rl[j],
                       d2buf, lb, cd)
+        out[a, b, 0] = r[0]
+        out[a, b, 1] = r[1]
+        out[a, b, 2] = r[2]
+        out[a, b, 3] = r[3]
+
+
+@nb.njit(cache=True, parallel=True)
+def _tile_sums32(si, sp, ss, snl, sb, sbt, sbt32, sl, ri, rp, rs, rnl, rb, rbt, rbt32, rl, out):
+    """As :func:`_tile_sums` with the float32 kernel (``sp``, ``rp``: float32 point copies)."""
+    na = si.shape[0]
+    nb_ = ri.shape[0]
+    nmax = max(sp.shape[2], rp.shape[2])
+    lmax = max(sb.shape[1], rb.shape[1])
+    for t in nb.prange(na * nb_):
+        a = t // nb_
+        b = t % nb_
+        i = si[a]
+        j = ri[b]
+        d2buf = np.empty(nmax, np.float32)
+        lb = np.empty(lmax)
+        cd = np.empty(lmax)
+        r = pair_sums32(sp[i], ss[i], snl[i], sb[i], sbt[i], sbt32[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rbt[j],
+                        rbt32[j], rl[j], d2buf, lb, cd)
         out[a, b, 0] = r[0]
         out[a, b, 1] = r[1]
         out[a, b, 2] = r[2]
@@ -146,29 +171,42 @@ def _torch_pairwise_chamfer(sa, sl, ra, rl, convention, device, max_block_bytes)
 
 
 def pairwise_chamfer(S, R, *, convention: str, S_lengths=None, R_lengths=None, device=None,
-                     n_threads: int | None = None, max_block_bytes: int = 1 << 28) -> np.ndarray:
+                     n_threads: int | None = None, max_block_bytes: int = 1 << 28,
+                     precision: str = "float64") -> np.ndarray:
     """Chamfer distance between every cloud of S and every cloud of R.
 
     S : (|S|, N, 3) float (numpy or torch), R : (|R|, M, 3); optional lengths (|S|,), (|R|,)
     convention : "pointflow", "onet_l1" or "3ds2vs" (see :mod:`.chamfer`); required
-    device : None → exact kd-leaf search on CPU cores (numba); a torch device → float64 brute force there
+    device : None → kd-leaf search on CPU cores (numba); a torch device → float64 brute force there
     n_threads : numba threads for this call (default: numba's setting)
     max_block_bytes : memory cap of one block of distance matrices on a torch device
+    precision : CPU kernel: "float64" (exact, the reference kernel) or "float32" (float32 distances, float64
+        sums, 32-point leaves: within ``chamfer_f32.F32_RTOL`` relative of "float64"; 1.37x its pairs per
+        CPU-second at 2048 points, bench/metrics_recon.py)
 
     Returns D (|S|, |R|) float64, D[i, j] = CD(S[i], R[j]).
     """
     check_choice(convention, "convention", CONVENTIONS)
+    check_choice(precision, "precision", PRECISIONS)
     sa, sl, ra, rl = _sets(S, R, S_lengths, R_lengths)
     if device is not None:
         return _torch_pairwise_chamfer(sa, sl, ra, rl, convention, device, max_block_bytes)
     with _Threads(n_threads):
-        si = build_index(sa, sl)
-        ri = build_index(ra, rl)
+        leaf = F32_LEAF_SIZE if precision == "float32" else LEAF_SIZE
+        si = build_index(sa, sl, leaf)
+        ri = build_index(ra, rl, leaf)
+        if precision == "float32":
+            sp32, rp32 = si.pts.astype(np.float32), ri.pts.astype(np.float32)
+            sbt32, rbt32 = si.boxt.astype(np.float32), ri.boxt.astype(np.float32)
         out = np.empty((len(sa), len(ra)))
         for ia, ib in _tiles(len(sa), len(ra)):
             sums = np.empty((len(ia), len(ib), 4))
-            _tile_sums(ia, si.pts, si.start, si.nleaf, si.box, si.boxt, si.lengths,
-                       ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.boxt, ri.lengths, sums)
+            if precision == "float32":
+                _tile_sums32(ia, sp32, si.start, si.nleaf, si.box, si.boxt, sbt32, si.lengths,
+                             ib, rp32, ri.start, ri.nleaf, ri.box, ri.boxt, rbt32, ri.lengths, sums)
+            else:
+                _tile_sums(ia, si.pts, si.start, si.nleaf, si.box, si.boxt, si.lengths,
+                           ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.boxt, ri.lengths, sums)
             out[np.ix_(ia, ib)] = combine(
                 sums[..., 0], sums[..., 1], sums[..., 2], sums[..., 3],
                 sl[ia][:, None], rl[ib][None, :], convention)

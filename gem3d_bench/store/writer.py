@@ -17,6 +17,25 @@ from ..common.atomic import atomic_file
 from .failures import is_retryable
 
 ROW_GROUP_SIZE = 8  # shapes per row group: iterating a shard never holds more than this many in memory
+# Parquet encodings of array columns by their gem3d dtype (the rest PLAIN unless the Column names one, as
+# ray_distances does: BYTE_STREAM_SPLIT), all then zstd-compressed. Measured by bench/storage.py on 15 ShapeNet
+# fixtures: int32 mesh faces 945 -> 514 KiB a shape with delta packing, float16 ray distances 3399 -> 2938
+# KiB with the byte split. The byte split is not the rule for every float column: it made mesh_vertices and
+# the normals larger. Readers need nothing: these are standard Parquet encodings, the values are the same.
+ARRAY_ENCODINGS = {"int32": "DELTA_BINARY_PACKED"}
+
+
+def column_encodings(schema: pa.Schema) -> dict[str, str]:
+    """Parquet leaf path → encoding for the array columns of ``schema`` (field metadata, then ARRAY_ENCODINGS)."""
+    out = {}
+    for f in schema:
+        meta = f.metadata or {}
+        if not (pa.types.is_list(f.type) or pa.types.is_fixed_size_list(f.type)) or b"gem3d.dtype" not in meta:
+            continue
+        enc = meta.get(b"gem3d.encoding", b"").decode() or ARRAY_ENCODINGS.get(meta[b"gem3d.dtype"].decode())
+        if enc and enc != "PLAIN":
+            out[f"{f.name}.list.element"] = enc
+    return out
 
 
 def shard_name(i: int, n: int) -> str:
@@ -39,6 +58,7 @@ def write_parquet_atomic(table: pa.Table, path: Path) -> None:
     # fixed writer settings (and no timestamps) so the same rows give the same bytes
     with atomic_file(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", row_group_size=ROW_GROUP_SIZE, use_dictionary=False,
+                       column_encoding=column_encodings(table.schema) or None,
                        write_statistics=["shape_id", "category", "split", "dataset"], store_schema=True)
 
 
