@@ -587,8 +587,14 @@ def _timed_run(module, fn, mesh, **kw):
     return out, info, acc
 
 
+# counts the kernel gained after this copy (issue #26: double layers and gap bridges, off in the comparison)
+NEW_COUNTS = ("input_duplicate_faces", "double_layer_faces", "gap_bridges")
+# the package's kernel with what came after this copy switched off (issue #26)
+BEFORE_26 = {"double_layers": False, "bridge_gaps": False}
+
+
 def _counts(info: dict) -> dict:
-    return {k: v for k, v in info.items() if not k.startswith("seconds")}
+    return {k: v for k, v in info.items() if not k.startswith("seconds") and k not in NEW_COUNTS}
 
 
 def main():
@@ -618,7 +624,7 @@ def main():
         meshes.append((s.shape_id, ctx.mesh))
     kw = {"max_faces": args.max_faces or None}
     this = sys.modules[__name__]
-    runs = {"old": (this, make_watertight_old), "new": (gwt, gwt.make_watertight)}
+    runs = {"old": (this, make_watertight_old), "new": (gwt, lambda m, **k: gwt.make_watertight(m, **k, **BEFORE_26))}
     for mod, fn in runs.values():  # numba compiles / loads its caches outside the timings: an open and a closed input
         for _, m in meshes[:2]:
             fn(m, **kw)

@@ -3,6 +3,7 @@
 Usage: .venv/bin/python bench/watertight.py [--shared ../shared/data] [--resolution 256]
        [--genus-resolutions 256,512] [--limit N] [--no-baselines] [--no-genus-shapenet]
        [--only genus-shapenet] [--fusion-resolution 256] [--fusion-views 100]
+       .venv/bin/python bench/watertight.py --only sheets [--sheet-resolution 128] [--json rows.json]
 
 Prints, at the given resolution:
 * ShapeNet and Thingi10K fixtures that load: % watertight + winding consistent + positive volume,
@@ -19,6 +20,9 @@ Prints, at the given resolution:
   closed per shape, and the mesh-fusion reference (bench/mesh_fusion.py: 100 depth maps fused into
   a 256^3 TSDF with open3d) on the same meshes: genus or "not closed", % closed, mean unsquared
   Chamfer to the input both ways, seconds per mesh, and the ratio of seconds ours / reference.
+* ``--only sheets`` (issue #26): issue #26's procedural double-sided and fragmented shells, then the ShapeNet
+  fixtures, each before (``double_layers=False, bridge_gaps=False``) and after, in the same run: genus,
+  components, handles closed, duplicate / double-layer faces, bridges, process CPU seconds, the genus table.
 """
 from __future__ import annotations
 
@@ -267,6 +271,124 @@ def bench_genus_shapenet(files, shared, resolution, fusion_resolution, fusion_vi
     return rows
 
 
+def bench_sheets(files, resolution, repeats=1):
+    """Issue #26 on the ShapeNet fixtures: genus and CPU per shape without (``double_layers=False,
+    bridge_gaps=False``, the kernel before issue #26) and with the double-layer and gap handling, in the same
+    run, alternating which goes first per shape; process CPU seconds of make_watertight, best of ``repeats``."""
+    print(f"issue #26 on ShapeNet fixtures (res {resolution}): before = double_layers False, bridge_gaps False; "
+          "after = default; process cpu seconds of make_watertight, the two alternating per shape")
+    rows = []
+    for n, p in enumerate(files):
+        try:
+            m = _load_norm(p)
+        except (MeshLoadError, ValueError):
+            continue
+        r = {"name": "/".join(Path(p).parts[-4:-2])}
+        order = (("before", dict(double_layers=False, bridge_gaps=False)), ("after", {}))
+        for key, kw in (order if n % 2 == 0 else order[::-1]):
+            best = None
+            for _ in range(repeats):
+                (out, info), wall, cpu = _timed(make_watertight, m, resolution=resolution, **kw)
+                best = cpu if best is None else min(best, cpu)
+            topo = mesh_topology(out, merge=False, speck_size=2.0 / resolution)
+            r[key] = dict(genus=_genus_or_open(topo), comps=int(topo["num_components"]), cpu=best,
+                          hc=int(info["handles_closed"]), dup=int(info.get("input_duplicate_faces", 0)),
+                          layer=int(info.get("double_layer_faces", 0)), bridges=int(info.get("gap_bridges", 0)))
+        r["new_steps_cpu"] = _new_steps_cpu(m, resolution, repeats)
+        rows.append(r)
+        b, a = r["before"], r["after"]
+        print(f"  {r['name']}: genus {b['genus']} -> {a['genus']} | components {b['comps']} -> {a['comps']} | "
+              f"handles closed {b['hc']} -> {a['hc']} | duplicate faces {a['dup']} double-layer faces {a['layer']} "
+              f"bridges {a['bridges']} | cpu {b['cpu']:.3f} -> {a['cpu']:.3f} (the new steps alone "
+              f"{r['new_steps_cpu']:.3f})", flush=True)
+    if not rows:
+        print("  no ShapeNet meshes")
+        return rows
+    labels = [lab for _, _, lab in GENUS_BINS] + ["not closed"]
+    print("  " + f"{'genus':<8}" + "".join(f"{lab:>11}" for lab in labels))
+    for k in ("before", "after"):
+        hist = genus_histogram(r[k]["genus"] for r in rows)
+        print("  " + f"{k:<8}" + "".join(f"{hist[lab]:>11}" for lab in labels))
+    changed = [r["name"] for r in rows if r["before"]["genus"] != r["after"]["genus"]]
+    print(f"  genus changed on {len(changed)} of {len(rows)}: {changed}")
+    cb = np.array([r["before"]["cpu"] for r in rows])
+    ca = np.array([r["after"]["cpu"] for r in rows])
+    print(f"  cpu s/shape before mean {cb.mean():.3f} median {np.median(cb):.3f} | after mean {ca.mean():.3f} "
+          f"median {np.median(ca):.3f} | ratio of sums after/before {ca.sum() / cb.sum():.3f}, median of per-shape "
+          f"ratios {np.median(ca / cb):.3f}")
+    cn = np.array([r["new_steps_cpu"] for r in rows])
+    print(f"  the new steps alone (near copies + gap bridges, best of {repeats}): mean {cn.mean():.4f} s, median "
+          f"{np.median(cn):.4f} s, max {cn.max():.4f} s per shape = {cn.sum() / cb.sum() * 100:.1f}% of the before cpu")
+    return rows
+
+
+def _new_steps_cpu(mesh, resolution, repeats):
+    """Process CPU seconds (best of repeats) of issue #26's added steps on one normalised mesh: the near-copy
+    search and the gap bridges (computed whether or not the closing would run)."""
+    from gem3d_bench.geometry.sheets import coincident_copies, gap_bridges
+    from gem3d_bench.geometry.watertight import DEFAULT_CLOSE_VOXELS, DOUBLE_LAYER_VOXELS, _clean
+
+    h = 1.0 / resolution
+    v, f = _clean(mesh.vertices, mesh.faces)
+    best = None
+    for _ in range(max(1, repeats)):
+        t = time.process_time()
+        keep = coincident_copies(v, f, DOUBLE_LAYER_VOXELS * h)
+        gap_bridges(v, f[keep], 2 * DEFAULT_CLOSE_VOXELS * h, h)
+        dt = time.process_time() - t
+        best = dt if best is None else min(best, dt)
+    return best
+
+
+def sheet_cases(resolution):
+    """Issue #26's procedural shapes (tests/sheet_shapes.py) at ``resolution``: {name: (vertices, faces, genus a
+    person sees)}; gaps in voxels of that grid."""
+    from sheet_shapes import box_patches, boundary_vertices, double_sided, mug, sphere_patches
+
+    h = 1.0 / resolution
+    v, f = mug()
+    cases = {"mug, double-sided (exact copies)": (*double_sided(v, f), 1),
+             "mug, double-sided (copies on own vertices)": (*double_sided(v, f, noise=1e-5), 1),
+             "mug, double-sided, stitched at the rim": (*double_sided(v, f, noise=1e-5,
+                                                                       stitch=boundary_vertices(f, len(v))), 1)}
+    for g in (1.5, 2.0):
+        cases[f"mug, 25 patches, {g}-voxel cracks, double-sided"] = (
+            *double_sided(*mug(patches_around=8, patches_up=3, gap=g * h), noise=1e-5), 1)
+        cases[f"vase (cylinder), 105 patches, {g}-voxel cracks"] = (
+            *mug(patches_around=13, patches_up=8, gap=g * h, handle=False, around=52), 0)
+    for g in (1.5, 2.0, 3.0):
+        cases[f"box, 96 patches, {g}-voxel cracks"] = (*box_patches(n=4, gap=g * h), 0)
+    for g in (1.5, 2.0, 2.4):
+        cases[f"sphere, 54 patches, {g}-voxel cracks"] = (*sphere_patches(n=3, gap=g * h), 0)
+    cases["box, 96 patches, 2-voxel cracks, double layers on own vertices"] = (
+        *double_sided(*box_patches(n=4, gap=2.0 * h), noise=1e-6), 0)
+    cases["sphere, 54 patches overlapping 1 voxel, radii +-0.5 voxel (intersecting)"] = (
+        *sphere_patches(n=3, gap=-1.0 * h, radial=0.5 * h), 0)
+    cases["sphere, 54 patches overlapping 2 voxels, radii +-1.5 voxels (intersecting)"] = (
+        *sphere_patches(n=3, gap=-2.0 * h, radial=1.5 * h), 0)
+    return cases
+
+
+def bench_sheet_shapes(resolution):
+    """Genus, components and volume of issue #26's procedural shapes before / after (same switches as
+    bench_sheets), process CPU seconds of make_watertight."""
+    import trimesh
+
+    print(f"issue #26 procedural shapes (res {resolution}; tests/sheet_shapes.py): genus [components] volume "
+          "before -> after | cpu s")
+    for name, (v, f, want) in sheet_cases(resolution).items():
+        m = trimesh.Trimesh(v, f, process=False)
+        res = {}
+        for key, kw in (("before", dict(double_layers=False, bridge_gaps=False)), ("after", {})):
+            (out, info), _, cpu = _timed(make_watertight, m, resolution=resolution, **kw)
+            t = mesh_topology(out, merge=False, speck_size=2.0 / resolution)
+            res[key] = (_genus_or_open(t), t["num_components"], float(out.volume), cpu, info)
+        (gb, cb, vb, tb, ib), (ga, ca, va, ta, ia) = res["before"], res["after"]
+        print(f"  {name} (a person sees genus {want}): {gb} [{cb}] {vb:.4f} -> {ga} [{ca}] {va:.4f} | handles "
+              f"closed {ib['handles_closed']} -> {ia['handles_closed']}, double-layer faces {ia['double_layer_faces']}, "
+              f"bridges {ia['gap_bridges']} | cpu {tb:.2f} -> {ta:.2f}", flush=True)
+
+
 def bench_baselines(shapenet_files, cad_file, resolution):
     import igl
 
@@ -334,7 +456,10 @@ def main():
     ap.add_argument("--limit", type=int, default=0, help="at most N meshes per dataset (0 = all)")
     ap.add_argument("--no-baselines", action="store_true")
     ap.add_argument("--no-genus-shapenet", action="store_true", help="skip the genus before/after section")
-    ap.add_argument("--only", choices=["genus-shapenet"], help="run only this section")
+    ap.add_argument("--only", choices=["genus-shapenet", "sheets"], help="run only this section")
+    ap.add_argument("--json", help="sheets section: write its per-shape rows to this file")
+    ap.add_argument("--repeats", type=int, default=1, help="sheets section: best of N cpu timings")
+    ap.add_argument("--sheet-resolution", type=int, default=128, help="sheets section: grid of the procedural shapes")
     ap.add_argument("--fusion-resolution", type=int, default=256, help="mesh-fusion reference TSDF grid")
     ap.add_argument("--fusion-views", type=int, default=100, help="mesh-fusion reference depth maps")
     a = ap.parse_args()
@@ -347,6 +472,14 @@ def main():
         sn, th = sn[:a.limit], th[:a.limit]
     if sn:
         make_watertight(_load_norm(sn[0]), resolution=32)  # compile / load numba caches
+    if a.only == "sheets":
+        bench_sheet_shapes(a.sheet_resolution)
+        rows = bench_sheets(sn, a.resolution, a.repeats)
+        if a.json:
+            import json
+
+            Path(a.json).write_text(json.dumps(rows, indent=1))
+        return
     if a.only == "genus-shapenet":
         bench_genus_shapenet(sn, shared, a.resolution, a.fusion_resolution, a.fusion_views)
         return

@@ -133,13 +133,18 @@ def _cracked_tub(gap_voxels: float) -> trimesh.Trimesh:
 def test_cracks_between_panels_are_sealed(gap_voxels):
     m = _cracked_tub(gap_voxels)
     plain, pinfo = make_watertight(m, resolution=RES, close_voxels=0)
-    closed, cinfo = make_watertight(m, resolution=RES)
+    # the closing alone (issue #26's gap bridges off: they span these slits before the closing runs)
+    closed, cinfo = make_watertight(m, resolution=RES, bridge_gaps=False)
     g_plain = mesh_topology(plain, merge=False)["genus"]
     t = mesh_topology(closed, merge=False)
     assert g_plain >= 1  # the slits open tunnels through the one-voxel walls without the closing
     assert t["genus"] == 0 and t["num_components"] == 1 and closed.is_watertight
     assert cinfo["handles_closed"] >= 1 and cinfo["sealed_nodes"] > 0
-    assert pinfo["handles_closed"] == 0
+    assert pinfo["handles_closed"] == 0 and pinfo["gap_bridges"] == 0
+    # the default: bridges and closing together, the same topology
+    both, binfo = make_watertight(m, resolution=RES)
+    t = mesh_topology(both, merge=False)
+    assert t["genus"] == 0 and t["num_components"] == 1 and binfo["gap_bridges"] > 0
 
 
 def _sheet(*rects):
@@ -160,16 +165,40 @@ def test_wide_holes_stay_open_and_slits_are_not_glued():
     g = 1.5 / RES
     c_shape = _sheet(*frame, (0.2, 0.4, -0.2, -g / 2), (0.2, 0.4, g / 2, 0.2))
     plain, _ = make_watertight(c_shape, resolution=RES, close_voxels=0)
-    out, info = make_watertight(c_shape, resolution=RES)
+    out, info = make_watertight(c_shape, resolution=RES, bridge_gaps=False)
     assert mesh_topology(plain, merge=False)["genus"] == 0
     assert mesh_topology(out, merge=False)["genus"] == 0 and info["handles_closed"] == 0
+    # issue #26: a crack between two separate patches narrower than the closing width is an assembly gap:
+    # the gap bridges glue it (the C of separate panels becomes the ring) ...
+    out, info = make_watertight(c_shape, resolution=RES)
+    assert mesh_topology(out, merge=False)["genus"] == 1 and info["gap_bridges"] > 0
+    # ... while a slit cut into one connected sheet is modelled: no bridge, the C stays a C
+    out, info = make_watertight(_one_sheet_c(g), resolution=RES)
+    assert mesh_topology(out, merge=False)["genus"] == 0 and info["gap_bridges"] == 0
+
+
+def _one_sheet_c(g):
+    """The frame with a slit g wide in its right side as one connected sheet (cells of one vertex grid)."""
+    xs, ys = [-0.4, -0.2, 0.2, 0.4], [-0.4, -0.2, -g / 2, g / 2, 0.2, 0.4]
+    v = np.array([(x, y, 0.0) for x in xs for y in ys])
+    faces = []
+    for i in range(3):
+        for j in range(5):
+            if (i == 1 and 1 <= j <= 3) or (i == 2 and j == 2):  # the hole, the slit
+                continue
+            a, b, c, d = i * 6 + j, (i + 1) * 6 + j, (i + 1) * 6 + j + 1, i * 6 + j + 1
+            faces += [(a, b, c), (a, c, d)]
+    return trimesh.Trimesh(v, faces, process=False)
 
 
 def test_closing_size_is_configurable():
     m = _cracked_tub(3.5)  # slits wider than 2 × the default 1.25 voxels stay open ...
     out, info = make_watertight(m, resolution=RES)
     assert mesh_topology(out, merge=False)["genus"] >= 1 and info["handles_closed"] == 0
+    assert info["gap_bridges"] == 0  # nor do bridges span them (they span cracks up to 2 x close_voxels)
     out, info = make_watertight(m, resolution=RES, close_voxels=2.5)  # ... unless the closing is larger
+    assert mesh_topology(out, merge=False)["genus"] == 0 and info["gap_bridges"] > 0
+    out, info = make_watertight(m, resolution=RES, close_voxels=2.5, bridge_gaps=False)  # the closing alone
     assert mesh_topology(out, merge=False)["genus"] == 0 and info["handles_closed"] >= 1
 
 

@@ -339,7 +339,7 @@ def test_stage_writes_declared_columns():
     ctx2.mesh = ctx2.source_mesh = m
     STAGES["watertight"].run(ctx2, stage_mod.WatertightConfig(keep_if_closed=True, quality_points=500))
     assert ctx2.row["watertight_kept_input"] and len(ctx2.row["mesh_faces"]) == len(m.faces)
-    assert ctx2.row["chamfer_to_input_l1_mean"] < 1e-9
+    assert ctx2.row["chamfer_to_input_l1_mean"] < 1e-7  # the kept vertices are rounded to the stored float32
     with pytest.raises(ValueError, match="offset_voxels"):
         stage_mod.WatertightConfig(offset_voxels=0.05)
 

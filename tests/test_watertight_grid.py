@@ -356,9 +356,12 @@ def test_kernel_bit_identical_to_the_previous_version():
         # blocked edges, sheet nodes)
         for kw in ({}, {"separate_diagonals": False, "close_voxels": 2.0}, {"offset_voxels": 0.25}):
             a, ia = old(m, resolution=64, **kw)
-            b, ib = W.make_watertight(m, resolution=64, **kw)
+            # issue #26's double layers and gap bridges came after the copy: off here
+            b, ib = W.make_watertight(m, resolution=64, double_layers=False, bridge_gaps=False, **kw)
             assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces), (name, kw)
-            counts = {k: v for k, v in ib.items() if not k.startswith("seconds")}
+            assert ib["gap_bridges"] == 0 and ib["double_layer_faces"] == 0
+            counts = {k: v for k, v in ib.items() if not k.startswith("seconds")
+                      and k not in ("input_duplicate_faces", "double_layer_faces", "gap_bridges")}
             assert {k: v for k, v in ia.items() if not k.startswith("seconds")} == counts, (name, kw)
             seen[name, str(kw)] = counts
     # the cases exercise the parts: a sealed crack, a thin closed input, sheets, both fixes

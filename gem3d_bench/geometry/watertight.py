@@ -8,7 +8,11 @@ Method (chosen by measurement, see ``bench/watertight.py``):
    distance field below; they close holes left by missing faces (Thingi10K defects), which a
    distance band alone closes only when they are narrower than a voxel. Holes touching at a
    vertex are split into simple loops first (one fan each), and a three-edge loop (one
-   missing triangle) is always patched.
+   missing triangle) is always patched. Exact copies of a face (double-sided models: most
+   ShapeNet fixtures store each face twice, reversed) are counted (``input_duplicate_faces``) and
+   dropped; near copies, a zero-thickness double layer on its own vertices, are dropped too
+   (``double_layer_faces``): the layer is one sheet, not a closed solid thinner than a voxel
+   (:mod:`gem3d_bench.geometry.sheets`, issue #26).
 2. Unsigned distance to the triangles on a grid of voxel size ``2 * half_extent / resolution``,
    cropped to the mesh's bounding box, evaluated exactly (point–triangle) only in a narrow band
    of ``offset + 1`` voxels around the surface (numba kernel, one pass over the triangles; per
@@ -22,7 +26,11 @@ Method (chosen by measurement, see ``bench/watertight.py``):
    (:mod:`gem3d_bench.geometry.closing`, ``close_voxels``): tunnels that a fill through nodes
    farther than ``close_voxels`` from the surface cannot pass are sealed by one-node membranes,
    everywhere else the outside is the plain fill; closed inputs have no cracks, their tunnels are
-   real holes and are kept. ``info["handles_closed"]`` counts the sealed tunnels.
+   real holes and are kept. ``info["handles_closed"]`` counts the sealed tunnels. Before the
+   distance field, cracks between different patches narrower than the closing width get thin
+   bridge triangles (``info["gap_bridges"]``): where several such cracks meet, the hole between the
+   patch corners is wider than the closing's core radius, and without them the outside passed there
+   (spurious handles, or a fragmented shell falling apart; issue #26).
 4. Marching cubes (scikit-image, Lewiner) of the field "distance - offset" (negative on the
    solid side), so the surface is the outer boundary of the offset solid: closed and
    manifold, at most ``offset`` away from closed inputs. Before it, positive values are lowered
@@ -53,115 +61,36 @@ from .closing import close_outside
 from .diagonals import (BODY_RATIO, DIAGONAL_RATIO, _runs_hold, cells_mask, row_transitions,
                         separate_body_diagonal_outside, separate_diagonal_outside, sign_class, sign_runs)
 from .decimate import decimate  # noqa: F401  (re-exported: the kernel's decimation step)
-from .topology import (boundary_components, drop_degenerate_faces, drop_small_components, edge_table, face_components,
-                       merge_vertices, unique_faces)
+from .sheets import _hole_patches, _no_odd_interior_edges, _simple_loops, coincident_copies, gap_bridges  # noqa: F401
+from .topology import drop_degenerate_faces, drop_small_components, merge_vertices, unique_faces
 
 DEFAULT_RESOLUTION = 256
 AUTO_CLOSED_OFFSET = 0.25  # offset (voxels) of "auto" when the patched input is closed ...
 AUTO_OPEN_OFFSET = 0.5  # ... and when it is not (see make_watertight)
 DEFAULT_CLOSE_VOXELS = 1.25  # seal tunnels narrower than about twice this (geometry/closing.py)
+DOUBLE_LAYER_VOXELS = 0.05  # faces within this of an earlier face, vertex by vertex, are one sheet (sheets.py)
 
 
 from .distance import band_distance, points_mesh_distance  # noqa: F401  (points_mesh_distance re-exported)
 
 
 # ---------------------------------------------------------------------------------------------
-# preprocessing: clean faces, patch small holes
+# preprocessing: clean faces (the hole patches, double layers and gap bridges: geometry/sheets.py)
 # ---------------------------------------------------------------------------------------------
-def _simple_loops(g: np.ndarray) -> list[np.ndarray]:
-    """Split a boundary group (k, 2) int64 of edges into simple closed loops.
-
-    Holes that touch at a vertex form one group; a fan over the whole group would span the gap
-    between them (a membrane across the solid or the outside), so each loop gets its own fan.
-    Walks the edges undirected (flipped faces make the directions around a hole disagree) and
-    cuts off a loop whenever the walk revisits a vertex. Every vertex of a boundary has even
-    degree, so every edge ends up in a loop.
-    """
-    inc: dict[int, list[int]] = {}
-    for i, (a, b) in enumerate(g):
-        inc.setdefault(int(a), []).append(i)
-        inc.setdefault(int(b), []).append(i)
-    used = np.zeros(len(g), bool)
-    loops = []
-    for start in range(len(g)):
-        if used[start]:
-            continue
-        cur = int(g[start, 0])
-        path, pos = [], {cur: 0}
-        while True:
-            while inc[cur] and used[inc[cur][-1]]:
-                inc[cur].pop()
-            if not inc[cur]:
-                break
-            e = inc[cur].pop()
-            used[e] = True
-            path.append(e)
-            nxt = int(g[e, 1]) if int(g[e, 0]) == cur else int(g[e, 0])
-            if nxt in pos:  # cycle: the edges walked since nxt was first reached
-                cut = pos[nxt]
-                loops.append(g[path[cut:]])
-                for e2 in path[cut:]:
-                    pos.pop(int(g[e2, 0]), None)
-                    pos.pop(int(g[e2, 1]), None)
-                path = path[:cut]
-            pos[nxt] = len(path)
-            cur = nxt
-    return loops
-
-
-def _hole_patches(v: np.ndarray, f: np.ndarray, max_edges: int, max_area_fraction: float):
-    """Fan patches (centroid + boundary edges) for the small boundary loops of a cleaned mesh.
-
-    v : (V, 3) float64 ; f : (F, 3) int64 (merged, unique faces)
-
-    Returns patch triangles (P, 3, 3) float64, the number of patched loops and the number of
-    boundary loops (patched or not).
-    """
-    groups = boundary_components(f) if len(f) else []
-    loops = [lp for g in groups for lp in (_simple_loops(g) if len(g) <= max_edges else [g])]
-    n_loops = len(loops)
-    small = [lp for lp in loops if len(lp) <= max_edges] if max_edges >= 3 else []
-    if not small:
-        return np.zeros((0, 3, 3)), 0, n_loops
-    n_comp, labels = face_components(f)
-    tri = v[f]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    comp_area = np.bincount(labels, weights=area, minlength=n_comp)
-    # component of each boundary vertex (any face using it)
-    vert_comp = np.full(len(v), -1, np.int64)
-    vert_comp[f.reshape(-1)] = np.repeat(labels, 3)
-    patches = []
-    for g in small:
-        c = v[g[:, 0]].mean(axis=0)
-        p = np.empty((len(g), 3, 3))
-        p[:, 0] = c
-        p[:, 1] = v[g[:, 1]]  # reversed edge direction orients the patch like the surrounding faces
-        p[:, 2] = v[g[:, 0]]
-        pa = 0.5 * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum()
-        ca = comp_area[np.unique(vert_comp[g.reshape(-1)])].sum()
-        # a three-edge loop is one missing triangle: the patch restores it exactly, whatever its
-        # size (unless it would be the whole component's mirror image)
-        if pa <= max_area_fraction * ca or (len(g) == 3 and pa < 0.999 * ca):
-            patches.append(p)
-    if not patches:
-        return np.zeros((0, 3, 3)), 0, n_loops
-    return np.concatenate(patches), len(patches), n_loops
-
-
-def _no_odd_interior_edges(f: np.ndarray) -> bool:
-    """f : (F, 3) int64 → no edge is used by 3, 5, ... faces (boundary edges, used once, are allowed).
-
-    With every boundary loop patched this means every edge of the patched input has an even
-    number of faces: inside and outside are well defined (a closed chain mod 2).
-    """
-    _, _, counts, _ = edge_table(f)
-    return not bool(np.any((counts % 2 == 1) & (counts > 1)))
-
-
-def _clean(vertices: np.ndarray, faces: np.ndarray):
+def _clean(vertices: np.ndarray, faces: np.ndarray, info: dict | None = None, layer_tol: float = 0.0):
+    """Merged vertices, faces without degenerate ones, exact copies (info: ``input_duplicate_faces``) and,
+    with layer_tol > 0, near copies within layer_tol (``double_layer_faces``; geometry/sheets.py)."""
     v, f = merge_vertices(vertices, faces)
-    f = unique_faces(drop_degenerate_faces(f))
-    return v, f
+    f = drop_degenerate_faces(f)
+    u = unique_faces(f)
+    if info is not None:
+        info["input_duplicate_faces"] = len(f) - len(u)
+    if layer_tol > 0:
+        keep = coincident_copies(v, u, layer_tol)
+        u = u[keep]
+        if info is not None:
+            info["double_layer_faces"] = int((~keep).sum())
+    return v, u
 
 
 # ---------------------------------------------------------------------------------------------
@@ -452,7 +381,8 @@ def _validate(mesh):
 def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: float = 0.5,
                     offset_voxels: float | str = "auto", hole_max_edges: int = 16, hole_max_area_fraction: float = 0.1,
                     max_faces: int | None = 200_000, speck_voxels: float = 2.0, max_grid_nodes: int = 80_000_000,
-                    close_voxels: float = DEFAULT_CLOSE_VOXELS, separate_diagonals: bool = True):
+                    close_voxels: float = DEFAULT_CLOSE_VOXELS, separate_diagonals: bool = True,
+                    double_layers: bool = True, bridge_gaps: bool = True):
     """Solid watertight version of a mesh (see the module docstring for the method).
 
     mesh : trimesh.Trimesh (or anything with ``vertices`` (V, 3) and ``faces`` (F, 3) int)
@@ -477,6 +407,13 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
         the slats of ShapeNet benches (gaps of about 3 voxels) and seals the cracks of tubs and chairs
     separate_diagonals : make marching cubes see the outside 6-connected (module docstring, step 4);
         False gives scikit-image's own decisions
+    double_layers : drop faces within ``DOUBLE_LAYER_VOXELS`` of an earlier face, vertex by vertex (a
+        zero-thickness double layer is one sheet; exact copies are always dropped); counted in
+        ``info["double_layer_faces"]``, exact copies in ``info["input_duplicate_faces"]``
+    bridge_gaps : when the closing runs, span the cracks between different patches narrower than
+        ``2 * close_voxels`` voxels with thin triangles (distance field only; ``info["gap_bridges"]``
+        triangles): junctions of such cracks are then sealed too (geometry/sheets.py, issue #26).
+        False for both gives the kernel before issue #26
 
     Returns (trimesh.Trimesh with float64 vertices / int64 faces, info dict with timings in
     seconds and counts). Raises ValueError for invalid input or an empty result.
@@ -499,7 +436,9 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     v_in, f_in = _validate(mesh)
     info: dict = {}
     t0 = time.perf_counter()
-    v, f = _clean(v_in, f_in)
+    h = 2.0 * half_extent / int(resolution)
+    v, f = _clean(v_in, f_in, info, DOUBLE_LAYER_VOXELS * h if double_layers else 0.0)
+    info.setdefault("double_layer_faces", 0)
     if len(f) == 0:
         raise ValueError("mesh has no non-degenerate faces")
     patch, n_patched, n_holes = _hole_patches(v, f, hole_max_edges, hole_max_area_fraction)
@@ -509,7 +448,6 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     if auto:
         offset_voxels = AUTO_CLOSED_OFFSET if info["input_closed"] else AUTO_OPEN_OFFSET
     info["offset_voxels"] = float(offset_voxels)
-    h = 2.0 * half_extent / int(resolution)
     eps = offset_voxels  # grid units from here on
     # a closed input has no cracks (inside and outside are defined): its tunnels are real holes
     closing = close_voxels > eps and not info["input_closed"]
@@ -527,6 +465,12 @@ def make_watertight(mesh, *, resolution: int = DEFAULT_RESOLUTION, half_extent: 
     tris = v[f]
     if len(patch):
         tris = np.concatenate([tris, patch])
+    info["gap_bridges"] = 0
+    if closing and bridge_gaps:
+        bridges, _ = gap_bridges(v, f, 2.0 * float(close_voxels) * h, h)
+        info["gap_bridges"] = len(bridges)
+        if len(bridges):
+            tris = np.concatenate([tris, bridges])
     tris_grid = (tris - origin) / h
     info["seconds_prepare"] = time.perf_counter() - t0
 

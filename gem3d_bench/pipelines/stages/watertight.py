@@ -51,6 +51,10 @@ class WatertightConfig:
     # open inputs: seal tunnels that a fill through nodes farther than this (voxels) cannot pass, i.e.
     # cracks narrower than about twice this between patches (0 = off; make_watertight, geometry/closing.py)
     close_voxels: float = DEFAULT_CLOSE_VOXELS
+    # issue #26: near copies of faces (a zero-thickness double layer) are one sheet; cracks between patches
+    # narrower than the closing width get bridges, so the junctions of such cracks are sealed too
+    double_layers: bool = True
+    bridge_gaps: bool = True
 
     def __post_init__(self):
         if self.resolution < 8:
@@ -116,7 +120,8 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
     half = float(ctx.data.get("frame_half_extent", 0.5))
     voxel = 2.0 * half / cfg.resolution
     kept = False
-    info = {"holes_patched": 0, "faces_marching_cubes": 0, "decimation": "none", "handles_closed": 0}
+    info = {"holes_patched": 0, "faces_marching_cubes": 0, "decimation": "none", "handles_closed": 0,
+            "input_duplicate_faces": 0, "double_layer_faces": 0, "gap_bridges": 0}  # a kept closed input has none
     clean = closed_clean(src) if cfg.keep_if_closed else None
     if clean is not None:
         v, f = clean
@@ -130,11 +135,15 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
                                         offset_voxels=cfg.offset_voxels, hole_max_edges=cfg.hole_max_edges,
                                         hole_max_area_fraction=cfg.hole_max_area_fraction,
                                         max_faces=cfg.max_faces, speck_voxels=cfg.speck_voxels,
-                                        close_voxels=cfg.close_voxels)
+                                        close_voxels=cfg.close_voxels, double_layers=cfg.double_layers,
+                                        bridge_gaps=cfg.bridge_gaps)
         except ValueError as e:
             raise StageError(f"watertighting failed: {e}") from None
     # the offset surface bulges past the frame where the input touches it: clamp (module docstring)
-    out = trimesh.Trimesh(np.clip(np.asarray(out.vertices, np.float64), -half, half), out.faces, process=False,
+    # rounded to the stored float32 so later stages see what the dataset holds (an incremental re-run
+    # rebuilds this mesh from its columns and must give the same results)
+    out = trimesh.Trimesh(np.clip(np.asarray(out.vertices, np.float64), -half, half).astype(np.float32)
+                          .astype(np.float64), out.faces, process=False,
                           validate=False)
     topo = mesh_topology(out, merge=False, speck_size=cfg.speck_voxels * voxel)
     volume = float(signed_volume(out.vertices, out.faces))  # trimesh's volume: mass properties, 10x the cost
@@ -166,6 +175,9 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
     r["watertight_kept_input"] = kept
     r["watertight_holes_patched"] = int(info["holes_patched"])
     r["watertight_handles_closed"] = int(info["handles_closed"])
+    r["input_duplicate_faces"] = int(info["input_duplicate_faces"])
+    r["watertight_double_layer_faces"] = int(info["double_layer_faces"])
+    r["watertight_gap_bridges"] = int(info["gap_bridges"])
     r["watertight_mc_faces"] = int(info["faces_marching_cubes"])
     r["watertight_decimation"] = str(info["decimation"])
 
@@ -188,6 +200,12 @@ def columns(cfg: WatertightConfig) -> list[Column]:
         Column("watertight_holes_patched", "int64", doc="small boundary loops patched before the distance field"),
         Column("watertight_handles_closed", "int64",
                doc="tunnels sealed by the closing (genus of the plain fill's solid minus the result's; 0 when off)"),
+        Column("input_duplicate_faces", "int64",
+               doc="input faces that repeat another face's vertices (either orientation; double-sided models)"),
+        Column("watertight_double_layer_faces", "int64",
+               doc="faces dropped as near copies of another (a zero-thickness double layer kept as one sheet)"),
+        Column("watertight_gap_bridges", "int64",
+               doc="bridge triangles spanning cracks between patches narrower than the closing width"),
         Column("watertight_mc_faces", "int64", doc="marching-cubes faces before decimation"),
         Column("watertight_decimation", "string", doc="none | ok | partial | skipped"),
     ]
