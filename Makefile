@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench clean browser
+.PHONY: setup demo test test-all bench clean browser
 
 $(STAMP): pyproject.toml
 	@if [ "$$(id -u)" = "0" ] && ! ldconfig -p | grep -q libusb-1.0; then \
@@ -32,8 +32,14 @@ browser:
 demo: $(STAMP)
 	$(BIN)/gem3d-bench demo --out demo_out
 
+# `make test` leaves out the tests marked slow (the README walkthrough, the Ray cluster, long trainings) unless
+# CI=true: CI runs everything (.ci/run sets it), and so does `make test-all`. The 10 slowest are listed.
+SLOW := $(if $(filter true 1,$(CI)),,-m "not slow")
 test: $(STAMP) browser
-	$(BIN)/python -m pytest -q -p no:cacheprovider tests
+	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=10 $(SLOW) tests
+
+test-all: $(STAMP) browser
+	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=10 tests
 
 bench: $(STAMP)
 	for f in bench/*.py; do $(BIN)/python $$f || exit 1; done

@@ -1,9 +1,11 @@
-"""``gem3d-bench inspect DATASET``: counts per category/split/genus, failures by stage, columns, timings, config.
+"""``gem3d-bench inspect DATASET``: counts per category/split/genus/licence, failures, columns, timings, config.
 
 The report (``--json`` prints it whole) has ``columns``: one ``{"name", "dtype", "shape", "doc"}`` per
 stored column, ``shape`` the per-shape array shape (-1 = varies per shape) or None for a scalar; and
 ``seconds_by_stage``: ``{stage: {"median", "mean", "max", "total", "n"}}`` from the stored
-``seconds_<stage>`` columns (one timing column per stage), accumulated in float64.
+``seconds_<stage>`` columns (one timing column per stage), accumulated in float64; ``by_license``:
+``{licence: shapes}`` (``unknown`` = no licence), largest first; ``worst_quality``: the 10 shapes of lowest
+``visibility_coverage`` (ties: highest ``medial_envelope_miss``), each ``{"shape_id", <quality column>: value}``.
 """
 from __future__ import annotations
 
@@ -32,13 +34,29 @@ def _seconds_by_stage(df) -> dict:
     return out
 
 
+QUALITY = ("visibility_coverage", "medial_envelope_miss")  # per-shape quality columns (issue 21)
+WORST = 10
+
+
+def _worst_quality(df) -> list[dict]:
+    """The ``WORST`` shapes by visibility coverage (lowest first; then by envelope miss, highest first)."""
+    cols = [c for c in QUALITY if c in df]
+    if not cols:
+        return []
+    key = df.assign(_c=df.get("visibility_coverage", 1.0), _m=-df.get("medial_envelope_miss", 0.0).fillna(0.0))
+    worst = key.sort_values(["_c", "_m"], na_position="first").head(WORST)
+    return [{"shape_id": r["shape_id"], **{c: (None if r[c] != r[c] else float(r[c])) for c in cols}}
+            for _, r in worst.iterrows()]
+
+
 def dataset_report(path: str) -> dict:
     from ..store.reader import open_dataset
 
     ds = open_dataset(path)
-    scalar = [c for c in ("shape_id", "category", "split", "genus", "source_genus", "is_watertight")
+    scalar = [c for c in ("shape_id", "category", "split", "genus", "source_genus", "is_watertight", "license")
               if c in ds.columns]
     scalar += [c for c in ds.columns if c.startswith("seconds_")]
+    scalar += [c for c in QUALITY if c in ds.columns]
     df = ds.shapes(columns=scalar) if len(ds) else None
     fails = ds.failures()
     listing = ds.manifest.get("listing", {})
@@ -48,8 +66,10 @@ def dataset_report(path: str) -> dict:
         "frame": ds.frame, "shapes": len(ds), "failures": int(len(fails)),
         "shards": {"complete": len(ds._shape_files), "planned": ds.manifest["num_shards"]},
         "stages": list(ds.config["stages"]), "config": ds.config,
+        # per-stage fingerprints (datasets made before them: none): what a changed config recomputes
+        "stage_fingerprints": ds.manifest.get("stage_fingerprints", {}),
         "columns": _columns(ds), "seconds_by_stage": {},
-        "by_category_split": {}, "by_genus": {}, "failures_by_stage": {},
+        "by_category_split": {}, "by_genus": {}, "by_license": {}, "failures_by_stage": {},
         "missing_from_disk": listing.get("missing_from_disk", {}),
         # what the listing left out or decided (absent from datasets written before they were counted)
         "unreadable_folders": listing.get("unreadable_folders", []),
@@ -65,7 +85,12 @@ def dataset_report(path: str) -> dict:
             rep["by_genus"] = {str(k): int(v) for k, v in df["genus"].value_counts().sort_index().items()}
         if "is_watertight" in df:
             rep["watertight_fraction"] = float(df["is_watertight"].mean())
+        if "license" in df:
+            from ..datasets.licenses import license_counts
+
+            rep["by_license"] = license_counts(df["license"].where(df["license"].notna(), None).tolist())
         rep["seconds_by_stage"] = _seconds_by_stage(df)
+        rep["worst_quality"] = _worst_quality(df)
     if len(fails):
         rep["failures_by_stage"] = {str(k): int(v) for k, v in fails["stage"].value_counts().items()}
         rep["failure_examples"] = [
@@ -95,6 +120,9 @@ def register(app: typer.Typer) -> None:
                   f"failures={rep['failures']}  shards={rep['shards']['complete']}/{rep['shards']['planned']}  "
                   f"frame={rep['frame']}  config={rep['config_hash']}")
         con.print(f"stages: {esc(', '.join(rep['stages']))}")
+        if rep["stage_fingerprints"]:
+            con.print("stage fingerprints: " + esc(", ".join(f"{k} {v}" for k, v in rep["stage_fingerprints"].items())),
+                      soft_wrap=True)
         t = Table(title="shapes per category / split")
         t.add_column("category")
         t.add_column("split")
@@ -110,6 +138,13 @@ def register(app: typer.Typer) -> None:
             for k, v in rep["by_genus"].items():
                 g.add_row(k, str(v))
             con.print(g)
+        if rep["by_license"] and set(rep["by_license"]) != {"unknown"}:
+            lt = Table(title="shapes per licence")
+            lt.add_column("licence")
+            lt.add_column("shapes", justify="right")
+            for k, v in rep["by_license"].items():
+                lt.add_row(esc(k), str(v))
+            con.print(lt)
         if rep["failures_by_stage"]:
             f = Table(title="failures by stage")
             f.add_column("stage")
@@ -126,6 +161,15 @@ def register(app: typer.Typer) -> None:
             for k, v in rep["seconds_by_stage"].items():
                 st.add_row(esc(k), f"{v['median']:.3f}", f"{v['mean']:.3f}", f"{v['max']:.3f}", f"{v['total']:.1f}")
             con.print(st)
+        if rep.get("worst_quality"):
+            cols = [c for c in QUALITY if c in rep["worst_quality"][0]]
+            wt = Table(title="worst shapes by quality (ShapeDataset(min_coverage=...) skips those below a coverage)")
+            wt.add_column("shape")
+            for c in cols:
+                wt.add_column(c, justify="right")
+            for r in rep["worst_quality"]:
+                wt.add_row(esc(str(r["shape_id"])), *("-" if r[c] is None else f"{r[c]:.4f}" for c in cols))
+            con.print(wt)
         if verbose:
             ct = Table(title="columns")
             for c in ("column", "dtype", "shape", "doc"):

@@ -18,7 +18,7 @@ def _split_list(s: str | None) -> list[str] | None:
 def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, split=None, metadata=None,
                      category=None, stages=None, config_file=None, sets=(), seed=None, shard_size=None,
                      workers=None, timeout=None, max_memory_mb=None, executor=None, ray_address=None,
-                     ship_inputs=None, strict_splits=None) -> dict:
+                     ship_inputs=None, strict_splits=None, uids=None, licenses=None) -> dict:
     from ..pipelines.config import set_by_path
 
     from ..common.config import read_config_file, require_table
@@ -28,7 +28,8 @@ def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, s
     ds.update({"kind": dataset, "root": str(Path(root).resolve())})
     for k, v in [("splits", str(Path(splits).resolve()) if splits else None), ("categories", _split_list(categories)),
                  ("split", _split_list(split)), ("metadata", str(Path(metadata).resolve()) if metadata else None),
-                 ("category", category), ("strict_splits", strict_splits or None)]:
+                 ("category", category), ("strict_splits", strict_splits or None),
+                 ("uids", str(Path(uids).resolve()) if uids else None), ("licenses", _split_list(licenses))]:
         if v is not None:  # (an unset flag keeps what the config file says)
             ds[k] = v
     if stages:
@@ -73,9 +74,7 @@ def _list(cfg, strict: bool):
     from ..datasets import list_dataset
 
     ds = cfg.dataset
-    return list_dataset(ds.kind, ds.root, splits=ds.splits, categories=list(ds.categories or []) or None,
-                        split=list(ds.split or []) or None, metadata=ds.metadata, category=ds.category,
-                        strict_splits=strict)
+    return list_dataset(ds.kind, ds.root, **ds.reader_options(), strict_splits=strict)
 
 
 def _listing_warnings(listing, console) -> None:
@@ -92,7 +91,19 @@ def _listing_warnings(listing, console) -> None:
             listing.split_overlap_models, listing.split_overlaps, listing.split_overlap_examples)), soft_wrap=True)
 
 
-def print_summary(summary, console, manifest, verbose: bool = False) -> None:
+def dataset_license_counts(out) -> dict[str, int]:
+    """{licence: shapes} of the dataset in ``out`` (``unknown`` = none); {} where it has no shapes."""
+    from ..datasets.licenses import license_counts
+    from ..store.reader import open_dataset
+
+    ds = open_dataset(out)
+    if not len(ds) or "license" not in ds.columns:
+        return {}
+    col = ds.shapes(columns=["license"])["license"]
+    return license_counts(col.where(col.notna(), None).tolist())
+
+
+def print_summary(summary, console, manifest, verbose: bool = False, licenses: dict | None = None) -> None:
     from rich.markup import escape
     from rich.table import Table
 
@@ -103,6 +114,10 @@ def print_summary(summary, console, manifest, verbose: bool = False) -> None:
     t.add_row("processed ok (this run)", str(summary.ok))
     t.add_row("failed (this run)", str(summary.failed))
     t.add_row("already done (resumed)", str(summary.skipped))
+    if summary.stage_actions:  # an incremental update (stage fingerprints)
+        acts = summary.stage_actions
+        t.add_row("stages recomputed", ", ".join(k for k, a in acts.items() if a == "run") or "none")
+        t.add_row("stages kept", ", ".join(k for k, a in acts.items() if a != "run") or "none")
     if summary.retried:
         t.add_row("retried failures (--retry-failed)", str(summary.retried))
     if summary.unreadable_folders:
@@ -132,6 +147,12 @@ def print_summary(summary, console, manifest, verbose: bool = False) -> None:
         for k, v in summary.seconds_by_stage.items():
             st.add_row(k, f"{v['median']:.3f}", f"{v['mean']:.3f}", f"{v['max']:.3f}", f"{v['total']:.1f}")
         console.print(st)
+    for note in summary.notes:
+        if note.startswith("--licenses"):
+            console.print(escape(note), soft_wrap=True)
+    if licenses and set(licenses) != {"unknown"}:
+        console.print("licences in the dataset: " + escape(", ".join(f"{k} {v}" for k, v in licenses.items())),
+                      soft_wrap=True)
     if summary.missing_from_disk:
         console.print(missing_from_disk_line(summary.missing_from_disk, verbose), soft_wrap=True)
     for path, why in summary.unreadable_folders[:10]:
@@ -156,13 +177,19 @@ def print_summary(summary, console, manifest, verbose: bool = False) -> None:
 def register(app: typer.Typer) -> None:
     @app.command()
     def preprocess(
-        dataset: str = typer.Option(..., help="shapenet | thingi10k | folder"),
+        dataset: str = typer.Option(..., help="shapenet | thingi10k | folder | objaverse"),
         root: str = typer.Option(..., help="dataset root folder"),
         out: str = typer.Option(..., help="output dataset folder"),
         splits: Optional[str] = typer.Option(None, help="ShapeNet: folder of <synset>/{train,val,test}.lst"),
         categories: Optional[str] = typer.Option(None, help="ShapeNet: comma list of names or synset ids"),
         split: Optional[str] = typer.Option(None, help="ShapeNet: comma list of splits to keep"),
-        metadata: Optional[str] = typer.Option(None, help="Thingi10K metadata folder / folder metadata.csv"),
+        metadata: Optional[str] = typer.Option(None, help="Thingi10K metadata folder / folder metadata.csv / "
+                                               "objaverse: an Objaverse-XL annotation table (.parquet, .csv)"),
+        uids: Optional[str] = typer.Option(None, "--uids", help="objaverse: file of uids to keep, one a line"),
+        licenses: Optional[str] = typer.Option(None, "--licenses",
+                                               help="keep only these licences: comma list of SPDX-like names or "
+                                                    "patterns, !PATTERN drops (e.g. '!*-NC-*,!*-SA-*'); "
+                                                    "'unknown' = no licence"),
         category: Optional[str] = typer.Option(None, help="folder: one category for every shape"),
         stages: Optional[str] = typer.Option(None, help="comma list of stages (default: all)"),
         config: Optional[str] = typer.Option(None, help="JSON or TOML config file"),
@@ -204,23 +231,39 @@ def register(app: typer.Typer) -> None:
                                metadata=metadata, category=category, stages=stages, config_file=config,
                                sets=set_, seed=seed, shard_size=shard_size, workers=workers, timeout=timeout,
                                max_memory_mb=max_memory_mb, executor=executor, ray_address=ray_address,
-                               ship_inputs=ship_inputs, strict_splits=strict_splits)
+                               ship_inputs=ship_inputs, strict_splits=strict_splits, uids=uids,
+                               licenses=licenses)
         cfg = resolve_config(raw)
         err.print("[bold]resolved config[/bold] (hash " + cfg.hash() + ")")
         err.print_json(json.dumps(cfg.to_dict()))
         if dry_run:
+            from ..pipelines.runner import plan_preprocess
+
             listing = _list(cfg, cfg.dataset.strict_splits)
             _listing_warnings(listing, err)
-            print(json.dumps({"config": cfg.to_dict(), "config_hash": cfg.hash(), "shapes": len(listing.sources)})
-                  if json_out else f"{len(listing.sources)} shapes would be processed")
+            plan = plan_preprocess(cfg, out)
+            if json_out:
+                print(json.dumps({"config": cfg.to_dict(), "config_hash": cfg.hash(), "shapes": len(listing.sources),
+                                  "plan": plan}))
+                return
+            print(f"{len(listing.sources)} shapes would be processed" if plan["mode"] == "new" else
+                  f"{len(listing.sources)} shapes listed; {out}: {plan['mode']}")
+            if plan["mode"] == "refused":
+                print(f"refused: {plan['reason']}")
+            for st, d in plan["stages"].items():
+                verb = {"run": "runs for", "restore": "kept, rebuilt from its columns for",
+                        "replay": "kept, re-run (its output is not stored) for", "copy": "kept for"}[d["action"]]
+                print(f"  {st:<11} {plan['fingerprints'][st]}  {verb} {d['shapes']} shapes")
             return
         if cfg.dataset.strict_splits:
             _list(cfg, True)  # refuse before --out is created (the runner lists again; only with the flag)
         summary = run_preprocess(cfg, out, overwrite=overwrite, retry_failed=retry_failed)
         manifest = read_manifest(Path(out))
-        print_summary(summary, err, manifest, verbose)
+        lic = dataset_license_counts(out)
+        print_summary(summary, err, manifest, verbose, licenses=lic)
         if json_out:
             d = summary.to_dict()
             d["config_hash"] = manifest["config_hash"]
             d["counts"] = manifest["counts"]
+            d["licenses"] = lic
             sys.stdout.write(json.dumps(d, indent=1) + "\n")

@@ -6,6 +6,7 @@ most the shapes in flight; the runner assembles complete shards from these.
 """
 from __future__ import annotations
 
+import json
 import os
 import time
 import traceback
@@ -18,6 +19,8 @@ import pyarrow as pa
 from ..store.writer import work_file, write_ipc_atomic  # noqa: F401 (re-exported)
 from ..store.schema import BASE_COLUMNS, FAILURE_COLUMNS, Column, arrow_schema
 from .config import RunConfig, resolve_config
+from .fingerprint import mesh_stage, stage_fingerprints
+from .incremental import RESTORERS, Previous, failure_is_kept, previous_rows
 from .failures import describe_os_error, is_retryable, is_stage_machine_error
 from .stage import STAGES, ShapeContext, ShapeSource, StageError
 
@@ -38,9 +41,20 @@ def shapes_columns(cfg: RunConfig) -> list[Column]:
     cols += PROCESSED_COLUMNS
     cols += [Column(f"seconds_{name}", "float64", doc=f"wall time of stage {name}") for name in cfg.stages]
     cols.append(Column("seconds_total", "float64", doc="wall time of all stages"))
+    cols.append(Column("stage_fingerprints", "string", doc="JSON: stage → fingerprint of the settings and code "
+                                                           "its columns were computed with"))
     names = [c.name for c in cols]
     assert len(set(names)) == len(names), f"duplicate columns: {names}"
     return cols
+
+
+def stage_columns(cfg: RunConfig) -> dict[str, list[str]]:
+    """Stage → the names of the columns it writes (its ``seconds_<stage>`` included); ``finalize`` → the
+    processed-mesh columns (they follow the stage that left the final mesh)."""
+    out = {name: [c.name for c in STAGES[name].columns(scfg)] + [f"seconds_{name}"]
+           for name, scfg in cfg.stages.items()}
+    out["finalize"] = [c.name for c in PROCESSED_COLUMNS]
+    return out
 
 
 def mesh_summary(mesh, known: tuple | None = None) -> dict:
@@ -67,18 +81,32 @@ class ShapePipeline:
         self.columns = shapes_columns(cfg)
         self.schema = arrow_schema(self.columns)
         self.failure_schema = arrow_schema(FAILURE_COLUMNS)
+        self.stage_columns = stage_columns(cfg)
+        self.fingerprints = json.dumps(stage_fingerprints(cfg.stages, cfg.seed), sort_keys=True)
 
-    def process(self, source: ShapeSource) -> tuple[dict | None, dict | None, dict[str, float]]:
-        """Returns (row, None, seconds) on success or (None, failure, seconds)."""
+    def process(self, source: ShapeSource, previous: Previous | None = None
+                ) -> tuple[dict | None, dict | None, dict[str, float]]:
+        """Returns (row, None, seconds) on success or (None, failure, seconds).
+
+        previous : the shape's row in the dataset being updated (:mod:`.incremental`): stages whose action
+            is not ``run`` keep its columns (``row["__kept__"]``: name → Arrow array, used by :meth:`table`);
+            ``seconds`` then holds only the stages that ran.
+        """
         ctx = ShapeContext(source=source, seed=self.cfg.seed, dataset_arrays=self.dataset_arrays)
         seconds: dict[str, float] = {}
         t_all = time.perf_counter()
         stage = "load"
+        actions = previous.actions if previous is not None else {}
         try:
             for stage, scfg in self.cfg.stages.items():
+                act = actions.get(stage, "run")
                 t0 = time.perf_counter()
-                STAGES[stage].run(ctx, scfg)
-                seconds[stage] = time.perf_counter() - t0
+                if act in ("run", "replay"):
+                    STAGES[stage].run(ctx, scfg)
+                    seconds[stage] = time.perf_counter() - t0
+                elif act == "restore":
+                    ctx.row.update(previous.values(stage))
+                    RESTORERS[stage](ctx, scfg, ctx.row)
                 if self.max_memory_mb:
                     # the parent also polls, but a short-lived peak can slip between its polls
                     rss = current_rss_mb()
@@ -86,7 +114,9 @@ class ShapePipeline:
                         raise MemoryLimitError(f"worker memory {rss:.0f} MB over the cap of "
                                                f"{self.max_memory_mb:g} MB after stage {stage}")
             stage = "finalize"
-            ctx.row.update(mesh_summary(ctx.mesh, ctx.data.get("topology")))
+            last_mesh = mesh_stage(list(self.cfg.stages), None)
+            if actions.get(last_mesh, "run") == "run":
+                ctx.row.update(mesh_summary(ctx.mesh, ctx.data.get("topology")))
         except Exception as e:  # one bad shape never kills a batch
             if is_stage_machine_error(e):
                 raise  # disk full / EIO inside a stage: the machine's fault, the worker reports it
@@ -106,10 +136,26 @@ class ShapePipeline:
         for name, s in seconds.items():
             row[f"seconds_{name}"] = s
         row["seconds_total"] = time.perf_counter() - t_all
+        row["stage_fingerprints"] = self.fingerprints
+        if previous is not None:
+            kept = [n for st, names in self.stage_columns.items()
+                    if actions.get(st if st != "finalize" else last_mesh, "run") != "run" for n in names]
+            row["__kept__"] = previous.arrays(kept)
+            # the compute behind the row: the kept stages' stored times plus this run's
+            old = previous.values_of([f"seconds_{s}" for s in self.cfg.stages])
+            row["seconds_total"] = float(sum(seconds[s] if actions.get(s) == "run" else
+                                             (old.get(f"seconds_{s}") or 0.0) for s in self.cfg.stages))
         return row, None, seconds
 
     def table(self, rows: list[dict]) -> pa.Table:
-        arrays = [c.encode([r.get(c.name) for r in rows]) for c in self.columns]
+        """rows : one dict per shape (column → value); ``row["__kept__"]`` columns are taken as stored."""
+        arrays = []
+        for c, f in zip(self.columns, self.schema):
+            kept = [r.get("__kept__", {}).get(c.name) for r in rows]
+            if rows and all(k is not None for k in kept):
+                arrays.append(pa.concat_arrays([k.cast(f.type) if k.type != f.type else k for k in kept]))
+            else:
+                arrays.append(c.encode([r.get(c.name) for r in rows]))
         return pa.Table.from_arrays(arrays, schema=self.schema)
 
     def failure_table(self, rows: list[dict]) -> pa.Table:
@@ -139,7 +185,21 @@ def worker_init(init: dict) -> dict:
     cfg = resolve_config(init["config"])
     arrays = {k: np.asarray(v["data"], dtype=v["dtype"]).reshape(v["shape"])
               for k, v in init["dataset_arrays"].items()}
-    return {"pipeline": ShapePipeline(cfg, arrays, cfg.runner.max_memory_mb), "out": Path(init["out"])}
+    return {"pipeline": ShapePipeline(cfg, arrays, cfg.runner.max_memory_mb), "out": Path(init["out"]),
+            "update": init.get("update")}
+
+
+def _previous_for(state: dict, task: dict, src: ShapeSource):
+    """(Previous or None, kept failure table or None) of a shape in a dataset being updated."""
+    update = state.get("update")
+    if not update:
+        return None, None
+    kind, t = previous_rows(state["out"], update, task["shard"], update["num_shards"], src.shape_id)
+    if kind == "ok":
+        return Previous(t, update["actions"], update["stage_columns"]), None
+    if kind == "fail" and failure_is_kept(t.to_pylist()[0], update["actions"], update.get("retry_failed", False)):
+        return None, t
+    return None, None  # failed in a recomputed stage (or unknown): from scratch
 
 
 def machine_error_result(task: dict, e: OSError, doing: str) -> dict:
@@ -151,7 +211,11 @@ def worker_process(state: dict, task: dict) -> dict:
     pipe: ShapePipeline = state["pipeline"]
     src = ShapeSource(**task["source"])
     try:
-        row, failure, seconds = pipe.process(src)
+        previous, kept_failure = _previous_for(state, task, src)
+        if kept_failure is not None:
+            row, failure, seconds = None, kept_failure.to_pylist()[0], {}
+        else:
+            row, failure, seconds = pipe.process(src, previous)
     except OSError as e:  # only machine errnos get here (the pipeline records the shape's own errors)
         return machine_error_result(task, e, f"processing {src.shape_id}")
     ok = row is not None

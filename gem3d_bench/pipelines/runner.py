@@ -42,7 +42,10 @@ from ..store.writer import assemble_shard, check_shard, reopen_shard, shard_name
 from .config import ConfigError, RunConfig, resolve_config
 from .executors import InlineExecutor, LocalProcessExecutor, RayExecutor
 from .failures import machine_error
-from .process import ShapePipeline, lost_task_failure, shapes_columns, work_file, worker_init, worker_process
+from .fingerprint import plan_actions, reuses_something, stage_fingerprints
+from .incremental import PREVIOUS, finish_update, start_update
+from .process import (ShapePipeline, lost_task_failure, shapes_columns, stage_columns, work_file, worker_init,
+                      worker_process)
 from .progress import Progress
 from .stage import STAGES
 
@@ -70,6 +73,8 @@ class RunSummary:
     retried: int = 0  # failures re-queued by retry_failed
     rebuilt_shards: list[str] = field(default_factory=list)  # finished shards that did not open, rebuilt
     removed_temp_files: int = 0  # stale temp files of a killed run, removed
+    stage_runs: dict[str, int] = field(default_factory=dict)  # stage → shapes it ran for in this run
+    stage_actions: dict[str, str] = field(default_factory=dict)  # an update: stage → run|restore|replay|copy
     notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -79,7 +84,7 @@ class RunSummary:
 def _listing_hash(sources) -> str:
     h = hashlib.sha256()
     for s in sources:
-        h.update(json.dumps(dataclasses.asdict(s), sort_keys=True).encode())
+        h.update(json.dumps(s.hash_dict(), sort_keys=True).encode())  # (new None fields left out)
     return h.hexdigest()[:16]
 
 
@@ -120,9 +125,8 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
     log = log or (lambda msg: print(msg, file=sys.stderr))
     out = Path(out)
     ds = cfg.dataset
-    listing = list_dataset(ds.kind, ds.root, splits=ds.splits, categories=list(ds.categories or []) or None,
-                           split=list(ds.split or []) or None, metadata=ds.metadata, category=ds.category)
-    inputs = [ds.root, ds.splits, ds.metadata]
+    listing = list_dataset(ds.kind, ds.root, **ds.reader_options())
+    inputs = [ds.root, ds.splits, ds.metadata, ds.uids]
     folder = dataset_folder(out, inputs, log).open()
     try:
         return _locked(cfg, out, listing, overwrite, retry_failed, progress, log, folder, t_start)
@@ -132,7 +136,7 @@ def run_preprocess(config: dict | RunConfig, out: str | os.PathLike, *, overwrit
         folder.close()
 
 
-DATASET_OWNED = (MANIFEST, "shapes", "failures", ".work")
+DATASET_OWNED = (MANIFEST, "shapes", "failures", ".work", PREVIOUS)
 
 
 def dataset_folder(out, inputs=(), log=None) -> RunFolder:
@@ -157,17 +161,20 @@ def _locked(cfg, out, listing, overwrite, retry_failed, progress, log, folder, t
             raise
         log(f"overwriting {out} ({e})")
         old = {"config_hash": None}
+    update = None
     if old is not None and (old.get("config_hash") != chash or old.get("listing_hash") != lhash):
         if not overwrite:
-            diff = _config_diff(old.get("config", {}), cfg.to_dict(runner=False))
-            why = "; ".join(diff[:6]) if diff else "the dataset listing changed (files added or removed)"
-            raise ConfigError(f"{out} holds a dataset made with a different config ({why}); "
-                              "use --overwrite to replace it or another --out")
-        if old.get("config_hash") is not None:
-            log(f"overwriting {out} (config changed)")
-        folder.clear()  # only what preprocess wrote: unrelated files in --out stay
-        old = None
-
+            update = update_plan(old, cfg, lhash, out)  # or ConfigError: why nothing can be kept
+            kept = [f"{k} ({a})" if a != "copy" else k for k, a in update["actions"].items() if a != "run"]
+            log(f"updating {out}: recomputing {', '.join(k for k, a in update['actions'].items() if a == 'run')}"
+                f"; keeping {', '.join(kept) or 'nothing'} (stage fingerprints; --overwrite recomputes all)")
+        else:
+            if old.get("config_hash") is not None:
+                log(f"overwriting {out} (config changed)")
+            folder.clear()  # only what preprocess wrote: unrelated files in --out stay
+            old = None
+    elif old is not None and old.get("update"):
+        update = old["update"]  # the same update, interrupted: finish it
     arrays = dataset_arrays_for(cfg)
     ray_started = False
     if cfg.runner.executor == "ray":  # connect before the manifest says "running": a bad address is a UserError
@@ -176,12 +183,132 @@ def _locked(cfg, out, listing, overwrite, retry_failed, progress, log, folder, t
         ray_started = connect(cfg.runner.address)
     try:
         return _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_start,
-                    retry_failed=retry_failed, log=log, lock=folder.lock)
+                    retry_failed=retry_failed, log=log, lock=folder.lock, update=update)
     finally:
         if ray_started:
             import ray
 
             ray.shutdown()
+
+
+def _refuse(out, old, cfg, lhash, why: str = "") -> ConfigError:
+    if old.get("listing_hash") != lhash and old.get("config_hash") == cfg.hash():
+        what = "the dataset listing changed (files added or removed)"
+    else:
+        diff = _config_diff(old.get("config", {}), cfg.to_dict(runner=False))
+        what = "; ".join(diff[:6]) if diff else "the dataset listing changed (files added or removed)"
+    return ConfigError(f"{out} holds a dataset made with a different config ({what}){why}; "
+                       "use --overwrite to replace it or another --out")
+
+
+def _types_ok(old: dict, cfg: RunConfig):
+    """stage → whether its columns' stored dtype and shape are what it writes now."""
+    stored = {c["name"]: (c["dtype"], c.get("shape")) for c in old.get("columns", [])}
+
+    def ok(stage: str) -> bool:
+        cols = STAGES[stage].columns(cfg.stages[stage])
+        return all(stored.get(c.name) == (c.dtype, list(c.shape) if c.shape else None) for c in cols)
+    return ok
+
+
+def update_plan(old: dict, cfg: RunConfig, lhash: str, out) -> dict:
+    """The ``update`` record of a re-run that keeps the unchanged stages of the dataset in ``out``.
+
+    Raises ConfigError (naming the difference and why nothing can be kept) when the listing, the dataset
+    settings, the seed or the shard size changed, the dataset predates stage fingerprints or is unfinished,
+    another update is unfinished, or every kept stage would have to re-run anyway.
+    """
+    if old.get("update"):
+        raise ConfigError(f"{out}: an update to another config (hash {old.get('config_hash')}) was "
+                          "interrupted; re-run that command to finish it, or use --overwrite")
+    if old.get("listing_hash") != lhash:
+        raise _refuse(out, old, cfg, lhash)
+    new = cfg.to_dict(runner=False)
+    prev = old.get("config", {})
+    same = [k for k in ("dataset", "seed", "shard_size") if prev.get(k) != new[k]]
+    if same:
+        raise _refuse(out, old, cfg, lhash, f"; no stage can be kept when {' and '.join(same)} change")
+    old_fp = old.get("stage_fingerprints")
+    if not old_fp:
+        raise _refuse(out, old, cfg, lhash, "; it was made before per-stage fingerprints, so none can be kept")
+    if old.get("status") != "complete":
+        raise _refuse(out, old, cfg, lhash, f"; its run is {old.get('status')} (re-run its own command to "
+                                            "finish it before changing stages)")
+    if cfg.runner.executor == "ray":
+        raise _refuse(out, old, cfg, lhash, "; keeping stages of an existing dataset runs with --executor "
+                                            "local or inline (the workers read the previous shards)")
+    new_fp = stage_fingerprints(cfg.stages, cfg.seed)
+    actions = plan_actions(new_fp, old_fp, _types_ok(old, cfg))
+    if not reuses_something(actions):
+        changed = [k for k in new_fp if old_fp.get(k) != new_fp[k]]
+        raise _refuse(out, old, cfg, lhash, f"; nothing can be kept: stage(s) {', '.join(changed)} changed and "
+                                            "every other stage reads their output or re-runs anyway")
+    return {"previous": f"{PREVIOUS}/{old['config_hash']}", "from_config_hash": old["config_hash"],
+            "actions": actions, "previous_fingerprints": old_fp,
+            "stage_columns": stage_columns(cfg)}
+
+
+def _rows_in(files) -> int:
+    import pyarrow.parquet as pq
+
+    n = 0
+    for f in files:
+        try:
+            n += pq.ParquetFile(f).metadata.num_rows
+        except Exception:  # a damaged shard is rebuilt by the run; the dry run just does not count it
+            pass
+    return n
+
+
+def plan_preprocess(config: dict | RunConfig, out: str | os.PathLike) -> dict:
+    """What ``run_preprocess(config, out)`` would do, without writing anything (``preprocess --dry-run``).
+
+    Returns ``{"mode": new | resume | update | complete | refused, "shapes": listed, "stages": {stage:
+    {"action": run | restore | replay | copy, "shapes": how many shapes it runs (or keeps) for}},
+    "fingerprints": {stage: fingerprint}, "reason": why refused (only when refused)}``.
+    """
+    import pyarrow.parquet as pq
+
+    cfg = config if isinstance(config, RunConfig) else resolve_config(config)
+    out = Path(out)
+    ds = cfg.dataset
+    listing = list_dataset(ds.kind, ds.root, **ds.reader_options())
+    n = len(listing.sources)
+    fps = stage_fingerprints(cfg.stages, cfg.seed)
+    rep = {"mode": "new", "shapes": n, "fingerprints": fps,
+           "stages": {s: {"action": "run", "shapes": n} for s in cfg.stages}}
+    try:
+        old = read_manifest(out) if out.is_dir() else None
+    except CorruptDatasetError as e:
+        return {**rep, "mode": "refused", "reason": str(e)}
+    if old is None:
+        return rep
+    lhash = _listing_hash(listing.sources)
+    if old.get("config_hash") == cfg.hash() and old.get("listing_hash") == lhash:
+        done = _rows_in(sorted((out / "shapes").glob("part-*.parquet"))) + \
+            _rows_in(sorted((out / "failures").glob("part-*.parquet")))
+        done += sum(1 for _ in out.glob(".work/part-*/*.arrow"))
+        left = max(0, n - done)
+        upd = old.get("update")
+        rep["mode"] = "complete" if left == 0 and old.get("status") == "complete" else (
+            "update" if upd else "resume")
+        for s in cfg.stages:
+            a = upd["actions"].get(s, "run") if upd else "run"
+            rep["stages"][s] = {"action": a, "shapes": left}
+        return rep
+    try:
+        upd = update_plan(old, cfg, lhash, out)
+    except ConfigError as e:
+        return {**rep, "mode": "refused", "reason": str(e)}
+    ok = int(old.get("counts", {}).get("shapes", 0))
+    rerun = 0
+    for f in sorted((out / "failures").glob("part-*.parquet")):
+        for r in pq.read_table(f, columns=["stage"]).to_pylist():
+            rerun += upd["actions"].get(r["stage"], "run") == "run"
+    rep["mode"] = "update"
+    rep["stages"] = {s: {"action": a, "shapes": ok + rerun if a == "run" else ok} for s, a in upd["actions"].items()}
+    rep["failures_rerun"] = rerun
+    return rep
 
 
 def remove_stale_temp_files(out: Path) -> int:
@@ -260,7 +387,7 @@ def _plan(cfg, out, shards, n_shards, retry_failed, summary, log) -> tuple[list[
 
 
 def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_start, *, retry_failed=False,
-         log=print, lock=None) -> RunSummary:
+         log=print, lock=None, update=None) -> RunSummary:
     n_shards = max(1, -(-len(sources) // cfg.shard_size))
     manifest = {
         "schema_version": SCHEMA_VERSION,
@@ -269,6 +396,7 @@ def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_star
         "config": cfg.to_dict(runner=False),
         "config_hash": chash,
         "listing_hash": lhash,
+        "stage_fingerprints": stage_fingerprints(cfg.stages, cfg.seed),
         "runner": dataclasses.asdict(cfg.runner),
         "dependencies": dependency_versions(),
         "num_shards": n_shards,
@@ -285,6 +413,8 @@ def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_star
         "status": "running",
         "counts": (old or {}).get("counts", {}),
     }
+    if update is not None:
+        manifest["update"] = update
     summary = RunSummary(out=str(out), total=len(sources), missing_from_disk=listing.missing_from_disk,
                          notes=list(listing.notes), unreadable_folders=[list(u) for u in listing.unreadable],
                          broken_links=[list(b) for b in listing.broken_links],
@@ -295,7 +425,13 @@ def _run(cfg, out, listing, sources, lhash, chash, old, arrays, progress, t_star
     if summary.removed_temp_files:
         log(f"removed {summary.removed_temp_files} temp file(s) left by an interrupted run")
     shards = [sources[i * cfg.shard_size:(i + 1) * cfg.shard_size] for i in range(n_shards)]
+    if update is not None:
+        summary.stage_actions = dict(update["actions"])
     try:
+        if update is not None:
+            write_json_atomic(out / MANIFEST, manifest)  # first: a resume then knows where the shards went
+            manifest["_changed"] = True  # the old manifest no longer describes the folder
+            start_update(out, update)
         return _execute(cfg, out, listing, sources, shards, n_shards, manifest, arrays, progress, t_start,
                         retry_failed, summary, log, lock)
     except BaseException:
@@ -344,6 +480,8 @@ def _execute(cfg, out, listing, sources, shards, n_shards, manifest, arrays, pro
 
     init_arg = {"config": cfg.to_dict(), "out": str(out),
                 "dataset_arrays": {k: encode_array(v) for k, v in arrays.items()}}
+    if manifest.get("update"):
+        init_arg["update"] = {**manifest["update"], "num_shards": n_shards, "retry_failed": retry_failed}
 
     def on_lost(task, stage, message, seconds):
         return lost_task_failure(out, task, stage, message, seconds)
@@ -381,6 +519,7 @@ def _execute(cfg, out, listing, sources, shards, n_shards, manifest, arrays, pro
                     summary.nodes[res["node_id"]] = summary.nodes.get(res["node_id"], 0) + 1
                 for s, sec in res["seconds"].items():
                     stage_times.setdefault(s, []).append(sec)
+                    summary.stage_runs[s] = summary.stage_runs.get(s, 0) + 1
                 remaining[i] -= 1
                 if remaining[i] == 0:
                     finish_shard(i)
@@ -406,7 +545,10 @@ def _execute(cfg, out, listing, sources, shards, n_shards, manifest, arrays, pro
     manifest.pop("_changed", None)
     manifest["counts"] = _count_outputs(out)
     manifest["status"] = "complete"
+    update = manifest.pop("update", None)
     write_json_atomic(out / MANIFEST, manifest)
+    if update is not None:
+        finish_update(out)  # after the manifest: a kill before this leaves only a folder to delete
     return summary
 
 

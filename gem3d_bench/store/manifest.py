@@ -62,6 +62,6 @@ def read_manifest(out: Path) -> dict | None:
 def provenance(manifest: dict) -> dict[str, str]:
     """The key-value metadata written into every Parquet file (small: no dataset arrays)."""
     keep = {k: manifest[k] for k in ("schema_version", "toolkit_version", "config", "config_hash",
-                                     "listing_hash", "dependencies") if k in manifest}
+                                     "listing_hash", "stage_fingerprints", "dependencies") if k in manifest}
     return {"gem3d_bench.kind": "shapes", "gem3d_bench.schema_version": str(SCHEMA_VERSION),
             "gem3d_bench.provenance": json.dumps(keep, sort_keys=True)}
