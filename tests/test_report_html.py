@@ -145,7 +145,8 @@ def test_html_shows_table_values_and_gallery_captions(report):
     for r in range(len(t.rows)):
         for k in range(len(t.metrics)):
             for m in range(len(t.methods)):
-                assert f">{t.text(r, k, m)}</td>" in text
+                h = t.ci_text(r, k, m)  # cells with a 95% interval carry "± half-width" in a span
+                assert (f">{t.text(r, k, m)}<span class=\"ci\"" if h else f">{t.text(r, k, m)}</td>") in text
     assert "mean (all categories)" in text and "genus ≥ 20" in text
     assert text.count('<figure class="shape" data-shape=') == 4
     assert "s0</b> · chair · genus 1" in text and "CD (3DS2VS) ×10² ↓: Base" in text

@@ -117,7 +117,7 @@ def report_dir(tmp_path_factory):
         files.append(str(p))
     out = d / "report"
     rc = main(["report", *files, "--by", "genus", "--bins", "0,5,10,20", "--out", str(out),
-               "--format", "md,tex,csv,json", "--quiet"])
+               "--format", "md,tex,csv,json", "--quiet", "--no-intervals"])  # the paper's table has no ±
     assert rc == 0
     return out
 

@@ -323,11 +323,16 @@ def test_markdown_wide_and_stacked(two_method_table):
     assert head[:2] == ["category", "# shapes"] and len(head) == 6
     assert head[2] == "CD (3DS2VS) ×10² ↓ · A\\_1"  # "_" escaped in Markdown
     body = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip("|").split("|")] for ln in lines[2:]}
-    # airplane CD: A 2.10, B 1.90 -> B bold; F1 tie 95.5 both bold
-    assert body["airplane"][2:] == ["2.10", "**1.90**", "**95.5**", "**95.5**"]
+    # airplane CD: A 2.10, B 1.90 -> B bold; F1 tie 95.5 both bold; each with "± half-width" of its interval
+    assert [re.sub(r" ± [0-9.]+$", "", c) for c in body["airplane"][2:]] == ["2.10", "**1.90**", "**95.5**",
+                                                                             "**95.5**"]
+    assert all(" ± " in c for c in body["airplane"][2:])
     assert "*mean (all categories)*" in body
     st = formats.to_markdown(t, "stacked")
-    assert "| CD (3DS2VS) ×10² ↓ | chair | 2 | **1.10** | 1.20 |" in st
+    assert "| CD (3DS2VS) ×10² ↓ | chair | 2 | **1.10** ± 0.10 | 1.20 ± 0.10 |" in st
+    t.show_ci = False  # report --no-intervals: the values alone
+    assert "| CD (3DS2VS) ×10² ↓ | chair | 2 | **1.10** | 1.20 |" in formats.to_markdown(t, "stacked")
+    t.show_ci = True
 
 
 def test_csv_holds_raw_numbers(two_method_table):
@@ -361,7 +366,7 @@ def test_latex_fragment_is_balanced_and_escaped(two_method_table):
     wide = formats.to_latex(t, "wide")
     assert "\\multicolumn{2}{c}{F1 ($\\times 10^{2}$) ($\\uparrow$)}" in wide
     assert "\\cmidrule(lr){3-4} \\cmidrule(lr){5-6}" in wide
-    assert "airplane & 2 & 2.10 & \\textbf{1.90} & \\textbf{95.5} & \\textbf{95.5} \\\\" in wide
+    assert "airplane & 2 & 2.10$\\pm$0.10 & \\textbf{1.90}$\\pm$0.10 & \\textbf{95.5}$\\pm$0.5" in wide
     # the summary block starts after a rule
     lines = wide.splitlines()
     i = next(i for i, ln in enumerate(lines) if ln.startswith("mean ("))
@@ -379,7 +384,8 @@ def test_json_roundtrip(two_method_table):
     row = doc["tables"][0]["rows"][1]
     assert row["label"] == "airplane" and row["count"] == 2
     cd = row["cells"]["chamfer_3ds2vs"]["methods"]
-    assert cd["B&C"] == {"value": pytest.approx(0.019), "display": "1.90", "best": True}
+    assert cd["B&C"] == {"value": pytest.approx(0.019), "display": "1.90", "best": True,
+                         "ci95": pytest.approx([0.018, 0.020])}  # bootstrap over the two shapes 0.018, 0.020
     assert doc["tables"][0]["metrics"][0]["higher_is_better"] is False
 
 

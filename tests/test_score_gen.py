@@ -63,6 +63,7 @@ def fake(tmp_path):
 
 def cfg(samples, cats, **kw):
     logs = []
+    kw.setdefault("bootstrap", 50)  # intervals are exercised here at a small replicate count (test time)
     c = GenConfig(samples=samples, ref=None, categories=cats, log=logs.append, kid_subsets=5, **kw)
     return c, logs
 
@@ -147,7 +148,8 @@ def test_end_to_end_gem3d_outputs(shared_data, tmp_path, capsys):
                     "runner": {"progress": False, "workers": 2}}, ds_dir, log=lambda m: None)
     out = tmp_path / "res" / "gen.json"
     rc = main(["score", "gen", "--samples", str(shared_data / "gem3d_outputs/generation"), "--ref", str(ds_dir),
-               "--category", "all", "--split", "all", "--emd", "exact", "--method", "GEM3D", "--out", str(out)])
+               "--category", "all", "--split", "all", "--emd", "exact", "--method", "GEM3D", "--out", str(out),
+               "--bootstrap", "100"])
     assert rc == 0
     res = json.loads(out.read_text())
     cat = res["categories"]["all"]
@@ -158,7 +160,7 @@ def test_end_to_end_gem3d_outputs(shared_data, tmp_path, capsys):
     # one category with prefixed GEM3D file names: 3 chairs against the 11 fixture chairs
     capsys.readouterr()
     rc = main(["score", "gen", "--samples", str(shared_data / "gem3d_outputs/generation"), "--ref", str(ds_dir),
-               "--category", "chair", "--split", "all", "--emd", "none", "--json"])
+               "--category", "chair", "--split", "all", "--emd", "none", "--json", "--bootstrap", "100"])
     assert rc == 0
     chair = json.loads(capsys.readouterr().out)["categories"]["chair"]
     assert chair["counts"]["samples"] == 3 and chair["counts"]["references"] == 11

@@ -47,8 +47,17 @@ def register(app: typer.Typer) -> None:
                                                 help="add a paper's published values as '(paper)' columns where "
                                                      "metric, convention and frame match: gem3d (main tables), "
                                                      "gem3d:latents=512, gem3d:protocol=3ds2vs, gem3d:ablation"),
+        mixed_protocols: str = typer.Option("refuse", "--mixed-protocols",
+                                            help="refuse (default) results scored under different evaluation "
+                                                 "protocols in one table, or mark: each column names its protocol"),
+        intervals: bool = typer.Option(True, "--intervals/--no-intervals",
+                                       help="print 'value ± half-width' of the 95% bootstrap intervals (default) "
+                                            "or the values only, as a paper's table"),
         open_: bool = typer.Option(False, "--open", help="print the HTML report's file:// URL and open it in a "
                                                          "browser where one exists"),
+        attribution: bool = typer.Option(False, "--attribution",
+                                         help="also print the attribution list (title, author, source, licence) "
+                                              "of the shapes shown; needs --dataset"),
     ) -> None:
         """Build tables comparing methods (best per row in bold) in Markdown, CSV, LaTeX, HTML and JSON."""
         from gem3d_bench.errors import UserError
@@ -63,12 +72,15 @@ def register(app: typer.Typer) -> None:
             raise UserError(f"--gallery must be >= 0, got {gallery}")
         if dataset is not None and not dataset.exists():
             raise UserError(f"--dataset {dataset}: not found")
+        if attribution and dataset is None:
+            raise UserError("--attribution needs --dataset (the preprocessed dataset holds the licences)")
         try:  # the report layer raises ValueError only for the user's mistakes (invariants assert)
             tables, written = make_report(
                 files, out, names=parse_list(names, "--names"), by=by_list, bins=parse_bins(bins),
                 bin_mode=bin_mode, genus_column=genus_column, metrics=parse_list(metrics, "--metrics"),
                 formats_=parse_list(fmt, "--format") or [], layout=layout, dataset=dataset, gallery=gallery,
-                title=title, rows=rows, published=published)
+                title=title, rows=rows, published=published, mixed_protocols=mixed_protocols,
+                intervals=intervals)
         except UserError:
             raise
         except ValueError as e:
@@ -78,6 +90,13 @@ def register(app: typer.Typer) -> None:
                 typer.echo(formats.to_markdown(t, None if layout == "auto" else layout))
         for f, p in written.items():
             typer.echo(f"wrote {f}: {p}")
+        if attribution:
+            from gem3d_bench.reports.attribution import attribution_for_report
+
+            try:
+                typer.echo(attribution_for_report(files, dataset))
+            except ValueError as e:
+                raise UserError(str(e)) from None
         if open_:
             if "html" not in written:
                 raise UserError("--open needs the html format (add html to --format)")

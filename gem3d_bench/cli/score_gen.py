@@ -14,7 +14,38 @@ from typing import Optional
 import typer
 
 from ..common.device import DEVICE_HELP
-from ..scoring.config import CHAMFER_CHOICES, EMD_CHOICES, EMD_ORDER_CHOICES, NORMALIZE_MODES, GenConfig, default
+from ..scoring.config import (CHAMFER_CHOICES, EMD_CHOICES, EMD_ORDER_CHOICES, NORMALIZE_MODES, SAMPLING_CHOICES,
+                              GenConfig, default)
+from ..scoring.protocols import GEN_PROTOCOLS
+
+# CLI parameter → GenConfig field, for the settings a --protocol preset fills
+_PRESET_PARAMS = {"normalize": "normalize", "points": "points", "sampling": "sampling", "chamfer": "chamfer",
+                  "emd": "emd", "emd_order": "emd_order", "split": "split"}
+
+
+def summary_lines(result: dict) -> list[str]:
+    """The terminal summary of a ``gen_results`` dict: one line per category (and reference floor), each
+    metric with its 95% interval when there is one, then the result's warnings."""
+    def fmt(metrics: dict, intervals: dict) -> str:
+        parts = []
+        for k, v in metrics.items():
+            ci = (intervals or {}).get(f"{k}_ci95")
+            parts.append(f"{k}={v:.4g}" + (f" [{ci[0]:.4g}, {ci[1]:.4g}]" if ci else ""))
+        return ", ".join(parts)
+
+    lines = [f"protocol: {(result.get('protocol') or {}).get('name', 'unrecorded')}"]
+    for name, c in result["categories"].items():
+        lines.append(f"{name} ({c['counts']['samples']} samples / {c['counts']['references']} refs): "
+                     + fmt(c["metrics"], c.get("intervals")))
+        for key in ("1nna_cd", "1nna_emd"):
+            d = c.get("details", {}).get(f"{key}_from_50")
+            if d is not None:
+                lines.append(f"  {key}: {d:+.1f} points from the ideal 50%")
+        fl = c.get("reference_floor")
+        if fl:
+            lines.append(f"  reference floor ({fl['split']}, {fl['counts']['samples']} shapes as samples): "
+                         + fmt(fl["metrics"], fl.get("intervals")))
+    return lines
 
 
 def register(score_app: typer.Typer) -> None:
@@ -22,6 +53,7 @@ def register(score_app: typer.Typer) -> None:
 
     @score_app.command("gen")
     def gen(
+        ctx: typer.Context,
         samples: Path = typer.Option(..., "--samples", help="folder of generated meshes / point clouds "
                                      "(per-category subfolders or '<synset>-*' file names for several categories)"),
         ref: Path = typer.Option(..., "--ref", help="preprocessed dataset folder (gem3d-bench preprocess)"),
@@ -35,7 +67,9 @@ def register(score_app: typer.Typer) -> None:
                                            "PointFlow's tables; sample_ref_triangle: the earlier variant)"),
         chamfer: str = typer.Option(default(D, "chamfer"), "--chamfer",
                                     help="Chamfer convention: " + " | ".join(CHAMFER_CHOICES)),
-        features: str = typer.Option(default(D, "features"), "--features", help="default | pointbert"),
+        features: str = typer.Option(default(D, "features"), "--features", help="default | pointbert | pointe"),
+        pointe_ckpt: Optional[str] = typer.Option(None, "--pointe-ckpt", help="local Point-E pointnet checkpoint "
+                                                  "(P-FID / P-IS with --features pointe)"),
         pointbert_ckpt: Optional[str] = typer.Option(None, "--pointbert-ckpt", help="local Point-BERT checkpoint"),
         normalize: str = typer.Option(default(D, "normalize"), "--normalize",
                                       help=" | ".join(NORMALIZE_MODES) + ", applied per cloud to both sides "
@@ -63,6 +97,20 @@ def register(score_app: typer.Typer) -> None:
                                      "as tiles of Ray tasks (same results)"),
         ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (with "
                                                   "--executor ray; default: RAY_ADDRESS, else a local cluster)"),
+        protocol: Optional[str] = typer.Option(
+            None, "--protocol", help=f"named evaluation protocol: {' | '.join(GEN_PROTOCOLS)} (docs/PROTOCOLS.md); "
+                                     "options given explicitly override it and are recorded"),
+        points: Optional[int] = typer.Option(default(D, "points"), "--points",
+                                             help="points per cloud (default: the references' count)"),
+        sampling: str = typer.Option(default(D, "sampling"), "--sampling",
+                                     help=" | ".join(SAMPLING_CHOICES) + ": how clouds are reduced to --points"),
+        bootstrap: int = typer.Option(default(D, "bootstrap"), "--bootstrap",
+                                      help="bootstrap replicates of the 95% intervals (0: none)"),
+        reference_floor: Optional[str] = typer.Option(
+            None, "--reference-floor", help="another split (e.g. train) scored against the references with the "
+                                            "same settings: what 'as good as real data' reads"),
+        emd_search: str = typer.Option(default(D, "emd_search"), "--emd-search",
+                                       help="pruned | brute (full EMD matrices; needed for EMD intervals)"),
         as_json: bool = typer.Option(False, "--json", help="print the result JSON to stdout"),
         out: Optional[Path] = typer.Option(None, "--out", help="write the result JSON here"),
     ) -> None:
@@ -77,7 +125,15 @@ def register(score_app: typer.Typer) -> None:
                         emd_order=emd_order, features=features, pointbert_ckpt=pointbert_ckpt, normalize=normalize,
                         method=method, seed=seed, dense_points=dense_points, feature_cache=feature_cache,
                         with_1nna=not no_1nna, kid_subset_size=kid_subset_size, kid_strict=kid_strict,
-                        prd_enforce_balance=prd_enforce_balance, device=device)
+                        prd_enforce_balance=prd_enforce_balance, device=device, protocol=protocol, points=points,
+                        sampling=sampling, bootstrap=bootstrap, reference_floor=reference_floor,
+                        emd_search=emd_search, pointe_ckpt=pointe_ckpt)
+        from ..scoring.protocols import apply_protocol, get_protocol
+
+        get_protocol(protocol, "gen")  # an unknown name is one line before anything else
+        explicit = {field for param, field in _PRESET_PARAMS.items()
+                    if getattr(ctx.get_parameter_source(param), "name", "DEFAULT") not in ("DEFAULT", "DEFAULT_MAP")}
+        cfg.protocol_overrides = apply_protocol(cfg, explicit)
         cfg.validate()  # option mistakes first (UserError), before any work
         if out is not None:  # an --out that cannot be written fails now, not after scoring
             check_output_file(out, [samples, ref, feature_cache])
@@ -88,7 +144,9 @@ def register(score_app: typer.Typer) -> None:
                 write_text_atomic(out, text)
         if as_json:
             sys.stdout.write(text)
-        elif out is None:
-            for name, c in result["categories"].items():
-                vals = ", ".join(f"{k}={v:.4g}" for k, v in c["metrics"].items())
-                print(f"{name} ({c['counts']['samples']} samples / {c['counts']['references']} refs): {vals}")
+        # the same summary with or without --out (on stderr under --json, whose stdout is the JSON)
+        stream = sys.stderr if as_json else sys.stdout
+        for line in summary_lines(result):
+            print(line, file=stream)
+        if out is not None:
+            print(f"results written to {out}", file=stream)

@@ -12,7 +12,13 @@ from typing import Optional
 
 import typer
 
-from ..scoring.config import EMD_CHOICES, PRED_FRAMES, ReconConfig, default
+from ..common.device import DEVICE_HELP
+from ..scoring.config import EMD_CHOICES, PRED_FRAMES, SAMPLING_CHOICES, ReconConfig, default
+from ..scoring.protocols import RECON_PROTOCOLS
+
+# CLI parameter → ReconConfig field, for the settings a --protocol preset fills
+_PRESET_PARAMS = {"points": "points", "eval_frame": "eval_frame", "threshold": "fscore_threshold",
+                  "iou_resolution": "iou_resolution", "emd": "emd", "sampling": "sampling"}
 
 
 def _print_table(summary: dict, names: list[str], console) -> None:
@@ -35,6 +41,15 @@ def _print_table(summary: dict, names: list[str], console) -> None:
     ok = summary["counts"].get("ok", 0)
     t.add_row("[bold]all[/bold]", str(ok), *[fmt(summary["means"][m], m) for m in names])
     console.print(t)
+    iv = summary.get("intervals") or {}
+    cis = [f"{lookup(m).label} [{fmt(iv[m + '_ci95'][0], m)}, {fmt(iv[m + '_ci95'][1], m)}]" for m in names
+           if iv.get(m + "_ci95")]
+    if cis:
+        boot = summary.get("bootstrap") or {}
+        console.print(f"95% bootstrap intervals of the means ({boot.get('replicates')} replicates over shapes): "
+                      + esc("; ".join(cis)))
+    if summary.get("scope_note"):
+        console.print(esc(summary["scope_note"]))
     counts = ", ".join(f"{k} {v}" for k, v in sorted(summary["counts"].items()))
     console.print(f"{summary['references']} reference shapes: {counts} (coverage {summary['coverage'] * 100:.1f}%; "
                   "non-ok shapes are excluded from the means)")
@@ -59,6 +74,7 @@ def register(score_app: typer.Typer) -> None:
 
     @score_app.command("recon")
     def recon(
+        ctx: typer.Context,
         pred: Path = typer.Option(..., "--pred", help="folder of reconstructions: meshes (ply/obj/off/stl/glb) or "
                                   "point clouds (npy/npz/xyz/ply), named by shape_id (see scoring.predictions)"),
         ref: Path = typer.Option(..., "--ref", help="preprocessed reference dataset (gem3d-bench preprocess)"),
@@ -88,6 +104,17 @@ def register(score_app: typer.Typer) -> None:
         min_coverage: float = typer.Option(
             default(D, "min_coverage"), "--min-coverage",
             help="refuse (exit 2) when fewer than this share of the selected references has a file"),
+        protocol: Optional[str] = typer.Option(
+            None, "--protocol", help=f"named evaluation protocol: {' | '.join(RECON_PROTOCOLS)} (docs/PROTOCOLS.md); "
+                                     "options given explicitly override it and are recorded"),
+        sampling: str = typer.Option(default(D, "sampling"), "--sampling",
+                                     help=f"surface samples: {' | '.join(SAMPLING_CHOICES)} (fps: FPS of a uniform "
+                                          "sample of 2x the points, GEM3D's protocol)"),
+        bootstrap: int = typer.Option(default(D, "bootstrap"), "--bootstrap",
+                                      help="bootstrap replicates of the 95% intervals of the means (0: none)"),
+        device: Optional[str] = typer.Option(default(D, "device"), "--device",
+                                             help=f"torch device for the nearest neighbours: {DEVICE_HELP} "
+                                                  "(default: CPU kernels; same numbers)"),
         as_json: bool = typer.Option(False, "--json", help="print a machine-readable summary on stdout"),
     ) -> None:
         """Score a method's reconstructions shape by shape against a dataset (CD, F1, IoU, EMD)."""
@@ -103,7 +130,14 @@ def register(score_app: typer.Typer) -> None:
         cfg = ReconConfig(pred=str(pred), ref=str(ref), points=points, eval_frame=eval_frame, pred_frame=pred_frame,
                           fscore_threshold=threshold, iou_resolution=iou_resolution, emd=emd, seed=seed,
                           method=method, categories=_csv(category), splits=_csv(split), match=match,
-                          min_coverage=min_coverage)
+                          min_coverage=min_coverage, protocol=protocol, sampling=sampling, bootstrap=bootstrap,
+                          device=device)
+        from ..scoring.protocols import apply_protocol, get_protocol
+
+        get_protocol(protocol, "recon")  # an unknown name is one line before anything else
+        explicit = {field for param, field in _PRESET_PARAMS.items()
+                    if getattr(ctx.get_parameter_source(param), "name", "DEFAULT") not in ("DEFAULT", "DEFAULT_MAP")}
+        cfg.protocol_overrides = apply_protocol(cfg, explicit)
         cfg.validate()  # before opening the dataset: option mistakes first
         console = Console(stderr=True) if as_json else Console()
         ds = open_dataset(ref)

@@ -68,6 +68,24 @@ def fid(a, b) -> float:
     return max(val, 0.0)  # round-off can push identical sets a hair below zero
 
 
+def fid_gram(a, b) -> float:
+    """:func:`fid` computed from the samples instead of the d x d covariances (the same value).
+
+    a : (na, d) float, b : (nb, d) float; na, nb >= 2. With centred rows A, B, Σa = AᵀA / (na − 1) and
+    Σb = BᵀB / (nb − 1), the non-zero eigenvalues of Σa Σb are the squared singular values of A Bᵀ divided
+    by (na − 1)(nb − 1), so tr (Σa Σb)^{1/2} = ‖A Bᵀ‖_* / √((na − 1)(nb − 1)) (nuclear norm of an na x nb
+    matrix): O(na nb d) instead of O(d³), for the bootstrap replicates of small sets in high dimension.
+    Returns float >= 0.
+    """
+    x, y = check_feature_pair(a, b)
+    xa, ya = x - x.mean(axis=0), y - y.mean(axis=0)
+    na, nb = len(x) - 1, len(y) - 1
+    nuc = float(np.linalg.svd(xa @ ya.T, compute_uv=False).sum())
+    val = float(((x.mean(axis=0) - y.mean(axis=0)) ** 2).sum() + (xa * xa).sum() / na + (ya * ya).sum() / nb
+                - 2.0 * nuc / np.sqrt(na * nb))
+    return max(val, 0.0)
+
+
 class KID(NamedTuple):
     mean: float
     std: float
@@ -128,3 +146,31 @@ def kid(a, b, *, subsets: int = 100, subset_size: int = 1000, seed: int | np.ran
         yi = y[rng.choice(len(y), m, replace=False)]
         vals[i] = mmd2_unbiased(xi, yi)
     return KID(float(vals.mean()), float(vals.std()), m, int(subsets), int(subset_size), note)
+
+
+PIS_SPLIT_SIZE = 5000  # Point-E's evals/fid_is.py compute_inception_score default
+
+
+def inception_score(probs, *, split_size: int = PIS_SPLIT_SIZE) -> float:
+    """Inception score of class probabilities (P-IS with Point-E's PointNet++ classifier).
+
+    probs : (n, C) float, rows are probability vectors (non-negative, summing to 1 within 1e-4)
+    split_size : consecutive rows per split (Point-E / improved-GAN convention); the score is the mean over
+        splits of exp(mean_x KL(p(y|x) || p(y))), p(y) the split's mean row; 0·log 0 counts as 0.
+
+    Returns float in [1, C].
+    """
+    p = check_features("probs", probs, min_rows=1)
+    if (p < 0).any() or not np.allclose(p.sum(axis=1), 1.0, atol=1e-4):
+        raise ValueError(f"probs must be rows of probabilities (>= 0, summing to 1), got shape {p.shape} with row "
+                         f"sums in [{p.sum(axis=1).min():.6g}, {p.sum(axis=1).max():.6g}]")
+    if split_size < 1:
+        raise ValueError(f"split_size must be >= 1, got {split_size}")
+    scores = []
+    for s in range(0, len(p), split_size):
+        part = p[s:s + split_size]
+        marg = part.mean(axis=0, keepdims=True)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            kl = np.where(part > 0, part * (np.log(part) - np.log(marg)), 0.0)
+        scores.append(np.exp(kl.sum(axis=1).mean(dtype=np.float64)))
+    return float(np.mean(scores))

@@ -337,19 +337,25 @@ def emd_full_matrices(s: np.ndarray, r: np.ndarray, pair_fn, *, with_1nna: bool 
 
 @dataclass
 class GenPointResult:
+    """metrics : {name: float}; details : JSON-able details; matrices : with ``keep_matrices``,
+    {"cd": {"sr", "ss", "rr"}, "emd": {...}} (float64 arrays; "emd" only when full EMD matrices were computed,
+    "ss"/"rr" only with 1-NNA) for bootstrap intervals, else empty."""
+
     metrics: dict[str, float]
     details: dict = field(default_factory=dict)
+    matrices: dict = field(default_factory=dict)
 
 
 def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "pointflow",
                                       emd: str | None = "approx", with_1nna: bool = True,
-                                      emd_search: str = "pruned", device=None, emd_order: str = "pointflow"
-                                      ) -> GenPointResult:
+                                      emd_search: str = "pruned", device=None, emd_order: str = "pointflow",
+                                      keep_matrices: bool = False) -> GenPointResult:
     """As :func:`generative_point_metrics`, plus details (1-NNA sides, EMD search stats, timing, backends).
 
     device : torch device for the Chamfer matrices (None: CPU kernels); EMD always runs on the CPU
     emd_order : "pointflow" (default: PointFlow's argument order and full self matrices) or
         "sample_ref_triangle" (the earlier variant); see the module docstring
+    keep_matrices : keep the distance matrices in ``result.matrices`` (the pruned EMD search keeps none)
     """
     s = _check_clouds("samples", samples)
     r = _check_clouds("refs", refs)
@@ -364,17 +370,22 @@ def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "p
         raise ValueError(f"EMD needs equal point counts: samples have {s.shape[1]} points per cloud, "
                          f"refs have {r.shape[1]}; resample both to one count or use emd=None")
     metrics: dict[str, float] = {}
+    matrices: dict = {}
     details: dict = {"timing": {}, "counts": {"samples": len(s), "references": len(r), "points": s.shape[1]}}
     if chamfer is not None:
         t0 = time.perf_counter()
         d_sr = chamfer_matrix(s, r, chamfer, device)
         metrics["mmd_cd"] = mmd(d_sr)
         metrics["cov_cd"] = coverage(d_sr)
+        cd = {"sr": d_sr}
         if with_1nna:
-            res = one_nna(chamfer_self_matrix(s, chamfer, device=device),
-                          chamfer_self_matrix(r, chamfer, device=device), d_sr)
+            cd["ss"] = chamfer_self_matrix(s, chamfer, device=device)
+            cd["rr"] = chamfer_self_matrix(r, chamfer, device=device)
+            res = one_nna(cd["ss"], cd["rr"], d_sr)
             metrics["1nna_cd"] = res.accuracy
             details["1nna_cd_sides"] = {"samples": res.accuracy_samples, "refs": res.accuracy_refs}
+        if keep_matrices:
+            matrices["cd"] = cd
         details["chamfer"] = {"convention": chamfer,
                               "backend": "metrics.pairwise", "device": str(device or "cpu")}
         details["timing"]["seconds_chamfer"] = time.perf_counter() - t0
@@ -400,6 +411,8 @@ def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "p
             info.update({"pairs_total": npairs, "pairs_solved": npairs, "fraction_solved": 1.0})
             metrics["mmd_emd"] = mmd(m["sr"])
             metrics["cov_emd"] = coverage(m["sr"])
+            if keep_matrices:
+                matrices["emd"] = {k: v for k, v in m.items() if k in ("sr", "ss", "rr") and v is not None}
             if with_1nna:
                 res = one_nna(m["ss"], m["rr"], m["sr"])
         else:
@@ -412,7 +425,7 @@ def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "p
             details["1nna_emd_sides"] = {"samples": res.accuracy_samples, "refs": res.accuracy_refs}
         details["emd"] = info
         details["timing"]["seconds_emd"] = time.perf_counter() - t0
-    return GenPointResult(metrics, details)
+    return GenPointResult(metrics, details, matrices)
 
 
 def generative_point_metrics(samples, refs, *, chamfer: str | None = "pointflow", emd: str | None = "approx",

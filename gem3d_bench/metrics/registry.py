@@ -71,6 +71,11 @@ for _info in [
     MetricInfo("emd_exact", False, 1e2, "EMD ×10²", "exact optimal bijection, mean unsquared matched distance", _R),
     MetricInfo("emd_approx", False, 1e2, "EMD~ ×10²", "Fan et al. 2017 approximate matcher, mean unsquared distance", _R),
     MetricInfo("normal_consistency", True, 1e2, "NC ×10²", "Occupancy Networks normal consistency", _R),
+    MetricInfo("normal_fscore", True, 1e2, "NF1 ×10²",
+               "normal-aware F-score: F1 counting a point only when its nearest neighbour is within the threshold "
+               "and the unoriented normals agree within 30 degrees (metrics.normals)", _R),
+    MetricInfo("dcd", False, 1e2, "DCD ×10²",
+               "density-aware Chamfer distance (Wu et al. 2021), alpha and n_lambda in the metadata", _R),
     # --- generation, per set --------------------------------------------------------
     MetricInfo("mmd_cd", False, 1e3, "MMD-CD ×10³", "minimum matching distance, Chamfer (convention in metadata)", _G),
     MetricInfo("cov_cd", True, 1e2, "COV-CD %", "coverage, Chamfer", _G),
@@ -85,5 +90,7 @@ for _info in [
     MetricInfo("prd_recall", True, 1e2, "Recall", "PRD F_8 (recall-like), Sajjadi et al. 2018", _G),
     MetricInfo("ipr_precision", True, 1e2, "kNN-Prec.", "improved precision, Kynkaanniemi et al. 2019", _G),
     MetricInfo("ipr_recall", True, 1e2, "kNN-Rec.", "improved recall, Kynkaanniemi et al. 2019", _G),
+    MetricInfo("pis", True, 1.0, "P-IS", "inception score of the feature extractor's class probabilities "
+               "(Point-E's P-IS with --features pointe)", _G),
 ]:
     register(_info)

@@ -20,7 +20,7 @@ from gem3d_bench.common.atomic import atomic_file, dumps_json
 from gem3d_bench.common.machine import machine_errors
 from gem3d_bench.common.runfolder import RunFolder
 from gem3d_bench.reports import formats
-from gem3d_bench.reports.load import load_many, select_metrics
+from gem3d_bench.reports.load import check_protocols, check_unique_methods, load_many, select_metrics
 from gem3d_bench.reports.tables import DEFAULT_BINS, Table, build_tables
 
 FORMATS = ("md", "csv", "tex", "html", "json")
@@ -59,12 +59,17 @@ def make_report(files: list[str | Path], out: str | Path, *, names: list[str] | 
                 genus_column: str = "source_genus", metrics: list[str] | None = None,
                 formats_: list[str] = FORMATS, layout: str | None = None, dataset=None, gallery: int = 6,
                 title: str | None = None, rows: str = "all",
-                published: str | None = None) -> tuple[list[Table], dict[str, Path]]:
+                published: str | None = None, mixed_protocols: str = "refuse",
+                intervals: bool = True) -> tuple[list[Table], dict[str, Path]]:
     """Load, align, build the tables and write every requested format into ``out``.
 
     rows : ``all``, ``summary`` (only the means: the paper's Tables 1-2) or ``items``
     published : e.g. ``gem3d`` — add the paper's values as "(paper)" columns where metric,
         convention and frame match (:func:`gem3d_bench.reports.published.add_published`)
+    mixed_protocols : ``refuse`` (ValueError when the files were scored under different evaluation
+        protocols) or ``mark`` (each column names its protocol; :func:`~gem3d_bench.reports.load.check_protocols`)
+    intervals : print ``value ± half-width`` of the 95% bootstrap intervals (False: values only, as a paper's
+        table; the JSON keeps the intervals either way)
     Returns the tables and ``{format: path}`` (csv/tex: the first table's file; one file per table).
     """
     bad = [f for f in formats_ if f not in FORMATS]
@@ -83,8 +88,11 @@ def make_report(files: list[str | Path], out: str | Path, *, names: list[str] | 
         from gem3d_bench.reports.html import open_gallery_dataset
 
         dataset = open_gallery_dataset(dataset)  # a bad path fails before anything is written
-    results = load_many(list(files), names)
+    results = load_many(list(files), names, unique=False)
+    proto_notes = check_protocols(results, mixed_protocols)  # "mark" names each column's protocol
+    check_unique_methods(results)  # one method under two protocols is two distinct columns
     chosen, notes = select_metrics(results, metrics)
+    notes = list(notes) + proto_notes
     tables = build_tables(results, chosen, by, bins=bins, bin_mode=bin_mode, genus_column=genus_column,
                           extra_notes=notes)
     tables = [t.select_rows(rows) for t in tables]
@@ -95,6 +103,10 @@ def make_report(files: list[str | Path], out: str | Path, *, names: list[str] | 
     if title:
         for t in tables:
             t.title = f"{title}: {t.title}"
+    for t in tables:
+        t.show_ci = bool(intervals)
+        if len(proto_notes) == 1 and proto_notes[0].startswith("Columns were scored under different"):
+            t.best[:] = False  # numbers of different protocols are not ranked against each other
     out = Path(out)
     inputs = [{"path": str(r.path), "method": r.method, "kind": r.kind, "meta": r.meta} for r in results]
     if published is not None:

@@ -49,7 +49,9 @@ _md_escape = md_escape
 
 def _md_cell(table: Table, r: int, k: int, m: int) -> str:
     t = table.text(r, k, m)
-    return f"**{t}**" if table.is_best(r, k, m) else t
+    t = f"**{t}**" if table.is_best(r, k, m) else t
+    h = table.ci_text(r, k, m)
+    return f"{t} ± {h}" if h else t
 
 
 def _md_label(table: Table, r: int) -> str:
@@ -143,7 +145,9 @@ def tex_metric_label(table: Table, k: int) -> str:
 def _tex_cell(table: Table, r: int, k: int, m: int) -> str:
     t = table.text(r, k, m)
     t = "--" if t == "–" else t
-    return f"\\textbf{{{t}}}" if table.is_best(r, k, m) else t
+    t = f"\\textbf{{{t}}}" if table.is_best(r, k, m) else t
+    h = table.ci_text(r, k, m)
+    return f"{t}$\\pm${h}" if h else t
 
 
 def to_latex(table: Table, layout: str | None = None) -> str:

@@ -45,6 +45,7 @@ table.results td.num { text-align: right; } table.results td.lab { text-align: l
 table.results td.cnt { text-align: right; color: var(--muted); }
 table.results td.first { border-left: 1px solid var(--line); }
 table.results td.best { background: var(--best); font-weight: 700; }
+table.results span.ci { color: #5b6472; font-weight: 400; font-size: 0.85em; white-space: nowrap; }
 table.results tr.summary td { background: #f7f8fa; font-style: italic; }
 table.results tr.summary td.best { background: var(--best); }
 table.results tr.summary.top td { border-top: 2px solid #b9c1cc; }
@@ -80,7 +81,11 @@ def _img(png: bytes, alt: str) -> str:
 def _cell(table: Table, r: int, k: int, m: int, first: bool) -> str:
     cls = (["num"] + (["first"] if first else []) + (["best"] if table.is_best(r, k, m) else [])
            + (["paper"] if table.methods[m] in table.paper_methods else []))
-    return f'<td class="{" ".join(cls)}">{_e(table.text(r, k, m))}</td>'
+    h = table.ci_text(r, k, m)
+    lo, hi = table.ci[r, k, m] * table.metrics[k].scale
+    ci = (f'<span class="ci" title="95% interval [{lo:.{table.decimals[k]}f}, {hi:.{table.decimals[k]}f}]">'
+          f' ± {_e(h)}</span>') if h else ""
+    return f'<td class="{" ".join(cls)}">{_e(table.text(r, k, m))}{ci}</td>'
 
 
 def _th_cls(table: Table, m: int) -> str:

@@ -228,7 +228,8 @@ def _load_json(p: Path, name: str | None) -> GenResults:
             vals[key] = np.nan if v is None else float(v)
             if key not in metrics:
                 metrics.append(key)
-        out[str(cat)] = {"synset": entry.get("synset"), "metrics": vals, "counts": dict(entry.get("counts") or {})}
+        out[str(cat)] = {"synset": entry.get("synset"), "metrics": vals, "counts": dict(entry.get("counts") or {}),
+                         "intervals": dict(entry.get("intervals") or {})}
     if not metrics:
         raise ValueError(f"{p}: gen results have no known metric (known: {', '.join(_known('gen'))})")
     meta = {k: v for k, v in doc.items() if k != "categories"}
@@ -236,10 +237,51 @@ def _load_json(p: Path, name: str | None) -> GenResults:
     return GenResults(path=p, method=method, categories=out, metrics=metrics, meta=meta, ignored=ignored)
 
 
-def load_many(paths: list[str | Path], names: list[str] | None = None) -> list[Results]:
+def protocol_label(r: "Results") -> str:
+    """The evaluation protocol a result was scored under: the preset name (``+overrides`` when settings
+    were changed), ``custom`` (no preset), or ``unrecorded`` (written before protocols were recorded)."""
+    p = r.meta.get("protocol") if isinstance(r.meta, dict) else None
+    if not isinstance(p, dict):
+        return "unrecorded"
+    name = str(p.get("name") or "custom")
+    over = p.get("overrides") or []
+    return name + ("+" + ",".join(str(o) for o in over) if over else "")
+
+
+def check_protocols(results: list["Results"], mixed: str = "refuse") -> list[str]:
+    """Refuse (``mixed="refuse"``, ValueError naming each file's protocol) or mark (``"mark"``: each method
+    name gets `` [<protocol>]``, returns a note) results of different protocols in one table."""
+    if mixed not in ("refuse", "mark"):
+        raise ValueError(f"--mixed-protocols must be refuse or mark, got {mixed!r}")
+    labels = [protocol_label(r) for r in results]
+    if len(set(labels)) <= 1:
+        return [f"Evaluation protocol: {labels[0]}."] if labels and labels[0] != "unrecorded" else []
+    desc = ", ".join(f"{r.path} ({r.method}): {lab}" for r, lab in zip(results, labels))
+    if mixed == "refuse":
+        raise ValueError(f"the results were scored under different evaluation protocols ({desc}); their numbers "
+                         f"are not comparable in one table: re-score under one --protocol, or pass "
+                         f"--mixed-protocols mark to show them side by side with the protocol in each column")
+    for r, lab in zip(results, labels):
+        r.method = f"{r.method} [{lab}]"
+    return [f"Columns were scored under different evaluation protocols ({', '.join(sorted(set(labels)))}); each "
+            f"column names its own: compare numbers only within one protocol (docs/PROTOCOLS.md)."]
+
+
+def check_unique_methods(results: list["Results"]) -> None:
+    """ValueError when two results have one method name (their columns would be indistinguishable)."""
+    seen: dict[str, Path] = {}
+    for r in results:
+        if r.method in seen:
+            raise ValueError(f"{r.path}: method name {r.method!r} is also the name of {seen[r.method]}; "
+                             f"give distinct names with --names")
+        seen[r.method] = r.path
+
+
+def load_many(paths: list[str | Path], names: list[str] | None = None, *, unique: bool = True) -> list[Results]:
     """Load several result files of one kind, one per method.
 
     names : display names in the order of ``paths`` (same length), or None for the files' own
+    unique : refuse two files with one method name (``False``: the caller checks after marking protocols)
     """
     if not paths:
         raise ValueError("no results files given")
@@ -251,12 +293,8 @@ def load_many(paths: list[str | Path], names: list[str] | None = None) -> list[R
         if r.kind != first.kind:
             raise ValueError(f"{r.path}: is {r.kind} but {first.path} is {first.kind}; "
                              f"report one kind of results at a time")
-    seen: dict[str, Path] = {}
-    for r in loaded:
-        if r.method in seen:
-            raise ValueError(f"{r.path}: method name {r.method!r} is also the name of {seen[r.method]}; "
-                             f"give distinct names with --names")
-        seen[r.method] = r.path
+    if unique:
+        check_unique_methods(loaded)
     return loaded
 
 

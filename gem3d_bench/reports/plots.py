@@ -121,6 +121,7 @@ def category_figure(table: Table, k: int) -> tuple[Figure, str]:
     pos = np.array(list(np.arange(len(items), dtype=float)) + [len(items) + 0.6 + i for i in range(len(summ))])
     order = items + summ
     vals = table.values[order, k, :] * spec.scale
+    bounds = table.ci[order, k, :, :] * spec.scale  # (rows, M, 2) 95% intervals, NaN = none
     dots = use_dots(vals)
     width = 0.8 / M
     fig = Figure(figsize=(min(max(6.5, 0.5 * len(order) * max(M, 2) / 2 + 2.5), 12.5), 4.0), layout="constrained")
@@ -138,9 +139,14 @@ def category_figure(table: Table, k: int) -> tuple[Figure, str]:
         else:
             ax.bar(xs[ok], y[ok], width * 0.92, color=st["mfc"] if st["mfc"] == "white" else st["color"],
                    edgecolor=st["color"], hatch="//" if st["mfc"] == "white" else None, label=plain(meth))
+        has = ok & np.isfinite(bounds[:, m]).all(axis=1)
+        if has.any():  # error bars: the 95% bootstrap interval of each value that has one
+            yerr = np.abs(np.stack([y[has] - bounds[has, m, 0], bounds[has, m, 1] - y[has]]))
+            ax.errorbar(xs[has], y[has], yerr=yerr, fmt="none", ecolor="#333", elinewidth=1.0, capsize=2.5,
+                        zorder=3)
     ax.set_xticks(pos, [plain(_short_row(table.rows[r].label)) for r in order], rotation=35, ha="right",
                   rotation_mode="anchor", fontsize=9)
-    fin = vals[np.isfinite(vals)]
+    fin = np.concatenate([vals[np.isfinite(vals)], bounds[np.isfinite(bounds)]])
     note = "bars start at zero"
     if dots:
         lo, hi = float(fin.min()), float(fin.max())

@@ -202,7 +202,8 @@ def add_published(table: Table, results: list, spec: str = "gem3d") -> Table:
     return Table(table.title, table.by, table.row_header, table.count_header, list(table.methods) + names,
                  list(table.metrics), list(table.rows), np.concatenate([table.values, extra], axis=2),
                  table.counts.copy(), list(table.notes) + notes + counts_note, table.layout, None, None,
-                 list(table.paper_methods) + names)
+                 list(table.paper_methods) + names,
+                 np.concatenate([table.ci, np.full(extra.shape + (2,), np.nan)], axis=2))
 
 
 def _where(spec: str) -> str:

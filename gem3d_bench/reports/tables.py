@@ -16,6 +16,11 @@ Recon methods are aligned by ``shape_id``: only shapes present in every file and
 by every method enter the means (so every method is averaged over the same shapes); what was
 left out is counted in the table's notes. Summary rows are unweighted means of the category
 means, as the paper's 10-category and all-category averages.
+
+Uncertainty: ``Table.ci (R, K, M, 2)`` holds 95% intervals (NaN = none). Recon rows of shapes get a
+percentile bootstrap over their shapes (:data:`REPORT_BOOTSTRAP` replicates, seeded by
+``derive_seed(0, "<row>/<metric>/<method>", "report_bootstrap")``); the means over categories get none. Gen
+rows take the ``intervals`` of the result files (``<metric>_ci95``). Formats show ``value ± half-width``.
 """
 from __future__ import annotations
 
@@ -41,6 +46,9 @@ _ALIASES = {"plane": "airplane", "aeroplane": "airplane", "vessel": "watercraft"
             "lounge": "sofa", "tables": "table", "cars": "car", "chairs": "chair", "airplanes": "airplane",
             "sofas": "sofa", "rifles": "rifle", "lamps": "lamp", "watercrafts": "watercraft",
             "benches": "bench", "speakers": "speaker"}
+REPORT_BOOTSTRAP = 1000
+CI_NOTE = ("± is half the width of the 95% percentile bootstrap interval of the mean over the row's shapes "
+           f"({REPORT_BOOTSTRAP} replicates, seeded); the means over categories have none.")
 MEAN_10 = "mean (10 largest categories)"
 MEAN_ALL = "mean (all categories)"
 DEFAULT_BINS = (0, 5, 10, 20)
@@ -129,10 +137,15 @@ class Table:
     decimals: list[int] | None = None
     best: np.ndarray | None = None
     paper_methods: list[str] = field(default_factory=list)  # published columns: shown, never bold
+    ci: np.ndarray | None = None  # (R, K, M, 2) raw 95% interval bounds, NaN = none
+    show_ci: bool = True  # formats print "value ± half-width" where there is an interval
 
     def __post_init__(self):
         R, K, M = len(self.rows), len(self.metrics), len(self.methods)
         assert self.values.shape == (R, K, M), (self.values.shape, (R, K, M))
+        if self.ci is None:
+            self.ci = np.full((R, K, M, 2), np.nan)
+        assert self.ci.shape == (R, K, M, 2), (self.ci.shape, (R, K, M, 2))
         assert self.counts.shape == (R, K), (self.counts.shape, (R, K))
         if self.decimals is None:
             self.decimals = [auto_decimals(self.values[:, k, :] * m.scale) for k, m in enumerate(self.metrics)]
@@ -146,6 +159,16 @@ class Table:
     def text(self, r: int, k: int, m: int) -> str:
         v = self.scaled(r, k, m)
         return "–" if not math.isfinite(v) else f"{v:.{self.decimals[k]}f}"
+
+    def half_width(self, r: int, k: int, m: int) -> float:
+        """Half the width of the 95% interval in display units (NaN when there is none)."""
+        lo, hi = self.ci[r, k, m]
+        return float((hi - lo) / 2 * self.metrics[k].scale)
+
+    def ci_text(self, r: int, k: int, m: int) -> str:
+        """``"0.12"`` — the half-width at the metric's decimals — or "" without an interval."""
+        h = self.half_width(r, k, m)
+        return "" if not self.show_ci or not math.isfinite(h) or not math.isfinite(self.scaled(r, k, m)) else f"{h:.{self.decimals[k]}f}"
 
     def is_best(self, r: int, k: int, m: int) -> bool:
         return bool(self.best[r, k, m])
@@ -181,7 +204,8 @@ class Table:
             raise ValueError(f"table {self.title!r} has no {which} rows")
         return Table(self.title, self.by, self.row_header, self.count_header, list(self.methods),
                      list(self.metrics), [self.rows[i] for i in keep], self.values[keep], self.counts[keep],
-                     list(self.notes), self.layout, list(self.decimals), self.best[keep], list(self.paper_methods))
+                     list(self.notes), self.layout, list(self.decimals), self.best[keep], list(self.paper_methods),
+                     self.ci[keep], self.show_ci)
 
     def to_dict(self) -> dict:
         """Plain-JSON form (raw values, display strings, best flags, counts)."""
@@ -192,7 +216,10 @@ class Table:
                 cells[spec.column] = {
                     "shapes": int(self.counts[r, k]),
                     "methods": {meth: {"value": _json_float(self.values[r, k, m]), "display": self.text(r, k, m),
-                                       "best": self.is_best(r, k, m)} for m, meth in enumerate(self.methods)},
+                                       "best": self.is_best(r, k, m),
+                                       "ci95": ([_json_float(x) for x in self.ci[r, k, m]]
+                                                if np.isfinite(self.ci[r, k, m]).all() else None)}
+                                for m, meth in enumerate(self.methods)},
                 }
             rows.append({"label": row.label, "kind": row.kind, "count": row.n, "members": list(row.members),
                          "cells": cells})
@@ -289,17 +316,26 @@ def align_recon(results: list[ReconResults], metrics: list[str]) -> Alignment:
     return Alignment([r.method for r in results], info, values, notes, counts)
 
 
-def _group_means(al: Alignment, metrics: list[str], mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(K, M) means and (K,) counts over the shapes in ``mask`` with a finite value for every method."""
+def _group_means(al: Alignment, metrics: list[str], mask: np.ndarray, label: str = ""
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, M) means, (K,) counts and (K, M, 2) bootstrap 95% intervals over the shapes in ``mask`` with a
+    finite value for every method."""
+    from gem3d_bench.common.seeds import derive_seed
+    from gem3d_bench.metrics.bootstrap import bootstrap_mean_ci
+
     K, M = len(metrics), len(al.methods)
     out, cnt = np.full((K, M), np.nan), np.zeros(K, np.int64)
+    ci = np.full((K, M, 2), np.nan)
     for k, m in enumerate(metrics):
         v = al.values[m][mask]
         fin = np.isfinite(v).all(axis=1)
         cnt[k] = int(fin.sum())
         if cnt[k]:
             out[k] = v[fin].mean(axis=0, dtype=np.float64)
-    return out, cnt
+            for j, meth in enumerate(al.methods):
+                ci[k, j] = bootstrap_mean_ci(v[fin, j], n_boot=REPORT_BOOTSTRAP,
+                                             seed=derive_seed(0, f"{label}/{m}/{meth}", "report_bootstrap"))
+    return out, cnt, ci
 
 
 def _category_order(names: list[str]) -> list[str]:
@@ -339,21 +375,24 @@ def category_table(results: list[ReconResults], metrics: list[str], *, title: st
     al = align_recon(results, metrics)
     syn = al.info["synset"] if "synset" in al.info else pd.Series(None, index=al.info.index)
     cats = np.array([canonical_category(c, s) for c, s in zip(al.info["category"], syn)], dtype=object)
-    item_rows, vals, cnts = [], [], []
+    item_rows, vals, cnts, cis = [], [], [], []
     for name in _category_order(sorted(set(cats))):
         mask = cats == name
-        v, c = _group_means(al, metrics, mask)
+        v, c, ci = _group_means(al, metrics, mask, name)
         item_rows.append(Row(name, "item", int(mask.sum())))
         vals.append(v)
         cnts.append(c)
+        cis.append(ci)
     rows, allv, allc = list(item_rows), list(vals), list(cnts)
     for row, v, c in _summary_rows(item_rows, vals, cnts):
         rows.append(row)
         allv.append(v)
         allc.append(c)
-    notes = al.notes + ["Category means are unweighted means of the per-category means."] + list(extra_notes)
+        cis.append(np.full(v.shape + (2,), np.nan))
+    notes = al.notes + ["Category means are unweighted means of the per-category means.", CI_NOTE] + list(extra_notes)
     return Table(title or "Reconstruction by category", "category", "category", "# shapes", al.methods,
-                 [MetricSpec.of(m) for m in metrics], rows, np.stack(allv), np.stack(allc), notes, "wide")
+                 [MetricSpec.of(m) for m in metrics], rows, np.stack(allv), np.stack(allc), notes, "wide",
+                 ci=np.stack(cis))
 
 
 def genus_table(results: list[ReconResults], metrics: list[str], *, bins: tuple[int, ...] = DEFAULT_BINS,
@@ -383,12 +422,13 @@ def genus_table(results: list[ReconResults], metrics: list[str], *, bins: tuple[
             hi = bins[i + 1] - 1
             lab = f"genus {b}" if hi == b else f"genus {b}–{hi}"
             specs.append((lab, "item", defined & (g >= b) & (g <= hi)))
-    rows, vals, cnts = [], [], []
+    rows, vals, cnts, cis = [], [], [], []
     for label, kind, mask in specs:
-        v, c = _group_means(al, metrics, mask)
+        v, c, ci = _group_means(al, metrics, mask, label)
         rows.append(Row(label, kind, int(mask.sum())))
         vals.append(v)
         cnts.append(c)
+        cis.append(ci)
     n_undef = int((~defined).sum())
     notes = list(al.notes)
     notes.append(f"Genus from column '{genus_column}'; {n_undef} shapes with undefined genus count only under 'all'.")
@@ -396,7 +436,7 @@ def genus_table(results: list[ReconResults], metrics: list[str], *, bins: tuple[
     header = _dataset_label(datasets[0]) if len(datasets) == 1 else "genus"  # paper: "Thingi10K"
     return Table(title or f"Reconstruction by genus ({genus_column})", "genus", header, "# shapes", al.methods,
                  [MetricSpec.of(m) for m in metrics], rows, np.stack(vals), np.stack(cnts),
-                 notes + list(extra_notes), "stacked")
+                 notes + [CI_NOTE] + list(extra_notes), "stacked", ci=np.stack(cis))
 
 
 def _dataset_label(name: object) -> str:
@@ -430,10 +470,12 @@ def gen_category_table(results: list[GenResults], metrics: list[str], *, title: 
         extra = sorted(set(m) - common)
         if extra:
             notes.append(f"{r.method}: categories not scored by every method, left out: {', '.join(extra)}.")
-    item_rows, vals, cnts = [], [], []
+    item_rows, vals, cnts, cis = [], [], [], []
     for cat in _category_order(sorted(common)):
         v = np.array([[canon[i][cat][1]["metrics"].get(k, np.nan) for i in range(len(results))] for k in metrics],
                      np.float64)
+        cis.append(np.array([[_interval(canon[i][cat][1], k) for i in range(len(results))] for k in metrics],
+                            np.float64))
         refs = [canon[i][cat][1]["counts"].get("references") for i in range(len(results))]
         samples = [canon[i][cat][1]["counts"].get("samples") for i in range(len(results))]
         n = refs[0] if refs[0] is not None else None
@@ -451,10 +493,22 @@ def gen_category_table(results: list[GenResults], metrics: list[str], *, title: 
         rows.append(row)
         allv.append(v)
         allc.append(c)
+        cis.append(np.full(v.shape + (2,), np.nan))
     notes.append("Category means are unweighted means of the per-category values.")
+    if np.isfinite(np.stack(cis)).any():
+        notes.append("± is half the width of the result files' 95% bootstrap intervals (samples and references "
+                     "resampled); the means over categories have none.")
     return Table(title or "Generation by category", "category", "category", "# refs", [r.method for r in results],
                  [MetricSpec.of(m) for m in metrics], rows, np.stack(allv), np.stack(allc),
-                 notes + list(extra_notes), "wide")
+                 notes + list(extra_notes), "wide", ci=np.stack(cis))
+
+
+def _interval(entry: dict, key: str) -> list[float]:
+    """[low, high] of ``key`` from a gen category entry's ``intervals`` ([nan, nan] when absent)."""
+    iv = (entry.get("intervals") or {}).get(f"{key}_ci95")
+    if isinstance(iv, (list, tuple)) and len(iv) == 2 and all(isinstance(x, (int, float)) for x in iv):
+        return [float(iv[0]), float(iv[1])]
+    return [np.nan, np.nan]
 
 
 def build_tables(results: list, metrics: list[str], by: list[str], *, bins=DEFAULT_BINS, bin_mode="cumulative",

@@ -19,8 +19,11 @@ PRED_FRAMES = (*FRAMES, "raw")
 EMD_CHOICES = ("none", "approx", "exact")
 EMD_ORDER_CHOICES = ("pointflow", "sample_ref_triangle")  # the same tuple as metrics.generative.EMD_ORDERS
 CHAMFER_CHOICES = ("pointflow", "onet_l1", "3ds2vs")  # the same tuple as metrics.chamfer.CONVENTIONS
-NORMALIZE_MODES = ("none", "unit_cube", "unit_sphere")
-FEATURE_CHOICES = ("default", "pointbert")
+NORMALIZE_MODES = ("none", "unit_cube", "sym_unit_cube", "unit_sphere")
+FEATURE_CHOICES = ("default", "pointbert", "pointe")
+SAMPLING_CHOICES = ("uniform", "fps")  # random area-weighted samples, or FPS of a dense uniform sample
+FPS_OVERSAMPLE = 2  # score recon --sampling fps: FPS of ``points`` from a uniform sample of 2x as many
+DEFAULT_BOOTSTRAP = 1000  # replicates of every confidence interval (metrics.bootstrap)
 EMD_POINTS = 2048  # FPS points per side for EMD in score recon
 
 
@@ -34,6 +37,11 @@ def default(cls, name: str):
 def _choice(value, option: str, choices) -> None:
     if value not in choices:
         raise UserError(f"{option} must be one of {', '.join(choices)}, got {value!r}")
+
+
+def _bootstrap(value) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise UserError(f"--bootstrap must be an integer >= 0 (0: no confidence intervals), got {value!r}")
 
 
 def _device(value) -> str | None:
@@ -67,9 +75,21 @@ class ReconConfig:
     splits: list[str] | None = None
     match: str | None = None  # a regex with a named group ``id`` replacing the naming rules
     min_coverage: float = 0.5  # share of selected references that must have a file, else UserError
+    protocol: str | None = None  # a preset of scoring.protocols (applied by the CLI / apply_protocol)
+    sampling: str = "uniform"  # surface samples: uniform, or fps (FPS of a uniform sample of FPS_OVERSAMPLE x)
+    bootstrap: int = DEFAULT_BOOTSTRAP  # replicates of the CIs of the means over shapes (0: none)
+    device: str | None = None  # auto | cpu | cuda | cuda:I: nearest neighbours in torch there; None = CPU kernels
+    scope_note: str | None = None  # where splits / categories came from when taken from reconstruct.json
+    protocol_overrides: list[str] = field(default_factory=list)  # explicit settings that differ from the preset
 
     def validate(self) -> None:
         from .predictions import compile_match_pattern
+        from .protocols import get_protocol
+
+        get_protocol(self.protocol, "recon")
+        _choice(self.sampling, "--sampling", SAMPLING_CHOICES)
+        _bootstrap(self.bootstrap)
+        self.device = _device(self.device)
 
         if self.emd is None:  # Python callers may say None for "none"
             self.emd = "none"
@@ -130,9 +150,29 @@ class GenConfig:
     kid_strict: bool = False  # refuse (like torch-fidelity) when a set is smaller than kid_subset_size
     prd_enforce_balance: bool = False  # refuse (like the PRD reference) samples and references of unequal count
     device: str | None = None  # auto | cpu | cuda | cuda:I for the pairwise Chamfer matrices; None = CPU kernels
+    protocol: str | None = None  # a preset of scoring.protocols (applied by the CLI / apply_protocol)
+    points: int | None = None  # points per cloud (None: the references' count); references are reduced to it
+    sampling: str = "fps"  # how clouds are reduced to ``points``: fps, or uniform (random subset / samples)
+    bootstrap: int = DEFAULT_BOOTSTRAP  # replicates of the set metrics' CIs (0: none)
+    reference_floor: str | None = None  # a second reference split scored as if it were the samples
+    emd_search: str = "pruned"  # pruned (exact nearest neighbours, no matrices) | brute (full matrices: EMD CIs)
+    pointe_ckpt: str | None = None
+    protocol_overrides: list[str] = field(default_factory=list)  # explicit settings that differ from the preset
     log: object = field(default=None, repr=False)
 
     def validate(self) -> None:
+        from .protocols import get_protocol
+
+        get_protocol(self.protocol, "gen")
+        _choice(self.sampling, "--sampling", SAMPLING_CHOICES)
+        _choice(self.emd_search, "--emd-search", ("pruned", "brute"))
+        _bootstrap(self.bootstrap)
+        if self.points is not None and (isinstance(self.points, bool) or not isinstance(self.points, int)
+                                        or self.points < 1):
+            raise UserError(f"--points must be a positive integer, got {self.points!r}")
+        if self.reference_floor is not None and self.reference_floor == self.split:
+            raise UserError(f"--reference-floor must name another split than --split {self.split!r} "
+                            f"(e.g. train), got {self.reference_floor!r}")
         self.samples = Path(self.samples)
         # the hyphenated spelling of earlier versions is accepted; results always say unit_cube
         self.normalize = str(self.normalize).replace("-", "_")
@@ -143,6 +183,9 @@ class GenConfig:
         _choice(self.features, "--features", FEATURE_CHOICES)
         if self.features == "pointbert" and not self.pointbert_ckpt:
             raise UserError("--features pointbert needs --pointbert-ckpt PATH (weights are never downloaded)")
+        if self.features == "pointe" and not self.pointe_ckpt:
+            raise UserError("--features pointe needs --pointe-ckpt PATH (Point-E's pointnet checkpoint; weights are "
+                            "never downloaded)")
         if not self.categories:
             raise UserError("no category given (--category chair[,table] or 'all')")
         if self.dense_points is not None and self.dense_points < 1:

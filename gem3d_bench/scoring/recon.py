@@ -19,6 +19,14 @@ otherwise IoU is NaN with the reason in the ``reason`` column, as the paper does
 (optional) runs on farthest-point samples of 2048 points of each side. Every number comes from the
 metrics package (:mod:`gem3d_bench.scoring.recon_metrics`).
 
+Scope: without ``splits`` / ``categories``, the ones the predictions were made for are taken from the
+prediction folder's ``reconstruct.json`` (written by ``gem3d-bench reconstruct``) when it names them, and the
+summary's ``scope_note`` says so (:func:`scope_from_reconstruct_json`); given ones always win.
+
+Uncertainty: every mean of the summary has a percentile bootstrap 95% interval over the ok shapes
+(``intervals["<metric>_ci95"] = [low, high]``, ``cfg.bootstrap`` replicates, seeded by
+``derive_seed(seed, "<category or all>/<metric>", "bootstrap")``; :mod:`gem3d_bench.metrics.bootstrap`).
+
 Memory: the references' metadata is read at once (for matching), their meshes one shape at a time through
 the dataset's ``iter_shapes``, so peak memory does not grow with the number of references. Results do not
 depend on it: every shape's samples come from its own seeded generator.
@@ -114,6 +122,7 @@ def score_recon(cfg: ReconConfig, dataset=None, log=None) -> tuple[pd.DataFrame,
     docstring); a user mistake raises UserError; anything else is a bug and raises.
     """
     cfg.validate()
+    scope_from_reconstruct_json(cfg)
     if dataset is None:
         from ..store.reader import open_dataset
 
@@ -157,6 +166,39 @@ def score_recon(cfg: ReconConfig, dataset=None, log=None) -> tuple[pd.DataFrame,
     return df, summary
 
 
+def scope_from_reconstruct_json(cfg: ReconConfig) -> str | None:
+    """Take ``splits`` / ``categories`` not given in ``cfg`` from ``<pred>/reconstruct.json`` (in place).
+
+    Returns (and stores as ``cfg.scope_note``) a sentence saying what was taken, or None. A file that is
+    not valid JSON or holds no split / categories changes nothing.
+    """
+    import json
+
+    path = Path(cfg.pred) / "reconstruct.json"
+    if not path.is_file() or (cfg.splits is not None and cfg.categories is not None):
+        return None
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(info, dict):
+        return None
+    taken = []
+    split = info.get("split")
+    if cfg.splits is None and isinstance(split, str) and split.strip() and split != "all":
+        cfg.splits = [split]
+        taken.append(f"split {split!r}")
+    cats = info.get("categories")
+    if cfg.categories is None and isinstance(cats, list) and cats and all(isinstance(c, str) for c in cats):
+        cfg.categories = list(cats)
+        taken.append(f"categories {', '.join(cats)}")
+    if not taken:
+        return None
+    cfg.scope_note = (f"{' and '.join(taken)} taken from {path} (the reconstructions' own scope; "
+                      f"--split / --category override)")
+    return cfg.scope_note
+
+
 def check_coverage(match, refs: pd.DataFrame, cfg: ReconConfig, examples: int = 5) -> None:
     """Raise UserError when fewer than ``cfg.min_coverage`` of the selected references have a file.
 
@@ -184,19 +226,39 @@ def _mean(s: pd.Series) -> float | None:
     return float(v.mean()) if len(v) else None
 
 
+def mean_intervals(frame: pd.DataFrame, metric_cols: list[str], n_boot: int, seed: int, group: str) -> dict:
+    """{"<metric>_ci95": [low, high] or None} of the means over ``frame``'s rows (bootstrap over shapes)."""
+    from ..common.seeds import derive_seed
+    from ..metrics.bootstrap import bootstrap_mean_ci
+
+    out = {}
+    for m in metric_cols:
+        v = pd.to_numeric(frame[m], errors="coerce").to_numpy(np.float64)
+        if n_boot < 1 or not np.isfinite(v).any():
+            out[f"{m}_ci95"] = None
+            continue
+        out[f"{m}_ci95"] = bootstrap_mean_ci(v, n_boot=n_boot, seed=derive_seed(seed, f"{group}/{m}", "bootstrap"))
+    return out
+
+
 def summarize(df: pd.DataFrame, metric_cols: list[str], cfg: ReconConfig, match, n_files: int,
               seconds: float) -> dict:
-    """Means over ok rows (overall and per category), status counts, coverage, unmatched files."""
+    """Means over ok rows (overall and per category) with bootstrap intervals, status counts, coverage,
+    unmatched files."""
     ok = df[df["status"] == "ok"]
     counts = {s: int(n) for s, n in df["status"].value_counts().items()}
     per_cat = {}
     for cat, g in ok.groupby(ok["category"].fillna("(none)")):
-        per_cat[str(cat)] = {"n": int(len(g)), **{m: _mean(g[m]) for m in metric_cols}}
+        per_cat[str(cat)] = {"n": int(len(g)), **{m: _mean(g[m]) for m in metric_cols},
+                             "intervals": mean_intervals(g, metric_cols, cfg.bootstrap, cfg.seed, str(cat))}
     return {
         "kind": "recon_summary", "method": cfg.method or Path(cfg.pred).name,
         "references": int(len(df)), "prediction_files": n_files, "counts": counts,
         "coverage": float(len(ok) / len(df)) if len(df) else 0.0,
         "means": {m: _mean(ok[m]) for m in metric_cols}, "categories": per_cat,
+        "intervals": mean_intervals(ok, metric_cols, cfg.bootstrap, cfg.seed, "all"),
+        "bootstrap": {"replicates": cfg.bootstrap, "level": 0.95, "kind": "percentile, over ok shapes"},
+        "scope_note": cfg.scope_note,
         "unmatched_predictions": match.unmatched, "duplicate_predictions": match.duplicates,
         "not_ok": [{"shape_id": r.shape_id, "status": r.status, "reason": r.reason}
                    for r in df[df["status"] != "ok"].itertuples()],

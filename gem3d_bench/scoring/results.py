@@ -75,15 +75,27 @@ def metadata(cfg: ReconConfig, summary: dict) -> dict[str, Any]:
 
     names = metric_names(cfg)  # precision@<threshold> etc. when the threshold is not the paper's
     half = cfg.eval_half_extent
+    from ..metrics.dcd import DCD_ALPHA, DCD_N_LAMBDA
+    from ..metrics.normals import NORMAL_FSCORE_ANGLE_DEG
+    from .protocols import RECON_KEYS, protocol_record
+
     emd = None if cfg.emd == "none" else f"{cfg.emd}, FPS-{EMD_POINTS}, mean per point"
     return {
         "schema_version": RECON_SCHEMA_VERSION,
+        "protocol": protocol_record(cfg, cfg.protocol_overrides, RECON_KEYS),
+        "sampling": cfg.sampling, "device": cfg.device or "cpu (CPU kernels)",
+        "scope_note": summary.get("scope_note"),
+        "intervals": summary.get("intervals"), "bootstrap": summary.get("bootstrap"),
         "method": summary["method"], "pred": str(cfg.pred), "ref": str(cfg.ref),
         "eval_frame": cfg.eval_frame, "eval_half_extent": half, "pred_frame": cfg.pred_frame,
         "conventions": {"chamfer_3ds2vs": "mean min|x-y| + mean min|y-x| (unsquared, summed)",
                         "chamfer_onet_l1": "half of chamfer_3ds2vs", "chamfer_pointflow": "squared, summed means",
                         "fscore": "strict d < threshold, x = prediction", "emd": emd,
-                        "normal_consistency": "unit normals, mean |cos| of both directions"},
+                        "normal_consistency": "unit normals, mean |cos| of both directions",
+                        "dcd": {"alpha": DCD_ALPHA, "n_lambda": DCD_N_LAMBDA, "distance": "squared",
+                                "non_reg": False, "source": "Wu et al. 2021, calc_dcd defaults"},
+                        "normal_fscore": f"F1 at the F-score threshold with unoriented normals within "
+                                         f"{NORMAL_FSCORE_ANGLE_DEG:g} degrees"},
         "thresholds": {"fscore": cfg.threshold},
         # copy columns into a table under these names only: 3DShape2VecSet swaps precision and recall
         "naming_note": NAMING_NOTE,

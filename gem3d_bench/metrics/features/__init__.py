@@ -7,8 +7,9 @@ SHA-256 over name, version and every parameter (including weights for learned
 extractors); it goes into every result so numbers from different extractors are
 never compared by accident.
 
-Registered: ``default`` (training-free numpy features, always available) and
-``pointbert`` (the Point-BERT encoder; needs torch and a local checkpoint).
+Registered: ``default`` (training-free numpy features, always available),
+``pointbert`` (the Point-BERT encoder; needs torch and a local checkpoint) and ``pointe``
+(Point-E's PointNet++ SSG classifier for P-FID / P-IS; torch and a local checkpoint).
 """
 from __future__ import annotations
 
@@ -127,5 +128,14 @@ def _default_factory(**kw):
 
 register_extractor("default", _default_factory)
 register_extractor("pointbert", _pointbert_factory, _torch_missing)
+
+
+def _pointe_factory(**kw):
+    from .pointe import PointEExtractor
+
+    return PointEExtractor(**kw)
+
+
+register_extractor("pointe", _pointe_factory, _torch_missing)
 
 __all__ = ["FeatureExtractor", "available_extractors", "get_extractor", "register_extractor", "validate_clouds"]
