@@ -289,8 +289,10 @@ def test_medial_stage_writes_columns(capsule):
     ctx = ShapeContext(source=ShapeSource("a/b", "procedural", "x"), seed=0, mesh=capsule)
     stage.run(ctx, cfg)
     cols = {c.name: c for c in stage.columns(cfg)}
-    assert set(cols) == {"medial_points", "medial_radii", "medial_num_full", "medial_num_shallow"}
+    assert set(cols) == {"medial_points", "medial_radii", "medial_num_full", "medial_num_shallow",
+                         "medial_envelope_miss"}
     assert ctx.row["medial_num_shallow"] == 0  # a capsule's surface is seen from its axis
+    assert 0.0 <= ctx.row["medial_envelope_miss"] < 0.01  # ... and bounded by its own axis points
     for name in ("medial_points", "medial_radii"):
         cols[name].check(ctx.row[name])
         assert ctx.row[name].dtype == np.float32

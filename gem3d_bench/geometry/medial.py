@@ -422,7 +422,8 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
                    candidates: int = 48, drop_outside: bool = True, keep_inside: bool = True,
                    selection: str = "coverage", coverage_samples: int | None = None, coverage_budget: float = 0.5,
                    coverage_k: int = 8, coverage_tolerance: float = 1.0 / 256,
-                   coverage_shallow: bool = True) -> MedialResult:
+                   coverage_shallow: bool = True, envelope_repair: bool = False, envelope_budget: float = 0.1,
+                   envelope_samples: int = 20_000, envelope_resolution: int = 128) -> MedialResult:
     """Medial points of a closed, outward-oriented triangle mesh (Algorithm 1).
 
     mesh : trimesh.Trimesh, closed, consistently oriented outward (e.g. the watertight stage's)
@@ -441,6 +442,13 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
         visibility tolerance as a fraction of the mesh's longest side (1/256: one voxel)
     coverage_shallow : let the coverage selection add non-medial inside points under faces that no
         medial point can cover (step 6); False = medial points and chord midpoints only
+    envelope_repair, envelope_budget, envelope_samples, envelope_resolution : after the coverage selection,
+        swap up to ``envelope_budget · num_points`` FPS-fill points for points that put surface samples (the
+        first ``envelope_samples`` of the selection's) back on the perfect-decoder envelope of the meshing's
+        3-candidate rule (``medial_coverage.repair_envelope``: a patch needs a point that sees it *and* bounds
+        it; lost = gap over one voxel of ``envelope_resolution``³). Off by default: on 4 ShapeNet fixtures it cut
+        the estimated loss by 0.1-0.5 points for +0.5 s a shape, and F1 at 128³ moved by 0.0-0.24 (the grid's own
+        ceiling, walls thinner than a voxel, dominates there: ``bench/envelope_ceiling.py``)
     other parameters : see the module docstring (paper constants by default)
 
     Returns a :class:`MedialResult`: ``points`` (M, 3) float64 and ``radii`` (M,) float64
@@ -496,6 +504,14 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
             tol = coverage_tolerance * float(np.ptp(np.asarray(mesh.vertices), axis=0).max())
             pts, picked = select_for_coverage(full, xs, xn, raycaster, num_points=num_points, tol=tol, start=start,
                                               k=coverage_k, budget=coverage_budget, shallow=coverage_shallow)
+            if envelope_repair and picked["filled"] > 0:
+                from .medial_coverage import repair_envelope
+
+                side = float(np.ptp(np.asarray(mesh.vertices), axis=0).max())
+                pts, rep = repair_envelope(pts, picked["filled"], full, xs[:envelope_samples], xn[:envelope_samples],
+                                           raycaster, voxel=side / envelope_resolution,
+                                           budget=int(envelope_budget * num_points))
+                picked.update(rep)
         else:
             pts = full[farthest_point_sample(full, num_points, start=start)]
     else:

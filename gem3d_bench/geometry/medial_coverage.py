@@ -351,3 +351,157 @@ def _fill_keeping_coverage(pts, free, cur, m: int, x, fragile, d_k, k: int, rayc
         pool = free[~banned[free]]
         fill = pool[_fps_continue(pts[pool], cur, m)]
     return fill, int(banned.sum())
+
+
+def true_bound_radii(medial, raycaster, *, num_dirs: int = 128, quantile: float = 0.8) -> np.ndarray:
+    """Bound radii R_i of a perfect decoder: the ``quantile`` of the first-hit distances from each point.
+
+    medial : (N, 3) float; raycaster : ``geometry.raycast`` ray caster of the mesh. Directions are the first
+    ``num_dirs`` of the Fibonacci pattern the meshing uses (``model/meshing.bound_radii`` takes 1000; 128 give
+    the same candidate rule up to the quantile's sampling noise). Misses count as 0.
+    Returns (N,) float64.
+    """
+    from .medial import fibonacci_directions
+
+    s = np.ascontiguousarray(medial, dtype=np.float64)
+    if s.ndim != 2 or s.shape[1] != 3 or len(s) == 0:
+        raise ValueError(f"medial must have shape (N, 3) with N > 0, got {s.shape}")
+    if not 0.0 <= quantile <= 1.0:
+        raise ValueError(f"quantile must be in [0, 1], got {quantile}")
+    d = fibonacci_directions(num_dirs)
+    t, hit = raycaster.first_hit(np.repeat(s, num_dirs, axis=0), np.tile(d, (len(s), 1)))
+    t = np.where(hit, t, 0.0).reshape(len(s), num_dirs)
+    return np.quantile(t, quantile, axis=1)
+
+
+def envelope_gap(points, medial, bounds, raycaster, *, num_candidates: int = 3, pool: int = 32) -> np.ndarray:
+    """How far inside its envelope candidates a surface point is left by a perfect decoder (the meshing rule).
+
+    points : (S, 3) float surface points x; medial : (N, 3) float; bounds : (N,) float R_i
+    (:func:`true_bound_radii`). The meshing (``model/meshing.envelope_field``) evaluates, at x, the
+    ``num_candidates`` medial points of smallest bound ``‖x − s_i‖ − R_i``; with true first-hit radii
+    ``f_i(x) = ‖x − s_i‖ − t_i(x̂) ≥ 0`` on the surface, 0 exactly when s_i sees x. The gap is
+    ``min`` over those candidates of ``f_i(x)``: 0 where a medial point sees x *and* bounds it, and about the
+    depth of the envelope under x elsewhere. The candidates are taken among the ``pool`` nearest medial points
+    (an approximation of the meshing's exact search: a point with a large bound farther away can be missed).
+    Returns (S,) float64.
+    """
+    x = np.ascontiguousarray(points, dtype=np.float64)
+    s = np.ascontiguousarray(medial, dtype=np.float64)
+    r = np.asarray(bounds, dtype=np.float64).reshape(-1)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"points must have shape (S, 3), got {x.shape}")
+    if r.shape != (len(s),):
+        raise ValueError(f"bounds must have shape ({len(s)},) (one per medial point), got {r.shape}")
+    kp = min(pool, len(s))
+    kc = min(num_candidates, kp)
+    dist, idx = KDTree(s).query(x, k=kp)
+    dist = np.asarray(dist, dtype=np.float64).reshape(len(x), kp)
+    idx = np.asarray(idx, dtype=np.int64).reshape(len(x), kp)
+    b = dist - r[idx]
+    sel = np.argpartition(b, kc - 1, axis=1)[:, :kc] if kc < kp else np.broadcast_to(np.arange(kp), (len(x), kp))
+    ci = np.take_along_axis(idx, sel, axis=1).reshape(-1)
+    cd = np.take_along_axis(dist, sel, axis=1).reshape(-1)
+    o = s[ci]
+    v = np.repeat(x, kc, axis=0) - o
+    ok = cd > 0
+    t = np.zeros(len(ci))
+    if ok.any():
+        th, hit = raycaster.first_hit(o[ok], v[ok])
+        t[ok] = np.where(hit, th, 0.0)
+    gap = np.where(ok, cd - t, 0.0)
+    return np.maximum(gap, 0.0).reshape(len(x), kc).min(axis=1)
+
+
+def envelope_gap_reference(points, medial, bounds, raycaster, *, num_candidates: int = 3) -> np.ndarray:
+    """:func:`envelope_gap` with the candidates searched over every medial point, one point at a time (the
+    plain reference: points (S, 3), medial (N, 3), bounds (N,); returns (S,) float64)."""
+    x = np.asarray(points, dtype=np.float64)
+    s = np.asarray(medial, dtype=np.float64)
+    r = np.asarray(bounds, dtype=np.float64)
+    out = np.zeros(len(x))
+    for a in range(len(x)):
+        dist = np.linalg.norm(x[a] - s, axis=1)
+        cand = np.argsort(dist - r, kind="stable")[:num_candidates]
+        best = np.inf
+        for i in cand:
+            if dist[i] == 0:
+                best = 0.0
+                continue
+            t, hit = raycaster.first_hit(s[i:i + 1], (x[a] - s[i])[None])
+            best = min(best, max(dist[i] - (t[0] if hit[0] else 0.0), 0.0))
+        out[a] = best
+    return out
+
+
+def repair_envelope(chosen, removable: int, pool, samples, normals, raycaster, *, voxel: float, budget: int,
+                    rounds: int = 2, candidates: int = 8, max_lost: int = 512, pool_near: int = 2,
+                    offset: float = 1e-5
+                    ) -> tuple[np.ndarray, dict]:
+    """Swap FPS-fill points for points that put unseen surface back on the perfect-decoder envelope.
+
+    chosen : (M, 3) float64, its last ``removable`` rows the FPS fill (last in FPS order last); pool : (P, 3)
+    float64 other inside points (the converged medial set); samples, normals : (S, 3) float64 surface samples
+    and outward unit normals; voxel : the gap (``envelope_gap``) above which a sample counts as lost; budget :
+    at most this many swaps in all.
+
+    The 8-nearest visibility rule is not the decoder's: the meshing evaluates, at x, only the 3 medial points of
+    smallest bound ``‖x − s‖ − R_s``, so a patch needs a point that sees it *and* bounds it. A thick part's
+    point (large R) next to a thin part takes those 3 slots on the thin part's surface without seeing it (on
+    the ShapeNet airplanes 1–1.4 % of the surface, all of it seen by one of the 32 nearest). Per round: the lost
+    samples; candidates for each are the midpoint of its inward chord along −n and the pool points near it;
+    a candidate c covers x when it sees x and ``‖x − c‖ − R_c`` is below x's 3rd smallest bound (it enters
+    the 3 and its f is 0 there); a greedy set cover picks, and as many fill points leave from the end.
+    ``pool_near``: pool points per lost sample (its nearest). At most ``max_lost`` lost samples a round get candidates (the candidates' bound radii are most of the cost).
+    Returns the new (M, 3) set (same size) and counts ``envelope_lost`` (samples lost before), ``envelope_swapped``.
+    """
+    cur = np.array(chosen, dtype=np.float64)
+    x = np.ascontiguousarray(samples, dtype=np.float64)
+    nx = np.ascontiguousarray(normals, dtype=np.float64)
+    pool = np.ascontiguousarray(pool, dtype=np.float64)
+    r_cur = true_bound_radii(cur, raycaster)
+    counts = {"envelope_lost": 0, "envelope_swapped": 0}
+    left = min(int(budget), int(removable))
+    for r in range(rounds):
+        gap = envelope_gap(x, cur, r_cur, raycaster)
+        lost = np.flatnonzero(gap > voxel)
+        if r == 0:
+            counts["envelope_lost"] = int(len(lost))
+        if len(lost) == 0 or left <= 0:
+            break
+        xl, nl = x[lost[:max_lost]], nx[lost[:max_lost]]  # samples are in random order: an even subset
+        kp = min(32, len(cur))
+        dist, idx = KDTree(cur).query(xl, k=kp)
+        b = np.asarray(dist).reshape(len(xl), kp) - r_cur[np.asarray(idx).reshape(len(xl), kp)]
+        b3 = np.sort(b, axis=1)[:, min(2, kp - 1)]
+        t, hit = raycaster.first_hit(xl - offset * nl, -nl)
+        chord = xl[hit] - (offset + 0.5 * t[hit])[:, None] * nl[hit]
+        near = np.unique(np.asarray(KDTree(pool).query(xl, k=min(pool_near, len(pool)))[1]).reshape(-1))
+        cand = np.concatenate([chord, pool[near]])
+        d0 = np.asarray(KDTree(cur).query(cand, k=1)[0]).reshape(-1)
+        cand = cand[d0 > 0]  # not a point already chosen
+        if len(cand) == 0:
+            break
+        r_cand = true_bound_radii(cand, raycaster)
+        kc = min(candidates, len(cand))
+        dc, ic = KDTree(cand).query(xl, k=kc)
+        dc = np.asarray(dc, dtype=np.float64).reshape(len(xl), kc)
+        ic = np.asarray(ic, dtype=np.int64).reshape(len(xl), kc)
+        ok = dc - r_cand[ic] < b3[:, None]
+        valid = np.zeros_like(ok)
+        valid[ok] = sees(cand[ic[ok]], np.repeat(xl[:, None, :], kc, axis=1)[ok], raycaster, 0.5 * voxel)
+        pick = _greedy_cover(ic, valid, left)
+        if len(pick) == 0:
+            break
+        end = len(cur) - (int(removable) - counts["envelope_swapped"])  # the fill still in place starts here
+        keep = np.ones(len(cur), dtype=bool)
+        keep[len(cur) - len(pick):] = False  # the last fill points (last in FPS order)
+        assert len(cur) - len(pick) >= end
+        cur = np.concatenate([cur[keep], cand[pick]])
+        r_cur = np.concatenate([r_cur[keep], r_cand[pick]])
+        # the swapped-in points now sit at the end: keep them out of the removable tail
+        cur = np.concatenate([cur[:end], cur[len(cur) - len(pick):], cur[end:len(cur) - len(pick)]])
+        r_cur = np.concatenate([r_cur[:end], r_cur[len(r_cur) - len(pick):], r_cur[end:len(r_cur) - len(pick)]])
+        counts["envelope_swapped"] += len(pick)
+        left -= len(pick)
+    return cur, counts

@@ -23,7 +23,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...geometry.medial import GRAD_SCALE_RELEASED, extract_medial
+from ...geometry.medial_coverage import envelope_gap, true_bound_radii
 from ...geometry.raycast import make_raycaster
+from ...geometry.sampling import sample_surface
 from ...store.schema import Column
 from ..stage import ShapeContext, StageError, StageSpec, register_stage
 
@@ -51,6 +53,10 @@ class MedialConfig:
     coverage_budget: float = 0.5  # share of num_points outside the FPS core (used only where needed)
     coverage_shallow: bool = True  # may add non-medial inside points under faces no medial point covers
     backend: str = "auto"  # ray casting backend: auto | embree | open3d
+    envelope_repair: bool = False  # swap fill points for ones the decoder's 3-candidate rule needs (geometry/medial.py)
+    envelope_budget: float = 0.1  # at most this share of num_points is swapped
+    quality_samples: int = 20_000  # surface samples of the envelope-miss estimate (0 = not measured: NaN)
+    quality_resolution: int = 128  # the miss is "farther than one voxel of this grid" (the meshing's)
 
     def __post_init__(self):
         if not 1 <= self.min_points <= self.num_points:
@@ -63,6 +69,11 @@ class MedialConfig:
             raise ValueError(f"coverage_budget must be in [0, 1), got {self.coverage_budget}")
         if self.coverage_samples < 0:
             raise ValueError(f"coverage_samples must be >= 0 (0 = 50 per point), got {self.coverage_samples}")
+        if not 0.0 <= self.envelope_budget <= 1.0:
+            raise ValueError(f"envelope_budget must be in [0, 1], got {self.envelope_budget}")
+        if self.quality_samples < 0 or self.quality_resolution < 2:
+            raise ValueError(f"need quality_samples >= 0 and quality_resolution >= 2, got {self.quality_samples}, "
+                             f"{self.quality_resolution}")
         if self.backend not in ("auto", "embree", "open3d"):
             raise ValueError(f"backend must be auto, embree or open3d, got {self.backend!r}")
         for name in ("num_rays", "k", "iterations"):
@@ -83,7 +94,9 @@ def run(ctx: ShapeContext, cfg: MedialConfig) -> None:
             grad_scale=cfg.grad_scale, tau=cfg.tau, iterations=cfg.iterations, step_control=cfg.step_control,
             growth=cfg.growth, max_mult=cfg.max_mult, tol=cfg.tol,
             keep_inside=cfg.keep_inside, selection=cfg.selection, coverage_samples=cfg.coverage_samples or None,
-            coverage_budget=cfg.coverage_budget, coverage_shallow=cfg.coverage_shallow)
+            coverage_budget=cfg.coverage_budget, coverage_shallow=cfg.coverage_shallow,
+            envelope_repair=cfg.envelope_repair, envelope_budget=cfg.envelope_budget,
+            envelope_resolution=cfg.quality_resolution)
     except ValueError as e:
         raise StageError(f"medial extraction failed: {e}") from None
     pts, radii = res.points, res.radii
@@ -92,12 +105,28 @@ def run(ctx: ShapeContext, cfg: MedialConfig) -> None:
     if len(pts) < cfg.num_points:
         extra = rng.integers(len(pts), size=cfg.num_points - len(pts))
         pts, radii = np.concatenate([pts, pts[extra]]), np.concatenate([radii, radii[extra]])
-    ctx.data["medial_points"] = pts
+    # the stored float32 values: an incremental re-run reads them back from the column
+    ctx.data["medial_points"] = pts.astype(np.float32).astype(np.float64)
     ctx.data["raycaster"] = (mesh, rc)
     ctx.row["medial_points"] = pts.astype(np.float32)
     ctx.row["medial_radii"] = radii.astype(np.float32)
     ctx.row["medial_num_full"] = int(res.num_full)
     ctx.row["medial_num_shallow"] = int(res.info.get("selection_added_shallow", 0))
+    ctx.row["medial_envelope_miss"] = envelope_miss(mesh, res.points, rc, cfg.quality_samples,
+                                                    cfg.quality_resolution, ctx.rng("medial_quality"))
+
+
+def envelope_miss(mesh, medial, raycaster, samples: int, resolution: int, rng: np.random.Generator) -> float:
+    """Cheap ceiling estimate: share of ``samples`` fresh surface samples whose perfect-decoder envelope gap
+    (``geometry.medial_coverage.envelope_gap``: no medial point among the meshing's 3 candidates sees them)
+    exceeds one voxel of a ``resolution``³ grid over the longest side. medial : (M, 3) float. NaN when
+    ``samples`` is 0."""
+    if samples == 0:
+        return float("nan")
+    x = sample_surface(mesh, samples, rng)[0]
+    voxel = float(np.ptp(np.asarray(mesh.vertices), axis=0).max()) / resolution
+    gap = envelope_gap(x, medial, true_bound_radii(medial, raycaster), raycaster)
+    return float(np.mean(gap > voxel, dtype=np.float64))
 
 
 def columns(cfg: MedialConfig) -> list[Column]:
@@ -107,6 +136,9 @@ def columns(cfg: MedialConfig) -> list[Column]:
                f"set ({cfg.selection} selection)"),
         Column("medial_radii", "float32", (n,), doc="distance of each medial point to the surface"),
         Column("medial_num_full", "int64", doc="size of the converged medial set (< num_points: padded by repeats)"),
+        Column("medial_envelope_miss", "float64", doc=f"ceiling estimate: share of {cfg.quality_samples} surface "
+               "samples that no medial point among the meshing's 3 candidates sees (perfect-decoder envelope more "
+               f"than one {cfg.quality_resolution}^3 voxel inside; NaN: not measured)"),
         Column("medial_num_shallow", "int64", doc="stored points that are not medial: inside points under faces "
                "whose 8 nearest medial points cannot see them (coverage selection, geometry/medial_coverage.py)"),
     ]
