@@ -1,6 +1,8 @@
-"""model.data: the released ray-target rule, ShapeDataset items per task, row-group reading, the sampler.
+"""model.data: the `own` ray-target rule (the rule before the released one), ShapeDataset items per task, row-group reading, the sampler.
 
-Most tests use small hand-written datasets (a sphere's exact ray distances, chosen medial_num_full, a few
+The autoencoder items here use the rules before the released ones (``OLD``: own clamps, weight 1 for every
+hit, distinct pairs, no L1 on pair rays, the stored surface points); the released rules are tested in
+tests/test_model_targets_released.py. Most tests use small hand-written datasets (a sphere's exact ray distances, chosen medial_num_full, a few
 shards and row groups) so that every expected value is known.
 """
 import json
@@ -83,7 +85,7 @@ def write_dataset(path, rows, *, shard_size=5, group_size=2, kind="folder", fram
     shards = [rows[i:i + shard_size] for i in range(0, len(rows), shard_size)]
     (path / "shapes").mkdir(parents=True)
     for s, part in enumerate(shards):
-        t = pa.Table.from_arrays([c.encode([r[c.name] for r in part]) for c in cols], schema=schema)
+        t = pa.Table.from_arrays([c.encode([r.get(c.name) for r in part]) for c in cols], schema=schema)
         pq.write_table(t, path / "shapes" / f"part-{s:05d}-of-{len(shards):05d}.parquet", row_group_size=group_size)
     manifest = {"config": {"dataset": {"kind": kind}, "stages": {"normalize": {"frame": frame}}},
                 "columns": [{"name": c.name, "dtype": c.dtype, "shape": list(c.shape) if c.shape else None}
@@ -106,17 +108,19 @@ def synth(tmp_path_factory):
     return write_dataset(tmp_path_factory.mktemp("synth") / "ds", rows)
 
 
-AE = {"num_medial": 48, "num_surface": 100, "num_rays": 3000, "num_pairs": 12}
+OLD = {"ray_clamp": "own", "ray_weights": "hits", "pair_draw": "distinct", "l1_pairs": False,
+       "encoder_input": "stored"}
+AE = {"num_medial": 48, "num_surface": 100, "num_rays": 3000, "num_pairs": 12, **OLD}
 
 
 # ---- the ray-target rule --------------------------------------------------------------------------------
-def test_released_ray_targets_hand_made():
+def test_own_ray_targets_hand_made():
     inf = np.inf
     dist = np.array([[0.1, 0.2, 0.3, 0.4, inf],
                      [inf, inf, inf, inf, inf],
                      [0.6, 1.5, 0.0, 0.9, 1.2]], np.float16)
     hit = np.isfinite(dist)
-    target, mask = D.released_ray_targets(dist, hit, 0.5, fallback=np.array([1.0, 0.07, 1.0]))
+    target, mask = D.own_ray_targets(dist, hit, 0.5, fallback=np.array([1.0, 0.07, 1.0]))
     eps = D.TARGET_EPS
     # row 0: finite [.1 .2 .3 .4], median position 1.5 -> 0.25; the miss becomes the clamp
     # row 1: no finite ray -> the fallback; row 2: sorted [0 .6 .9 1.2 1.5] -> 0.9; 0 is clipped up to eps
@@ -125,19 +129,19 @@ def test_released_ray_targets_hand_made():
     assert target.dtype == np.float32 and mask.dtype == bool
     assert mask.tolist() == [[True, True, False, False, False], [False] * 5, [True, False, False, True, False]]
     # fallback None: the median clamp of the other points (0.25, 0.9) -> 0.575
-    t2, _ = D.released_ray_targets(dist, hit, 0.5)
+    t2, _ = D.own_ray_targets(dist, hit, 0.5)
     np.testing.assert_allclose(t2[1], 0.575, rtol=1e-3)
     # distances above 1 are clipped to 1 - eps (quantile 1 keeps 1.5 as the clamp)
-    t3, m3 = D.released_ray_targets(dist[2:], hit[2:], 1.0)
+    t3, m3 = D.own_ray_targets(dist[2:], hit[2:], 1.0)
     assert t3[0, 1] == np.float32(1 - eps) and not m3[0, 1] and m3[0, 4] is np.False_
 
 
-def test_released_ray_targets_match_numpy_quantile():
+def test_own_ray_targets_match_numpy_quantile():
     rng = np.random.default_rng(1)
     dist = rng.uniform(0.01, 0.9, (50, 300)).astype(np.float16)
     hit = rng.random((50, 300)) > 0.2
     dist[~hit] = np.inf
-    target, mask = D.released_ray_targets(dist, hit, 0.99)
+    target, mask = D.own_ray_targets(dist, hit, 0.99)
     for n in range(50):  # naive reference: numpy's quantile per row, then the clamp
         c = np.quantile(dist[n][hit[n]].astype(np.float64), 0.99)
         want = np.where(hit[n] & (dist[n] <= c), dist[n].astype(np.float64), c)
@@ -146,16 +150,16 @@ def test_released_ray_targets_match_numpy_quantile():
     assert 0 < target.min() and target.max() < 1
 
 
-def test_released_ray_targets_refusals():
+def test_own_ray_targets_refusals():
     d, h = np.ones((2, 3)) * 0.5, np.ones((2, 3), bool)
     with pytest.raises(UserError, match=r"half extent 1.0.*--set stages.normalize.frame=unit_cube"):
-        D.released_ray_targets(d, h, frame_half_extent=1.0)
+        D.own_ray_targets(d, h, frame_half_extent=1.0)
     with pytest.raises(ValueError, match=r"got \(2, 3\) and \(3, 2\)"):
-        D.released_ray_targets(d, h.T)
+        D.own_ray_targets(d, h.T)
     with pytest.raises(ValueError, match="hit must be bool, got dtype float64"):
-        D.released_ray_targets(d, d)
+        D.own_ray_targets(d, d)
     with pytest.raises(ValueError, match="quantile must be in"):
-        D.released_ray_targets(d, h, 0.0)
+        D.own_ray_targets(d, h, 0.0)
 
 
 # ---- autoencoder items ----------------------------------------------------------------------------------
@@ -186,7 +190,7 @@ def test_autoencoder_item_layout_and_targets(synth):
         # the fast path (clamps of the chosen rows, rule on the sampled rays) = the public rule on whole rows
         full = ds.ds.shapes(columns=["shape_id", "ray_distances", "ray_hit", "medial_radii", "medial_points"])
         row = full.set_index("shape_id").loc[ds.shape_ids[i]]
-        want_t, want_m = D.released_ray_targets(row.ray_distances, row.ray_hit, 0.99, fallback=row.medial_radii)
+        want_t, want_m = D.own_ray_targets(row.ray_distances, row.ray_hit, 0.99, fallback=row.medial_radii)
         srow = np.abs(it["medial"].numpy()[idx][:, None, :] - row.medial_points[None]).sum(-1).argmin(1)
         sdir = np.abs(dirs[:, None, :] - DIRS[None]).sum(-1).argmin(1)
         np.testing.assert_array_equal(tgt, want_t[srow, sdir])
@@ -218,7 +222,7 @@ def test_padded_repeats_never_sampled_as_distinct(synth):
 def test_hit_miss_ratio_follows_the_weights(tmp_path):
     rng = np.random.default_rng(5)
     path = write_dataset(tmp_path / "ds", [make_row(rng, "a/x", "a", "train", 1000, miss_dirs=range(8))])
-    ds = D.ShapeDataset(path, "autoencoder", num_medial=64, num_surface=100, num_rays=40_000, num_pairs=0)
+    ds = D.ShapeDataset(path, "autoencoder", num_medial=64, num_surface=100, num_rays=40_000, num_pairs=0, **OLD)
     hit = ds[0]["ray_hit"].numpy()
     miss_share = 1 - hit.mean()
     expect = 8 * D.MISS_WEIGHT / (24 + 8 * D.MISS_WEIGHT)  # same 8 missing directions at every point
@@ -250,7 +254,7 @@ def test_few_pairs_are_padded_and_marked(tmp_path):
     rows = [make_row(rng, "a/few", "a", "train", 30, pair_count=3), make_row(rng, "a/none", "a", "train", 30,
                                                                              pair_count=0)]
     ds = D.ShapeDataset(write_dataset(tmp_path / "ds", rows), "autoencoder", num_medial=48, num_surface=100,
-                        num_rays=500, num_pairs=10)
+                        num_rays=500, num_pairs=10, **OLD)
     few = ds[0]  # all 30 valid points are chosen, so all 3 stored pairs are usable
     assert few["pair_valid"].sum() == 3 and few["pair_valid"][:3].all()
     ends = (few["medial"][few["ray_index"]] + few["ray_target"][:, None] * few["ray_dirs"]).numpy()

@@ -1,4 +1,5 @@
-"""Stage raypairs: visibility against a naive reference, padding, refusals, determinism across workers."""
+"""Stage raypairs: the visible rule (the rule before) against a naive reference, padding, refusals, determinism
+across workers. The released pair rule and the clamps: tests/test_model_targets_released.py."""
 import numpy as np
 import pytest
 import torch
@@ -42,7 +43,7 @@ def medial_points(rng, per_sphere=4, pad=0):
 def test_pairs_match_a_naive_visibility_reference(two_spheres):
     rng = np.random.default_rng(0)
     med = medial_points(rng)
-    cfg = stage.RaypairsConfig(num_samples=300, k=8, num_pairs=4000)
+    cfg = stage.RaypairsConfig(rule="visible", num_samples=300, k=8, num_pairs=4000)
     ctx = context(two_spheres, med, len(med))
     stage.run(ctx, cfg)
     for col in stage.columns(cfg):
@@ -74,20 +75,20 @@ def test_subset_padding_and_valid_points_only(two_spheres):
     rng = np.random.default_rng(1)
     med = medial_points(rng, per_sphere=3, pad=20)  # 6 distinct + 20 padded repeats
     ctx = context(two_spheres, med, 6)
-    stage.run(ctx, stage.RaypairsConfig(num_samples=200, k=8, num_pairs=50))
+    stage.run(ctx, stage.RaypairsConfig(rule="visible", num_samples=200, k=8, num_pairs=50))
     assert ctx.row["ray_pair_count"] == 50  # 200 · C(3, 2) pairs available, a random 50 kept
     assert ctx.row["ray_pair_medial"].max() < 6  # padded repeats are never a pair's member
     # same shape, same seed: the same pairs
     again = context(two_spheres, med, 6)
-    stage.run(again, stage.RaypairsConfig(num_samples=200, k=8, num_pairs=50))
+    stage.run(again, stage.RaypairsConfig(rule="visible", num_samples=200, k=8, num_pairs=50))
     np.testing.assert_array_equal(again.row["ray_pair_medial"], ctx.row["ray_pair_medial"])
     # few pairs: padded by repeats; one point per sphere gives no pair at all
     few = context(two_spheres, medial_points(rng, per_sphere=2), 4)
-    stage.run(few, stage.RaypairsConfig(num_samples=3, k=4, num_pairs=10))
+    stage.run(few, stage.RaypairsConfig(rule="visible", num_samples=3, k=4, num_pairs=10))
     n = few.row["ray_pair_count"]
     assert n == 3 and (few.row["ray_pair_medial"][3:6] == few.row["ray_pair_medial"][:3]).all()
     lone = context(two_spheres, medial_points(rng, per_sphere=1), 2)
-    stage.run(lone, stage.RaypairsConfig(num_samples=50, k=4, num_pairs=10))
+    stage.run(lone, stage.RaypairsConfig(rule="visible", num_samples=50, k=4, num_pairs=10))
     assert lone.row["ray_pair_count"] == 0 and lone.row["visibility_coverage"] == 1.0
     assert not lone.row["ray_pair_medial"].any()
 
@@ -108,7 +109,7 @@ def test_refusals(two_spheres):
 SMALL = {"load": {}, "normalize": {}, "surface": {"num_points": 128, "dense_points": 3000},
          "medial": {"num_points": 128, "num_samples": 600, "iterations": 8},
          "raycast": {"num_points": 128, "num_directions": 48},
-         "raypairs": {"num_samples": 256, "num_pairs": 600}}
+         "raypairs": {"num_samples": 256, "num_pairs": 600, "clamp_samples": 3000}}  # clamps: the dense sample
 
 
 def test_preprocess_identical_for_1_and_2_workers_and_feeds_the_dataset(tmp_path):
@@ -123,11 +124,14 @@ def test_preprocess_identical_for_1_and_2_workers_and_feeds_the_dataset(tmp_path
     t1, t2 = read_all(outs[0]), read_all(outs[1])
     assert t1.num_rows == 13 and t1.equals(t2)
     ds = gem3d_bench.open_dataset(outs[0])
-    df = ds.shapes(columns=["ray_pair_count", "visibility_coverage", "medial_num_full"])
+    df = ds.shapes(columns=["ray_pair_count", "visibility_coverage", "medial_num_full", "ray_clamp"])
     assert (df.ray_pair_count > 100).all() and (df.visibility_coverage > 0.9).all()
+    assert all(np.isfinite(c[:min(n, 128)]).mean() > 0.5 for c, n in zip(df.ray_clamp, df.medial_num_full))
     from gem3d_bench.model.data import ShapeDataset
 
-    data = ShapeDataset(outs[0], "autoencoder", num_medial=64, num_surface=128, num_rays=500, num_pairs=40)
+    # SMALL has no dense stage: the encoder reads the stored surface points
+    data = ShapeDataset(outs[0], "autoencoder", num_medial=64, num_surface=128, num_rays=500, num_pairs=40,
+                        encoder_input="stored")
     it = data[0]
     pr = it["pair_rays"]
     end = it["medial"][it["ray_index"]] + it["ray_target"][:, None] * it["ray_dirs"]

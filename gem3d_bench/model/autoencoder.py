@@ -70,18 +70,38 @@ class MedialEncoder(nn.Module):
         return x
 
 
+def drop_path(x: torch.Tensor, rate: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Stochastic depth of one residual branch: x (B, ...) float -> (B, ...), each sample's branch dropped
+    with probability ``rate`` and the kept ones scaled by 1 / (1 − rate) (timm's ``drop_path``).
+
+    generator : the randomness (None: torch's global generator); must live on x's device
+    """
+    if rate <= 0.0:
+        return x
+    keep = 1.0 - rate
+    u = torch.rand((x.shape[0],) + (1,) * (x.dim() - 1), generator=generator, device=x.device, dtype=x.dtype)
+    return x * (u < keep).to(x.dtype) / keep
+
+
 class DecoderTransformer(nn.Module):
     """x (B, N, width) -> (B, N, width): ``blocks`` (ViT) then the final LayerNorm ``norm`` (eps 1e-6 as
-    released; the released training also used stochastic depth 0..0.1, a no-op at inference, not built)."""
+    released). In training mode block i drops its two residual branches per sample with probability
+    ``rates[i]`` (stochastic depth: ``linspace(0, drop_path, depth)``, as the released training's timm blocks);
+    in eval mode (and with ``drop_path=0``) it is the plain block."""
 
-    def __init__(self, width: int, depth: int, heads: int, mlp_ratio: int):
+    def __init__(self, width: int, depth: int, heads: int, mlp_ratio: int, drop_path: float = 0.0):
         super().__init__()
         self.blocks = nn.ModuleList([ViTBlock(width, heads, mlp_ratio, eps=1e-6) for _ in range(depth)])
         self.norm = nn.LayerNorm(width, eps=1e-6)
+        self.rates = [drop_path * i / (depth - 1) for i in range(depth)] if depth > 1 else [0.0] * depth
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for block in self.blocks:
-            x = block(x)
+    def forward(self, x: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        for block, rate in zip(self.blocks, self.rates):
+            if not self.training or rate <= 0.0:
+                x = block(x)
+                continue
+            x = x + drop_path(block.attn(block.norm1(x)), rate, generator)
+            x = x + drop_path(block.mlp(block.norm2(x)), rate, generator)
         return self.norm(x)
 
 
@@ -124,17 +144,20 @@ class EnvelopeDecoder(nn.Module):
         self.width = cfg.width
         self.register_buffer("basis", fourier_basis(cfg.fourier_freqs))
         self.embed = nn.Sequential(nn.Linear(6 * cfg.fourier_freqs + 3, cfg.width))
-        self.transformer = DecoderTransformer(cfg.width, cfg.dec_depth, cfg.dec_heads, cfg.dec_mlp_ratio)
+        self.transformer = DecoderTransformer(cfg.width, cfg.dec_depth, cfg.dec_heads, cfg.dec_mlp_ratio,
+                                              cfg.drop_path)
         self.fc = RayMLP(cfg)
 
-    def contextualize(self, medial: torch.Tensor, latents: torch.Tensor) -> torch.Tensor:
-        """medial (B, N, 3), latents (B, N, C) float32 -> feats (B, N, C): + Fourier pos-emb, transformer."""
+    def contextualize(self, medial: torch.Tensor, latents: torch.Tensor,
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+        """medial (B, N, 3), latents (B, N, C) float32 -> feats (B, N, C): + Fourier pos-emb, transformer
+        (``generator``: its stochastic depth in training mode)."""
         _check_points("medial", medial)
         if latents.dim() != 3 or latents.shape[:2] != medial.shape[:2] or latents.shape[2] != self.width:
             raise ValueError(f"latents must be (B, N, {self.width}) matching medial {tuple(medial.shape)}, "
                              f"got {tuple(latents.shape)}")
         x = latents + self.embed(fourier_features(medial, self.basis, raw_first=True))
-        return self.transformer(x)
+        return self.transformer(x, generator)
 
     def radius(self, feats: torch.Tensor, ray_index: torch.Tensor, ray_dirs: torch.Tensor) -> torch.Tensor:
         """feats (B, N, C), ray_index (B, Q) int64 in [0, N), ray_dirs (B, Q, 3) unit -> r (B, Q) in (0, 1)."""
@@ -145,9 +168,9 @@ class EnvelopeDecoder(nn.Module):
         return torch.sigmoid(self.fc(picked, ray_dirs))
 
     def forward(self, medial: torch.Tensor, latents: torch.Tensor, ray_index: torch.Tensor,
-                ray_dirs: torch.Tensor) -> torch.Tensor:
+                ray_dirs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """medial (B, N, 3), latents (B, N, C), ray_index (B, Q) int64, ray_dirs (B, Q, 3) -> r (B, Q)."""
-        return self.radius(self.contextualize(medial, latents), ray_index, ray_dirs)
+        return self.radius(self.contextualize(medial, latents, generator), ray_index, ray_dirs)
 
 
 class SkeletalRayAutoencoder(nn.Module):
@@ -164,9 +187,12 @@ class SkeletalRayAutoencoder(nn.Module):
         return self.encoder(surface, medial)
 
     def forward(self, surface: torch.Tensor, medial: torch.Tensor, ray_index: torch.Tensor,
-                ray_dirs: torch.Tensor) -> torch.Tensor:
-        """surface (B, K, 3), medial (B, N, 3), ray_index (B, Q) int64, ray_dirs (B, Q, 3) -> r (B, Q) in (0, 1)."""
-        return self.decoder(medial, self.encode(surface, medial), ray_index, ray_dirs)
+                ray_dirs: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """surface (B, K, 3), medial (B, N, 3), ray_index (B, Q) int64, ray_dirs (B, Q, 3) -> r (B, Q) in (0, 1).
+
+        generator : randomness of the decoder's stochastic depth in training mode (None: torch's global one)
+        """
+        return self.decoder(medial, self.encode(surface, medial), ray_index, ray_dirs, generator)
 
 
 def ray_l1_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:

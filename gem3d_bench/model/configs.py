@@ -21,7 +21,7 @@ from typing import Any, Mapping
 
 from gem3d_bench.errors import UserError
 
-KINDS = ("autoencoder", "skeleton", "latent")
+KINDS = ("autoencoder", "skeleton", "latent", "skeleton_predictor")
 
 
 def _check_int(cfg, name: str, low: int = 1) -> None:
@@ -57,6 +57,9 @@ class AutoencoderConfig(_ConfigMixin):
         released decoder class builds 6 heads of width // 6 = 42 channels (252 in all; 12 heads of 21 give
         the same tensor shapes, so the checkpoint cannot tell them apart: the released code decides).
     ray_width : hidden width of the per-ray MLP (512; its 4th layer outputs ray_width - (width + 6F + 3)).
+    drop_path : stochastic depth of the decoder's transformer blocks while training, rising linearly from 0
+        (first block) to this rate (last block) as in the released training (timm ``drop_path_rate=0.1``);
+        no parameters, a no-op in eval mode; 0 turns it off (the rule before).
     """
 
     width: int = 256
@@ -69,11 +72,16 @@ class AutoencoderConfig(_ConfigMixin):
     dec_heads: int = 6
     dec_mlp_ratio: int = 4
     ray_width: int = 512
+    drop_path: float = 0.1
 
     def __post_init__(self):
         for name in ("width", "fourier_freqs", "enc_depth", "enc_heads", "enc_dim_head", "enc_ff_mult",
                      "dec_depth", "dec_heads", "dec_mlp_ratio", "ray_width"):
             _check_int(self, name)
+        if isinstance(self.drop_path, bool) or not isinstance(self.drop_path, (int, float)) \
+                or not 0.0 <= self.drop_path < 1.0:
+            raise UserError(f"AutoencoderConfig.drop_path must be a number in [0, 1), got {self.drop_path!r}")
+        object.__setattr__(self, "drop_path", float(self.drop_path))
         if self.dec_heads > self.width:
             raise UserError(f"AutoencoderConfig.dec_heads ({self.dec_heads}) must be <= width ({self.width})")
         ray_in = self.width + 6 * self.fourier_freqs + 3
@@ -146,7 +154,43 @@ class LatentConfig(SkeletonConfig):
         _check_positive_float(self, "vae_kl_weight")
 
 
-CONFIG_CLASSES = {"autoencoder": AutoencoderConfig, "skeleton": SkeletonConfig, "latent": LatentConfig}
+@dataclass(frozen=True)
+class SkeletonPredictorConfig(_ConfigMixin):
+    """Surface points -> skeleton points (the released P2P-style predictor used for point-cloud reconstruction).
+
+    width : token width (256); depth : PreNorm self-attention + GEGLU feed-forward pairs (6).
+    heads, dim_head : self-attention heads and per-head width (12 x 64 as released).
+    ff_mult : GEGLU hidden width = ff_mult * width (4). fourier_freqs : point Fourier frequencies (8).
+    num_disps : displacements predicted per surface point (released 4; each in (-1, 1)).
+    drop_path : stochastic-depth rate of every block while training (released 0.1; 0 at inference).
+    aggregation : how the num_disps candidate skeleton points of a surface point become one at inference
+        (released reconstruction: ``median``, torch's lower median; ``mean``; ``none`` keeps all of them).
+    """
+
+    width: int = 256
+    depth: int = 6
+    heads: int = 12
+    dim_head: int = 64
+    ff_mult: int = 4
+    fourier_freqs: int = 8
+    num_disps: int = 4
+    drop_path: float = 0.1
+    aggregation: str = "median"
+
+    def __post_init__(self):
+        for name in ("width", "depth", "heads", "dim_head", "ff_mult", "fourier_freqs", "num_disps"):
+            _check_int(self, name)
+        dp = self.drop_path
+        if isinstance(dp, bool) or not isinstance(dp, (int, float)) or not 0.0 <= dp < 1.0:
+            raise UserError(f"SkeletonPredictorConfig.drop_path must be a number in [0, 1), got {dp!r}")
+        object.__setattr__(self, "drop_path", float(dp))
+        if self.aggregation not in ("median", "mean", "none"):
+            raise UserError(f"SkeletonPredictorConfig.aggregation must be median, mean or none, got "
+                            f"{self.aggregation!r}")
+
+
+CONFIG_CLASSES = {"autoencoder": AutoencoderConfig, "skeleton": SkeletonConfig, "latent": LatentConfig,
+                  "skeleton_predictor": SkeletonPredictorConfig}
 
 PRESETS: dict[str, dict[str, Any]] = {
     "autoencoder": {
@@ -163,6 +207,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "paper": LatentConfig(),
         "tiny": LatentConfig(width=64, depth=2, heads=4, ff_mult=2, noise_channels=32, fourier_freqs=4,
                              latent_dim=64),
+    },
+    "skeleton_predictor": {
+        "paper": SkeletonPredictorConfig(),
+        "tiny": SkeletonPredictorConfig(width=64, depth=2, heads=4, dim_head=16, ff_mult=2, fourier_freqs=4),
     },
 }
 

@@ -1,4 +1,4 @@
-"""Training data over the Parquet store: ``ShapeDataset``, ``RowGroupSampler``, the released ray-target rule.
+"""Training data over the Parquet store: ``ShapeDataset``, ``RowGroupSampler`` (ray rules: :mod:`.targets`).
 
 The contract is docs/MODEL.md, "Data interface". Reading is row group by row group: the index of the
 selected shapes (file, row group, row) comes from the scalar columns only, an item decodes one row of the
@@ -11,7 +11,7 @@ Randomness: every choice for shape ``s`` in epoch ``e`` comes from
 order, the number of workers or the other shapes.
 
 Extras beyond MODEL.md (same batch layout, fixed shapes): ``autoencoder`` items also carry
-``ray_surface (R,) bool`` (the released surface mask: hit and not clamped) and ``pair_valid (P,) bool``
+``ray_surface (R,) bool`` (the on-surface mask, :mod:`.targets`) and ``pair_valid (P,) bool``
 (False on padded repeats of pairs); ``skeleton`` items carry ``medial_valid (M,) bool``.
 """
 from __future__ import annotations
@@ -29,106 +29,50 @@ from ..geometry.sampling import farthest_point_sample
 from ..common.seeds import derive_seed
 from ..store.reader import Dataset, open_dataset
 from ..store.schema import decode_array_column
+from .targets import (CLAMP_RULES, ENCODER_INPUTS, MIN_PAIR_LENGTH, MISS_WEIGHT, PAIR_DRAWS,  # noqa: F401
+                      SURFACE_TOLERANCE, TARGET_EPS, WEIGHT_RULES, apply_clamp, own_clamps, own_ray_targets,
+                      pair_rays, patch_ray_targets, sample_rays, unpack_rows)
 
-TASKS = ("autoencoder", "skeleton", "latent")
-# Targets are clipped into [TARGET_EPS, 1 - TARGET_EPS]: the sigmoid decoder can only approach 0 and 1,
-# and 1e-4 is below float16's storage step near 1 (≈ 5e-4), so clipping changes no stored distance by more
-# than its own rounding except ones really outside (0, 1).
-TARGET_EPS = 1e-4
-MISS_WEIGHT = 0.1  # released ray sampling: weight 1 for hits, 0.1 for misses
-MIN_PAIR_LENGTH = 1e-6  # a pair ray shorter than this has no direction: such pairs are not used
+TASKS = ("autoencoder", "skeleton", "latent", "skeleton_predictor")
 
 # which preprocessing stage writes each column a task may need
 COLUMN_STAGE = {
     "surface_points": "surface", "dense_points": "dense", "medial_points": "medial",
     "medial_num_full": "medial", "medial_radii": "medial", "ray_distances": "raycast", "ray_hit": "raycast",
     "ray_pair_medial": "raypairs", "ray_pair_points": "raypairs", "ray_pair_count": "raypairs",
+    "ray_clamp": "raypairs",
 }
 INDEX_COLUMNS = ["shape_id", "category", "split", "synset", "medial_num_full"]
+ROW_CACHE_BYTES = 256 << 20  # decoded rows a ShapeDataset keeps in memory (per process)
 
 DEFAULTS = {
     "autoencoder": {"num_medial": 512, "num_surface": 2048, "surface_source": "surface", "num_rays": 10_000,
-                    "ray_quantile": 0.99, "num_pairs": 1000},
+                    "ray_quantile": 0.99, "num_pairs": 1000, "ray_clamp": "patch", "ray_weights": "released",
+                    "pair_draw": "replacement", "l1_pairs": True, "encoder_input": "fresh"},
     "skeleton": {"num_medial": 1024, "medial_sampling": "fps"},
-    "latent": {"num_medial": 2048, "num_surface": 2048, "surface_source": "surface"},
+    # released train_ldm_latents.py: --num_skel_samples 512 (with --use_fps), --point_cloud_size 4096
+    "latent": {"num_medial": 512, "num_surface": 4096, "surface_source": "dense"},
+    # the skeleton predictor reads the latent's items: surface points in, the stored medial set as target
+    "skeleton_predictor": {"num_medial": 2048, "num_surface": 2048, "surface_source": "surface"},
 }
-
-
-# ---- the released ray-target rule ---------------------------------------------------------------------
-def released_ray_targets(distances, hit, quantile: float = 0.99, *, fallback=None,
-                         frame_half_extent: float = 0.5, eps: float = TARGET_EPS):
-    """Per-medial-point clamped ray targets, as in the released GEM3D training code.
-
-    distances : (N, D) float (float16 as stored; ``inf`` on misses)
-    hit : (N, D) bool
-    quantile : in (0, 1]; the clamp of point n is this quantile (numpy's "linear" rule) of its finite hit
-        distances
-    fallback : clamp of a point with no finite hit at all: a float, an (N,) float array (e.g. the points'
-        medial radii), or None = the median clamp of the shape's other points
-    frame_half_extent : the dataset frame's half side; only the GEM3D frame (0.5, [−0.5, 0.5]³) keeps
-        distances in the sigmoid's range
-
-    Returns target (N, D) float32 in [eps, 1 − eps] (distances above the clamp and misses set to the clamp,
-    then clipped into the range) and surface_mask (N, D) bool: hits whose target is their own distance
-    (not clamped, not clipped).
-    """
-    d = np.asarray(distances)
-    h = np.asarray(hit)
-    if d.ndim != 2 or h.shape != d.shape:
-        raise ValueError(f"distances must be (N, D) and hit the same shape, got {d.shape} and {h.shape}")
-    if h.dtype != bool:
-        raise ValueError(f"hit must be bool, got dtype {h.dtype}")
-    if not 0.0 < quantile <= 1.0:
-        raise ValueError(f"quantile must be in (0, 1], got {quantile}")
-    if frame_half_extent != 0.5:
-        raise UserError(f"ray targets need the GEM3D frame [-0.5, 0.5]^3 (half extent 0.5), got half extent "
-                        f"{frame_half_extent}: preprocess with --set stages.normalize.frame=unit_cube")
-    d32 = d.astype(np.float32)
-    clamp = ray_clamps(d32, h, quantile, fallback)
-    return apply_clamp(d32, h, clamp[:, None], eps)
-
-
-def ray_clamps(distances, hit, quantile: float, fallback=None) -> np.ndarray:
-    """The clamp of each medial point: the ``quantile`` of its finite hit distances (numpy's "linear" rule).
-
-    distances : (N, D) float32; hit : (N, D) bool; fallback : as in :func:`released_ray_targets`
-
-    Returns (N,) float64.
-    """
-    finite = hit & np.isfinite(distances)
-    srt = np.sort(np.where(finite, distances, np.inf), axis=1)  # finite values first, in order
-    k = finite.sum(axis=1)
-    pos = quantile * (k - 1).astype(np.float64)
-    lo = np.maximum(np.floor(pos).astype(np.int64), 0)
-    hi = np.minimum(lo + 1, np.maximum(k - 1, 0))
-    rows = np.arange(len(srt))
-    a, b = srt[rows, lo].astype(np.float64), srt[rows, hi].astype(np.float64)
-    with np.errstate(invalid="ignore"):  # rows without finite values give inf - inf; replaced below
-        clamp = a + (b - a) * (pos - lo)
-    empty = k == 0
-    if empty.any():
-        if fallback is None:
-            if empty.all():
-                raise ValueError("no medial point has a finite hit distance: pass fallback")
-            fb = np.full(len(srt), np.median(clamp[~empty]))
-        else:
-            fb = np.broadcast_to(np.asarray(fallback, dtype=np.float64), (len(srt),))
-        clamp = np.where(empty, fb, clamp)
-    return clamp
-
-
-def apply_clamp(distances, hit, clamp, eps: float = TARGET_EPS):
-    """The released rule on any set of rays: (target float32 in [eps, 1 − eps], surface_mask bool).
-
-    distances : float32 array; hit : bool, same shape; clamp : float64, broadcastable to it
-    """
-    keep = hit & np.isfinite(distances) & (distances <= clamp)
-    target = np.where(keep, distances, clamp)
-    inside = (target >= eps) & (target <= 1.0 - eps)
-    return np.clip(target, eps, 1.0 - eps).astype(np.float32), keep & inside
+CHOICES = {"ray_clamp": CLAMP_RULES, "ray_weights": WEIGHT_RULES, "pair_draw": PAIR_DRAWS,
+           "encoder_input": ENCODER_INPUTS, "medial_sampling": ("fps", "random"),
+           "surface_source": ("surface", "dense")}
 
 
 # ---- dataset checks -----------------------------------------------------------------------------------
+def _check_min_coverage(ds, value) -> float:
+    """``min_coverage`` (None or a number in [0, 1]): shapes whose ``visibility_coverage`` is below it are skipped."""
+    if value is None or value == 0:
+        return 0.0
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
+        raise UserError(f"min_coverage must be a number in [0, 1], got {value!r}")
+    if "visibility_coverage" not in ds.columns:
+        raise UserError(f"min_coverage={value} needs the visibility_coverage column (raypairs stage), which "
+                        f"{ds.path} does not have")
+    return float(value)
+
+
 def _open(dataset_or_path) -> Dataset:
     if isinstance(dataset_or_path, Dataset):
         return dataset_or_path
@@ -138,8 +82,9 @@ def _open(dataset_or_path) -> Dataset:
         raise UserError(str(e)) from None
 
 
-def needed_columns(task: str, num_pairs: int = 0, surface_source: str = "surface") -> list[str]:
-    """The array/scalar columns one task reads (besides the index columns)."""
+def needed_columns(task: str, num_pairs: int = 0, surface_source: str = "surface", *, ray_clamp: str = "own",
+                   encoder_input: str = "stored") -> list[str]:
+    """The array/scalar columns one task reads (besides the index columns); the keywords are autoencoder options."""
     if task not in TASKS:
         raise UserError(f"unknown task {task!r}; expected one of {list(TASKS)}")
     if surface_source not in ("surface", "dense"):
@@ -147,22 +92,32 @@ def needed_columns(task: str, num_pairs: int = 0, surface_source: str = "surface
     surf = ["surface_points" if surface_source == "surface" else "dense_points"]
     if task == "skeleton":
         return ["medial_points", "medial_num_full"]
-    if task == "latent":
+    if task in ("latent", "skeleton_predictor"):
         return surf + ["medial_points", "medial_num_full"]
+    if encoder_input == "fresh":  # fresh samples of dense_points every step, whatever surface_source says
+        surf = ["dense_points"]
     cols = surf + ["medial_points", "medial_num_full", "medial_radii", "ray_distances", "ray_hit"]
     if num_pairs > 0:
         cols += ["ray_pair_medial", "ray_pair_points", "ray_pair_count"]
+    if ray_clamp == "patch":
+        cols += ["ray_clamp"]
     return cols
 
 
-def require_columns(dataset, task: str, num_pairs: int = 0, surface_source: str = "surface") -> None:
+def require_columns(dataset, task: str, num_pairs: int = 0, surface_source: str = "surface", *,
+                    ray_clamp: str = "own", encoder_input: str = "stored") -> None:
     """Refuse a dataset preprocessed without a stage the task needs, naming the stage (UserError)."""
     ds = _open(dataset)
     have = set(ds.columns)
-    missing = [c for c in needed_columns(task, num_pairs, surface_source) if c not in have]
+    missing = [c for c in needed_columns(task, num_pairs, surface_source, ray_clamp=ray_clamp,
+                                         encoder_input=encoder_input) if c not in have]
     if missing:
         stages = sorted({COLUMN_STAGE[c] for c in missing}, key=list(COLUMN_STAGE.values()).index)
-        extra = " (or num_pairs=0 to turn the ray-pair term off)" if stages == ["raypairs"] else ""
+        hints = [h for c, h in (("ray_pair_count", "num_pairs=0 to turn the ray-pair term off"),
+                                ("ray_clamp", "data.ray_clamp=own for the clamp rule before"),
+                                ("dense_points", "data.encoder_input=stored for the stored surface points"))
+                 if c in missing and task == "autoencoder"]
+        extra = f" (or {'; or '.join(hints)})" if hints else ""
         raise UserError(f"dataset {ds.path} lacks column(s) {missing} that task {task!r} needs: preprocess it "
                         f"with stage(s) {stages} enabled (--stages ...,{','.join(stages)}){extra}")
     if task == "autoencoder" and ds.frame_half_extent != 0.5:
@@ -236,22 +191,28 @@ class ShapeDataset(torch.utils.data.Dataset):
     seed : base of the per-shape, per-epoch seeds
     vocabulary : list of category keys (see :func:`category_vocabulary`; None = that function's result)
     options (released defaults):
-      autoencoder: ``num_medial=512``, ``num_surface=2048``, ``surface_source="surface"`` (or ``"dense"``: a
-        random subset of ``dense_points``), ``num_rays=10000``, ``ray_quantile=0.99``, ``num_pairs=1000``
-        (0 = no ray-pair term);
+      autoencoder: ``num_medial=512``, ``num_surface=2048``, ``encoder_input="fresh"`` (num_surface draws with
+        replacement from ``dense_points`` every step; ``"stored"``: ``surface_source="surface"``, the stored
+        FPS points, or ``"dense"``, a random subset of ``dense_points``), ``num_rays=10000``,
+        ``num_pairs=1000`` (0 = no ray-pair term), ``ray_clamp="patch"`` (or ``"own"`` with
+        ``ray_quantile=0.99``), ``ray_weights="released"`` (or ``"hits"``), ``pair_draw="replacement"`` (or
+        ``"distinct"``), ``l1_pairs=True`` (the rules: :mod:`.targets`);
       skeleton: ``num_medial=1024``, ``medial_sampling="fps"`` (or ``"random"``);
-      latent: ``num_medial=2048``, ``num_surface=2048``, ``surface_source="surface"``.
+      latent: ``num_medial=512`` (FPS), ``num_surface=4096``, ``surface_source="dense"``.
 
     Autoencoder items have R = num_rays + 2·num_pairs rays: the num_rays direction rays (sampled with
-    replacement among valid chosen medial points × D directions, weight 1 for hits and 0.1 for misses;
-    ``ray_l1`` True) followed by two rays per pair (``ray_l1`` False; ``pair_rays[p] = (num_rays + 2p,
-    num_rays + 2p + 1)``). A pair is usable when both of its medial points are among the chosen ones; with
-    fewer usable pairs than num_pairs they are repeated (``pair_valid`` False on the repeats; with none,
-    the pair rays copy ray 0 and all of ``pair_valid`` is False), so every item has the same shapes.
+    replacement among valid chosen medial points × D directions, weight 1 for the on-surface rays —
+    ``hits``: for every hit — and 0.1 for the others; ``ray_l1`` True) followed by two rays per pair
+    (``pair_rays[p] = (num_rays + 2p, num_rays + 2p + 1)``; ``ray_l1`` = ``l1_pairs`` and the pair's
+    validity). A pair is usable when both of its medial points are among the chosen ones; the num_pairs
+    are drawn from the usable ones with replacement, or (``distinct``) without: with fewer usable pairs
+    than num_pairs they are repeated (``pair_valid`` False on the repeats). With no usable pair the pair
+    rays copy ray 0 and all of ``pair_valid`` is False, so every item has the same shapes. With
+    ``ray_clamp="patch"`` the medial points are chosen among those with a stored clamp only.
     """
 
     def __init__(self, dataset_or_path, task: str, *, split=None, categories=None, seed: int = 0,
-                 vocabulary=None, **options):
+                 vocabulary=None, min_coverage=None, **options):
         if dataclasses.is_dataclass(task) and not isinstance(task, type):  # a data dataclass of tasks.py
             data, task = task, getattr(task, "kind", None)
             if task not in TASKS:
@@ -259,6 +220,7 @@ class ShapeDataset(torch.utils.data.Dataset):
             options = {**{k: getattr(data, k) for k in DEFAULTS[task] if hasattr(data, k)}, **options}
             split = (getattr(data, "split", "") or None) if split is None else split
             categories = (list(getattr(data, "categories", ())) or None) if categories is None else categories
+            min_coverage = getattr(data, "min_coverage", None) if min_coverage is None else min_coverage
         if task not in TASKS:
             raise UserError(f"unknown task {task!r}; expected one of {list(TASKS)}")
         unknown = sorted(set(options) - set(DEFAULTS[task]))
@@ -270,9 +232,12 @@ class ShapeDataset(torch.utils.data.Dataset):
         self.epoch = 0
         self.options = {**DEFAULTS[task], **options}
         o = self.options
-        require_columns(self.ds, task, o.get("num_pairs", 0), o.get("surface_source", "surface"))
         self._check_options()
-        self.columns = needed_columns(task, o.get("num_pairs", 0), o.get("surface_source", "surface"))
+        col_opts = (o.get("num_pairs", 0), o.get("surface_source", "surface"))
+        col_kw = {k: o[k] for k in ("ray_clamp", "encoder_input") if k in o}
+        require_columns(self.ds, task, *col_opts, **col_kw)
+        self._check_surface_count()
+        self.columns = needed_columns(task, *col_opts, **col_kw)
         if task == "autoencoder":
             dirs = self.ds.dataset_array("ray_directions")
             d = column_shape(self.ds, "ray_distances")[1]
@@ -280,28 +245,39 @@ class ShapeDataset(torch.utils.data.Dataset):
             self.ray_directions = np.ascontiguousarray(dirs, dtype=np.float32)
             self._num_dirs = d
         self._files = [str(f) for f in _shard_files(self.ds)]
+        self.min_coverage = _check_min_coverage(self.ds, min_coverage)
+        self.skipped_low_coverage = 0  # shapes left out by min_coverage (issue 21)
         self._build_index(_as_list(split), _as_list(categories))
         self._set_vocabulary(vocabulary)
         self._cache: tuple | None = None  # ((file, row group), pyarrow.Table)
+        self._rows: dict[int, dict] = {}  # decoded rows, kept up to ROW_CACHE_BYTES (items never write into them)
+        self._rows_bytes = 0
 
     def _check_options(self) -> None:
-        o, ds = self.options, self.ds
-        n_stored = column_shape(ds, "medial_points")[0]
+        o = self.options
         for name in ("num_medial", "num_surface", "num_rays"):
             if name in o and (isinstance(o[name], bool) or not isinstance(o[name], int) or o[name] < 1):
                 raise UserError(f"{name} must be a positive integer, got {o[name]!r}")
         if "num_pairs" in o and (not isinstance(o["num_pairs"], int) or o["num_pairs"] < 0):
             raise UserError(f"num_pairs must be an integer >= 0, got {o['num_pairs']!r}")
-        if o["num_medial"] > n_stored:
-            raise UserError(f"num_medial={o['num_medial']} but the dataset stores {n_stored} medial points")
-        if "num_surface" in o:
-            col = "surface_points" if o["surface_source"] == "surface" else "dense_points"
-            if o["num_surface"] > column_shape(ds, col)[0]:
-                raise UserError(f"num_surface={o['num_surface']} but {col} has {column_shape(ds, col)[0]} points")
         if "ray_quantile" in o and not 0.0 < float(o["ray_quantile"]) <= 1.0:
             raise UserError(f"ray_quantile must be in (0, 1], got {o['ray_quantile']}")
-        if o.get("medial_sampling", "fps") not in ("fps", "random"):
-            raise UserError(f"medial_sampling must be 'fps' or 'random', got {o['medial_sampling']!r}")
+        for name, allowed in CHOICES.items():
+            if name in o and o[name] not in allowed:
+                raise UserError(f"{name} must be one of {list(allowed)}, got {o[name]!r}")
+        if "l1_pairs" in o and not isinstance(o["l1_pairs"], bool):
+            raise UserError(f"l1_pairs must be true or false, got {o['l1_pairs']!r}")
+
+    def _check_surface_count(self) -> None:  # after require_columns: the columns exist
+        o = self.options
+        n_stored = column_shape(self.ds, "medial_points")[0]
+        if o["num_medial"] > n_stored:
+            raise UserError(f"num_medial={o['num_medial']} but the dataset stores {n_stored} medial points")
+        if "num_surface" in o and o.get("encoder_input") != "fresh":  # fresh draws with replacement
+            col = "surface_points" if o["surface_source"] == "surface" else "dense_points"
+            if o["num_surface"] > column_shape(self.ds, col)[0]:
+                raise UserError(f"num_surface={o['num_surface']} but {col} has {column_shape(self.ds, col)[0]} "
+                                "points")
 
     def _build_index(self, splits, categories) -> None:
         ids, loc, num_full, keys, groups = [], [], [], [], []
@@ -309,9 +285,13 @@ class ShapeDataset(torch.utils.data.Dataset):
         for fi, f in enumerate(self._files):
             pf = pq.ParquetFile(f)
             for g in range(pf.num_row_groups):
-                t = pf.read_row_group(g, columns=INDEX_COLUMNS).to_pydict()
+                t = pf.read_row_group(g, columns=INDEX_COLUMNS + (["visibility_coverage"] if self.min_coverage else [])
+                                      ).to_pydict()
                 start = len(ids)
                 for r, (sid, cat, sp, syn, nf) in enumerate(zip(*(t[c] for c in INDEX_COLUMNS))):
+                    if self.min_coverage and not (t["visibility_coverage"][r] or 0.0) >= self.min_coverage:
+                        self.skipped_low_coverage += 1  # below data.min_coverage (NaN/missing counts as below)
+                        continue
                     seen_splits.add(sp)
                     seen_cats.add(cat)
                     if splits is not None and sp not in splits:
@@ -356,6 +336,7 @@ class ShapeDataset(torch.utils.data.Dataset):
     def __getstate__(self):  # DataLoader workers start without the parent's decoded row group
         state = dict(self.__dict__)
         state["_cache"] = None
+        state["_rows"], state["_rows_bytes"] = {}, 0
         return state
 
     def generator(self, i: int) -> np.random.Generator:
@@ -369,14 +350,24 @@ class ShapeDataset(torch.utils.data.Dataset):
         row = self._read_row(i)
         rng = self.generator(i)
         n_valid = int(min(self._num_full[i], len(row["medial_points"])))
-        item = {"autoencoder": self._autoencoder_item, "skeleton": self._skeleton_item,
-                "latent": self._latent_item}[self.task](row, n_valid, rng)
+        item = {"autoencoder": self._autoencoder_item, "skeleton": self._skeleton_item, "latent": self._latent_item,
+                "skeleton_predictor": self._latent_item}[self.task](row, n_valid, rng)
         out = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in item.items()}
         out["shape_id"] = self.shape_ids[i]
         out["category_index"] = torch.tensor(self._category_index[i], dtype=torch.int64)
         return out
 
     def _read_row(self, i: int) -> dict:
+        row = self._rows.get(i)
+        if row is None:
+            row = self._decode_row(i)
+            size = sum(v.nbytes for v in row.values() if isinstance(v, np.ndarray))
+            if self._rows_bytes + size <= ROW_CACHE_BYTES:  # small datasets stay decoded: no re-read per step
+                self._rows[i] = row
+                self._rows_bytes += size
+        return row
+
+    def _decode_row(self, i: int) -> dict:
         fi, g, r = (int(x) for x in self._loc[i])
         if self._cache is None or self._cache[0] != (fi, g):
             self._cache = None  # drop the old group before reading the next one
@@ -392,8 +383,8 @@ class ShapeDataset(torch.utils.data.Dataset):
                 packed = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
                 out[name] = packed.reshape(-1, -(-self._num_dirs // 8))
             elif field.metadata and b"gem3d.shape" in field.metadata:
-                dec = decode_array_column(col, field)
-                assert not isinstance(dec, list), f"column {name} has a null in row {r}"
+                dec = decode_array_column(col, field)  # a list for variable-length columns (ray_clamp)
+                assert dec[0] is not None, f"column {name} has a null in row {r}"
                 out[name] = dec[0]
             else:
                 out[name] = col.to_pylist()[0]
@@ -401,6 +392,9 @@ class ShapeDataset(torch.utils.data.Dataset):
 
     # -- per-task items -----------------------------------------------------------------------------------
     def _surface(self, row, rng, k: int) -> np.ndarray:
+        if self.options.get("encoder_input") == "fresh":  # released: k uniform draws with replacement, every step
+            pts = row["dense_points"]
+            return pts[rng.integers(len(pts), size=k)].astype(np.float32)
         col = "surface_points" if self.options["surface_source"] == "surface" else "dense_points"
         pts = row[col]
         if k == len(pts):
@@ -410,24 +404,38 @@ class ShapeDataset(torch.utils.data.Dataset):
     def _autoencoder_item(self, row, n_valid: int, rng) -> dict:
         o = self.options
         m, r_dir, n_pairs = o["num_medial"], o["num_rays"], o["num_pairs"]
-        sel, valid = choose_medial(n_valid, m, rng)
+        usable, stored_clamp = np.arange(n_valid), None
+        if o["ray_clamp"] == "patch":
+            c = np.asarray(row["ray_clamp"][:n_valid], dtype=np.float64)
+            ok = np.isfinite(c) & (c > 0)
+            if ok.any():  # points in no patch are not used (a shape without any patch: the own rule)
+                usable, stored_clamp = np.flatnonzero(ok), c
+        pos, valid = choose_medial(len(usable), m, rng)
+        sel = usable[pos]
         surface = self._surface(row, rng, o["num_surface"])
         mp = row["medial_points"]
         vpos = np.flatnonzero(valid)  # positions of distinct valid points in the chosen M
         vidx = sel[vpos]
         dist = row["ray_distances"][vidx].astype(np.float32)
         hit = unpack_rows(row["ray_hit"], vidx, dist.shape[1])
-        clamp = ray_clamps(dist, hit, float(o["ray_quantile"]), fallback=row["medial_radii"][vidx])
-        flat = sample_rays(hit, r_dir, rng)
+        if stored_clamp is not None:
+            clamp, tol = stored_clamp[vidx], SURFACE_TOLERANCE
+        else:
+            clamp, tol = own_clamps(dist, hit, float(o["ray_quantile"]), fallback=row["medial_radii"][vidx]), 0.0
+        if o["ray_weights"] == "released":  # weight 1 on the surface: the mask of every ray of the chosen rows
+            weight_one = apply_clamp(dist, hit, clamp[:, None], surface_tol=tol)[1]
+        else:
+            weight_one = hit
+        flat = sample_rays(weight_one, r_dir, rng)
         nd = hit.shape[1]
         ray_row, ray_dir = flat // nd, flat % nd
         ray_hit = hit[ray_row, ray_dir]
-        target, surf = apply_clamp(dist[ray_row, ray_dir], ray_hit, clamp[ray_row])  # only the sampled rays
+        target, surf = apply_clamp(dist[ray_row, ray_dir], ray_hit, clamp[ray_row], surface_tol=tol)
         rays = {"ray_index": vpos[ray_row], "ray_dirs": self.ray_directions[ray_dir], "ray_target": target,
                 "ray_hit": ray_hit, "ray_surface": surf, "ray_l1": np.ones(r_dir, bool)}
         item = {"surface": surface, "medial": mp[sel].astype(np.float32), "medial_valid": valid}
         if n_pairs > 0:
-            pairs = pair_rays(row, sel, vpos, n_pairs, rng)
+            pairs = pair_rays(row, sel, vpos, n_pairs, rng, draw=o["pair_draw"], l1=bool(o["l1_pairs"]))
             if pairs is None:  # no usable pair: copies of ray 0, all invalid
                 pairs = {k: np.repeat(v[:1], 2 * n_pairs, axis=0) for k, v in rays.items()}
                 pairs["ray_l1"][:] = False
@@ -491,62 +499,6 @@ def choose_medial(n_valid: int, m: int, rng: np.random.Generator) -> tuple[np.nd
         return np.sort(rng.choice(n_valid, m, replace=False)).astype(np.int64), np.ones(m, bool)
     sel = np.concatenate([np.arange(n_valid), rng.integers(n_valid, size=m - n_valid)]).astype(np.int64)
     return sel, np.arange(m) < n_valid
-
-
-def sample_rays(hit: np.ndarray, r: int, rng: np.random.Generator) -> np.ndarray:
-    """r flat indices into hit (N, D) bool, drawn i.i.d. ∝ 1 for hits and MISS_WEIGHT for misses.
-
-    With only two weights this is: the number of hit draws ~ Binomial(r, W_hit / W), each draw uniform
-    within its class, then a random order — the same distribution as r weighted draws, without a cumulative
-    sum and a search over all N·D rays.
-    """
-    flat = hit.reshape(-1)
-    hits, misses = np.flatnonzero(flat), np.flatnonzero(~flat)
-    w_hit, w_miss = float(len(hits)), MISS_WEIGHT * len(misses)
-    assert w_hit + w_miss > 0
-    k = int(rng.binomial(r, w_hit / (w_hit + w_miss)))
-    parts = [cls[rng.integers(len(cls), size=n)] for cls, n in ((hits, k), (misses, r - k)) if n]
-    return rng.permutation(np.concatenate(parts)).astype(np.int64)
-
-
-def unpack_rows(bits: np.ndarray, rows: np.ndarray, d: int) -> np.ndarray:
-    """Rows of a packed-bit column: bits (N, ceil(D/8)) uint8 (or (N, D) bool) → (len(rows), D) bool."""
-    if bits.dtype == bool:
-        return bits[rows]
-    return np.unpackbits(bits[rows], axis=-1, count=d).view(bool)
-
-
-def pair_rays(row, sel, vpos, p: int, rng: np.random.Generator):
-    """The 2p pair rays of one autoencoder item, or None when no stored pair is usable.
-
-    A pair (i, j, x) is usable when medial points i and j are both chosen (``sel[vpos]``); its rays start
-    at s_i and s_j with directions (x − s)/‖x − s‖ and targets ‖x − s‖ (clipped like all targets).
-    Returns (ray dict of 2p entries, pair_valid (p,) bool).
-    """
-    count = int(row["ray_pair_count"])
-    pm = row["ray_pair_medial"][:count].astype(np.int64)
-    px = row["ray_pair_points"][:count].astype(np.float64)
-    mp = row["medial_points"].astype(np.float64)
-    pos_of = np.full(len(mp), -1, np.int64)
-    pos_of[sel[vpos]] = vpos
-    pi, pj = pos_of[pm[:, 0]], pos_of[pm[:, 1]]
-    vi, vj = px - mp[pm[:, 0]], px - mp[pm[:, 1]]
-    li, lj = np.linalg.norm(vi, axis=1), np.linalg.norm(vj, axis=1)
-    usable = np.flatnonzero((pi >= 0) & (pj >= 0) & (pi != pj) & (li > MIN_PAIR_LENGTH) & (lj > MIN_PAIR_LENGTH))
-    if len(usable) == 0:
-        return None
-    if len(usable) >= p:
-        pick, valid = rng.choice(usable, p, replace=False), np.ones(p, bool)
-    else:
-        pick, valid = np.resize(rng.permutation(usable), p), np.arange(p) < len(usable)
-    index = np.stack([pi[pick], pj[pick]], 1).reshape(-1)
-    dirs = np.stack([vi[pick] / li[pick, None], vj[pick] / lj[pick, None]], 1).reshape(-1, 3)
-    length = np.stack([li[pick], lj[pick]], 1).reshape(-1)
-    inside = (length >= TARGET_EPS) & (length <= 1.0 - TARGET_EPS)
-    rays = {"ray_index": index, "ray_dirs": dirs.astype(np.float32),
-            "ray_target": np.clip(length, TARGET_EPS, 1.0 - TARGET_EPS).astype(np.float32),
-            "ray_hit": np.ones(2 * p, bool), "ray_surface": inside, "ray_l1": np.zeros(2 * p, bool)}
-    return rays, valid
 
 
 # ---- the sampler ----------------------------------------------------------------------------------------

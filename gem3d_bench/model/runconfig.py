@@ -43,6 +43,9 @@ class TrainConfig:
     betas: tuple[float, ...] = (0.9, 0.999)
     schedule: str = "constant"  # constant | cosine (half cycle to min_lr after the warm-up)
     warmup_steps: int = 0  # -1: one epoch
+    # warm-up from 0 (released, 3DShape2VecSet's per-iteration rule: lr · step / warmup, step 0 at lr 0) or
+    # from lr / warmup (false: lr · (step + 1) / warmup, the rule before)
+    warmup_from_zero: bool = True
     min_lr: float = 1e-6
     ema_decay: float = 0.0  # 0 = no EMA
     grad_clip: float = 0.0  # 0 = none
@@ -217,7 +220,8 @@ def open_data(spec: RunSpec, data):
         raise UserError(str(e)) from None
     task = K.get(spec.kind).task
     # the columns first: a dataset without a stage the kind needs says so before anything else
-    opts = {k: getattr(spec.data, k) for k in ("num_pairs", "surface_source") if hasattr(spec.data, k)}
+    opts = {k: getattr(spec.data, k) for k in ("num_pairs", "surface_source", "ray_clamp", "encoder_input")
+            if hasattr(spec.data, k)}
     require_columns(ds, spec.kind, **opts)
     vocab = category_vocabulary(ds, spec.network.num_categories) if task.conditional else None
     return ds, vocab, ShapeDataset(ds, spec.data, seed=spec.train.seed, vocabulary=vocab)

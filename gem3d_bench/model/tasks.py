@@ -7,8 +7,10 @@ the category vocabulary (``conditional``), leaves parameters without gradient in
 (``unused_parameters``, for DDP), which parameter groups it optimises and at which learning rate
 (``optimizer_groups``, ``group_lr``).
 
-* ``autoencoder`` — L1 on sampled rays + the ray-pair consistency term (released rule:
-  ``mean|r̂ − r| + min(200 · mean‖p₁ − p₂‖², 0.005)``).
+* ``autoencoder`` — L1 on sampled rays and the pair rays + the ray-pair consistency term (released rule,
+  ``train_skeleton_autoencoder.py``: ``mean|r̂ − r| + min(200 · mean‖p₁ − p₂‖², 0.005)``, the mean of the L1
+  term over the sampled and the pair rays; ``l1_pairs=false``: over the sampled rays only, the rule before).
+  A pair term at its cap gives no gradient: :meth:`AutoencoderTask.watch` says so when it stays there.
 * ``skeleton`` — EDM loss on medial point sets (released: 1024 FPS points scaled ×2).
 * ``latent`` — first a short fit of the small KL-VAE on frozen autoencoder latents (released:
   ``‖z − ẑ‖ + 0.01·KL``), then the EDM loss on VAE samples conditioned on the skeleton.
@@ -21,7 +23,7 @@ from typing import ClassVar
 import torch
 
 from ..errors import UserError
-from .data import DEFAULTS as DATASET_OPTIONS
+from .data import CHOICES, DEFAULTS as DATASET_OPTIONS
 from .autoencoder import ray_l1_loss, ray_pair_loss
 from .checkpoints import unwrap
 from .diffusion import EDMSettings, edm_loss
@@ -34,21 +36,33 @@ class AutoencoderData:
     kind: ClassVar[str] = "autoencoder"
     split: str = "train"
     categories: tuple[str, ...] = ()
+    min_coverage: float | None = None  # skip shapes whose visibility_coverage is below this (None: keep all)
     num_medial: int = 512
     num_surface: int = 2048
     num_rays: int = 10_000
     num_pairs: int = 1000  # ray pairs per shape for the consistency term (0 = off)
-    surface_source: str = "surface"  # surface (stored FPS points) | dense (random subset of dense_points)
-    ray_quantile: float = 0.99
+    # the encoder's input: fresh (released: num_surface draws with replacement from dense_points every step)
+    # | stored (surface_source: surface = the stored FPS points, dense = a random subset of dense_points)
+    encoder_input: str = "fresh"
+    surface_source: str = "surface"
+    ray_clamp: str = "patch"  # patch (released: the stored ray_clamp column) | own (ray_quantile of own hits)
+    ray_quantile: float = 0.99  # the own rule's quantile
+    ray_weights: str = "released"  # released (1 on-surface, 0.1 clamped hits and misses) | hits (1 every hit)
+    pair_draw: str = "replacement"  # replacement (released) | distinct
+    l1_pairs: bool = True  # the L1 term also over the pair rays (released)
     pair_scale: float = 200.0
     pair_cap: float = 0.005
     pair_weight: float = 1.0
+    pair_cap_warn_steps: int = 200  # warn when the pair term sits at its cap this many steps in a row (0 = never)
 
     def __post_init__(self):
         if min(self.num_medial, self.num_surface, self.num_rays) < 1 or self.num_pairs < 0:
             raise ValueError(f"point/ray counts must be >= 1 (num_pairs >= 0), got {self}")
-        if self.surface_source not in ("surface", "dense"):
-            raise ValueError(f"surface_source must be surface or dense, got {self.surface_source!r}")
+        for name in ("encoder_input", "surface_source", "ray_clamp", "ray_weights", "pair_draw"):
+            if getattr(self, name) not in CHOICES[name]:
+                raise ValueError(f"{name} must be one of {list(CHOICES[name])}, got {getattr(self, name)!r}")
+        if self.pair_cap_warn_steps < 0:
+            raise ValueError(f"pair_cap_warn_steps must be >= 0, got {self.pair_cap_warn_steps}")
 
 
 @dataclass(frozen=True)
@@ -58,6 +72,7 @@ class SkeletonData:
     kind: ClassVar[str] = "skeleton"
     split: str = "train"
     categories: tuple[str, ...] = ()
+    min_coverage: float | None = None  # skip shapes whose visibility_coverage is below this (None: keep all)
     num_medial: int = 1024  # released: trains on 1024 FPS points, samples 2048
     medial_sampling: str = "fps"  # fps (released) | random (a random subset of the converged set)
     scale: float = 2.0  # released: skeletons ×2 (3DILG scale) during training, ÷2 after sampling
@@ -78,9 +93,10 @@ class LatentData:
     kind: ClassVar[str] = "latent"
     split: str = "train"
     categories: tuple[str, ...] = ()
-    num_medial: int = 2048
-    num_surface: int = 2048
-    surface_source: str = "surface"  # surface (stored FPS points) | dense (random subset of dense_points)
+    min_coverage: float | None = None  # skip shapes whose visibility_coverage is below this (None: keep all)
+    num_medial: int = 512  # released train_ldm_latents.py: 512 FPS medial points (--num_skel_samples, --use_fps)
+    num_surface: int = 4096  # released: --point_cloud_size 4096 (bash_scripts/train_ldm_latents.sh)
+    surface_source: str = "dense"  # surface (stored FPS points) | dense (random subset of dense_points)
     p_mean: float = -1.2
     p_std: float = 1.2
     vae_steps: int = 2000  # steps of the latent-VAE fit before the diffusion steps
@@ -128,6 +144,10 @@ class Task:
         """The learning rate of optimiser ``name`` in a step whose scheduled rate is ``scheduled``."""
         return scheduled
 
+    def watch(self, step: int, metrics: dict) -> str | None:
+        """A warning for the training log after optimiser step ``step`` (1-based), or None."""
+        return None
+
     @staticmethod
     def check_autoencoder(ae_network: dict, network) -> None:
         """UserError when the autoencoder of ``ae_network`` (its run config's network table) does not fit."""
@@ -136,11 +156,27 @@ class Task:
 class AutoencoderTask(Task):
     kind = "autoencoder"
 
+    def __init__(self, data, *, device, context: dict | None = None):
+        super().__init__(data, device=device)
+        self.capped_steps = 0  # consecutive steps with the pair term at its cap (this process, this call)
+
     def loss(self, model, batch: dict, step: int, generator: torch.Generator) -> tuple[torch.Tensor, dict, str]:
-        """Returns (loss, float metrics, optimiser name)."""
+        """Returns (loss, float metrics, optimiser name); ``generator`` drives the decoder's stochastic depth."""
         b = _move(batch, self.device)
-        r = model(b["surface"], b["medial"], b["ray_index"], b["ray_dirs"])  # (B, R)
+        r = model(b["surface"], b["medial"], b["ray_index"], b["ray_dirs"], generator=generator)  # (B, R)
         return self.loss_from_radii(r, b) + ("main",)
+
+    def watch(self, step: int, metrics: dict) -> str | None:
+        """Warn once per run of ``pair_cap_warn_steps`` steps in a row with the pair term at its cap (every
+        shape of the batch capped: the term then gives no gradient)."""
+        n = self.data.pair_cap_warn_steps
+        at_cap = "ray_pair" in metrics and metrics["ray_pair"] >= self.data.pair_cap * (1 - 1e-6)
+        self.capped_steps = self.capped_steps + 1 if at_cap else 0
+        if n > 0 and self.capped_steps == n:
+            return (f"the ray-pair term has been at its cap data.pair_cap={self.data.pair_cap:g} for {n} steps in "
+                    f"a row (up to step {step}): it gives no gradient while there (check the ray pairs, or raise "
+                    "data.pair_cap)")
+        return None
 
     def loss_from_radii(self, r: torch.Tensor, b: dict) -> tuple[torch.Tensor, dict]:
         r = r.float()

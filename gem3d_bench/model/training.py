@@ -58,9 +58,13 @@ __all__ = ["CADENCE", "DATA_PRESETS", "KINDS", "Run", "RunSpec", "TRAIN_PRESETS"
 
 # -- schedule, EMA, small helpers ---------------------------------------------------------------------
 def lr_at(step: int, train: TrainConfig, base_lr: float, warmup: int) -> float:
-    """Learning rate of optimiser step ``step`` (0-based): linear warm-up, then constant or half cosine."""
+    """Learning rate of optimiser step ``step`` (0-based): linear warm-up, then constant or half cosine.
+
+    Warm-up: ``base_lr · step / warmup`` with ``train.warmup_from_zero`` (released: step 0 runs at 0), else
+    ``base_lr · (step + 1) / warmup``.
+    """
     if warmup > 0 and step < warmup:
-        return base_lr * (step + 1) / warmup
+        return base_lr * (step if train.warmup_from_zero else step + 1) / warmup
     if train.schedule == "constant":
         return base_lr
     span = max(1, train.steps - warmup)
@@ -243,7 +247,8 @@ def _apply(run: Run, opt_name: str, lr: float) -> None:
 
 class _Logs:
     """log.jsonl, TensorBoard and the progress line of rank 0 (records as before: every ``log_every``
-    steps, the first and the last step of a call, with rate, ETA and elapsed seconds)."""
+    steps, the first and the last step of a call, with rate, ETA and elapsed seconds; and every step whose
+    record carries a task's ``warning``, which is also printed through ``run.log``)."""
 
     def __init__(self, run: Run):
         self.run = run
@@ -260,7 +265,10 @@ class _Logs:
         extra = " ".join([f"loss {rec['loss']:.5g}"] + [f"{k} {v:.4g}" for k, v in metrics.items()]
                          + [f"lr {rec['lr']:.3g}"])
         self.progress.update(True, extra=extra)
-        if not self.main or not (done % run.tr.log_every == 0 or done == run.end or done == run.start + 1):
+        if self.main and "warning" in rec:
+            run.log(f"warning at step {done}: {rec['warning']}")
+        if not self.main or not (done % run.tr.log_every == 0 or done == run.end or done == run.start + 1
+                                 or "warning" in rec):
             return
         now = time.monotonic()
         rate = (done - self.last_step) / max(now - self.last_t, 1e-9)
@@ -302,6 +310,9 @@ def training_loop(run: Run) -> None:
                 _apply(run, opt_name, lr)
                 done = step + 1
                 rec = {"step": done, "loss": total, "lr": lr, "optimizer": opt_name, **metrics}
+                warning = run.task.watch(done, metrics)
+                if warning is not None:  # in the step's record, which is then logged whatever log_every says
+                    rec["warning"] = warning
                 run.history.append(rec)
                 logs.step(rec, metrics)
                 if done % tr.checkpoint_every == 0 or done == run.end:

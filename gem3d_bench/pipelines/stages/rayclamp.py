@@ -1,0 +1,103 @@
+"""Per-medial-point ray clamps of the released GEM3D preprocessing (the *patch* rule); kernels, not a stage.
+
+The ``raypairs`` stage calls :func:`patch_clamps` and stores the result as ``ray_clamp`` (this module
+registers no stage of its own, so that the stage order is unchanged).
+
+Released rule (``utils/spatial.py`` of the released code, ``get_skel_patch_sizes`` called by
+``get_ray_if(clamp_mode="adaptive")``, with ``skel_nn=8`` from ``bash_scripts/preprocess_data.sh``): sample
+the surface densely; every sample x joins the *patch* of each of its ``k = 8`` nearest medial points s; a
+ray is cast from s towards x and its first-hit length recorded; the clamp of s is the 0.99-quantile
+(numpy's "linear" rule) of the lengths in its patch. Medial points in no patch get no clamp (NaN): the
+released code drops them from the training data.
+
+Differences, documented: the released code samples 400,000 fresh surface points, here the dense sample of
+the ``surface`` stage is used (100,000 by default, ``clamp_samples``); a patch ray that misses (a leak of the
+mesh: the sample lies on the surface, so a ray from inside reaches it) is left out of the quantile here,
+where numpy's quantile over the released list would return inf or NaN.
+"""
+from __future__ import annotations
+
+import numpy as np
+from pykdtree.kdtree import KDTree
+
+
+def patch_rays(samples, medial, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The patch rays: from each of a sample's k nearest medial points towards the sample.
+
+    samples : (S, 3) float surface points; medial : (n, 3) float distinct medial points, n >= 1
+
+    Returns owner (S·k',) int64 medial index of each ray, origins (S·k', 3) float64, vectors (S·k', 3)
+    float64 (x − s, not normalised), k' = min(k, n).
+    """
+    x = np.ascontiguousarray(samples, dtype=np.float64)
+    s = np.ascontiguousarray(medial, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3 or s.ndim != 2 or s.shape[1] != 3 or len(s) < 1:
+        raise ValueError(f"samples must be (S, 3) and medial (n >= 1, 3), got {x.shape} and {s.shape}")
+    kk = min(int(k), len(s))
+    _, idx = KDTree(s).query(x, k=kk)
+    owner = np.asarray(idx, dtype=np.int64).reshape(-1)
+    origins = s[owner]
+    return owner, origins, np.repeat(x, kk, axis=0) - origins
+
+
+def patch_hit_lengths(samples, medial, raycaster, k: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """First-hit lengths of the patch rays: (owner (R,) int64, length (R,) float64, inf on a miss).
+
+    Rays of zero length (a sample on a medial point) have no direction and are left out.
+    """
+    owner, origins, vec = patch_rays(samples, medial, k)
+    ok = np.linalg.norm(vec, axis=1) > 0
+    owner, origins, vec = owner[ok], origins[ok], vec[ok]
+    length = np.full(len(owner), np.inf)
+    if len(owner):
+        length, _ = raycaster.first_hit(origins, vec)
+    return owner, np.asarray(length, dtype=np.float64)
+
+
+def grouped_quantile(owner, values, n: int, quantile: float) -> np.ndarray:
+    """The ``quantile`` (numpy "linear") of the finite ``values`` of each group 0..n-1; NaN for empty groups.
+
+    owner : (R,) int64 in [0, n); values : (R,) float. Returns (n,) float64.
+    """
+    if not 0.0 <= quantile <= 1.0:
+        raise ValueError(f"quantile must be in [0, 1], got {quantile}")
+    owner = np.asarray(owner, dtype=np.int64)
+    values = np.asarray(values, dtype=np.float64)
+    keep = np.isfinite(values)
+    owner, values = owner[keep], values[keep]
+    order = np.lexsort((values, owner))
+    srt = values[order]
+    count = np.bincount(owner, minlength=n)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    out = np.full(n, np.nan)
+    has = count > 0
+    pos = quantile * (count[has] - 1).astype(np.float64)
+    lo = np.floor(pos).astype(np.int64)
+    hi = np.minimum(lo + 1, count[has] - 1)
+    a, b = srt[start[has] + lo], srt[start[has] + hi]
+    out[has] = a + (b - a) * (pos - lo)
+    return out
+
+
+def patch_clamps(samples, medial, raycaster, *, k: int = 8, quantile: float = 0.99) -> np.ndarray:
+    """The released clamp of each medial point (module docstring). Returns (n,) float64, NaN outside patches."""
+    owner, length = patch_hit_lengths(samples, medial, raycaster, k)
+    return grouped_quantile(owner, length, len(medial), quantile)
+
+
+def patch_clamps_reference(samples, medial, raycaster, *, k: int = 8, quantile: float = 0.99) -> np.ndarray:
+    """:func:`patch_clamps` the plain way: brute-force k nearest, one ray at a time, ``np.quantile`` per point."""
+    x = np.asarray(samples, dtype=np.float64)
+    s = np.asarray(medial, dtype=np.float64)
+    kk = min(k, len(s))
+    lengths = [[] for _ in range(len(s))]
+    for xi in x:
+        d2 = ((s - xi) ** 2).sum(1)
+        for j in np.argsort(d2, kind="stable")[:kk]:
+            v = xi - s[j]
+            if np.linalg.norm(v) == 0:
+                continue
+            t, _ = raycaster.first_hit(s[j][None], v[None])
+            if np.isfinite(t[0]):
+                lengths[j].append(float(t[0]))
+    return np.array([np.quantile(v, quantile) if v else np.nan for v in lengths])
