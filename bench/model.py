@@ -8,8 +8,10 @@ Prints, all measured in this run:
    small VAE, cheaper than the diffusion steps the in-memory baseline times, so its ratio can exceed 1);
 2. forward+backward seconds per batch of the ``paper`` configs (batch 2 on CPU; the autoencoder with
    512 medial points, 2048 surface points and 12,000 rays per shape, the released step's sizes);
-3. the meshing bench (``bench/model_meshing.py``): accelerated envelope field vs the naive all-points
-   minimum at 128³ and seconds per shape at 128³ / 256³.
+3. the meshing bench (``bench/model_meshing.py --compare``): today's 128³ meshing path against the CPU path
+   (fewer bound directions, brute-force coarse test) and the released rule, seconds per shape and agreement;
+0. first, the tiny autoencoder's data path (items + collate) against its model step, with and without the
+   decoded-row cache (issue 20).
 
 ``--json`` prints one machine-readable line per figure. ``--quick`` shortens every measurement.
 """
@@ -83,6 +85,49 @@ def tiny_training(args, data: Path, tmp: Path) -> None:
              loop_vs_in_memory=loop_rate / mem_rate, params=s["num_parameters"])
 
 
+def data_path_vs_step(args, data: Path) -> None:
+    """Seconds per batch of the tiny autoencoder's data path (items + collate, as the loop builds them) against
+    its model step (forward, backward, Adam) on the same batch, with and without the decoded-row cache of
+    ``ShapeDataset`` (``ROW_CACHE_BYTES = 0``: every item re-reads its Parquet row group, as before)."""
+    from torch.utils.data import default_collate
+
+    import gem3d_bench.model.data as D
+    from gem3d_bench.model import build
+    from gem3d_bench.model.tasks import TASKS
+    from gem3d_bench.model.training import resolve_run_config
+
+    spec = resolve_run_config("autoencoder", "tiny")
+    task = TASKS["autoencoder"](spec.data, device=torch.device(args.device))
+    bs, n = spec.train.batch_size, (5 if args.quick else 20)
+    model = build("autoencoder", spec.network).to(args.device)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    g = torch.Generator(device=args.device).manual_seed(0)
+    keep = D.ROW_CACHE_BYTES
+    times = {}
+    for name, budget in (("no row cache", 0), ("row cache", keep)):
+        D.ROW_CACHE_BYTES = budget
+        try:
+            ds = D.ShapeDataset(data, spec.data, seed=0)
+            t0 = time.perf_counter()
+            for s in range(n):
+                ds.set_epoch(s)
+                batch = default_collate([ds[(s * bs + i) % len(ds)] for i in range(bs)])
+            times[name] = (time.perf_counter() - t0) / n
+        finally:
+            D.ROW_CACHE_BYTES = keep
+    t0 = time.perf_counter()
+    for s in range(n):
+        loss, _, _ = task.loss(model, batch, s, g)
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+    step = (time.perf_counter() - t0) / n
+    for name, t in times.items():
+        emit(args, f"tiny autoencoder data path ({name})", data_s_per_batch=t, model_step_s=step,
+             data_share=t / (t + step))
+    emit(args, "tiny autoencoder data path speed-up", no_cache_over_cache=times["no row cache"] / times["row cache"])
+
+
 def paper_forward_backward(args) -> None:
     from gem3d_bench.model import build
 
@@ -131,6 +176,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--skip-meshing", action="store_true")
+    ap.add_argument("--only-data-path", action="store_true", help="only the data path vs model step figure")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     from model_helpers import build_dataset
@@ -140,11 +186,15 @@ def main() -> None:
         t0 = time.perf_counter()
         data = build_dataset(tmp)
         emit(args, "preprocess 6 procedural shapes", seconds=time.perf_counter() - t0)
+        data_path_vs_step(args, data)
+        if args.only_data_path:
+            return
         tiny_training(args, data, tmp)
     paper_forward_backward(args)
     if not args.skip_meshing:
-        cmd = [sys.executable, str(ROOT / "bench" / "model_meshing.py")] + (["--json"] if args.json else []) + \
-              (["--quick"] if args.quick else [])
+        # today's meshing path against the CPU path and the released rule, same run (model_meshing --compare)
+        cmd = [sys.executable, str(ROOT / "bench" / "model_meshing.py"), "--compare", "--threads", str(args.threads)] \
+            + (["--json"] if args.json else [])
         subprocess.run(cmd, check=True)
 
 

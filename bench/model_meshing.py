@@ -14,6 +14,12 @@ radius function (per-point latent + Fourier features of the direction → 2 hidd
   ``mesh_envelope`` (bound radii + field + marching cubes) at 128³ and 256³: seconds per shape.
 
 Prints ratios naive / accelerated; ``--json`` adds one JSON object per measurement.
+
+``--compare`` (issue 20) times, in the same run at 128³, today's path (bound radii over 1000 directions,
+coarse blocks tested through the cell lists of ``smallest_bounds``, as before this change) against the CPU
+path (bound radii over ``--fast-dirs`` directions, computed once and reusable, coarse blocks tested by the
+brute-force ``min_bound``) and the released rule (``--meshing released``), and prints how far the CPU
+path's mesh lies from today's (sign agreement of the grids, vertex nearest-neighbour distances in voxels).
 """
 from __future__ import annotations
 
@@ -78,6 +84,61 @@ def timed(fn, *args, **kw):
     return time.perf_counter() - t, out
 
 
+def compare(a, fn, medial, report) -> None:
+    """Today's 128³ path vs the CPU path vs the released rule, same shape, same run (see the docstring)."""
+    from scipy.spatial import cKDTree
+
+    from gem3d_bench.model import meshing as M
+    from gem3d_bench.model.meshing_released import mesh_envelope_released
+
+    import skimage.measure  # noqa: F401  (imports out of the timings)
+
+    def cells_min_bound(med, pts, b):  # the coarse test as it was: smallest_bounds with k = 1
+        return M.smallest_bounds(med, pts, b, 1)[0][:, 0]
+
+    fast_min_bound = M.min_bound
+    t0 = time.perf_counter()
+    b_today = bound_radii(fn, a.medial, 1000)
+    t1 = time.perf_counter()
+    M.min_bound = cells_min_bound
+    try:
+        g_today = envelope_grid(fn, medial, 128, bounds=b_today)
+    finally:
+        M.min_bound = fast_min_bound
+    t2 = time.perf_counter()
+    m_today = mesh_from_field(g_today)
+    t3 = time.perf_counter()
+    today = t3 - t0
+    report("today 128^3 (s per shape)", today, bounds_s=round(t1 - t0, 2), field_s=round(t2 - t1, 2),
+           marching_cubes_s=round(t3 - t2, 2), faces=len(m_today.faces))
+    t0 = time.perf_counter()
+    b_fast = bound_radii(fn, a.medial, a.fast_dirs)
+    t1 = time.perf_counter()
+    g_fast = envelope_grid(fn, medial, 128, bounds=b_fast)
+    t2 = time.perf_counter()
+    m_fast = mesh_from_field(g_fast)
+    t3 = time.perf_counter()
+    report(f"CPU path 128^3, {a.fast_dirs} bound dirs (s per shape)", t3 - t0, bounds_s=round(t1 - t0, 2),
+           field_s=round(t2 - t1, 2), marching_cubes_s=round(t3 - t2, 2), faces=len(m_fast.faces),
+           today_over_cpu=round(today / (t3 - t0), 2))
+    t2b = time.perf_counter()
+    g_same = envelope_grid(fn, medial, 128, bounds=b_today)
+    report("CPU path field only, today's bounds", time.perf_counter() - t2b,
+           identical_to_today=bool(torch.equal(g_same < 0, g_today < 0)),
+           max_abs_diff_near_zero=float((g_same - g_today)[g_today.abs() <= 0.02].abs().max()))
+    d1 = cKDTree(m_fast.vertices).query(m_today.vertices)[0] * 128
+    d2 = cKDTree(m_today.vertices).query(m_fast.vertices)[0] * 128
+    report("check: CPU path vs today", 0.0, sign_agree=float(((g_fast < 0) == (g_today < 0)).double().mean()),
+           samples_sign_differs=int(((g_fast < 0) != (g_today < 0)).sum()),
+           vertex_nn_mean_voxels=round(float((d1.mean() + d2.mean()) / 2), 5),
+           vertex_nn_max_voxels=round(float(max(d1.max(), d2.max())), 3),
+           bound_rel_diff_max=round(float(((b_fast - b_today) / b_today).abs().max()), 5))
+    t0 = time.perf_counter()
+    m_rel = mesh_envelope_released(fn, medial, 128, use="reconstruct")
+    report("released rule 128^3 (s per shape)", time.perf_counter() - t0, faces=len(m_rel.faces),
+           today_over_released=round(today / (time.perf_counter() - t0), 2))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=2)
@@ -85,6 +146,8 @@ def main() -> None:
     ap.add_argument("--naive-points", type=int, default=16384, help="0: the whole 128^3 grid")
     ap.add_argument("--no-256", action="store_true", help="skip the 256^3 mesh")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--compare", action="store_true", help="only today's path vs the CPU path vs released")
+    ap.add_argument("--fast-dirs", type=int, default=250)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     rng = np.random.default_rng(0)
@@ -96,6 +159,12 @@ def main() -> None:
         rows.append({"name": name, "seconds": seconds, **extra})
         print(f"{name:40s} {seconds:9.3f} s " + " ".join(f"{k}={v}" for k, v in extra.items()))
 
+    if a.compare:
+        compare(a, fn, medial, report)
+        if a.json:
+            for r in rows:
+                print(json.dumps({"bench": "model_meshing", "threads": a.threads, **r}))
+        return
     t_b, bounds = timed(bound_radii, fn, a.medial)
     report("bound_radii (1000 dirs)", t_b, medial=a.medial)
     xs = grid_coordinates(128, 0.5)

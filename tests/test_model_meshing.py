@@ -271,3 +271,45 @@ def test_empty_field_and_input_errors():
         mesh_envelope(constant(0.1), torch.zeros(1, 3), resolution=1)
     with pytest.raises(ValueError, match=r"field must be a cubic \(R, R, R\) grid with R >= 2, got shape \(4, 4\)"):
         mesh_from_field(np.zeros((4, 4)))
+
+
+def test_min_bound_is_the_brute_force_minimum_and_bound_directions_can_be_given():
+    from gem3d_bench.model.meshing import min_bound
+
+    g = torch.Generator().manual_seed(5)
+    medial = torch.rand(300, 3, generator=g) - 0.5
+    bounds = torch.rand(300, generator=g) * 0.1
+    pts = torch.rand(5000, 3, generator=g) - 0.5
+    ref = (torch.linalg.norm(pts[:, None, :] - medial[None], dim=-1) - bounds).amin(1)
+    assert torch.allclose(min_bound(medial, pts, bounds), ref, atol=1e-6)
+    # given directions replace the Fibonacci set: the max over (±x) of r = 1 + d_x is 2
+    dirs = torch.tensor([[1.0, 0, 0], [-1.0, 0, 0]])
+    r = bound_radii(lambda i, d: 1.0 + d[:, 0], 3, quantile=1.0, directions=dirs)
+    assert torch.allclose(r, torch.full((3,), 2.0))
+    with pytest.raises(ValueError, match=r"directions must be a \(D, 3\) tensor, got Tensor \(2,\)"):
+        bound_radii(lambda i, d: d[:, 0], 3, directions=torch.ones(2))
+
+
+def test_cpu_path_250_bound_directions_stays_within_tolerance_of_1000():
+    """The CPU path (--bound-dirs 250) against the default 1000 directions on a hand-made anisotropic radius
+    function: stated tolerance 0.5 % on the bounds, 99.9 % of the grid signs, 0.05 voxel mean vertex offset."""
+    from scipy.spatial import cKDTree
+
+    from gem3d_bench.model.meshing import mesh_from_field
+
+    g = torch.Generator().manual_seed(3)
+    t = torch.linspace(-0.3, 0.3, 150)
+    medial = torch.stack([t, 0.1 * torch.sin(6 * t), torch.zeros_like(t)], 1)
+    amp = 0.04 + 0.02 * torch.rand(150, generator=g)
+
+    def fn(i, d):
+        return amp[i] * (1 + 0.3 * d[:, 1] ** 2 + 0.2 * d[:, 0] * d[:, 2])
+
+    b1000, b250 = bound_radii(fn, 150, 1000), bound_radii(fn, 150, 250)
+    assert float(((b250 - b1000) / b1000).abs().max()) < 0.005
+    g1000 = envelope_grid(fn, medial, 48, bounds=b1000)
+    g250 = envelope_grid(fn, medial, 48, bounds=b250)
+    assert float(((g1000 < 0) == (g250 < 0)).double().mean()) >= 0.999
+    m1, m2 = mesh_from_field(g1000), mesh_from_field(g250)
+    d = (cKDTree(m1.vertices).query(m2.vertices)[0].mean() + cKDTree(m2.vertices).query(m1.vertices)[0].mean()) / 2
+    assert d * 48 < 0.05

@@ -119,7 +119,7 @@ def test_released_autoencoder_file_loads_and_matches_hand_folded_reference(tmp_p
     torch.testing.assert_close(got.double(), want, rtol=1e-5, atol=1e-6)
 
     # the whole autoencoder equals a network handed the same values directly
-    direct = build("autoencoder")
+    direct = build("autoencoder").eval()  # eval: the decoder's stochastic depth is off, as in the loaded one
     values = {n: state[n] for n in direct.state_dict() if n in state}
     for layer in RAY_LAYERS:
         v = state[f"decoder.fc.{layer}.weight_v"].double()
@@ -167,7 +167,7 @@ def _ae_inputs(seed=2):
 
 def test_tiny_autoencoder_round_trip_through_released_layout(tmp_path):
     torch.manual_seed(0)
-    direct = build("autoencoder", "tiny")
+    direct = build("autoencoder", "tiny").eval()  # eval: no stochastic depth, as in the loaded network
     path = tmp_path / "ae.pth"
     torch.save(_released_autoencoder_state(direct), path)
     loaded = load_released(path, "autoencoder", "tiny")
@@ -262,4 +262,4 @@ def test_unreadable_and_wrong_files(tmp_path):
         load_released(path, "latent")
     with pytest.raises(ValueError, match="unknown network kind 'vae'"):
         map_released_state({}, "vae")
-    assert set(KNOWN_UNUSED) == {"autoencoder", "skeleton", "latent"}
+    assert set(KNOWN_UNUSED) == {"autoencoder", "skeleton", "latent", "skeleton_predictor"}

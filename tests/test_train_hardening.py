@@ -409,7 +409,7 @@ def test_one_registry_and_data_options_reach_the_dataset(model_dataset):
     from gem3d_bench.model import kinds, tasks, training
     from gem3d_bench.model.runconfig import open_data
 
-    assert tuple(kinds.KINDS) == ("autoencoder", "skeleton", "latent") == training.KINDS
+    assert tuple(kinds.KINDS) == ("autoencoder", "skeleton", "latent", "skeleton_predictor") == training.KINDS
     for name, k in kinds.KINDS.items():
         assert tasks.TASKS[name] is k.task and tasks.DATA_CLASSES[name] is k.data and k.data.kind == name
         assert training.TRAIN_PRESETS[name] is k.train_presets and training.DATA_PRESETS[name] is k.data_presets

@@ -15,6 +15,8 @@ from ..common.device import DEVICE_HELP
 from ..errors import UserError
 from ..model.generate_settings import MAX_NUM, RESOLUTION_RANGE, ReconstructSettings as R, SampleSettings as S
 
+_MESHING = ("default (today's rule) | released (the released scripts' directions, per-candidate band, 2 "
+            "candidates for reconstruct / 3 for sample, and grid)")
 _RES = f"marching-cubes grid, {RESOLUTION_RANGE[0]}..{RESOLUTION_RANGE[1]} (the paper: 128 or 256)"
 
 
@@ -49,19 +51,23 @@ def register(app: typer.Typer) -> None:
         bound_dirs: int = typer.Option(S.bound_dirs, "--bound-dirs",
                                        help="directions per medial point for the bound radii"),
         batch_size: int = typer.Option(S.batch_size, "--batch-size", help="skeletons sampled together"),
+        meshing: str = typer.Option(S.meshing, "--meshing", help=_MESHING),
+        clip_skeleton: bool = typer.Option(S.clip_skeleton, "--clip-skeleton/--no-clip-skeleton",
+                                           help="clip sampled skeleton points into the frame (count reported)"),
         device: str = typer.Option(S.device, "--device", help=DEVICE_HELP),
         as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
     ) -> None:
         """Generate shapes of a category: skeleton → latents → envelope mesh."""
         settings = S(num=num, seed=seed, seeds=_parse_seeds(seeds), per_skeleton=per_skeleton,
                      num_points=num_points, skeleton_steps=skeleton_steps, latent_steps=latent_steps,
-                     resolution=resolution, bound_dirs=bound_dirs, batch_size=batch_size, device=device)
+                     resolution=resolution, bound_dirs=bound_dirs, batch_size=batch_size, device=device,
+                     meshing=meshing, clip_skeleton=clip_skeleton)
         from ..model.generate import sample as run_sample  # torch loads only once the options are good
 
         s = run_sample(skeleton, latent, category, out=out, settings=settings)
         print(json.dumps(s, indent=2, default=str) if as_json else
               f"{s['meshes']} meshes of {s['category']} in {s['folder']} ({len(s['failures'])} failed, "
-              f"{s['seconds_total']:.1f} s)")
+              f"{s['skeleton_points_clipped']} skeleton points clipped, {s['seconds_total']:.1f} s)")
 
     @app.command()
     def reconstruct(
@@ -76,16 +82,23 @@ def register(app: typer.Typer) -> None:
                                                  "(an FPS prefix; default all, 2048 as in the paper)"),
         bound_dirs: int = typer.Option(R.bound_dirs, "--bound-dirs",
                                        help="directions per medial point for the bound radii"),
+        skeleton: Optional[str] = typer.Option(None, "--skeleton", help="predicted (the --skeleton-run predictor's, "
+                                               "the paper's protocol; default with --skeleton-run) | stored (the "
+                                               "dataset's medial points, an oracle; default without)"),
+        skeleton_run: Optional[Path] = typer.Option(None, "--skeleton-run", help="skeleton_predictor run "
+                                                    "(train skeleton_predictor / import-released)"),
+        meshing: str = typer.Option(R.meshing, "--meshing", help=_MESHING),
         device: str = typer.Option(R.device, "--device", help=DEVICE_HELP),
         as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
     ) -> None:
-        """Auto-encode each shape (surface points + its medial points) and mesh the envelope."""
+        """Auto-encode each shape (surface points + its skeleton) and mesh the envelope."""
         cats = [c.strip() for c in category.split(",") if c.strip()] if category is not None else None
         settings = R(split=None if split == "all" else split, categories=cats, resolution=resolution,
-                     num_medial=num_medial, bound_dirs=bound_dirs, device=device, limit=limit)
+                     num_medial=num_medial, bound_dirs=bound_dirs, device=device, limit=limit, skeleton=skeleton,
+                     meshing=meshing)
         from ..model.generate import reconstruct as run_reconstruct  # torch loads only once the options are good
 
-        s = run_reconstruct(autoencoder, data, out, settings=settings)
+        s = run_reconstruct(autoencoder, data, out, settings=settings, skeleton_run=skeleton_run)
         print(json.dumps(s, indent=2, default=str) if as_json else
-              f"{s['written']} reconstructions in {out} ({s['kept_existing']} kept, "
+              f"{s['written']} reconstructions in {out} (skeleton {s['skeleton']}, {s['kept_existing']} kept, "
               f"{s['redone_incomplete']} incomplete redone, {len(s['failures'])} failed, {s['seconds_total']:.1f} s)")

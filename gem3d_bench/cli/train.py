@@ -1,4 +1,5 @@
-"""``gem3d-bench train {autoencoder,skeleton,latent}``: train a GEM3D network on a preprocessed dataset.
+"""``gem3d-bench train {autoencoder,skeleton,latent,skeleton_predictor}``: train a GEM3D network on a
+preprocessed dataset.
 
 Multi-GPU / multi-node: run the same command under ``torchrun --nproc_per_node N -m gem3d_bench train ...``.
 ``--dry-run`` prints the resolved config and the number of training shapes and writes nothing.
@@ -18,7 +19,8 @@ from ..errors import UserError
 # the kinds of model/kinds.py (named here so that the CLI starts without importing torch)
 HELP = {"autoencoder": "Train the skeletal-ray autoencoder (encoder + neural envelope).",
         "skeleton": "Train the category-conditioned skeleton diffusion (EDM).",
-        "latent": "Train the skeleton-conditioned latent diffusion (EDM) on autoencoder latents."}
+        "latent": "Train the skeleton-conditioned latent diffusion (EDM) on autoencoder latents.",
+        "skeleton_predictor": "Train the surface-points → skeleton predictor (reconstruct --skeleton predicted)."}
 NEEDS_AUTOENCODER = ("latent",)
 
 
@@ -51,7 +53,8 @@ def _train(kind: str, data: Path, out: Path, config: str, sets: list[str], autoe
 
 
 def register(app: typer.Typer) -> None:
-    train_app = typer.Typer(no_args_is_help=True, help="Train a GEM3D network (autoencoder, skeleton, latent).")
+    train_app = typer.Typer(no_args_is_help=True,
+                            help="Train a GEM3D network (autoencoder, skeleton, latent, skeleton_predictor).")
     app.add_typer(train_app, name="train")
 
     def common(kind: str, needs_ae: bool):

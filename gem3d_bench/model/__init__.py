@@ -1,7 +1,8 @@
 """The GEM3D networks: ``build(kind, config)``, ``load_released(path, kind)`` and their config classes.
 
 Kinds: "autoencoder" (``SkeletalRayAutoencoder``), "skeleton" (``SkeletonDiffusion``), "latent"
-(``LatentDiffusion``). Importing this package does not import torch; the network modules load on first use.
+(``LatentDiffusion``), "skeleton_predictor" (``SkeletonPredictor``: surface points -> skeleton points).
+Importing this package does not import torch; the network modules load on first use.
 See docs/MODEL.md for the interfaces.
 """
 from __future__ import annotations

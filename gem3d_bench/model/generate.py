@@ -63,11 +63,21 @@ def radius_function(decoder, medial: torch.Tensor, latents: torch.Tensor):
 
 
 def decode_mesh(decoder, medial: torch.Tensor, latents: torch.Tensor, *, resolution: int = 128,
-                half_extent: float = 0.5, **mesh_options):
-    """medial (N, 3), latents (N, C) → a ``trimesh.Trimesh`` of the envelope's zero level set."""
+                half_extent: float = 0.5, meshing: str = "default", use: str = "reconstruct", **mesh_options):
+    """medial (N, 3), latents (N, C) → a ``trimesh.Trimesh`` of the envelope's zero level set.
+
+    meshing : "default" (:func:`.meshing.mesh_envelope`, today's rule) or "released"
+    (:func:`.meshing_released.mesh_envelope_released` with the settings of the released script ``use``:
+    "reconstruct" or "generate"); ``num_dirs`` is the only mesh option the released rule takes.
+    """
+    fn = radius_function(decoder, medial, latents)
+    if meshing == "released":
+        from .meshing_released import mesh_envelope_released
+
+        return mesh_envelope_released(fn, medial, resolution=resolution, half_extent=half_extent, use=use,
+                                      num_dirs=mesh_options.get("num_dirs", 1000))
     from .meshing import mesh_envelope
 
-    fn = radius_function(decoder, medial, latents)
     return mesh_envelope(fn, medial, resolution=resolution, half_extent=half_extent, **mesh_options)
 
 
@@ -93,11 +103,12 @@ def _stderr(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def _decode_or_reason(decoder, medial, latents, resolution, half_extent, bound_dirs):
+def _decode_or_reason(decoder, medial, latents, resolution, half_extent, bound_dirs, meshing="default",
+                      use="reconstruct"):
     """(mesh, None), or (None, reason) when the field has no surface: that item fails, the run goes on."""
     try:
         return decode_mesh(decoder, medial, latents, resolution=resolution, half_extent=half_extent,
-                           num_dirs=bound_dirs), None
+                           num_dirs=bound_dirs, meshing=meshing, use=use), None
     except UserError:  # a UserError is a ValueError too, but it stops the run
         raise
     except ValueError as e:
@@ -152,8 +163,9 @@ def _sample_locked(st, run, skel, lat, ae, skel_cfg, lat_cfg, cat_idx, file_key,
     s_set = EDMSettings(sigma_data=float(getattr(skel, "sigma_data", 1.0)), num_steps=st.skeleton_steps)
     l_set = EDMSettings(sigma_data=float(getattr(lat, "sigma_data", 1.0)), num_steps=st.latent_steps)
     latent_dim = int(lat.model.proj_in.in_features)
-    written, failures = 0, []
+    written, failures, clipped = 0, [], {}
     t0 = time.monotonic()
+    sprog = Progress(len(seeds), label="skeletons", enabled=progress)
     prog = Progress(len(seeds) * st.per_skeleton, label="meshes", enabled=progress)
     try:
         for b0 in range(0, len(seeds), st.batch_size):
@@ -163,15 +175,24 @@ def _sample_locked(st, run, skel, lat, ae, skel_cfg, lat_cfg, cat_idx, file_key,
                 derive_seed(s, file_key, "skeleton"))) for s in chunk])
             cats = torch.full((len(chunk),), cat_idx, dtype=torch.long, device=dev)
             with torch.no_grad():
-                skels = heun_sample(skel, noise.shape, s_set, noise=noise.to(dev), category=cats) / scale
+                skels = heun_sample(_stepping(skel, sprog, f"seeds {chunk[0]}..{chunk[-1]}", s_set.num_steps),
+                                    noise.shape, s_set, noise=noise.to(dev), category=cats) / scale
+            sprog.update(n=len(chunk), extra="")
+            if st.clip_skeleton:
+                skels, counts = clip_to_frame(skels, half)
+                clipped.update({s: c for s, c in zip(chunk, counts) if c})
             for k in range(st.per_skeleton):
                 lnoise = torch.stack([torch.randn(st.num_points, latent_dim, generator=torch.Generator().manual_seed(
                     derive_seed(s, file_key, f"latent:{k}"))) for s in chunk])
                 with torch.no_grad():
-                    zs = heun_sample(lat, lnoise.shape, l_set, noise=lnoise.to(dev), category=cats, skeleton=skels)
+                    zs = heun_sample(_stepping(lat, prog, f"latents of seeds {chunk[0]}..{chunk[-1]}, k={k}",
+                                               l_set.num_steps),
+                                     lnoise.shape, l_set, noise=lnoise.to(dev), category=cats, skeleton=skels)
                     z = lat.latent_encoder.decode(zs)
                 for j, s in enumerate(chunk):
-                    mesh, reason = _decode_or_reason(ae.decoder, skels[j], z[j], st.resolution, half, st.bound_dirs)
+                    prog.update(n=0, extra=f"meshing seed {s}, k={k}")
+                    mesh, reason = _decode_or_reason(ae.decoder, skels[j], z[j], st.resolution, half, st.bound_dirs,
+                                                     st.meshing, "generate")
                     path = folder / f"{file_key}-{s}-{k}.ply"
                     if mesh is None:  # no surface in the field: record, go on
                         failures.append({"seed": s, "k": k, "reason": reason})
@@ -184,20 +205,46 @@ def _sample_locked(st, run, skel, lat, ae, skel_cfg, lat_cfg, cat_idx, file_key,
             for j, s in enumerate(chunk):
                 save_npy(skels[j].float().cpu().numpy(), folder / f"{file_key}_gen_skel_seed_{s}.npy")
     finally:
+        sprog.close()
         prog.close()
+    if clipped:
+        _stderr(f"[skeletons] clipped {sum(clipped.values())} skeleton point(s) of {len(clipped)} skeleton(s) into "
+                f"the frame [-{half}, {half}]^3")
     listed = len(seeds) <= SEEDS_LISTED or st.seeds is not None
     summary = {"category": cat_name, "synset": file_key, "category_index": cat_idx,
                "seeds": [int(s) for s in seeds] if listed else None, "seed_count": len(seeds),
                "seed_range": [st.seed, st.seed + st.num] if st.seeds is None else None,
                "per_skeleton": st.per_skeleton, "num_points": st.num_points, "skeleton_steps": st.skeleton_steps,
                "latent_steps": st.latent_steps, "resolution": st.resolution, "bound_dirs": st.bound_dirs,
-               "batch_size": st.batch_size,
+               "batch_size": st.batch_size, "meshing": st.meshing, "clip_skeleton": st.clip_skeleton,
+               "skeleton_points_clipped": sum(clipped.values()),
+               "skeleton_points_clipped_by_seed": {str(s): c for s, c in clipped.items()},
                "device": str(dev), "skeleton_run": str(Path(skeleton_run).resolve()),
                "latent_run": str(Path(latent_run).resolve()), "meshes": written, "failures": failures,
                "seconds_total": time.monotonic() - t0, "folder": str(folder)}
     run.verify()
     save_summary(folder / "samples.json", summary)
     return summary
+
+
+def clip_to_frame(points: torch.Tensor, half: float) -> tuple[torch.Tensor, list[int]]:
+    """points (B, N, 3) → (points clamped into [−half, half]³, per-item count of points that had a
+    coordinate outside)."""
+    outside = (points.abs() > half).any(dim=-1).sum(dim=1)
+    return points.clamp(-half, half), [int(c) for c in outside.tolist()]
+
+
+def _stepping(denoiser, prog: Progress, what: str, num_steps: int):
+    """The denoiser, counting its calls into ``prog``'s status text (a line at most every few seconds)."""
+    calls = 2 * num_steps - 1
+    count = [0]
+
+    def call(*args, **kwargs):
+        count[0] += 1
+        prog.update(n=0, extra=f"{what}: denoiser call {count[0]}/{calls}")
+        return denoiser(*args, **kwargs)
+
+    return call
 
 
 def _unsafe_shape_id(sid: str) -> bool:
@@ -207,12 +254,18 @@ def _unsafe_shape_id(sid: str) -> bool:
 
 
 def reconstruct(autoencoder_run, data, out=None, *, settings: ReconstructSettings | None = None,
-                progress: bool = True, log=None, **options) -> dict:
-    """Encode each shape's surface points with its stored medial points, decode and mesh it.
+                skeleton_run=None, progress: bool = True, log=None, **options) -> dict:
+    """Encode each shape's surface points with its skeleton, decode and mesh it.
+
+    The skeleton (``settings.skeleton``): ``predicted`` — the skeleton-predictor run ``skeleton_run`` maps
+    the surface points to skeleton points (the paper's protocol, Tables 2-3; released aggregation: the
+    median of each point's candidates), the default once ``skeleton_run`` is given; ``stored`` — the
+    dataset's extracted medial points (an oracle skeleton), the default without one. ``reconstruct.json``
+    records which was used.
 
     settings : a :class:`ReconstructSettings`; keyword ``options`` (its field names: ``split``,
         ``categories``, ``resolution``, ``num_surface``, ``num_medial``, ``bound_dirs``, ``device``,
-        ``limit``) override it. num_medial : use the first ``num_medial`` stored medial points (an FPS prefix;
+        ``limit``, ``skeleton``, ``meshing``) override it. num_medial : use the first ``num_medial`` stored medial points (an FPS prefix;
         None = every distinct one, 2048 as in the paper's evaluation); bound_dirs : Fibonacci directions per
         medial point for the bound radii (released 1000). Both trade accuracy for speed on CPU.
     """
@@ -223,8 +276,13 @@ def reconstruct(autoencoder_run, data, out=None, *, settings: ReconstructSetting
     if out is None:
         raise TypeError("reconstruct() needs an output folder (out)")
     log = log or _stderr
+    which = st.skeleton or ("predicted" if skeleton_run is not None else "stored")
+    if which == "predicted" and skeleton_run is None:
+        raise UserError("--skeleton predicted needs --skeleton-run RUN (a skeleton_predictor run: train "
+                        "skeleton_predictor or import-released --kind skeleton_predictor)")
     dev = pick_device(st.device)
     ae, cfg = ck.load_trained(autoencoder_run, "autoencoder", dev)
+    predictor = ck.load_trained(skeleton_run, "skeleton_predictor", dev)[0] if which == "predicted" else None
     try:
         ds = data if hasattr(data, "manifest") else open_dataset(data)
     except ValueError as e:
@@ -239,15 +297,50 @@ def reconstruct(autoencoder_run, data, out=None, *, settings: ReconstructSetting
     ids = items.shape_ids[:n]
     safe = [sid for sid in ids if not _unsafe_shape_id(sid)]
     owned = sorted({"reconstruct.json"} | {sid.split("/")[0] + ("" if "/" in sid else ".ply") for sid in safe})
-    run = RunFolder(out, "reconstruct", command="reconstruct", owned=owned, inputs=(autoencoder_run, ds.path),
+    inputs = (autoencoder_run, ds.path) + ((skeleton_run,) if skeleton_run is not None else ())
+    run = RunFolder(out, "reconstruct", command="reconstruct", owned=owned, inputs=inputs,
                     legacy=lambda p: (p / "reconstruct.json").is_file(), log=log).open()
     try:
-        return _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, progress, log)
+        return _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, progress, log,
+                                   (which, predictor, skeleton_run))
     finally:
         run.close()
 
 
-def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, progress, log) -> dict:
+def predicted_skeleton(predictor, surface: torch.Tensor, num_medial: int | None = None) -> torch.Tensor:
+    """surface (K, 3) → the predictor's skeleton (K', 3) float32: the median of each surface point's
+    candidates (released ``--disp_aggregation=median``), then the first ``num_medial`` points of a farthest
+    point sampling of it (the released FPS to 2048, with K = 2048 a reordering) when fewer are asked for."""
+    pred = predictor.predict(surface[None].float())[0]
+    if num_medial is not None and num_medial < pred.shape[0]:
+        from ..geometry.sampling import farthest_point_sample
+
+        idx = farthest_point_sample(pred.cpu().numpy().astype("float64"), int(num_medial), start=0)
+        pred = pred[torch.as_tensor(idx, dtype=torch.long, device=pred.device)]
+    return pred
+
+
+def _check_same_skeleton(summary_path: Path, which: str, meshing: str) -> None:
+    """A resumed reconstruct keeps finished meshes: refuse when they were made with another skeleton or
+    meshing rule than this run's (one line naming both)."""
+    import json
+
+    try:
+        old = json.loads(summary_path.read_text())
+    except (OSError, ValueError):
+        return
+    if not isinstance(old, dict):
+        return
+    was = (old.get("skeleton", "stored"), old.get("meshing", "default"))
+    if was != (which, meshing):
+        raise UserError(f"{summary_path.parent} holds reconstructions made with --skeleton {was[0]} --meshing "
+                        f"{was[1]}; this run uses --skeleton {which} --meshing {meshing}: use another --out "
+                        "(or delete the folder)")
+
+
+def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, progress, log, skel) -> dict:
+    which, predictor, skeleton_run = skel
+    _check_same_skeleton(out / "reconstruct.json", which, st.meshing)
     t0 = time.monotonic()
     failures, todo, kept, incomplete = [], [], 0, 0
     with machine_errors(f"preparing {out}"):
@@ -275,13 +368,16 @@ def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, 
             run.verify()  # stop, rather than race, when another run took the folder
             item = items[i]
             sid = item["shape_id"]
-            medial = item["medial"][item["medial_valid"]]
-            medial = (medial if st.num_medial is None else medial[:st.num_medial]).to(dev)
             surface = item["surface"].to(dev)
+            if predictor is not None:
+                medial = predicted_skeleton(predictor, surface, st.num_medial)
+            else:
+                medial = item["medial"][item["medial_valid"]]
+                medial = (medial if st.num_medial is None else medial[:st.num_medial]).to(dev)
             with torch.no_grad():
                 z = ae.encode(surface[None], medial[None])[0]
             mesh, reason = _decode_or_reason(ae.decoder, medial, z, st.resolution, ds.frame_half_extent,
-                                             st.bound_dirs)
+                                             st.bound_dirs, st.meshing, "reconstruct")
             if mesh is None:
                 failures.append({"shape_id": sid, "reason": reason})
             else:
@@ -293,7 +389,9 @@ def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, 
     summary = {"autoencoder_run": str(Path(autoencoder_run).resolve()), "dataset": str(Path(ds.path).resolve()),
                "split": st.split, "categories": list(st.categories) if st.categories is not None else None,
                "resolution": st.resolution, "shapes": len(ids), "num_medial": st.num_medial,
-               "num_surface": st.num_surface, "bound_dirs": st.bound_dirs,
+               "num_surface": st.num_surface, "bound_dirs": st.bound_dirs, "skeleton": which,
+               "skeleton_run": str(Path(skeleton_run).resolve()) if which == "predicted" else None,
+               "meshing": st.meshing,
                "written": written, "kept_existing": kept, "redone_incomplete": incomplete, "failures": failures,
                "frame": ds.frame, "seconds_total": time.monotonic() - t0, "device": str(dev)}
     run.verify()

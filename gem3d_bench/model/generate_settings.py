@@ -18,6 +18,8 @@ from ..common.errors import UserError
 MAX_NUM = 1_000_000  # skeletons per `sample` run; more is a typo (and once built a seed list of that size)
 MAX_SEED = 2**63 - 1  # seeds feed derive_seed and torch generators: non-negative int64
 SEEDS_LISTED = 100_000  # samples.json lists the seeds up to this many; a longer range is recorded as [start, stop)
+MESHING = ("default", "released")  # today's rule (meshing.py) | the released scripts' (meshing_released.py)
+SKELETONS = ("predicted", "stored")  # reconstruct: the skeleton predictor's | the dataset's extracted medial points
 RESOLUTION_RANGE = (8, 1024)  # marching-cubes grid: below 8 nothing is resolved, 1024³ is already 4 GiB of field
 MAX_PER_SKELETON = 10_000
 
@@ -43,6 +45,12 @@ def _int(obj, field: str, lo: int, hi: int | None = None, *, optional: bool = Fa
         rng = f"between {lo:,} and {hi:,}" if hi is not None else f">= {lo}"
         raise UserError(f"{opt} must be {rng}, got {v}")
     object.__setattr__(obj, field, v)
+
+
+def _choice(obj, field: str, allowed: tuple[str, ...]) -> None:
+    v = getattr(obj, field)
+    if v not in allowed:
+        raise UserError(f"{option_name(field)} must be one of {', '.join(allowed)}, got {v!r}")
 
 
 def _device(obj) -> None:
@@ -82,6 +90,8 @@ class SampleSettings:
     bound_dirs: int = 1000
     batch_size: int = 8
     device: str = "auto"
+    meshing: str = "default"
+    clip_skeleton: bool = True  # clip sampled skeleton points into the dataset frame (the count is reported)
 
     def __post_init__(self):
         self.validate()
@@ -102,6 +112,9 @@ class SampleSettings:
         _int(self, "resolution", *RESOLUTION_RANGE)
         _int(self, "bound_dirs", 1)
         _int(self, "batch_size", 1)
+        _choice(self, "meshing", MESHING)
+        if not isinstance(self.clip_skeleton, bool):
+            raise UserError(f"clip_skeleton must be True or False, got {self.clip_skeleton!r}")
         _device(self)
         return self
 
@@ -122,6 +135,8 @@ class ReconstructSettings:
     bound_dirs: int = 1000
     device: str = "auto"
     limit: int | None = None
+    skeleton: str | None = None  # None: "predicted" when a skeleton-predictor run is given, else "stored"
+    meshing: str = "default"
 
     def __post_init__(self):
         self.validate()
@@ -141,6 +156,9 @@ class ReconstructSettings:
         _int(self, "num_medial", 1, optional=True)
         _int(self, "bound_dirs", 1)
         _int(self, "limit", 1, optional=True)
+        if self.skeleton is not None:
+            _choice(self, "skeleton", SKELETONS)
+        _choice(self, "meshing", MESHING)
         _device(self)
         return self
 

@@ -1,4 +1,4 @@
-"""The one registry of the three network kinds: ``KINDS[kind]`` is everything the training code knows of it.
+"""The one registry of the network kinds: ``KINDS[kind]`` is everything the training code knows of it.
 
 Each :class:`Kind` names its network config class and network presets (:mod:`.configs`), its data dataclass
 and task class (:mod:`.tasks`), its ``train``/``data`` presets and the module class it builds. Nothing else
@@ -18,6 +18,7 @@ from typing import Mapping
 
 from ..errors import UserError
 from .configs import CONFIG_CLASSES, PRESETS as NETWORK_PRESETS
+from .predictor_task import SkeletonPredictorData, SkeletonPredictorTask
 from .tasks import (AutoencoderData, AutoencoderTask, LatentData, LatentTask, SkeletonData, SkeletonTask,
                     Task)
 
@@ -90,6 +91,12 @@ KINDS: Mapping[str, Kind] = MappingProxyType({
                                "tiny": dict(_TINY_TRAIN, optimizer="adamw", lr=1e-3)}),
         data_presets=_frozen({"paper": {}, "tiny": dict(num_medial=256, num_surface=512, vae_steps=50,
                                                        vae_lr=1e-3)})),
+    # released train_skeleton_prediction.sh: Adam, lr 1e-4, batch 14
+    "skeleton_predictor": Kind(
+        "skeleton_predictor", SkeletonPredictorData, SkeletonPredictorTask,
+        "gem3d_bench.model.skeleton_predictor:SkeletonPredictor",
+        train_presets=_frozen({"paper": dict(lr=1e-4, batch_size=14), "tiny": dict(_TINY_TRAIN, lr=1e-3)}),
+        data_presets=_frozen({"paper": {}, "tiny": dict(num_medial=256, num_surface=256)})),
 })
 NAMES: tuple[str, ...] = tuple(KINDS)
 

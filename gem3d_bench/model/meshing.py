@@ -135,19 +135,27 @@ def fibonacci_sphere(n: int, device=None) -> torch.Tensor:
 
 
 def bound_radii(radius_fn: RadiusFn, num_medial: int, num_dirs: int = 1000, quantile: float = 0.8,
-                device=None, chunk: int = DEFAULT_CHUNK) -> torch.Tensor:
+                device=None, chunk: int = DEFAULT_CHUNK, *, directions: torch.Tensor | None = None) -> torch.Tensor:
     """Per-medial-point bound radius R_i over ``num_dirs`` Fibonacci directions.
 
     Returns (num_medial,) float32 on ``device``: the ``quantile`` (linear interpolation between order
     statistics) of r̂_i over the directions. 0.8 is the released rule; ``quantile=1.0`` is the maximum, the
     paper's description ("the largest value for the radius across all directions"), a true bound on the
-    sampled directions.
+    sampled directions. ``directions`` (D, 3) replaces the Fibonacci set (``num_dirs`` is then D), e.g.
+    the released set of :func:`.meshing_released.fibonacci_sphere_released`.
     """
     if isinstance(num_medial, bool) or not isinstance(num_medial, (int, np.integer)) or num_medial < 1:
         raise ValueError(f"num_medial must be a positive int, got {num_medial!r}")
     if not 0.0 <= float(quantile) <= 1.0:
         raise ValueError(f"quantile must be in [0, 1], got {quantile}")
-    dirs = fibonacci_sphere(num_dirs, device)
+    if directions is None:
+        dirs = fibonacci_sphere(num_dirs, device)
+    else:
+        if not torch.is_tensor(directions) or directions.dim() != 2 or directions.shape[1] != 3:
+            raise ValueError(f"directions must be a (D, 3) tensor, got {type(directions).__name__} "
+                             f"{tuple(getattr(directions, 'shape', ()))}")
+        dirs = directions.to(device=device, dtype=torch.float32)
+        num_dirs = int(dirs.shape[0])
     per = max(1, chunk // num_dirs)           # medial points per radius_fn call
     out = torch.empty(num_medial, dtype=torch.float32, device=dirs.device)
     for a in range(0, num_medial, per):
@@ -237,8 +245,12 @@ def smallest_bounds(medial: torch.Tensor, points: torch.Tensor, bounds: torch.Te
         kth = torch.topk(bc, k, dim=1, largest=False).values[:, -1:]
         mask = bc <= kth + slack
         ncand = mask.sum(1)
-        # candidate lists: the masked medial indices first, ordered by cell; grouped by list length
-        cand_sorted = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)
+        # candidate lists: the masked medial indices of each cell in increasing order (a compaction of the
+        # mask, row-major nonzero: linear, where a sort of the (C, N) mask was the costliest step), padded
+        rows, cols = torch.nonzero(mask, as_tuple=True)
+        first = torch.cumsum(ncand, 0) - ncand
+        cand_sorted = torch.zeros(c1 - c0, int(ncand.max()), dtype=torch.int64, device=dev)
+        cand_sorted[rows, torch.arange(rows.shape[0], device=dev) - first[rows]] = cols
         by_len = torch.argsort(ncand)
         g = 0
         while g < by_len.shape[0]:
@@ -269,19 +281,39 @@ def smallest_bounds(medial: torch.Tensor, points: torch.Tensor, bounds: torch.Te
     return values, index
 
 
+def min_bound(medial: torch.Tensor, points: torch.Tensor, bounds: torch.Tensor) -> torch.Tensor:
+    """b(x) = min_i (‖x − s_i‖ − R_i) per point, by brute force in chunks: (P,) float32.
+
+    medial (N, 3), points (P, 3), bounds (N,). For the coarse blocks' centres (few points spread over the
+    whole frame) this is several times faster than the cell lists of :func:`smallest_bounds`, whose cells
+    are then large and whose candidate lists hold most medial points; the value is the same minimum.
+    """
+    out = torch.empty(points.shape[0], dtype=torch.float32, device=medial.device)
+    per = max(1, _PAIR_BUDGET // medial.shape[0])
+    for a in range(0, points.shape[0], per):
+        out[a:a + per] = (_distances(points[a:a + per], medial) - bounds).amin(1)
+    return out
+
+
 # ---------------------------------------------------------------------------------------------------------
 # the field, accelerated
 
 
 def envelope_field(radius_fn: RadiusFn, medial: torch.Tensor, points: torch.Tensor, bounds: torch.Tensor,
                    num_candidates: int = 3, band: float = 0.02, exact: bool = False,
-                   chunk: int = DEFAULT_CHUNK, cell: float | None = None) -> torch.Tensor:
+                   chunk: int = DEFAULT_CHUNK, cell: float | None = None, *,
+                   per_candidate: bool = False) -> torch.Tensor:
     """The accelerated envelope field F̃ (see the module docstring for what is exact where).
 
     medial : (N, 3); points : (P, 3); bounds : (N,) float32 (:func:`bound_radii`). Returns (P,) float32:
     the minimum of f_i over the ``num_candidates`` smallest bounds b_i where min_i b_i ≤ ``band``, and
     min_i b_i elsewhere. ``exact=True`` also evaluates every i with b_i(x) below that minimum, which makes
     F̃ = F wherever b ≤ band when ``bounds`` are true bounds.
+
+    ``per_candidate=True`` is the released rule (``utils/reconstruction.py``,
+    ``get_if_values_on_queries_spheres``): over the ``num_candidates`` smallest bounds, candidate j
+    contributes f_j(x) when its own b_j(x) ≤ band and b_j(x) otherwise, F̃ = min_j of those; the decoder
+    runs only for the candidates inside the band (``exact`` is ignored).
     """
     medial = _check_medial(medial)
     dev = medial.device
@@ -291,6 +323,8 @@ def envelope_field(radius_fn: RadiusFn, medial: torch.Tensor, points: torch.Tens
     if int(num_candidates) < 1:
         raise ValueError(f"num_candidates must be >= 1, got {num_candidates}")
     values, index = smallest_bounds(medial, points, bounds, int(num_candidates), cell)
+    if per_candidate:
+        return _per_candidate_field(radius_fn, medial, points, values, index, band, chunk)
     out = values[:, 0].clone()
     act = torch.nonzero(out <= band)[:, 0]
     if act.numel() == 0:
@@ -305,6 +339,19 @@ def envelope_field(radius_fn: RadiusFn, medial: torch.Tensor, points: torch.Tens
     if exact:
         _exact_pass(radius_fn, medial, points, bounds, act, out, chunk)
     return out
+
+
+def _per_candidate_field(radius_fn, medial, points, values, index, band, chunk) -> torch.Tensor:
+    """min_j (f_j if b_j ≤ band else b_j) over the candidates ``index`` (P, k) with bounds ``values`` (P, k)."""
+    vals = values.clone()
+    rows, cols = torch.nonzero(values <= band, as_tuple=True)
+    per = max(1, chunk)
+    for a in range(0, rows.shape[0], per):
+        r, c = rows[a:a + per], cols[a:a + per]
+        mi = index[r, c]
+        dist, dirs = _unit(points[r] - medial[mi])
+        vals[r, c] = dist - _call_radius(radius_fn, mi, dirs, chunk)
+    return vals.amin(1)
 
 
 def _exact_pass(radius_fn, medial, points, bounds, act, out, chunk) -> None:
@@ -373,34 +420,47 @@ def envelope_grid(radius_fn: RadiusFn, medial: torch.Tensor, resolution: int = 1
     bounds = _check_bounds(bounds, medial.shape[0], dev)
     xs = grid_coordinates(res, h).to(dev)
     step = 2.0 * h / res
+    return _coarse_to_fine(radius_fn, medial, xs, 0.5, -h, step, bounds, band, band, num_candidates, block,
+                           exact, chunk, per_candidate=False)
+
+
+def _coarse_to_fine(radius_fn, medial, xs, offset: float, origin: float, step: float, bounds, band: float,
+                    refine_band: float, num_candidates: int, block, exact: bool, chunk: int,
+                    per_candidate: bool) -> torch.Tensor:
+    """The field on the axis samples ``xs`` (L,) (sample j at ``(j + offset)·step + origin``) per axis, coarse
+    to fine: blocks whose lower bound b(c) − ρ exceeds ``refine_band`` hold it, the samples of the others
+    get :func:`envelope_field` (see :func:`envelope_grid`). Returns (L, L, L) float32."""
+    dev = medial.device
+    res = int(xs.shape[0])
     s = max(2, res // 32) if block is None else int(block)
     if s < 1:
         raise ValueError(f"block must be >= 1, got {block}")
     field = torch.empty((res, res, res), dtype=torch.float32, device=dev)
     if s == 1:
         pts = torch.stack(torch.meshgrid(xs, xs, xs, indexing="ij"), -1).reshape(-1, 3)
-        field.view(-1)[:] = envelope_field(radius_fn, medial, pts, bounds, num_candidates, band, exact, chunk)
+        field.view(-1)[:] = envelope_field(radius_fn, medial, pts, bounds, num_candidates, band, exact, chunk,
+                                           per_candidate=per_candidate)
         return field
     nb = -(-res // s)
     # block centres: the middle of their s samples (the last block may overhang the grid; harmless)
-    bc = (torch.arange(nb, dtype=torch.float32, device=dev) * s + (s - 1) / 2.0 + 0.5) * step - h
+    bc = (torch.arange(nb, dtype=torch.float32, device=dev) * s + (s - 1) / 2.0 + offset) * step + origin
     rho = (s - 1) / 2.0 * step * math.sqrt(3.0)
     centres = torch.stack(torch.meshgrid(bc, bc, bc, indexing="ij"), -1).reshape(-1, 3)
-    bmin = smallest_bounds(medial, centres, bounds, 1)[0][:, 0] - rho
+    bmin = min_bound(medial, centres, bounds) - rho
     lower = bmin.reshape(nb, nb, nb).repeat_interleave(s, 0).repeat_interleave(s, 1).repeat_interleave(s, 2)
     field.copy_(lower[:res, :res, :res])
-    coords = torch.nonzero((bmin <= band).reshape(nb, nb, nb))      # active blocks (A, 3), origin coords·s
+    coords = torch.nonzero((bmin <= refine_band).reshape(nb, nb, nb))  # active blocks (A, 3), origin coords·s
     # halve the active blocks while they are even-sized and > 2: children whose own test says every sample
-    # has b > band take their (tighter) lower bound, the rest go on; the shell that reaches envelope_field
-    # shrinks from b ≤ band + 2ρ(s) towards b ≤ band + 2ρ(2)
+    # has b > refine_band take their (tighter) lower bound, the rest go on; the shell that reaches
+    # envelope_field shrinks from b ≤ band + 2ρ(s) towards b ≤ band + 2ρ(2)
     corner = torch.stack(torch.meshgrid(*[torch.arange(2, device=dev)] * 3, indexing="ij"), -1).reshape(-1, 3)
     while s > 2 and s % 2 == 0 and coords.shape[0]:
         s //= 2
         child = (coords[:, None, :] * 2 + corner[None]).reshape(-1, 3)
         child = child[(child * s < res).all(1)]
-        cc = (child.float() * s + (s - 1) / 2.0 + 0.5) * step - h
-        bm = smallest_bounds(medial, cc, bounds, 1, cell=3 * s * step)[0][:, 0] - (s - 1) / 2.0 * step * math.sqrt(3.0)
-        rej = bm > band
+        cc = (child.float() * s + (s - 1) / 2.0 + offset) * step + origin
+        bm = min_bound(medial, cc, bounds) - (s - 1) / 2.0 * step * math.sqrt(3.0)
+        rej = bm > refine_band
         _fill_blocks(field, child[rej], s, bm[rej])
         coords = child[~rej]
     if coords.shape[0]:
@@ -408,7 +468,8 @@ def envelope_grid(radius_fn: RadiusFn, medial: torch.Tensor, resolution: int = 1
         pts = xs[ijk]                                                # (A, 3)
         # the refined samples are a thin shell: size the candidate cells by the voxel (3 voxels measured
         # fastest at 128^3), not by the shell's bounding box
-        vals = envelope_field(radius_fn, medial, pts, bounds, num_candidates, band, exact, chunk, cell=3 * step)
+        vals = envelope_field(radius_fn, medial, pts, bounds, num_candidates, band, exact, chunk, cell=3 * step,
+                              per_candidate=per_candidate)
         field[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = vals
     return field
 

@@ -4,7 +4,9 @@ The released files (see /work/shared/model_reference/README.md):
 
 * autoencoder: a plain state dict (``encoder.*``, ``decoder.*``);
 * skeleton / latent diffusion: ``{"model", "optimizer", "epoch", "scaler", "args"}`` with ``args`` an
-  ``argparse.Namespace``; the weights are under ``"model"``.
+  ``argparse.Namespace``; the weights are under ``"model"``;
+* skeleton predictor: a plain state dict of the released ``SkelAutoencoder`` with the predictor under
+  ``skel_model.*`` (prefix stripped; that class's ``encoder.*`` / ``decoder.*``, if present, skipped).
 
 Our module names equal the released ones, so the mapping is the identity except for
 
@@ -32,7 +34,12 @@ KNOWN_UNUSED: dict[str, tuple[str, ...]] = {
                     "encoder.to_outputs.", "decoder.log_sigma"),
     "skeleton": ("point_embed.",),
     "latent": (),
+    # the predictor was trained inside the released SkelAutoencoder: its file may hold that class's (unused)
+    # autoencoder tensors beside the predictor's ``skel_model.*``
+    "skeleton_predictor": ("encoder.", "decoder."),
 }
+# released name prefix of a kind's tensors, stripped on load (the predictor is ``SkelAutoencoder.skel_model``)
+PREFIX: dict[str, str] = {"skeleton_predictor": "skel_model."}
 
 _MAX_LISTED = 25  # per problem kind, so that a wrong-config load still gives a readable message
 
@@ -46,6 +53,25 @@ def read_checkpoint(path) -> dict[str, torch.Tensor]:
 
     Opened with ``weights_only=True``; only ``argparse.Namespace`` (the ``args`` entry) is allow-listed.
     """
+    return read_released(path)[0]
+
+
+def _plain(value, depth: int = 0):
+    """A JSON-safe copy of a released ``args`` value (numbers, strings, lists, dicts; else its repr)."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    if depth < 4 and isinstance(value, (list, tuple)):
+        return [_plain(v, depth + 1) for v in value]
+    if depth < 4 and isinstance(value, Mapping):
+        return {str(k): _plain(v, depth + 1) for k, v in value.items()}
+    return repr(value)[:200]
+
+
+def read_released(path) -> tuple[dict[str, torch.Tensor], dict]:
+    """``(state dict, meta)`` of a released ``.pth``: the state as :func:`read_checkpoint` returns it and
+    ``meta = {"layout": "state_dict" | "training_dict", "epoch": int | None, "args": {...} | None}`` (the
+    training dict's ``epoch`` and ``vars(args)``, JSON-safe; optimiser and scaler state are not kept).
+    """
     path = Path(path)
     if not path.is_file():
         raise UserError(f"released checkpoint not found: {path}")
@@ -54,7 +80,12 @@ def read_checkpoint(path) -> dict[str, torch.Tensor]:
             obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # corrupt file or a pickle that needs more than the allow-list
         raise UserError(f"cannot read released checkpoint {path}: {type(exc).__name__}: {exc}") from exc
+    meta = {"layout": "state_dict", "epoch": None, "args": None}
     if isinstance(obj, Mapping) and "model" in obj and isinstance(obj["model"], Mapping):
+        epoch = obj.get("epoch")
+        args = obj.get("args")
+        meta = {"layout": "training_dict", "epoch": int(epoch) if isinstance(epoch, int) else None,
+                "args": _plain(vars(args)) if isinstance(args, argparse.Namespace) else _plain(args)}
         obj = obj["model"]
     if not isinstance(obj, Mapping):
         raise UserError(f"released checkpoint {path} holds a {type(obj).__name__}, expected a state dict "
@@ -70,7 +101,7 @@ def read_checkpoint(path) -> dict[str, torch.Tensor]:
             raise UserError(f"released checkpoint {path}: tensor {name!r} appears twice (with and without "
                             f"'module.' prefix)")
         state[name] = value
-    return state
+    return state, meta
 
 
 def fold_weight_norm(g: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
@@ -90,6 +121,9 @@ def map_released_state(state: Mapping[str, torch.Tensor], kind: str):
     """
     if kind not in KNOWN_UNUSED:
         raise UserError(f"unknown network kind {kind!r}; expected one of {sorted(KNOWN_UNUSED)}")
+    prefix = PREFIX.get(kind)
+    if prefix:
+        state = {(n[len(prefix):] if n.startswith(prefix) else n): v for n, v in state.items()}
     mapped: dict[str, torch.Tensor] = {}
     skipped: list[str] = []
     problems: list[str] = []
@@ -138,7 +172,8 @@ def check_mapped(expected: Mapping[str, torch.Size], mapped: Mapping[str, torch.
 
 
 def load_released(path, kind: str, config="paper") -> torch.nn.Module:
-    """Network ``kind`` ("autoencoder" | "skeleton" | "latent") built with ``config`` and holding the weights
+    """Network ``kind`` ("autoencoder" | "skeleton" | "latent" | "skeleton_predictor") built with ``config``
+    and holding the weights
     of the released checkpoint ``path``, on the CPU, float32, in eval mode.
 
     The network is built on ``meta`` and the mapped tensors are assigned in place (no second copy of the
