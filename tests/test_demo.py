@@ -45,23 +45,29 @@ def wheel_venv(tmp_path_factory):
     return py, wheel
 
 
+def _clean_env() -> dict:
+    """The environment without PYTHONPATH: nothing but the venv decides where gem3d_bench comes from."""
+    return {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+
+
 def test_wheel_holds_the_package_and_its_version(wheel_venv, tmp_path):
     py, wheel = wheel_venv
     names = zipfile.ZipFile(wheel).namelist()
     assert "gem3d_bench/reports/published/gem3d.csv" in names and "gem3d_bench/cli/demo.py" in names
     assert not any(n.startswith(("tests/", "bench/")) for n in names)
-    r = subprocess.run([str(py.parent / "gem3d-bench"), "--version"], capture_output=True, text=True, cwd=tmp_path)
+    r = subprocess.run([str(py.parent / "gem3d-bench"), "--version"], capture_output=True, text=True, cwd=tmp_path,
+                       env=_clean_env())
     version = wheel.name.split("-")[1]
     assert r.returncode == 0 and r.stdout.strip() == f"gem3d-bench {version}", r.stdout + r.stderr
     r = subprocess.run([str(py), "-c", "import gem3d_bench; print(gem3d_bench.__file__)"], capture_output=True,
-                       text=True, cwd=tmp_path, check=True)
+                       text=True, cwd=tmp_path, check=True, env=_clean_env())
     assert str(py.parent.parent) in r.stdout and str(REPO) not in r.stdout  # the wheel's copy, not the checkout
 
 
 def test_demo_end_to_end(wheel_venv, tmp_path):
     py, _ = wheel_venv
     out = tmp_path / "demo"
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env = _clean_env()
     r = subprocess.run([str(py.parent / "gem3d-bench"), "demo", "--out", str(out), "--workers", "2", "--json"],
                        capture_output=True, text=True, timeout=1200, cwd=tmp_path, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
