@@ -99,6 +99,19 @@ def dataset_report(path: str) -> dict:
     return rep
 
 
+def _count_table(title: str, headers: tuple[str, str], counts: dict, right: bool = False):
+    """A two-column rich table: key (escaped: it may come from users' files) → count."""
+    from rich.markup import escape
+    from rich.table import Table
+
+    t = Table(title=title)
+    t.add_column(headers[0], justify="right" if right else "left")
+    t.add_column(headers[1], justify="right")
+    for k, v in counts.items():
+        t.add_row(escape(str(k)), str(v))
+    return t
+
+
 def register(app: typer.Typer) -> None:
     @app.command()
     def inspect(path: str = typer.Argument(..., help="dataset folder made by preprocess"),
@@ -132,26 +145,12 @@ def register(app: typer.Typer) -> None:
             t.add_row(esc(c), esc(s), str(v))
         con.print(t)
         if rep["by_genus"]:
-            g = Table(title="processed-mesh genus (-1 = not closed)")
-            g.add_column("genus", justify="right")
-            g.add_column("shapes", justify="right")
-            for k, v in rep["by_genus"].items():
-                g.add_row(k, str(v))
-            con.print(g)
+            con.print(_count_table("processed-mesh genus (-1 = not closed)", ("genus", "shapes"), rep["by_genus"],
+                                   right=True))
         if rep["by_license"] and set(rep["by_license"]) != {"unknown"}:
-            lt = Table(title="shapes per licence")
-            lt.add_column("licence")
-            lt.add_column("shapes", justify="right")
-            for k, v in rep["by_license"].items():
-                lt.add_row(esc(k), str(v))
-            con.print(lt)
+            con.print(_count_table("shapes per licence", ("licence", "shapes"), rep["by_license"]))
         if rep["failures_by_stage"]:
-            f = Table(title="failures by stage")
-            f.add_column("stage")
-            f.add_column("count", justify="right")
-            for k, v in rep["failures_by_stage"].items():
-                f.add_row(esc(k), str(v))
-            con.print(f)
+            con.print(_count_table("failures by stage", ("stage", "count"), rep["failures_by_stage"]))
             for ex in rep.get("failure_examples", []):
                 con.print(f"  {esc(ex['shape_id'])} {esc('[' + ex['stage'] + ']')}: {esc(ex['message'])}")
         if rep["seconds_by_stage"]:
