@@ -64,6 +64,7 @@ def test_wheel_holds_the_package_and_its_version(wheel_venv, tmp_path):
     assert str(py.parent.parent) in r.stdout and str(REPO) not in r.stdout  # the wheel's copy, not the checkout
 
 
+@pytest.mark.slow  # about 3 min on 2 cores (the whole demo from the wheel): CI runs it (CI=true)
 def test_demo_end_to_end(wheel_venv, tmp_path):
     py, _ = wheel_venv
     out = tmp_path / "demo"

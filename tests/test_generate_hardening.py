@@ -162,6 +162,7 @@ def _wait_for_lock(out: Path, pid: int, proc, timeout=300.0) -> None:
     raise AssertionError("the first run never took the lock")
 
 
+@pytest.mark.slow  # trains the tiny runs (about 45 s) and decodes: CI runs it (CI=true)
 def test_second_reconstruct_into_one_out_is_refused_while_the_first_runs(tiny_runs, model_dataset, tmp_path):
     out = tmp_path / "o"
     first = subprocess.Popen(cli(*recon_args(tiny_runs, model_dataset, out, "--split", "all")),
@@ -186,6 +187,7 @@ def test_second_reconstruct_into_one_out_is_refused_while_the_first_runs(tiny_ru
     assert not (out / ".lock").exists()
 
 
+@pytest.mark.slow  # trains the tiny runs (about 45 s) and decodes: CI runs it (CI=true)
 def test_out_that_is_an_input_a_file_or_another_kind_is_one_line(tiny_runs, model_dataset, tmp_path):
     from gem3d_bench.common.runfolder import RunFolder
 
@@ -218,6 +220,7 @@ def test_out_that_is_an_input_a_file_or_another_kind_is_one_line(tiny_runs, mode
 
 
 # -- 3. machine errors: one line, exit 2, no partial file; a re-run finishes ---------------------------------
+@pytest.mark.slow  # trains the tiny runs (about 45 s) and decodes: CI runs it (CI=true)
 def test_file_size_limit_stops_sample_and_reconstruct_with_one_line(tiny_runs, model_dataset, tmp_path):
     # 2 kB: the lock and the marker fit, a skeleton .npy (256×3 float32) and every mesh do not
     for args in (sample_args(tiny_runs, tmp_path / "gen", "--num", "2"),
@@ -234,6 +237,7 @@ def test_file_size_limit_stops_sample_and_reconstruct_with_one_line(tiny_runs, m
     assert json.loads(r.stdout)["written"] == 2  # resumed on the same folder
 
 
+@pytest.mark.slow  # trains the tiny runs (about 45 s) and decodes: CI runs it (CI=true)
 def test_full_and_read_only_disk_are_one_line(tiny_runs, model_dataset, tmpfs):
     for args in (sample_args(tiny_runs, tmpfs / "gen", "--num", "8"),
                  recon_args(tiny_runs, model_dataset, tmpfs / "recon")):
@@ -251,6 +255,7 @@ def test_full_and_read_only_disk_are_one_line(tiny_runs, model_dataset, tmpfs):
 
 
 # -- 4. resume of reconstruct: only whole meshes count as done ----------------------------------------------
+@pytest.mark.slow  # trains the tiny runs (about 45 s) and decodes: CI runs it (CI=true)
 def test_reconstruct_redoes_empty_and_truncated_meshes(tiny_runs, model_dataset, tmp_path):
     out = tmp_path / "recon"
     r = run(*recon_args(tiny_runs, model_dataset, out, "--json"))
@@ -300,6 +305,7 @@ def test_mesh_file_complete_reads_the_ply_header(tmp_path):
 
 
 # -- 5 and 6. sample: progress, the outputs score reads ------------------------------------------------------
+@pytest.mark.slow  # trains the tiny runs (about 45 s) and decodes: CI runs it (CI=true)
 def test_sample_outputs_progress_and_folder(tiny_runs, tmp_path):
     out = tmp_path / "gen"
     r = run(*sample_args(tiny_runs, out, "--seeds", "3,5", "--per-skeleton", "2", "--json"))

@@ -119,6 +119,7 @@ def test_changed_config_refused_unless_overwrite(demo_meshes, tmp_path):
     assert s.skipped == 13 and s.ok == 0
 
 
+@pytest.mark.slow  # about 30 s on 2 cores (waits out real timeouts): CI runs it (CI=true)
 def test_timeout_memory_and_size_caps(demo_meshes, tmp_path):
     # a million surface samples per shape take well over 20 ms on any machine
     slow = {**CHEAP_STAGES, "surface": {"num_points": 16, "dense_points": 1_000_000}}

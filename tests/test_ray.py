@@ -100,6 +100,7 @@ def _array_columns_bytes_equal(a, b):
         assert fa == fb, name
 
 
+@pytest.mark.slow  # about 30 s on 2 cores (every stage on the cluster): CI runs it (CI=true)
 def test_identical_to_local_all_stages_and_shipped_inputs(cluster, demo_meshes, tmp_path):
     local = run_preprocess(cfg_for(demo_meshes, SMALL, workers=2), tmp_path / "local")
     on_ray = run_preprocess(cfg_for(demo_meshes, SMALL, executor="ray"), tmp_path / "ray")
@@ -122,6 +123,7 @@ def test_identical_to_local_all_stages_and_shipped_inputs(cluster, demo_meshes, 
         {str(p) for p in demo_meshes.rglob("*") if p.is_file()}
 
 
+@pytest.mark.slow  # about 30 s on 2 cores (every stage on the cluster): CI runs it (CI=true)
 def test_faults_become_failure_rows_as_locally(cluster, demo_meshes, tmp_path, monkeypatch):
     base = dict(workers=2, timeout=6.0, max_memory_mb=HOG_MB - 300)
     monkeypatch.setattr(runner_mod, "worker_process", local_faulty)
