@@ -91,7 +91,7 @@ def main() -> None:
 
     from scipy.spatial import cKDTree
 
-    from gem3d_bench.metrics.emd import emd_approx_pair, emd_exact_pair
+    from gem3d_bench.metrics.emd import emd_approx_pair, emd_approx_pair_previous, emd_exact_pair
     from gem3d_bench.metrics.features import get_extractor
     from gem3d_bench.metrics.fid import fid, kid
     from gem3d_bench.metrics.generative import chamfer_matrix, chamfer_self_matrix, emd_set_minima
@@ -149,9 +149,13 @@ def main() -> None:
 
     # --- EMD throughput -------------------------------------------------------------------------------
     emd_approx_pair(S[0], R[0])
+    emd_approx_pair_previous(S[0], R[0])
     k = 12
     _, t = timed(lambda: [emd_approx_pair(S[i % ns], R[i % nr]) for i in range(k)])
     approx_pps = k / t
+    _, t = timed(lambda: [emd_approx_pair_previous(S[i % ns], R[i % nr]) for i in range(k)])
+    log(f"approx EMD per pair call: gathered kernel {approx_pps:.1f} pairs/s, previous kernel "
+        f"(emd.approx_match_cost) {k / t:.1f} pairs/s -> ratio new/previous {approx_pps * t / k:.2f}x (issue #24)")
     pairwise_emd(S[:2], R[:2], method="approx")
     blk, t = timed(pairwise_emd, S[:8], R[:6], method="approx")
     approx_block_pps = blk.size / t

@@ -5,8 +5,8 @@ Prints throughput and ratios for
    pykdtree with trees built once (goal: >= 3,000 pairs/s on a 2-core machine);
 2. 256^3 occupancy of a watertight ShapeNet-sized mesh vs open3d's compute_occupancy on the
    same cell centres (goal: <= 0.15 s);
-3. approximate EMD at 2048 points vs a direct numpy port of Fan et al.'s matcher (goal: >= 20
-   pairs/s, aim 50).
+3. approximate EMD at 2048 points vs a direct numpy port of Fan et al.'s matcher and vs the previous
+   numba kernel (``emd.approx_match_cost``, same run; issue #24 goal: >= 60 pairs/s).
 Uses the ShapeNet fixtures in ../shared/data when present, procedural shapes otherwise.
 Run: .venv/bin/python bench/metrics_recon.py [--quick] [--no-occupancy]
 """
@@ -118,17 +118,36 @@ def bench_chamfer(meshes):
           f"-> ratio {ours_pps * t_scipy / len(pairs):.1f}x")
     print(f"    pykdtree prebuilt  {len(pairs) / t_pykd:,.0f} pairs/s  -> ratio {ours_pps * t_pykd / len(pairs):.1f}x")
     print(f"    goal >= 3,000 pairs/s: {'met' if ours_pps >= 3000 else 'NOT met'}; max |diff| vs scipy {err:.2e}")
-    # the float32 kernel against the float64 one (the reference), alternating, medians of 3 runs each
-    t64s, t32s = [], []
+    # issue #24: the nearest-box-first kernels (chamfer_ordered) against the index-order ones (the previous
+    # kernels, same bits) in float64 and float32, alternating, medians of 3 runs each
+    from gem3d_bench.metrics.pairwise import _cpu_chamfer_matrix
+
+    ln = np.full(k, S.shape[1])
+    variants = {
+        "float64 previous": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float64", previous=True),
+        "float64": lambda: pairwise_chamfer(S, R, convention="3ds2vs"),
+        "float32 previous": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float32", previous=True),
+        "float32": lambda: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32"),
+    }
+    times = {name: [] for name in variants}
+    mats = {}
     for _ in range(3):
-        t64s.append(timed(lambda: pairwise_chamfer(S, R, convention="3ds2vs"), label="float64 matrix")[0])
-        t32, mat32 = timed(lambda: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32"),
-                           label="float32 matrix")
-        t32s.append(t32)
-    t64, t32 = float(np.median(t64s)), float(np.median(t32s))
-    print(f"    precision=float32: {k * k / t32:,.0f} pairs/s vs float64 {k * k / t64:,.0f} pairs/s (medians of 3, "
-          f"alternating) -> ratio {t64 / t32:.2f}x; max rel diff {np.max(np.abs(mat32 - mat) / mat):.1e}; "
-          f"goal >= 12,000 pairs/s: {'met' if k * k / t32 >= 12000 else 'NOT met'}")
+        for name, fn in variants.items():
+            t, mats[name] = timed(fn, label=f"{name} matrix")
+            times[name].append(t)
+    pps = {name: k * k / float(np.median(v)) for name, v in times.items()}
+    for p in ("float64", "float32"):
+        same = np.array_equal(mats[p], mats[f"{p} previous"])
+        rel = float(np.max(np.abs(mats[p] - mats[f"{p} previous"]) / mats[f"{p} previous"]))
+        print(f"    precision={p}: {pps[p]:,.0f} pairs/s vs previous (index-order) kernel {pps[p + ' previous']:,.0f} "
+              f"pairs/s (medians of 3, alternating) -> ratio new/previous {pps[p] / pps[p + ' previous']:.2f}x; "
+              f"bit-identical: {same} (max rel diff {rel:.1e})")
+    print(f"    float32 (new) vs float64 previous (the default before issue #24): ratio "
+          f"{pps['float32'] / pps['float64 previous']:.2f}x")
+    print(f"    float32 vs float64 (new kernels): ratio {pps['float32'] / pps['float64']:.2f}x; max rel diff "
+          f"{np.max(np.abs(mats['float32'] - mats['float64']) / mats['float64']):.1e}; goal >= 12,000 pairs/s: "
+          f"{'met' if max(pps['float32'], pps['float64']) >= 12000 else 'NOT met'} "
+          f"(best {max(pps['float32'], pps['float64']):,.0f})")
     t_b, _ = timed(lambda: chamfer_distance(S, R, convention="3ds2vs"), reps=3)
     print(f"    batched chamfer_distance (paired, builds included) {k / t_b:,.0f} pairs/s")
 
@@ -176,16 +195,36 @@ def bench_occupancy(meshes):
 
 
 def bench_emd(meshes):
+    from gem3d_bench.metrics.emd import _approx
+
     k = 4 if QUICK else 8
     S = clouds(meshes, k)
     R = clouds(meshes[::-1], 4)
     t_np, ref = timed(lambda: [numpy_approxmatch(S[i], R[i]) for i in range(2)], label="numpy approx EMD, 2 pairs")
-    t_ours, mat = timed(lambda: pairwise_emd(S, R, method="approx"), label=f"ours approx EMD, {k * 4} pairs")
+    # the previous kernel (emd.approx_match_cost) on the same k x 4 pairs, threaded the same way (one pair per task)
+    xs = np.repeat(S, 4, axis=0)
+    ys = np.tile(R, (k, 1, 1))
+    lens = np.full(k * 4, S.shape[1])
+
+    def previous():
+        return _approx(xs, ys, lens, lens, previous=True)[0].reshape(k, 4)
+
+    t_new, t_old = [], []
+    for _ in range(3):  # alternating, medians of 3
+        t, mat = timed(lambda: pairwise_emd(S, R, method="approx"),
+                       label=f"ours approx EMD (gathered), {k * 4} pairs")
+        t_new.append(t)
+        t, mat_old = timed(previous, label=f"previous approx EMD kernel, {k * 4} pairs")
+        t_old.append(t)
+    t_ours, t_prev = float(np.median(t_new)), float(np.median(t_old))
     pps = k * 4 / t_ours
     err = max(abs(mat[i, i] - ref[i]) / ref[i] for i in range(2))
-    print(f"[approx EMD, 2048 pts] ours {pps:,.1f} pairs/s ({k}x4 pairs); numpy port {2 / t_np:.2f} pairs/s "
-          f"-> ratio {pps * t_np / 2:.0f}x; max rel diff {err:.1e}")
-    print(f"    goal >= 20 pairs/s (aim 50): {'met' if pps >= 20 else 'NOT met'}")
+    err_prev = float(np.max(np.abs(mat - mat_old) / mat_old))
+    print(f"[approx EMD, 2048 pts] ours {pps:,.1f} pairs/s ({k}x4 pairs, medians of 3 alternating); previous kernel "
+          f"{k * 4 / t_prev:,.1f} pairs/s -> ratio new/previous {t_prev / t_ours:.2f}x; numpy port "
+          f"{2 / t_np:.2f} pairs/s -> ratio {pps * t_np / 2:.0f}x")
+    print(f"    max rel diff vs numpy port {err:.1e}, vs previous kernel {err_prev:.1e}")
+    print(f"    goal >= 60 pairs/s: {'met' if pps >= 60 else 'NOT met'}")
 
 
 def main():

@@ -530,10 +530,12 @@ def chamfer_distance(x, y, *, convention: str, x_lengths=None, y_lengths=None,
         s2xy, s2yx = np.nansum(dxy, axis=1), np.nansum(dyx, axis=1)
         s1xy, s1yx = np.nansum(np.sqrt(dxy), axis=1), np.nansum(np.sqrt(dyx), axis=1)
     else:
+        from .chamfer_ordered import batch_sums_ordered  # faster leaf blocks, the same bits as _batch_sums
+
         xi = build_index(xa, xl)
         yi = build_index(ya, yl)
         sums = np.zeros((xa.shape[0], 4))
-        _batch_sums(xi.pts, xi.start, xi.nleaf, xi.box, xi.boxt, xi.lengths,
-                    yi.pts, yi.start, yi.nleaf, yi.box, yi.boxt, yi.lengths, sums)
+        batch_sums_ordered(xi.pts, xi.start, xi.nleaf, xi.box, xi.boxt, xi.lengths,
+                           yi.pts, yi.start, yi.nleaf, yi.box, yi.boxt, yi.lengths, sums)
         s2xy, s1xy, s2yx, s1yx = sums.T
     return finish(combine(s2xy, s1xy, s2yx, s1yx, xl, yl, convention), batched)

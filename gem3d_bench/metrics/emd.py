@@ -31,6 +31,11 @@ cost); row sums are vectorised (reassociated) float64 sums. Weights with ``lambd
 sharp levels skip far blocks of points; columns whose remaining mass is exactly 0 are dropped
 from later levels (their terms are exactly 0). Against a dense float64 numpy transcription
 the result agrees to ~1e-8 relative, and it runs ~50x faster.
+
+Kernels: every public approximate EMD runs :func:`.emd_gather.approx_match_cost_gathered` (issue #24:
+the live columns of each leaf gathered into contiguous scratch, one pass less per row), within
+``emd_gather.GATHER_RTOL`` of :func:`approx_match_cost` here, the previous kernel, which stays as its
+reference (``emd_approx_pair_previous``; tests/test_metrics_emd_gather.py, bench/metrics_recon.py).
 """
 from __future__ import annotations
 
@@ -327,23 +332,36 @@ def approx_match_cost(xp, xstart, xnl, xbox, n, yp, ystart, ynl, ybox, m):
 
 
 @nb.njit(cache=True, parallel=True)
-def _approx_batch(xp, xs, xnl, xb, xl, yp, ys, ynl, yb, yl, out_cost, out_moved):
+def _approx_batch_previous(xp, xs, xnl, xb, xl, yp, ys, ynl, yb, yl, out_cost, out_moved):
     for b in nb.prange(xp.shape[0]):
         c, mv = approx_match_cost(xp[b], xs[b], xnl[b], xb[b], xl[b], yp[b], ys[b], ynl[b], yb[b], yl[b])
         out_cost[b] = c / max(xl[b], yl[b])
         out_moved[b] = mv / max(xl[b], yl[b])
 
 
-def _approx(xa, ya, xl, yl):
-    from .chamfer import build_index
+def _approx(xa, ya, xl, yl, *, previous: bool = False):
+    """(B, N, 3), (B, M, 3) float64 + lengths → (cost (B,), moved (B,)) float64, mean per point.
 
-    xi = build_index(xa, xl)
-    yi = build_index(ya, yl)
+    previous : run :func:`approx_match_cost` (the previous kernel, the reference of
+    :mod:`.emd_gather`) instead of the gathered kernel that serves every public call.
+    """
+    from .chamfer import LEAF_SIZE, build_index
+    from .emd_gather import GATHER_LEAF_SIZE, approx_batch_gathered
+
+    leaf = LEAF_SIZE if previous else GATHER_LEAF_SIZE
+    xi = build_index(xa, xl, leaf)
+    yi = build_index(ya, yl, leaf)
     cost = np.zeros(len(xa))
     moved = np.zeros(len(xa))
-    _approx_batch(xi.pts, xi.start, xi.nleaf, xi.box, xi.lengths,
-                  yi.pts, yi.start, yi.nleaf, yi.box, yi.lengths, cost, moved)
+    run = _approx_batch_previous if previous else approx_batch_gathered
+    run(xi.pts, xi.start, xi.nleaf, xi.box, xi.lengths, yi.pts, yi.start, yi.nleaf, yi.box, yi.lengths, cost, moved)
     return cost, moved
+
+
+def emd_approx_pair_previous(x: np.ndarray, y: np.ndarray) -> float:
+    """x : (N, 3), y : (M, 3) float64 (validated) → the previous kernel's value (reference of the gathered one)."""
+    cost, _ = _approx(x[None], y[None], np.array([len(x)]), np.array([len(y)]), previous=True)
+    return float(cost[0])
 
 
 def emd_approx_pair(x: np.ndarray, y: np.ndarray) -> float:

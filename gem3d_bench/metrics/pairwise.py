@@ -1,13 +1,14 @@
 """All-pairs Chamfer and EMD matrices between two sets of point clouds (for MMD, COV, 1-NNA).
 
 ``pairwise_chamfer(S, R)`` builds the kd-leaf index of every cloud once (|S| + |R| builds,
-see :mod:`.chamfer`) and then evaluates the |S| x |R| pairs tile by tile, in parallel over the
+see :mod:`.chamfer`; the kernels of :mod:`.chamfer_ordered`, the index-order ones of :mod:`.chamfer` and
+:mod:`.chamfer_f32` staying as references) and then evaluates the |S| x |R| pairs tile by tile, in parallel over the
 CPU cores (numba threads); scratch memory is O(N) per thread, so memory stays at the size of
 the inputs plus the output matrix. With ``device=`` (a torch device such as ``"cuda"``) the
 pairs are evaluated as blocked float64 brute force on that device instead, with at most
 ``max_block_bytes`` of distance matrices alive at once.
 
-``pairwise_emd(S, R, method="approx")`` runs Fan et al.'s matcher (:mod:`.emd`) on every pair,
+``pairwise_emd(S, R, method="approx")`` runs Fan et al.'s matcher (:mod:`.emd_gather`'s kernel) on every pair,
 in parallel over cores; ``method="exact"`` solves one assignment problem per pair (slow:
 about a second per pair at 2048 points) in a thread pool.
 """
@@ -22,7 +23,9 @@ import numpy as np
 from ._validate import as_batched_points, check_choice, describe
 from .chamfer import CONVENTIONS, LEAF_SIZE, build_index, combine, pair_sums
 from .chamfer_f32 import F32_LEAF_SIZE, pair_sums32
-from .emd import METHODS, approx_match_cost, emd_exact_pair
+from .chamfer_ordered import ORDERED_LEAF_SIZE, pair_sums32_ordered, pair_sums_ordered
+from .emd import METHODS, emd_exact_pair
+from .emd_gather import GATHER_LEAF_SIZE, approx_match_cost_gathered
 
 PRECISIONS = ("float64", "float32")
 TILE = 64  # clouds per tile side: a tile's indices stay in the L2/L3 caches
@@ -30,7 +33,31 @@ TILE = 64  # clouds per tile side: a tile's indices stay in the L2/L3 caches
 
 @nb.njit(cache=True, parallel=True)
 def _tile_sums(si, sp, ss, snl, sb, sbt, sl, ri, rp, rs, rnl, rb, rbt, rl, out):
-    """out[a, b, :] = per-direction sums for S cloud si[a] vs R cloud ri[b]."""
+    """out[a, b, :] = per-direction sums for S cloud si[a] vs R cloud ri[b] (:mod:`.chamfer_ordered` kernel)."""
+    na = si.shape[0]
+    nb_ = ri.shape[0]
+    nmax = max(sp.shape[2], rp.shape[2])
+    lmax = max(sb.shape[1], rb.shape[1])
+    for t in nb.prange(na * nb_):
+        a = t // nb_
+        b = t % nb_
+        i = si[a]
+        j = ri[b]
+        d2buf = np.empty(nmax)
+        lb = np.empty(lmax)
+        cd = np.empty(lmax)
+        order = np.empty(lmax, np.int64)
+        r = pair_sums_ordered(sp[i], ss[i], snl[i], sb[i], sbt[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rbt[j], rl[j],
+                              d2buf, lb, cd, order)
+        out[a, b, 0] = r[0]
+        out[a, b, 1] = r[1]
+        out[a, b, 2] = r[2]
+        out[a, b, 3] = r[3]
+
+
+@nb.njit(cache=True, parallel=True)
+def _tile_sums_previous(si, sp, ss, snl, sb, sbt, sl, ri, rp, rs, rnl, rb, rbt, rl, out):
+    """As :func:`_tile_sums` with the index-order kernel (:func:`.chamfer.pair_sums`, the reference)."""
     na = si.shape[0]
     nb_ = ri.shape[0]
     nmax = max(sp.shape[2], rp.shape[2])
@@ -66,6 +93,30 @@ def _tile_sums32(si, sp, ss, snl, sb, sbt, sbt32, sl, ri, rp, rs, rnl, rb, rbt, 
         d2buf = np.empty(nmax, np.float32)
         lb = np.empty(lmax)
         cd = np.empty(lmax)
+        order = np.empty(lmax, np.int64)
+        r = pair_sums32_ordered(sp[i], ss[i], snl[i], sb[i], sbt[i], sbt32[i], sl[i], rp[j], rs[j], rnl[j], rb[j],
+                                rbt[j], rbt32[j], rl[j], d2buf, lb, cd, order)
+        out[a, b, 0] = r[0]
+        out[a, b, 1] = r[1]
+        out[a, b, 2] = r[2]
+        out[a, b, 3] = r[3]
+
+
+@nb.njit(cache=True, parallel=True)
+def _tile_sums32_previous(si, sp, ss, snl, sb, sbt, sbt32, sl, ri, rp, rs, rnl, rb, rbt, rbt32, rl, out):
+    """As :func:`_tile_sums32` with the index-order kernel (:func:`.chamfer_f32.pair_sums32`, the reference)."""
+    na = si.shape[0]
+    nb_ = ri.shape[0]
+    nmax = max(sp.shape[2], rp.shape[2])
+    lmax = max(sb.shape[1], rb.shape[1])
+    for t in nb.prange(na * nb_):
+        a = t // nb_
+        b = t % nb_
+        i = si[a]
+        j = ri[b]
+        d2buf = np.empty(nmax, np.float32)
+        lb = np.empty(lmax)
+        cd = np.empty(lmax)
         r = pair_sums32(sp[i], ss[i], snl[i], sb[i], sbt[i], sbt32[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rbt[j],
                         rbt32[j], rl[j], d2buf, lb, cd)
         out[a, b, 0] = r[0]
@@ -83,7 +134,7 @@ def _tile_emd(si, sp, ss, snl, sb, sl, ri, rp, rs, rnl, rb, rl, out):
         b = t % nb_
         i = si[a]
         j = ri[b]
-        c, _ = approx_match_cost(sp[i], ss[i], snl[i], sb[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rl[j])
+        c, _ = approx_match_cost_gathered(sp[i], ss[i], snl[i], sb[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rl[j])
         out[a, b] = c / max(sl[i], rl[j])
 
 
@@ -180,9 +231,9 @@ def pairwise_chamfer(S, R, *, convention: str, S_lengths=None, R_lengths=None, d
     device : None → kd-leaf search on CPU cores (numba); a torch device → float64 brute force there
     n_threads : numba threads for this call (default: numba's setting)
     max_block_bytes : memory cap of one block of distance matrices on a torch device
-    precision : CPU kernel: "float64" (exact, the reference kernel) or "float32" (float32 distances, float64
-        sums, 32-point leaves: within ``chamfer_f32.F32_RTOL`` relative of "float64"; 1.37x its pairs per
-        CPU-second at 2048 points, bench/metrics_recon.py)
+    precision : CPU kernel: "float64" (exact distances) or "float32" (float32 distances, float64 sums: within
+        ``chamfer_f32.F32_RTOL`` relative of "float64"; faster, bench/metrics_recon.py). Both run the
+        two-point leaf blocks of :mod:`.chamfer_ordered` (issue #24)
 
     Returns D (|S|, |R|) float64, D[i, j] = CD(S[i], R[j]).
     """
@@ -192,24 +243,37 @@ def pairwise_chamfer(S, R, *, convention: str, S_lengths=None, R_lengths=None, d
     if device is not None:
         return _torch_pairwise_chamfer(sa, sl, ra, rl, convention, device, max_block_bytes)
     with _Threads(n_threads):
-        leaf = F32_LEAF_SIZE if precision == "float32" else LEAF_SIZE
-        si = build_index(sa, sl, leaf)
-        ri = build_index(ra, rl, leaf)
+        return _cpu_chamfer_matrix(sa, sl, ra, rl, convention, precision)
+
+
+def _cpu_chamfer_matrix(sa, sl, ra, rl, convention: str, precision: str, previous: bool = False) -> np.ndarray:
+    """Validated (|S|, N, 3), (|R|, M, 3) float64 + lengths → (|S|, |R|) float64 on the numba kernels.
+
+    previous : the index-order kernels :func:`.chamfer.pair_sums` (16-point leaves) / :func:`.chamfer_f32.pair_sums32`
+    (the references, bench/metrics_recon.py) instead of :mod:`.chamfer_ordered`'s. float32: the same bits;
+    float64: the same distance for every point, summed in the order of ``ORDERED_LEAF_SIZE``-point leaves, so
+    within ``chamfer_ordered.ORDERED_RTOL`` (tests/test_metrics_chamfer_ordered.py).
+    """
+    leaf = F32_LEAF_SIZE if precision == "float32" else LEAF_SIZE if previous else ORDERED_LEAF_SIZE
+    si = build_index(sa, sl, leaf)
+    ri = build_index(ra, rl, leaf)
+    if precision == "float32":
+        sp32, rp32 = si.pts.astype(np.float32), ri.pts.astype(np.float32)
+        sbt32, rbt32 = si.boxt.astype(np.float32), ri.boxt.astype(np.float32)
+    out = np.empty((len(sa), len(ra)))
+    for ia, ib in _tiles(len(sa), len(ra)):
+        sums = np.empty((len(ia), len(ib), 4))
         if precision == "float32":
-            sp32, rp32 = si.pts.astype(np.float32), ri.pts.astype(np.float32)
-            sbt32, rbt32 = si.boxt.astype(np.float32), ri.boxt.astype(np.float32)
-        out = np.empty((len(sa), len(ra)))
-        for ia, ib in _tiles(len(sa), len(ra)):
-            sums = np.empty((len(ia), len(ib), 4))
-            if precision == "float32":
-                _tile_sums32(ia, sp32, si.start, si.nleaf, si.box, si.boxt, sbt32, si.lengths,
-                             ib, rp32, ri.start, ri.nleaf, ri.box, ri.boxt, rbt32, ri.lengths, sums)
-            else:
-                _tile_sums(ia, si.pts, si.start, si.nleaf, si.box, si.boxt, si.lengths,
-                           ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.boxt, ri.lengths, sums)
-            out[np.ix_(ia, ib)] = combine(
-                sums[..., 0], sums[..., 1], sums[..., 2], sums[..., 3],
-                sl[ia][:, None], rl[ib][None, :], convention)
+            (_tile_sums32_previous if previous else _tile_sums32)(
+                ia, sp32, si.start, si.nleaf, si.box, si.boxt, sbt32, si.lengths,
+                ib, rp32, ri.start, ri.nleaf, ri.box, ri.boxt, rbt32, ri.lengths, sums)
+        else:
+            (_tile_sums_previous if previous else _tile_sums)(
+                ia, si.pts, si.start, si.nleaf, si.box, si.boxt, si.lengths,
+                ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.boxt, ri.lengths, sums)
+        out[np.ix_(ia, ib)] = combine(
+            sums[..., 0], sums[..., 1], sums[..., 2], sums[..., 3],
+            sl[ia][:, None], rl[ib][None, :], convention)
     return out
 
 
@@ -241,8 +305,8 @@ def pairwise_emd(S, R, *, method: str, S_lengths=None, R_lengths=None, n_threads
                 out[i, j] = v
         return out
     with _Threads(n_threads):
-        si = build_index(sa, sl)
-        ri = build_index(ra, rl)
+        si = build_index(sa, sl, GATHER_LEAF_SIZE)
+        ri = build_index(ra, rl, GATHER_LEAF_SIZE)
         out = np.empty((len(sa), len(ra)))
         for ia, ib in _tiles(len(sa), len(ra)):
             block = np.empty((len(ia), len(ib)))

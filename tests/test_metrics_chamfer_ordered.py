@@ -1,0 +1,94 @@
+"""The chamfer_ordered kernels (issue #24) give the index-order kernels' distances bit for bit.
+
+The index-order kernels (``chamfer.nn_pair``, ``chamfer_f32.nn_pair32``) stay as the references;
+``pairwise._cpu_chamfer_matrix(previous=True)`` runs them.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gem3d_bench.metrics import chamfer_distance, pairwise_chamfer
+from gem3d_bench.metrics.chamfer import CONVENTIONS, _batch_sums, build_index
+from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE
+from gem3d_bench.metrics.chamfer_ordered import ORDERED_RTOL, nn_pair32_ordered, nn_pair_ordered
+from gem3d_bench.metrics.pairwise import _cpu_chamfer_matrix
+
+
+def _surface(rng, kind, n):
+    u, v = rng.random(n) * 2 * np.pi, rng.random(n) * 2 * np.pi
+    if kind == "torus":
+        return np.stack([(0.3 + 0.1 * np.cos(v)) * np.cos(u), (0.3 + 0.1 * np.cos(v)) * np.sin(u),
+                         0.1 * np.sin(v)], 1)
+    p = rng.standard_normal((n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    if kind == "ellipsoid":
+        return p * np.array([0.45, 0.2, 0.1])
+    return np.round(p * 0.4, 2)  # duplicate points and exact ties
+
+
+def _sets():
+    rng = np.random.default_rng(24)
+    S = np.stack([_surface(rng, k, 800) for k in ("torus", "ellipsoid", "sphere")])
+    R = np.stack([_surface(rng, k, 800) for k in ("sphere", "torus")] + [_surface(rng, "ellipsoid", 800) + 3.0])
+    return S, R, np.array([800, 600, 800]), np.array([800, 800, 500])
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_ordered_matrix_is_bit_identical_to_index_order(precision):
+    S, R, sl, rl = _sets()
+    for conv in CONVENTIONS:
+        new = pairwise_chamfer(S, R, convention=conv, S_lengths=sl, R_lengths=rl, precision=precision)
+        old = _cpu_chamfer_matrix(S, sl, R, rl, conv, precision, previous=True)
+        if precision == "float32":
+            assert np.array_equal(new, old), conv  # same leaves: the same bits
+        else:  # 32- instead of 16-point leaves: the same distances, summed in another order
+            np.testing.assert_allclose(new, old, rtol=ORDERED_RTOL, atol=0)
+
+
+def _brute(x, y):
+    return np.concatenate([((x[s:s + 512, None] - y[None]) ** 2).sum(-1).min(1) for s in range(0, len(x), 512)])
+
+
+def test_ordered_kernels_against_brute_force():
+    rng = np.random.default_rng(3)
+    x, y = _surface(rng, "torus", 900), _surface(rng, "sphere", 700)  # the sphere has exact ties
+    a = _brute(x, y)
+    for leaf, f32 in ((16, False), (F32_LEAF_SIZE, True)):
+        xi, yi = build_index(x[None], np.array([900]), leaf), build_index(y[None], np.array([700]), leaf)
+        lmax = max(xi.box.shape[1], yi.box.shape[1])
+        lb, cd, order = np.empty(lmax), np.empty(lmax), np.empty(lmax, np.int64)
+        if f32:
+            d2 = np.empty(900, np.float32)
+            nn_pair32_ordered(xi.pts[0].astype(np.float32), xi.start[0], xi.nleaf[0], xi.box[0], yi.pts[0].astype(
+                np.float32), yi.start[0], yi.nleaf[0], yi.boxt[0], yi.boxt[0].astype(np.float32), d2, lb, cd, order)
+            np.testing.assert_allclose(d2[np.argsort(xi.perm[0])], a, rtol=1e-6, atol=2e-8)  # float32 coordinates
+        else:
+            d2 = np.empty(900)
+            nn_pair_ordered(xi.pts[0], xi.start[0], xi.nleaf[0], xi.box[0], yi.pts[0], yi.start[0], yi.nleaf[0],
+                            yi.boxt[0], d2, lb, cd, order)
+            assert np.array_equal(d2[np.argsort(xi.perm[0])], a)  # exact: the brute force's formula
+
+
+def test_chamfer_distance_uses_ordered_kernel_same_bits():
+    S, R, sl, rl = _sets()
+    xi, yi = build_index(S, sl), build_index(R, rl)
+    old = np.zeros((3, 4))
+    _batch_sums(xi.pts, xi.start, xi.nleaf, xi.box, xi.boxt, xi.lengths,
+                yi.pts, yi.start, yi.nleaf, yi.box, yi.boxt, yi.lengths, old)
+    got = chamfer_distance(S, R, convention="pointflow", x_lengths=sl, y_lengths=rl)
+    assert np.array_equal(got, old[:, 0] / sl + old[:, 2] / rl)
+
+
+def test_ordered_independent_of_layout_and_threads():
+    S, R, sl, rl = _sets()
+    ref = pairwise_chamfer(S, R, convention="3ds2vs", S_lengths=sl, R_lengths=rl, precision="float32")
+    Sf = np.asfortranarray(S)
+    big = np.zeros((3, 1600, 6))
+    big[:, ::2, ::2] = R
+    got = pairwise_chamfer(Sf, big[:, ::2, ::2], convention="3ds2vs", S_lengths=sl, R_lengths=rl, precision="float32",
+                           n_threads=1)
+    assert np.array_equal(got, ref)
+    # a pair's value does not depend on its position in the matrix
+    one = pairwise_chamfer(S[2:3], R[1:2], convention="3ds2vs", precision="float32")
+    assert one[0, 0] == ref[2, 1]
