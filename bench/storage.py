@@ -1,8 +1,21 @@
-"""Bytes per shape of the shapes table with every column PLAIN (the writer before issue #24) and with the
-writer's encodings now (``store.writer.column_encodings``), both zstd, on one preprocessed dataset, in the
-same run; and a check that the values read back are the same, bit for bit (so the model's targets are too).
+"""Bytes per shape of the shapes table in three stored formats, on one preprocessed dataset, in the same run,
+and checks that every format gives the readers the same values, bit for bit, and the model the same items.
 
-Run: .venv/bin/python bench/storage.py --data DATASET [--json]
+Formats (each column written alone, zstd, the writer's row groups):
+
+* ``plain``  — every column PLAIN (the writer before issue #24);
+* ``v2``     — the Parquet encodings of schema version 2 (``store.writer.column_encodings``: delta-packed int32
+  arrays, ``ray_distances`` float16 with the byte-stream split);
+* ``v3``     — schema version 3, what the writer does now: as ``v2``, ``ray_distances`` in the ``tour_delta``
+  layout (``store/tour_delta.py``: columns along a tour, bit patterns delta-coded, then the byte split).
+
+Checks: each column read back and decoded (``store.schema.decode_array_column``) equals the dataset's values in
+every format (bit patterns, NaN included); with ``--model-check`` (default) the dataset is written twice, once
+``v2`` and once ``v3``, and ``model.data.ShapeDataset`` (autoencoder, its default options) gives identical items
+(every tensor, bit for bit) for every shape in two epochs. Also times encoding (``Column.encode``) and decoding
+of ``ray_distances`` per shape in process CPU seconds.
+
+Run: .venv/bin/python bench/storage.py --data DATASET [--json] [--no-model-check]
 (without --data: preprocesses the 7 ShapeNet mug fixtures into a temporary folder first, about a minute).
 """
 from __future__ import annotations
@@ -10,9 +23,11 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -22,58 +37,145 @@ import pyarrow.parquet as pq
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gem3d_bench.pipelines.stages.raycast import RaycastConfig, columns as raycast_columns  # noqa: E402
 from gem3d_bench.store.reader import open_dataset  # noqa: E402
+from gem3d_bench.store.schema import Column, decode_array_column  # noqa: E402
+from gem3d_bench.store.tour_delta import LAYOUT, encode_table  # noqa: E402
 from gem3d_bench.store.writer import ROW_GROUP_SIZE, column_encodings  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data" / "shapenet"
+FORMATS = ("plain", "v2", "v3")
+CORPUS = 61_000  # ShapeNetCore in the 3DILG lists (~51k) + Thingi10K (10k): docs/SCALING.md
 
 
-def with_current_fields(table: pa.Table) -> pa.Table:
-    """``table`` with the raycast columns' fields as the stage declares them now (their encoding metadata)."""
-    if "ray_distances" not in table.column_names:
-        return table
-    shape = json.loads(table.schema.field("ray_distances").metadata[b"gem3d.shape"])
-    cfg = RaycastConfig(num_points=shape[0], num_directions=shape[1])
-    for col in raycast_columns(cfg):
-        i = table.schema.get_field_index(col.name)
-        table = table.set_column(i, col.arrow_field(), table.column(i))
-    return table
+def column_for(field: pa.Field, fmt: str) -> Column | None:
+    """The Column that writes ``field``'s values in format ``fmt`` (None: a scalar column, stored as it is)."""
+    meta = field.metadata or {}
+    if b"gem3d.shape" not in meta:
+        return None
+    shape = tuple(json.loads(meta[b"gem3d.shape"]))
+    dtype = meta[b"gem3d.dtype"].decode()
+    enc = meta.get(b"gem3d.encoding", b"").decode()
+    if field.name == "ray_distances":
+        enc = "BYTE_STREAM_SPLIT"
+    layout = LAYOUT if fmt == "v3" and field.name == "ray_distances" else ""
+    return Column(field.name, dtype, shape, encoding="" if fmt == "plain" else enc, layout=layout)
 
 
-def column_bytes(table: pa.Table, encodings: bool) -> tuple[dict[str, int], pa.Table]:
-    """Compressed bytes of each column written alone (zstd, the writer's row groups), and the table read back."""
-    out, back = {}, []
-    for name in table.column_names:
-        one = table.select([name])
-        buf = io.BytesIO()
-        enc = column_encodings(one.schema) if encodings else {}
-        pq.write_table(one, buf, compression="zstd", row_group_size=ROW_GROUP_SIZE, use_dictionary=False,
-                       column_encoding=enc or None)
-        out[name] = len(buf.getvalue())
-        back.append(pq.read_table(io.BytesIO(buf.getvalue())).column(0))
-    return out, pa.table(back, names=table.column_names)
+def logical(table: pa.Table) -> dict[str, object]:
+    """name → decoded values (arrays: an (n, ...) block or a list of rows) or the Arrow column (scalars)."""
+    out = {}
+    for f in table.schema:
+        col = table.column(f.name)
+        out[f.name] = decode_array_column(col, f) if b"gem3d.shape" in (f.metadata or {}) else col
+    return out
 
 
-def bit_equal(x: pa.ChunkedArray, y: pa.ChunkedArray) -> bool:
-    """The same values bit for bit (NaN included, which ``equals`` counts as different), nulls and offsets."""
-    if x.equals(y):
-        return True
-    x, y = x.combine_chunks(), y.combine_chunks()
-    if x.type != y.type or x.null_count != y.null_count or not x.is_null().equals(y.is_null()):
+def encoded(table: pa.Table, values: dict, fmt: str) -> tuple[pa.Table, float]:
+    """The table in format ``fmt`` and the CPU seconds of encoding ``ray_distances``."""
+    arrays, fields, t_rd = [], [], 0.0
+    for f in table.schema:
+        c = column_for(f, fmt)
+        if c is None:
+            arrays.append(table.column(f.name))
+            fields.append(f)
+            continue
+        rows = list(values[f.name])
+        t = time.process_time()
+        arrays.append(c.encode(rows))
+        if f.name == "ray_distances":
+            t_rd += time.process_time() - t
+        fields.append(c.arrow_field())
+    return pa.Table.from_arrays(arrays, schema=pa.schema(fields)), t_rd
+
+
+def write(t: pa.Table, fmt: str) -> bytes:
+    buf = io.BytesIO()
+    enc = column_encodings(t.schema) if fmt != "plain" else {}
+    pq.write_table(t, buf, compression="zstd", row_group_size=ROW_GROUP_SIZE, use_dictionary=False,
+                   column_encoding=enc or None)
+    return buf.getvalue()
+
+
+def same_values(a, b) -> bool:
+    """Decoded values equal bit for bit (arrays by their bytes, so NaN and -0 count; scalars by Arrow)."""
+    if isinstance(a, (pa.ChunkedArray, pa.Array)):
+        return a.equals(b)
+    ra = list(a) if not isinstance(a, np.ndarray) else list(a)
+    rb = list(b) if not isinstance(b, np.ndarray) else list(b)
+    if len(ra) != len(rb):
         return False
-    if pa.types.is_list(x.type) or pa.types.is_fixed_size_list(x.type):
-        if pa.types.is_list(x.type) and not x.offsets.equals(y.offsets):
+    for x, y in zip(ra, rb):
+        if (x is None) != (y is None):
             return False
-        x, y = x.flatten(), y.flatten()
-    xv, yv = x.to_numpy(zero_copy_only=False), y.to_numpy(zero_copy_only=False)
-    return xv.dtype == yv.dtype and xv.dtype.kind in "fiub" and np.array_equal(xv.view(np.uint8), yv.view(np.uint8))
+        if x is not None and not (x.dtype == y.dtype and x.shape == y.shape
+                                  and np.array_equal(np.ascontiguousarray(x).view(np.uint8),
+                                                     np.ascontiguousarray(y).view(np.uint8))):
+            return False
+    return True
+
+
+def column_sizes(table: pa.Table, values: dict, fmt: str) -> dict:
+    t, t_enc = encoded(table, values, fmt)
+    sizes, same = {}, True
+    t_dec = 0.0
+    for name in t.column_names:
+        raw = write(t.select([name]), fmt)
+        sizes[name] = len(raw)
+        back = pq.read_table(io.BytesIO(raw))
+        f = back.schema.field(name)
+        tt = time.process_time()
+        dec = decode_array_column(back.column(name), f) if b"gem3d.shape" in (f.metadata or {}) else back.column(name)
+        if name == "ray_distances":
+            t_dec += time.process_time() - tt
+        same &= same_values(dec, values[name])
+    return {"bytes": sizes, "identical": bool(same), "table": t, "encode_s": t_enc, "decode_s": t_dec}
+
+
+def model_items_identical(data: Path, tables: dict[str, pa.Table], tmp: Path) -> dict:
+    """Write the dataset in formats v2 and v3 and compare ShapeDataset items, every shape, epochs 0 and 1."""
+    import torch
+
+    from gem3d_bench.model.data import ShapeDataset
+
+    paths = {}
+    for fmt in ("v2", "v3"):
+        p = tmp / f"ds_{fmt}"
+        (p / "shapes").mkdir(parents=True)
+        shutil.copy(data / "manifest.json", p / "manifest.json")
+        t = tables[fmt]
+        n_shards = -(-t.num_rows // 8)
+        for s in range(n_shards):
+            pq.write_table(t.slice(s * 8, 8), p / "shapes" / f"part-{s:05d}-of-{n_shards:05d}.parquet",
+                           compression="zstd", row_group_size=ROW_GROUP_SIZE, use_dictionary=False,
+                           column_encoding=column_encodings(t.schema) or None)
+        m = json.loads((p / "manifest.json").read_text())
+        m["num_shards"] = n_shards
+        (p / "manifest.json").write_text(json.dumps(m))
+        paths[fmt] = p
+    a, b = ShapeDataset(paths["v2"], "autoencoder", seed=0), ShapeDataset(paths["v3"], "autoencoder", seed=0)
+    items = rays = 0
+    for epoch in (0, 1):
+        a.set_epoch(epoch)
+        b.set_epoch(epoch)
+        for i in range(len(a)):
+            ia, ib = a[i], b[i]
+            if sorted(ia) != sorted(ib):
+                return {"identical": False, "items": items, "first_difference": [i, "keys"]}
+            for k in ia:
+                va, vb = ia[k], ib[k]
+                ok = (va.dtype == vb.dtype and torch.equal(va, vb)) if isinstance(va, torch.Tensor) else va == vb
+                if not ok:
+                    return {"identical": False, "items": items, "first_difference": [i, k]}
+            items += 1
+            rays += int(ia["ray_target"].numel())
+    return {"identical": True, "items": items, "ray_targets": rays}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="a preprocessed dataset (all stages)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--no-model-check", action="store_true", help="skip the ShapeDataset comparison")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data
@@ -83,25 +185,42 @@ def main() -> None:
                             "--root", str(SHARED / "ShapeNetCore.v2"), "--splits", str(SHARED / "splits"),
                             "--categories", "mug", "--out", data, "--workers", "1"], check=True, cwd=ROOT,
                            stdout=subprocess.DEVNULL)
-        table = with_current_fields(open_dataset(data).table())
-    n = table.num_rows
-    before, back_b = column_bytes(table, encodings=False)
-    after, back_a = column_bytes(table, encodings=True)
-    same = all(bit_equal(back_a.column(c), back_b.column(c)) for c in table.column_names)
-    tb, ta = sum(before.values()) / n / 1024, sum(after.values()) / n / 1024
+        ds = open_dataset(data)
+        table = ds.table()
+        shards = sum(f.stat().st_size for f in (Path(data) / "shapes").glob("part-*.parquet"))
+        values = logical(table)
+        n = table.num_rows
+        encode_table(np.zeros((2, 3), np.float16))  # numba loads (or compiles) the tour kernel outside the timing
+        res = {fmt: column_sizes(table, values, fmt) for fmt in FORMATS}
+        model = (model_items_identical(Path(data), {f: res[f]["table"] for f in ("v2", "v3")}, Path(tmp))
+                 if not args.no_model_check else None)
+    kib = {fmt: sum(r["bytes"].values()) / n / 1024 for fmt, r in res.items()}
+    out = {"bench": "storage", "data": str(data), "shapes": n, "schema_version_of_data": ds.schema_version,
+           "shards_as_written_kib_per_shape": shards / n / 1024,
+           "kib_per_shape": kib, "mb_per_shape": {f: k * 1024 / 1e6 for f, k in kib.items()},
+           "corpus_gb": {f: k * 1024 * CORPUS / 1e9 for f, k in kib.items()},
+           "columns_kib_per_shape": {f: {c: b / n / 1024 for c, b in r["bytes"].items()} for f, r in res.items()},
+           "values_identical": {f: r["identical"] for f, r in res.items()},
+           "ray_distances_encode_ms_per_shape": {f: r["encode_s"] / n * 1e3 for f, r in res.items()},
+           "ray_distances_decode_ms_per_shape": {f: r["decode_s"] / n * 1e3 for f, r in res.items()},
+           "model_items": model}
     if args.json:
-        print(json.dumps({"bench": "storage", "shapes": n, "kib_per_shape_before": tb, "kib_per_shape_after": ta,
-                          "columns_before": before, "columns_after": after, "values_identical": same,
-                          "encodings": column_encodings(table.schema)}))
+        print(json.dumps(out, indent=1))
         return
-    print(f"{n} shapes of {data}; KiB a shape (zstd), before = every column PLAIN, after = the writer's encodings")
-    print(f"{'column':28s} {'before':>9s} {'after':>9s} {'ratio':>6s}")
-    for c in sorted(before, key=lambda c: -before[c]):
-        if before[c] / n >= 1024:
-            print(f"{c:28s} {before[c] / n / 1024:9.1f} {after[c] / n / 1024:9.1f} {after[c] / before[c]:6.2f}")
-    print(f"{'total (all columns)':28s} {tb:9.1f} {ta:9.1f} {ta / tb:6.2f}   ({tb * 1024 / 1e6:.2f} MB -> "
-          f"{ta * 1024 / 1e6:.2f} MB a shape)")
-    print(f"encodings: {column_encodings(table.schema)}; values read back identical: {same}")
+    print(f"{n} shapes of {data} (schema version {ds.schema_version}); KiB a shape, each column alone, zstd")
+    print(f"{'column':24s}" + "".join(f"{f:>9s}" for f in FORMATS) + "  v3/v2")
+    cols = out["columns_kib_per_shape"]
+    for c in sorted(cols["plain"], key=lambda c: -cols["plain"][c]):
+        if cols["plain"][c] >= 1:
+            print(f"{c:24s}" + "".join(f"{cols[f][c]:9.1f}" for f in FORMATS) + f"  {cols['v3'][c] / cols['v2'][c]:5.2f}")
+    print(f"{'total':24s}" + "".join(f"{kib[f]:9.1f}" for f in FORMATS) + f"  {kib['v3'] / kib['v2']:5.2f}")
+    print("MB a shape: " + ", ".join(f"{f} {out['mb_per_shape'][f]:.2f}" for f in FORMATS)
+          + f"; shards as written: {shards / n / 1e6:.2f} MB; corpus ({CORPUS:,} shapes): "
+          + ", ".join(f"{f} {out['corpus_gb'][f]:.0f} GB" for f in FORMATS))
+    print("ray_distances CPU ms a shape, encode / decode: " + ", ".join(
+        f"{f} {out['ray_distances_encode_ms_per_shape'][f]:.1f} / {out['ray_distances_decode_ms_per_shape'][f]:.1f}"
+        for f in FORMATS))
+    print(f"values read back identical: {out['values_identical']}; model items (v2 vs v3): {model}")
 
 
 if __name__ == "__main__":

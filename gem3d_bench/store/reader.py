@@ -130,6 +130,7 @@ class Dataset:
             columns = self.columns  # (for old datasets: without the retired columns)
         tables = [self._read(f, columns=columns, filters=self._filters(categories, splits))
                   for f in self._shape_files]
+        _check_same_layouts(self.path, tables)
         return pa.concat_tables(tables)
 
     def shapes(self, columns=None, categories=None, splits=None) -> pd.DataFrame:
@@ -191,6 +192,29 @@ class Dataset:
     def provenance(self) -> dict:
         md = self._parquet(self._shape_files[0]).schema_arrow.metadata or {}
         return json.loads(md.get(b"gem3d_bench.provenance", b"{}"))
+
+
+def _check_same_layouts(path: Path, tables: list[pa.Table]) -> None:
+    """One line naming the column and the stage to recompute when shards store an array column in two layouts
+    (a run resumed by a gem3d-bench of another schema version: ``ray_distances`` before and after version 3)."""
+    if len(tables) < 2:
+        return
+    first = tables[0].schema
+    for t in tables[1:]:
+        for f in t.schema:
+            g = first.field(f.name) if f.name in first.names else None
+            if g is None or g.type == f.type:
+                continue
+            lay = [(x.metadata or {}).get(b"gem3d.layout", b"").decode() or "plain" for x in (g, f)]
+            if lay == ["plain", "plain"]:  # not a layout change: concat_tables says what differs
+                continue
+            stage = STAGE_OF_COLUMN.get(f.name, "that writes it")
+            raise UserError(f"{path}: the shards store column {f.name} in two layouts ({lay[0]} {g.type} and "
+                            f"{lay[1]} {f.type}); recompute stage {stage}: re-run preprocess with --overwrite")
+
+
+# the stage to recompute when a column's stored layout is mixed (named in _check_same_layouts' message)
+STAGE_OF_COLUMN = {"ray_distances": "raycast"}
 
 
 def table_to_frame(t: pa.Table) -> pd.DataFrame:

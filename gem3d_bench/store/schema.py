@@ -12,6 +12,11 @@ The logical shape and dtype of each array column live in the Arrow field
 metadata (``gem3d.shape``, ``gem3d.dtype``), so any reader can restore them.
 Packed-bit columns (``dtype="bits"``) are stored as uint8 from ``np.packbits``
 along the last axis; ``shape`` is the unpacked shape.
+A column with a ``layout`` (field metadata ``gem3d.layout``) stores its rows transformed, losslessly:
+``tour_delta`` (:mod:`.tour_delta`, ``ray_distances`` since schema version 3) stores an (M, D) float16 table
+as ``fixed_size_list<uint16>[D + M + M·D]`` (column and row orders, then the coded bit patterns);
+:func:`decode_array_column` gives the float16 table back, bit for bit. Plain Parquet readers see the uint16
+codes.
 """
 from __future__ import annotations
 
@@ -21,9 +26,13 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
+from .tour_delta import LAYOUT, MAX_SIDE, decode_tables, encode_table, stored_size
+
 # 2: durations named seconds_<what> (failures.seconds → seconds_total); watertight_genus and
 #    watertight_seconds dropped (duplicates of genus and seconds_watertight). Readers of version 1: reader.py.
-SCHEMA_VERSION = 2
+# 3: ray_distances stored in the tour_delta layout (issue #24; the same float16 values). The layout is named in
+#    each shard's field metadata, so version 2 shards (plain float16) read as before.
+SCHEMA_VERSION = 3
 
 _SCALARS = {
     "string": pa.string(),
@@ -55,6 +64,8 @@ class Column:
     doc : one line for ``inspect`` and the docs
     encoding : Parquet encoding of an array column's values ("" = the writer's rule for its dtype,
         ``store.writer.ARRAY_ENCODINGS``); kept in the field metadata (``gem3d.encoding``) for the writer
+    layout : "" (values as they are) or ``tour_delta`` (float16 (M, D) tables, :mod:`.tour_delta`); readers
+        decode it from the field metadata (``gem3d.layout``)
     """
 
     name: str
@@ -62,6 +73,7 @@ class Column:
     shape: tuple[int, ...] | None = None
     doc: str = ""
     encoding: str = ""
+    layout: str = ""
 
     def __post_init__(self):
         if self.shape is None:
@@ -71,6 +83,10 @@ class Column:
             assert self.encoding in ("", "PLAIN", "BYTE_STREAM_SPLIT", "DELTA_BINARY_PACKED"), self.encoding
             assert all(s > 0 for s in self.shape[1:]), self.shape
             assert self.shape[0] == -1 or self.shape[0] > 0, self.shape
+        if self.layout:
+            assert self.layout == LAYOUT and self.dtype == "float16", (self.name, self.layout, self.dtype)
+            assert self.shape is not None and len(self.shape) == 2 and self.shape[0] > 0, (self.name, self.shape)
+            assert max(self.shape) <= MAX_SIDE, (self.name, self.shape)
 
     @property
     def fixed(self) -> bool:
@@ -79,6 +95,8 @@ class Column:
     def stored_inner(self) -> int:
         """Number of stored elements per unit of the leading dimension (fixed: per row)."""
         assert self.shape is not None
+        if self.layout:
+            return stored_size(self.shape)
         dims = list(self.shape)
         if self.dtype == "bits":
             dims[-1] = (dims[-1] + 7) // 8
@@ -87,11 +105,13 @@ class Column:
     def arrow_field(self) -> pa.Field:
         if self.shape is None:
             return pa.field(self.name, _SCALARS[self.dtype], nullable=True)
-        child = _ARRAY_DTYPES[self.dtype]
+        child = pa.uint16() if self.layout else _ARRAY_DTYPES[self.dtype]
         typ = pa.list_(child, self.stored_inner()) if self.fixed else pa.list_(child)
         meta = {b"gem3d.shape": json.dumps(list(self.shape)).encode(), b"gem3d.dtype": self.dtype.encode()}
         if self.encoding:
             meta[b"gem3d.encoding"] = self.encoding.encode()
+        if self.layout:
+            meta[b"gem3d.layout"] = self.layout.encode()
         return pa.field(self.name, typ, nullable=True, metadata=meta)
 
     # -- encoding ---------------------------------------------------------------------
@@ -100,8 +120,8 @@ class Column:
         field = self.arrow_field()
         if self.shape is None:
             return pa.array(values, type=field.type)
-        child = _ARRAY_DTYPES[self.dtype]
-        np_dtype = np.uint8 if self.dtype == "bits" else np.dtype(self.dtype)
+        child = pa.uint16() if self.layout else _ARRAY_DTYPES[self.dtype]
+        np_dtype = np.uint8 if self.dtype == "bits" else np.uint16 if self.layout else np.dtype(self.dtype)
         flat_parts, lengths, valid = [], [], []
         for v in values:
             if v is None:
@@ -112,6 +132,8 @@ class Column:
             self.check(a)
             if self.dtype == "bits":
                 a = np.packbits(a.astype(bool), axis=-1)
+            elif self.layout:
+                a = encode_table(a.astype(np.float16, copy=False))
             a = np.ascontiguousarray(a, dtype=np_dtype).reshape(-1)
             flat_parts.append(a)
             lengths.append(a.size)
@@ -157,6 +179,19 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
         arr = arr.combine_chunks() if arr.num_chunks != 1 else arr.chunk(0)
     n = len(arr)
     null_mask = arr.is_null().to_numpy(zero_copy_only=False) if arr.null_count else None
+    layout = meta.get(b"gem3d.layout", b"").decode()
+    if layout:
+        if layout != LAYOUT or not pa.types.is_fixed_size_list(arr.type):
+            raise ValueError(f"column {field.name}: stored layout {layout!r} of type {arr.type} is not one this "
+                             f"gem3d-bench reads ({LAYOUT!r}, fixed-size lists); upgrade gem3d-bench")
+        flat = arr.flatten() if arr.null_count == 0 else arr.values[arr.offset * arr.type.list_size:
+                                                                    (arr.offset + n) * arr.type.list_size]
+        if flat.null_count:  # a null row read back from Parquet has null children: its zero padding
+            flat = flat.fill_null(0)
+        out = decode_tables(flat.to_numpy(zero_copy_only=False).reshape(n, -1), tuple(shape))
+        if null_mask is None:
+            return out
+        return [None if null_mask[i] else out[i] for i in range(n)]
     if pa.types.is_fixed_size_list(arr.type):
         flat = arr.flatten() if arr.null_count == 0 else arr.values[arr.offset * arr.type.list_size:
                                                                     (arr.offset + n) * arr.type.list_size]

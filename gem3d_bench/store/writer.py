@@ -22,6 +22,8 @@ ROW_GROUP_SIZE = 8  # shapes per row group: iterating a shard never holds more t
 # fixtures: int32 mesh faces 945 -> 514 KiB a shape with delta packing, float16 ray distances 3399 -> 2938
 # KiB with the byte split. The byte split is not the rule for every float column: it made mesh_vertices and
 # the normals larger. Readers need nothing: these are standard Parquet encodings, the values are the same.
+# Since schema version 3 the byte split of ray_distances applies to the uint16 codes of its tour_delta layout
+# (store/tour_delta.py; 2960 -> 2123 KiB a shape on the 41 fixtures), which readers decode (store/schema.py).
 ARRAY_ENCODINGS = {"int32": "DELTA_BINARY_PACKED"}
 
 

@@ -4,8 +4,11 @@ For every medial point and each of D fixed unit directions (one set per dataset,
 stored once in the manifest as ``ray_directions`` (D, 3) float32): the distance to the
 first surface hit (``ray_distances``, float16, ``inf`` where the ray missed) and
 whether it hit (``ray_hit``, packed bits). Medial points are inside the closed mesh,
-so misses only come from leaks. ``ray_distances`` is written with Parquet's byte-stream split
-(``Column.encoding``; 14 % fewer bytes than plain, the same values: bench/storage.py).
+so misses only come from leaks. ``ray_distances`` is stored in the ``tour_delta`` layout
+(:mod:`gem3d_bench.store.tour_delta`: its columns and rows along tours of similar ones, the float16 bit
+patterns coded by a 2-D prediction) with Parquet's byte-stream split: readers get the same float16 values back,
+bit for bit, in the manifest's direction order (``bench/storage.py``: 0.72x the bytes of the byte-split float16
+column of schema version 2, which readers still read).
 
 Optional clamp (``clamp=True``, off by default; our reading of the released code,
 which clamps each medial point's distances at the 0.99-quantile of its hits toward
@@ -126,7 +129,7 @@ def run(ctx: ShapeContext, cfg: RaycastConfig) -> None:
 def columns(cfg: RaycastConfig) -> list[Column]:
     shape = (cfg.num_points, cfg.num_directions)
     return [
-        Column("ray_distances", "float16", shape, encoding="BYTE_STREAM_SPLIT",
+        Column("ray_distances", "float16", shape, encoding="BYTE_STREAM_SPLIT", layout="tour_delta",
                doc="first-hit distance from each medial point along each manifest ray_directions entry "
                    "(inf = miss" + (", clamped" if cfg.clamp else "") + ")"),
         Column("ray_hit", "bits", shape, doc="whether that ray hit the surface"),
