@@ -332,6 +332,31 @@ def test_pair_cap_watch_warns_after_a_run_of_capped_steps():
         AutoencoderData(pair_cap_warn_steps=-1)
 
 
+def test_collapse_watch_warns_when_the_median_radius_stays_below_the_smallest_target():
+    task = AutoencoderTask(AutoencoderData(collapse_warn_steps=2), device="cpu")
+    seq = [0.03, 5e-5, 2e-3, 5e-5, 6e-8, 1e-9, 1e-9]  # one low step, recovery, then a run of low steps
+    out = [task.watch(i + 1, {"radius_median": v}) for i, v in enumerate(seq)]
+    assert [o is not None for o in out] == [False, False, False, False, True, False, False]
+    assert "median has been below 0.0001 (the smallest target) for 2 steps in a row (up to step 5" in out[4]
+    assert "lower train.lr" in out[4]
+    both = AutoencoderTask(AutoencoderData(collapse_warn_steps=1, pair_cap_warn_steps=1), device="cpu")
+    msg = both.watch(1, {"radius_median": 0.0, "ray_pair": 0.005})
+    assert "at its cap" in msg and "; the predicted radii have collapsed" in msg
+    never = AutoencoderTask(AutoencoderData(collapse_warn_steps=0), device="cpu")
+    assert all(never.watch(i, {"radius_median": 0.0}) is None for i in range(5))
+    with pytest.raises(ValueError, match="collapse_warn_steps must be >= 0, got -2"):
+        AutoencoderData(collapse_warn_steps=-2)
+
+
+def test_loss_reports_the_median_radius_over_the_l1_rays():
+    task = AutoencoderTask(AutoencoderData(num_pairs=0), device="cpu")
+    r = torch.tensor([[0.1, 0.2, 0.9, 0.7]])
+    b = {"ray_target": torch.full((1, 4), 0.1), "ray_l1": torch.tensor([[True, True, True, False]])}
+    assert task.loss_from_radii(r, b)[1]["radius_median"] == pytest.approx(0.2)  # 0.7 is not an L1 ray
+    b["ray_l1"] = torch.zeros(1, 4, dtype=torch.bool)  # no L1 ray: the median of all
+    assert task.loss_from_radii(r, b)[1]["radius_median"] == pytest.approx(0.2)  # torch: the lower middle
+
+
 @pytest.mark.slow  # builds the shared model dataset (about a minute on 2 cores) when run alone
 def test_pair_cap_warning_reaches_the_training_log(model_dataset, tmp_path):
     from gem3d_bench.model.training import train

@@ -24,9 +24,8 @@ SHARED = (REPO / ".." / "shared").resolve()
 SMALL_DATA = {
     ("preprocess",): ["--workers", "2"],
     ("train",): ["--set", "train.steps=12", "--set", "train.log_every=4"],
-    # enough autoencoder steps for an envelope with an inside; the hit weights: with the released ones the tiny
-    # model's radii can collapse in its first steps (issue 20's note)
-    ("train", "autoencoder"): ["--set", "train.steps=600", "--set", "data.ray_weights=hits"],
+    # enough autoencoder steps for an envelope with an inside (every released training rule)
+    ("train", "autoencoder"): ["--set", "train.steps=600"],
     # a tiny model of a few CPU steps may leave a thin-walled mug's envelope empty (its row then says so):
     # the walkthrough is checked for running end to end, not for the tiny model's quality
     ("score", "recon"): ["--min-coverage", "0"],

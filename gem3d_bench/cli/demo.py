@@ -52,11 +52,10 @@ def train_and_reconstruct(out_p: Path, progress: bool = True) -> dict:
     threads = torch.get_num_threads()
     torch.set_num_threads(max(1, min(2, threads)))
     try:
-        # ray_weights=hits: with the released sampling weights the tiny model's radii collapse towards zero on
-        # these shapes within its 300 CPU steps (the envelope then has no inside; issue 20's note), so the demo
-        # keeps the earlier weights; every other released rule stays on
+        # every released training rule (the tiny preset's learning rate keeps the decoder's sigmoid out of
+        # saturation on these shapes: docs/MODEL.md, "The tiny preset")
         summary = train("autoencoder", out_p / "dataset", out_p / "runs" / "ae", config="tiny", overwrite=True,
-                        device="cpu", progress=progress, overrides=["data.ray_weights=hits"])
+                        device="cpu", progress=progress)
         # CPU-sized decoding: 512 of the 2048 medial points, 250 bound directions, a 96³ grid
         rec = reconstruct(out_p / "runs" / "ae", out_p / "dataset", out_p / "recon", split="test",
                           resolution=96, num_medial=512, bound_dirs=250, device="cpu", progress=progress)

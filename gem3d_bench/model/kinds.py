@@ -77,7 +77,7 @@ def _frozen(d: dict) -> Mapping:
 KINDS: Mapping[str, Kind] = MappingProxyType({
     "autoencoder": Kind(
         "autoencoder", AutoencoderData, AutoencoderTask, "gem3d_bench.model.autoencoder:SkeletalRayAutoencoder",
-        train_presets=_frozen({"paper": {}, "tiny": dict(_TINY_TRAIN, lr=2e-3)}),
+        train_presets=_frozen({"paper": {}, "tiny": dict(_TINY_TRAIN, lr=5e-4)}),
         data_presets=_frozen({"paper": {}, "tiny": dict(num_medial=128, num_surface=512, num_rays=1024,
                                                        num_pairs=128)})),
     "skeleton": Kind(

@@ -27,6 +27,7 @@ from .data import CHOICES, DEFAULTS as DATASET_OPTIONS
 from .autoencoder import ray_l1_loss, ray_pair_loss
 from .checkpoints import unwrap
 from .diffusion import EDMSettings, edm_loss
+from .targets import TARGET_EPS
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,9 @@ class AutoencoderData:
     pair_cap: float = 0.005
     pair_weight: float = 1.0
     pair_cap_warn_steps: int = 200  # warn when the pair term sits at its cap this many steps in a row (0 = never)
+    # warn when the median predicted radius stays below the smallest target (TARGET_EPS) this many steps in a
+    # row (0 = never): the decoder's sigmoid is then saturated and, under Adam, does not come back
+    collapse_warn_steps: int = 20
 
     def __post_init__(self):
         if min(self.num_medial, self.num_surface, self.num_rays) < 1 or self.num_pairs < 0:
@@ -63,6 +67,8 @@ class AutoencoderData:
                 raise ValueError(f"{name} must be one of {list(CHOICES[name])}, got {getattr(self, name)!r}")
         if self.pair_cap_warn_steps < 0:
             raise ValueError(f"pair_cap_warn_steps must be >= 0, got {self.pair_cap_warn_steps}")
+        if self.collapse_warn_steps < 0:
+            raise ValueError(f"collapse_warn_steps must be >= 0, got {self.collapse_warn_steps}")
 
 
 @dataclass(frozen=True)
@@ -159,6 +165,7 @@ class AutoencoderTask(Task):
     def __init__(self, data, *, device, context: dict | None = None):
         super().__init__(data, device=device)
         self.capped_steps = 0  # consecutive steps with the pair term at its cap (this process, this call)
+        self.collapsed_steps = 0  # consecutive steps with the median predicted radius below TARGET_EPS
 
     def loss(self, model, batch: dict, step: int, generator: torch.Generator) -> tuple[torch.Tensor, dict, str]:
         """Returns (loss, float metrics, optimiser name); ``generator`` drives the decoder's stochastic depth."""
@@ -167,21 +174,40 @@ class AutoencoderTask(Task):
         return self.loss_from_radii(r, b) + ("main",)
 
     def watch(self, step: int, metrics: dict) -> str | None:
-        """Warn once per run of ``pair_cap_warn_steps`` steps in a row with the pair term at its cap (every
-        shape of the batch capped: the term then gives no gradient)."""
+        """Warnings for the training log after step ``step``, joined by "; " (or None).
+
+        * the pair term at its cap ``pair_cap_warn_steps`` steps in a row (every shape of the batch capped: the
+          term then gives no gradient);
+        * the median predicted radius below the smallest target (``TARGET_EPS``) ``collapse_warn_steps`` steps
+          in a row: the decoder's output sigmoid is saturated, its gradient is far below Adam's epsilon and
+          the radii do not come back (seen with a learning rate too large for the data: lower ``train.lr``).
+
+        Each warns once per such run of steps.
+        """
+        out = []
         n = self.data.pair_cap_warn_steps
         at_cap = "ray_pair" in metrics and metrics["ray_pair"] >= self.data.pair_cap * (1 - 1e-6)
         self.capped_steps = self.capped_steps + 1 if at_cap else 0
         if n > 0 and self.capped_steps == n:
-            return (f"the ray-pair term has been at its cap data.pair_cap={self.data.pair_cap:g} for {n} steps in "
-                    f"a row (up to step {step}): it gives no gradient while there (check the ray pairs, or raise "
-                    "data.pair_cap)")
-        return None
+            out.append(f"the ray-pair term has been at its cap data.pair_cap={self.data.pair_cap:g} for {n} steps "
+                       f"in a row (up to step {step}): it gives no gradient while there (check the ray pairs, or "
+                       "raise data.pair_cap)")
+        n = self.data.collapse_warn_steps
+        low = "radius_median" in metrics and metrics["radius_median"] < TARGET_EPS
+        self.collapsed_steps = self.collapsed_steps + 1 if low else 0
+        if n > 0 and self.collapsed_steps == n:
+            out.append(f"the predicted radii have collapsed: their median has been below {TARGET_EPS:g} (the "
+                       f"smallest target) for {n} steps in a row (up to step {step}, median "
+                       f"{metrics['radius_median']:.3g}); the decoder's sigmoid is saturated and will not recover "
+                       "(lower train.lr and train again)")
+        return "; ".join(out) if out else None
 
     def loss_from_radii(self, r: torch.Tensor, b: dict) -> tuple[torch.Tensor, dict]:
         r = r.float()
         l1 = ray_l1_loss(r, b["ray_target"], b["ray_l1"])
-        metrics = {"ray_l1": float(l1.detach())}
+        # the median radius over the L1 rays: the collapse watch (see watch)
+        on = r.detach()[b["ray_l1"]]
+        metrics = {"ray_l1": float(l1.detach()), "radius_median": float((on if on.numel() else r.detach()).median())}
         loss = l1
         pairs = b.get("pair_rays")
         if self.data.num_pairs > 0 and pairs is not None and pairs.shape[1] > 0:
