@@ -8,8 +8,9 @@ Prints, all measured in this run:
    small VAE, cheaper than the diffusion steps the in-memory baseline times, so its ratio can exceed 1);
 2. forward+backward seconds per batch of the ``paper`` configs (batch 2 on CPU; the autoencoder with
    512 medial points, 2048 surface points and 12,000 rays per shape, the released step's sizes);
-3. the meshing bench (``bench/model_meshing.py --compare``): today's 128³ meshing path against the CPU path
-   (fewer bound directions, brute-force coarse test) and the released rule, seconds per shape and agreement;
+3. the meshing bench (``bench/model_meshing.py --compare --decoder tiny --fast-dirs 250,100``; ``--quick``:
+   the bench MLP, 250 directions): today's 128³ meshing path against the CPU path (``--meshing cpu``: the
+   lazy field with the lower-bound skip, fewer bound directions), seconds per shape and agreement;
 0. first, the tiny autoencoder's data path (items + collate) against its model step, with and without the
    decoded-row cache (issue 20).
 
@@ -192,9 +193,10 @@ def main() -> None:
         tiny_training(args, data, tmp)
     paper_forward_backward(args)
     if not args.skip_meshing:
-        # today's meshing path against the CPU path and the released rule, same run (model_meshing --compare)
+        # today's meshing path against the CPU path, same run (model_meshing --compare)
         cmd = [sys.executable, str(ROOT / "bench" / "model_meshing.py"), "--compare", "--threads", str(args.threads)] \
-            + (["--json"] if args.json else [])
+            + (["--decoder", "mlp", "--fast-dirs", "250"] if args.quick else
+               ["--decoder", "tiny", "--fast-dirs", "250,100"]) + (["--json"] if args.json else [])
         subprocess.run(cmd, check=True)
 
 

@@ -1,6 +1,7 @@
 """Envelope meshing on CPU: accelerated field vs the naive all-points minimum, seconds per shape.
 
 Usage: python bench/model_meshing.py [--threads 2] [--medial 2048] [--naive-points 16384] [--json]
+       python bench/model_meshing.py --compare [--decoder mlp|tiny|paper] [--fast-dirs 1000,250] [--repeat N]
 
 A chair-like skeleton (a seat sheet, a back sheet, four legs: 2048 points) and a decoder-like random MLP
 radius function (per-point latent + Fourier features of the direction → 2 hidden layers of 64 → radius
@@ -15,17 +16,26 @@ radius function (per-point latent + Fourier features of the direction → 2 hidd
 
 Prints ratios naive / accelerated; ``--json`` adds one JSON object per measurement.
 
-``--compare`` (issue 20) times, in the same run at 128³, today's path (bound radii over 1000 directions,
-coarse blocks tested through the cell lists of ``smallest_bounds``, as before this change) against the CPU
-path (bound radii over ``--fast-dirs`` directions, computed once and reusable, coarse blocks tested by the
-brute-force ``min_bound``) and the released rule (``--meshing released``), and prints how far the CPU
-path's mesh lies from today's (sign agreement of the grids, vertex nearest-neighbour distances in voxels).
+``--compare`` (issue 20) times, in the same run at ``--resolution`` (128), today's path (``mesh_envelope``'s
+steps: bound radii over 1000 directions, ``envelope_grid``, marching cubes) against the CPU path
+(``--meshing cpu``: ``bound_radii_and_max`` over each of ``--fast-dirs``, ``envelope_grid_lazy`` with the
+lower-bound skip unless ``--no-skip``), ``--repeat`` times interleaved (the best time counts), and prints the
+seconds of each step, the radius evaluations (bound radii, field), the decoder's seconds, and how far each
+CPU path's grid and mesh lie from today's (samples whose sign differs, the largest difference on the samples
+marching cubes reads, vertex nearest-neighbour distances in voxels). ``--decoder tiny|paper`` replaces the
+bench MLP by a randomly initialised GEM3D decoder of that preset (the real transformer and per-ray MLP, the
+cost of a trained one; its output mapped to radii 0.02..0.06). ``--old-cpu`` adds today's path with 250
+bound directions (the previous CPU path).
+
+Examples: ``python bench/model_meshing.py --compare --decoder tiny --fast-dirs 1000,250,100 --repeat 2``;
+``python bench/model_meshing.py --compare --decoder paper --fast-dirs 100``.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -84,59 +94,110 @@ def timed(fn, *args, **kw):
     return time.perf_counter() - t, out
 
 
+class TimedRadius:
+    """A radius function counting its queries and the seconds spent in it (the decoder's share)."""
+
+    def __init__(self, fn):
+        self.fn, self.queries, self.seconds = fn, 0, 0.0
+
+    def __call__(self, index, dirs):
+        t = time.perf_counter()
+        r = self.fn(index, dirs)
+        self.seconds += time.perf_counter() - t
+        self.queries += int(index.shape[0])
+        return r
+
+    def reset(self):
+        self.queries, self.seconds = 0, 0.0
+
+
+def decoder_radius(preset: str, medial: torch.Tensor, seed: int = 0):
+    """The radius function of a randomly initialised GEM3D decoder of ``preset`` ("tiny" | "paper"): the real
+    transformer + per-ray MLP (the cost of a trained one), its sigmoid output s mapped to
+    r = 0.04 + 0.02·tanh(20(s − s̄)) (s̄ the output's mean over 4096 random rays): a chair-sized envelope."""
+    from gem3d_bench.model import build
+    from gem3d_bench.model.generate import radius_function
+
+    torch.manual_seed(seed)
+    ae = build("autoencoder", preset).eval()
+    g = torch.Generator().manual_seed(seed)
+    latents = torch.randn(medial.shape[0], ae.config.width, generator=g)
+    fn = radius_function(ae.decoder, medial, latents)
+    i = torch.randint(0, medial.shape[0], (4096,), generator=g)
+    d = torch.nn.functional.normalize(torch.randn(4096, 3, generator=g), dim=1)
+    mean = float(fn(i, d).mean())
+
+    def radius(index, dirs):
+        return 0.04 + 0.02 * torch.tanh(20.0 * (fn(index, dirs) - mean))
+
+    return radius
+
+
 def compare(a, fn, medial, report) -> None:
-    """Today's 128³ path vs the CPU path vs the released rule, same shape, same run (see the docstring)."""
+    """Today's 128³ path against the CPU path (``--meshing cpu``), same shape, same run (see the docstring)."""
     from scipy.spatial import cKDTree
 
-    from gem3d_bench.model import meshing as M
-    from gem3d_bench.model.meshing_released import mesh_envelope_released
+    from gem3d_bench.model.meshing_cpu import SKIP_MARGIN_VOXELS, bound_radii_and_max, envelope_grid_lazy
 
     import skimage.measure  # noqa: F401  (imports out of the timings)
+    import trimesh  # noqa: F401
 
-    def cells_min_bound(med, pts, b):  # the coarse test as it was: smallest_bounds with k = 1
-        return M.smallest_bounds(med, pts, b, 1)[0][:, 0]
+    res = a.resolution
+    tfn = TimedRadius(fn)
+    t = time.perf_counter()
+    tfn(torch.zeros(65536, dtype=torch.int64), torch.nn.functional.normalize(torch.randn(65536, 3), dim=1))
+    report("radius function, 65536 queries", time.perf_counter() - t,
+           us_per_query=round((time.perf_counter() - t) / 65536 * 1e6, 3))
+    tfn.reset()
+    grids, meshes, times = {}, {}, {}
+    paths = [("today", 1000, False)] + [(f"cpu{d}", d, True) for d in a.fast_dirs]
+    if a.old_cpu:
+        paths.insert(1, ("today250", 250, False))
+    margin = SKIP_MARGIN_VOXELS * 2.0 * 0.5 / res
+    for rep in range(a.repeat):
+        for name, dirs, lazy in paths:
+            tfn.reset()
+            t0 = time.perf_counter()
+            if lazy:
+                b, bmax = bound_radii_and_max(tfn, a.medial, dirs)
+            else:
+                b, bmax = bound_radii(tfn, a.medial, dirs), None
+            t1 = time.perf_counter()
+            bq = tfn.queries
+            tfn.reset()
+            st = {}
+            g = (envelope_grid_lazy(tfn, medial, res, bounds=b, stats=st, bounds_max=None if a.no_skip else bmax,
+                                    max_margin=margin) if lazy else envelope_grid(tfn, medial, res, bounds=b))
+            t2 = time.perf_counter()
+            m = mesh_from_field(g)
+            t3 = time.perf_counter()
+            if name not in times or t3 - t0 < times[name]:
+                grids[name], meshes[name], times[name] = g, m, t3 - t0
+            extra = {k: v for k, v in st.items() if k in ("shell", "active", "boundary")}
+            report(f"{name}: {'lazy' if lazy else 'envelope_grid'}, {dirs} bound dirs, {res}^3, run {rep + 1} "
+                   "(s per shape)", t3 - t0, bounds_s=round(t1 - t0, 2), bound_queries=bq,
+                   field_s=round(t2 - t1, 2), field_decoder_s=round(tfn.seconds, 2), field_queries=tfn.queries,
+                   marching_cubes_s=round(t3 - t2, 2), faces=len(m.faces), load1=round(os.getloadavg()[0], 2),
+                   **extra)
+    for name in times:
+        report(f"best of {a.repeat}: {name} (s per shape)", times[name],
+               today_over_this=round(times["today"] / times[name], 2))
+    ref, mref = grids["today"], meshes["today"]
+    for name in grids:
+        if name == "today":
+            continue
+        g, m = grids[name], meshes[name]
+        d1 = cKDTree(m.vertices).query(mref.vertices)[0] * res
+        d2 = cKDTree(mref.vertices).query(m.vertices)[0] * res
+        from gem3d_bench.model.meshing_cpu import boundary_samples
 
-    fast_min_bound = M.min_bound
-    t0 = time.perf_counter()
-    b_today = bound_radii(fn, a.medial, 1000)
-    t1 = time.perf_counter()
-    M.min_bound = cells_min_bound
-    try:
-        g_today = envelope_grid(fn, medial, 128, bounds=b_today)
-    finally:
-        M.min_bound = fast_min_bound
-    t2 = time.perf_counter()
-    m_today = mesh_from_field(g_today)
-    t3 = time.perf_counter()
-    today = t3 - t0
-    report("today 128^3 (s per shape)", today, bounds_s=round(t1 - t0, 2), field_s=round(t2 - t1, 2),
-           marching_cubes_s=round(t3 - t2, 2), faces=len(m_today.faces))
-    t0 = time.perf_counter()
-    b_fast = bound_radii(fn, a.medial, a.fast_dirs)
-    t1 = time.perf_counter()
-    g_fast = envelope_grid(fn, medial, 128, bounds=b_fast)
-    t2 = time.perf_counter()
-    m_fast = mesh_from_field(g_fast)
-    t3 = time.perf_counter()
-    report(f"CPU path 128^3, {a.fast_dirs} bound dirs (s per shape)", t3 - t0, bounds_s=round(t1 - t0, 2),
-           field_s=round(t2 - t1, 2), marching_cubes_s=round(t3 - t2, 2), faces=len(m_fast.faces),
-           today_over_cpu=round(today / (t3 - t0), 2))
-    t2b = time.perf_counter()
-    g_same = envelope_grid(fn, medial, 128, bounds=b_today)
-    report("CPU path field only, today's bounds", time.perf_counter() - t2b,
-           identical_to_today=bool(torch.equal(g_same < 0, g_today < 0)),
-           max_abs_diff_near_zero=float((g_same - g_today)[g_today.abs() <= 0.02].abs().max()))
-    d1 = cKDTree(m_fast.vertices).query(m_today.vertices)[0] * 128
-    d2 = cKDTree(m_today.vertices).query(m_fast.vertices)[0] * 128
-    report("check: CPU path vs today", 0.0, sign_agree=float(((g_fast < 0) == (g_today < 0)).double().mean()),
-           samples_sign_differs=int(((g_fast < 0) != (g_today < 0)).sum()),
-           vertex_nn_mean_voxels=round(float((d1.mean() + d2.mean()) / 2), 5),
-           vertex_nn_max_voxels=round(float(max(d1.max(), d2.max())), 3),
-           bound_rel_diff_max=round(float(((b_fast - b_today) / b_today).abs().max()), 5))
-    t0 = time.perf_counter()
-    m_rel = mesh_envelope_released(fn, medial, 128, use="reconstruct")
-    report("released rule 128^3 (s per shape)", time.perf_counter() - t0, faces=len(m_rel.faces),
-           today_over_released=round(today / (time.perf_counter() - t0), 2))
+        read = boundary_samples(ref < 0) | (ref >= 0)
+        both = read & (boundary_samples(g < 0) | (g >= 0))
+        report(f"check: {name} vs today", 0.0, samples_sign_differs=int(((g < 0) != (ref < 0)).sum()),
+               of_samples=ref.numel(),
+               max_abs_diff_read_samples=float((g - ref)[both].abs().max()) if bool(both.any()) else 0.0,
+               vertex_nn_mean_voxels=round(float((d1.mean() + d2.mean()) / 2), 5),
+               vertex_nn_max_voxels=round(float(max(d1.max(), d2.max())), 4))
 
 
 def main() -> None:
@@ -146,13 +207,20 @@ def main() -> None:
     ap.add_argument("--naive-points", type=int, default=16384, help="0: the whole 128^3 grid")
     ap.add_argument("--no-256", action="store_true", help="skip the 256^3 mesh")
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--compare", action="store_true", help="only today's path vs the CPU path vs released")
-    ap.add_argument("--fast-dirs", type=int, default=250)
+    ap.add_argument("--compare", action="store_true", help="only today's path vs the CPU path (--meshing cpu)")
+    ap.add_argument("--fast-dirs", default="1000,250", help="bound directions of the CPU path(s), comma-separated")
+    ap.add_argument("--old-cpu", action="store_true", help="also today's path with 250 bound directions")
+    ap.add_argument("--no-skip", action="store_true", help="CPU path without the lower-bound skip (today's mesh)")
+    ap.add_argument("--repeat", type=int, default=1, help="--compare: run every path this many times, interleaved")
+    ap.add_argument("--decoder", default="mlp", choices=("mlp", "tiny", "paper"),
+                    help="radius function: the bench MLP or a random GEM3D decoder of that preset")
+    ap.add_argument("--resolution", type=int, default=128, help="grid of --compare")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     rng = np.random.default_rng(0)
     medial = torch.from_numpy(chair_skeleton(a.medial, rng))
-    fn = RandomRadiusMLP(a.medial, seed=0)
+    a.fast_dirs = [int(x) for x in str(a.fast_dirs).split(",") if x.strip()]
+    fn = RandomRadiusMLP(a.medial, seed=0) if a.decoder == "mlp" else decoder_radius(a.decoder, medial)
     rows = []
 
     def report(name, seconds, **extra):

@@ -15,7 +15,8 @@ from ..common.device import DEVICE_HELP
 from ..errors import UserError
 from ..model.generate_settings import MAX_NUM, RESOLUTION_RANGE, ReconstructSettings as R, SampleSettings as S
 
-_MESHING = ("default (today's rule) | released (the released scripts' directions, per-candidate band, 2 "
+_MESHING = ("default (today's rule) | cpu (today's mesh in fewer decoder calls; with --bound-dirs 250 the "
+            "CPU path of issue 20) | released (the released scripts' directions, per-candidate band, 2 "
             "candidates for reconstruct / 3 for sample, and grid)")
 _RES = f"marching-cubes grid, {RESOLUTION_RANGE[0]}..{RESOLUTION_RANGE[1]} (the paper: 128 or 256)"
 

@@ -10,7 +10,10 @@ Output naming follows what ``score`` reads:
   Skeleton noise of seed ``s`` comes from ``derive_seed(s, synset, "skeleton")``, latent noise of surface
   ``k`` from ``derive_seed(s, synset, f"latent:{k}")``: a seed's sample does not depend on the others.
 * ``reconstruct`` writes ``<out>/<shape_id>.ply`` (ShapeNet: ``<synset>/<model_id>.ply``), matched by
-  ``score recon``'s first rule, and ``<out>/reconstruct.json``; a re-run resumes: a file that is a whole mesh
+  ``score recon``'s first rule, and ``<out>/reconstruct.json``; with ``--skeleton predicted`` also the
+  predicted skeleton ``<out>/<shape_id>.skeleton.npy`` ((N, 3) float32, the medial points the mesh was
+  decoded from; written before the mesh, also for a shape whose meshing fails; named in
+  ``reconstruct.json``'s ``skeleton_file``); a re-run resumes: a file that is a whole mesh
   is kept, one that a killed run left empty or truncated is redone (``redone_incomplete``), and a shape that
   fails (e.g. an envelope without a zero crossing) is listed in ``failures`` and skipped.
 
@@ -43,7 +46,10 @@ from .diffusion import EDMSettings, heun_sample
 from .generate_settings import SEEDS_LISTED, ReconstructSettings, SampleSettings, resolve
 from .mesh_files import export_mesh, mesh_file_complete, save_npy, save_summary
 
-__all__ = ["ReconstructSettings", "SampleSettings", "decode_mesh", "radius_function", "reconstruct", "sample"]
+SKELETON_SUFFIX = ".skeleton.npy"  # reconstruct --skeleton predicted: <out>/<shape_id>.skeleton.npy, (N, 3) float32
+
+__all__ = ["SKELETON_SUFFIX", "ReconstructSettings", "SampleSettings", "decode_mesh", "radius_function", "reconstruct",
+           "sample"]
 
 
 def radius_function(decoder, medial: torch.Tensor, latents: torch.Tensor):
@@ -66,11 +72,16 @@ def decode_mesh(decoder, medial: torch.Tensor, latents: torch.Tensor, *, resolut
                 half_extent: float = 0.5, meshing: str = "default", use: str = "reconstruct", **mesh_options):
     """medial (N, 3), latents (N, C) → a ``trimesh.Trimesh`` of the envelope's zero level set.
 
-    meshing : "default" (:func:`.meshing.mesh_envelope`, today's rule) or "released"
+    meshing : "default" (:func:`.meshing.mesh_envelope`, today's rule), "cpu"
+    (:func:`.meshing_cpu.mesh_envelope_cpu`: today's mesh in fewer radius evaluations) or "released"
     (:func:`.meshing_released.mesh_envelope_released` with the settings of the released script ``use``:
     "reconstruct" or "generate"); ``num_dirs`` is the only mesh option the released rule takes.
     """
     fn = radius_function(decoder, medial, latents)
+    if meshing == "cpu":
+        from .meshing_cpu import mesh_envelope_cpu
+
+        return mesh_envelope_cpu(fn, medial, resolution=resolution, half_extent=half_extent, **mesh_options)
     if meshing == "released":
         from .meshing_released import mesh_envelope_released
 
@@ -296,7 +307,9 @@ def reconstruct(autoencoder_run, data, out=None, *, settings: ReconstructSetting
     n = len(items) if st.limit is None else min(st.limit, len(items))
     ids = items.shape_ids[:n]
     safe = [sid for sid in ids if not _unsafe_shape_id(sid)]
-    owned = sorted({"reconstruct.json"} | {sid.split("/")[0] + ("" if "/" in sid else ".ply") for sid in safe})
+    exts = (".ply", SKELETON_SUFFIX) if which == "predicted" else (".ply",)
+    owned = sorted({"reconstruct.json"} | {sid.split("/")[0] + ("" if "/" in sid else ext) for sid in safe
+                                           for ext in exts})
     inputs = (autoencoder_run, ds.path) + ((skeleton_run,) if skeleton_run is not None else ())
     run = RunFolder(out, "reconstruct", command="reconstruct", owned=owned, inputs=inputs,
                     legacy=lambda p: (p / "reconstruct.json").is_file(), log=log).open()
@@ -342,7 +355,7 @@ def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, 
     which, predictor, skeleton_run = skel
     _check_same_skeleton(out / "reconstruct.json", which, st.meshing)
     t0 = time.monotonic()
-    failures, todo, kept, incomplete = [], [], 0, 0
+    failures, todo, kept, incomplete, skeleton_only = [], [], 0, 0, []
     with machine_errors(f"preparing {out}"):
         subs = {""} | {str(PurePosixPath(sid).parent) for sid in ids if "/" in sid and not _unsafe_shape_id(sid)}
         remove_stale_temps(out, sorted(subs))  # temps of a killed run: we hold the lock, nobody owns them
@@ -353,13 +366,20 @@ def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, 
         path = out / f"{sid}.ply"
         if mesh_file_complete(path):
             kept += 1
+            if which == "predicted" and not (out / f"{sid}{SKELETON_SUFFIX}").is_file():
+                skeleton_only.append(i)  # kept from a run that saved no skeleton: predict it again
         else:
             # a file a killed run left empty or truncated (or no file): (re)do it
             incomplete += path.exists() or path.is_symlink()
             todo.append(i)
     if incomplete:
         log(f"[reconstruct] redoing {incomplete} incomplete mesh file(s) left by an interrupted run")
-    written = 0
+    written, skeletons = 0, 0
+    for i in skeleton_only:
+        item = items[i]
+        save_npy(predicted_skeleton(predictor, item["surface"].to(dev), st.num_medial).detach().float().cpu().numpy(),
+                 out / f"{item['shape_id']}{SKELETON_SUFFIX}")
+        skeletons += 1
     prog = Progress(len(ids), already=kept, label="shapes", enabled=progress)
     try:
         if failures:
@@ -371,6 +391,9 @@ def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, 
             surface = item["surface"].to(dev)
             if predictor is not None:
                 medial = predicted_skeleton(predictor, surface, st.num_medial)
+                # beside the reconstruction, before it (a kept mesh then has its skeleton), failed or not
+                save_npy(medial.detach().float().cpu().numpy(), out / f"{sid}{SKELETON_SUFFIX}")
+                skeletons += 1
             else:
                 medial = item["medial"][item["medial_valid"]]
                 medial = (medial if st.num_medial is None else medial[:st.num_medial]).to(dev)
@@ -392,6 +415,8 @@ def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, 
                "num_surface": st.num_surface, "bound_dirs": st.bound_dirs, "skeleton": which,
                "skeleton_run": str(Path(skeleton_run).resolve()) if which == "predicted" else None,
                "meshing": st.meshing,
+               "skeleton_file": f"<shape_id>{SKELETON_SUFFIX}" if which == "predicted" else None,
+               "skeletons_written": skeletons,
                "written": written, "kept_existing": kept, "redone_incomplete": incomplete, "failures": failures,
                "frame": ds.frame, "seconds_total": time.monotonic() - t0, "device": str(dev)}
     run.verify()

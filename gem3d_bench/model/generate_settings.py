@@ -18,7 +18,8 @@ from ..common.errors import UserError
 MAX_NUM = 1_000_000  # skeletons per `sample` run; more is a typo (and once built a seed list of that size)
 MAX_SEED = 2**63 - 1  # seeds feed derive_seed and torch generators: non-negative int64
 SEEDS_LISTED = 100_000  # samples.json lists the seeds up to this many; a longer range is recorded as [start, stop)
-MESHING = ("default", "released")  # today's rule (meshing.py) | the released scripts' (meshing_released.py)
+MESHING = ("default", "released", "cpu")  # today's rule (meshing.py) | the released scripts' (meshing_released.py)
+# | today's mesh in fewer radius evaluations (meshing_cpu.py)
 SKELETONS = ("predicted", "stored")  # reconstruct: the skeleton predictor's | the dataset's extracted medial points
 RESOLUTION_RANGE = (8, 1024)  # marching-cubes grid: below 8 nothing is resolved, 1024³ is already 4 GiB of field
 MAX_PER_SKELETON = 10_000

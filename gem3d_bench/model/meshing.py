@@ -430,6 +430,26 @@ def _coarse_to_fine(radius_fn, medial, xs, offset: float, origin: float, step: f
     """The field on the axis samples ``xs`` (L,) (sample j at ``(j + offset)·step + origin``) per axis, coarse
     to fine: blocks whose lower bound b(c) − ρ exceeds ``refine_band`` hold it, the samples of the others
     get :func:`envelope_field` (see :func:`envelope_grid`). Returns (L, L, L) float32."""
+    field, ijk, whole = coarse_shell(medial, xs, offset, origin, step, bounds, refine_band, block)
+    if ijk.shape[0]:
+        pts = xs[ijk]                                                # (A, 3)
+        # the refined samples are a thin shell: size the candidate cells by the voxel (3 voxels measured
+        # fastest at 128^3), not by the shell's bounding box
+        vals = envelope_field(radius_fn, medial, pts, bounds, num_candidates, band, exact, chunk,
+                              cell=None if whole else 3 * step, per_candidate=per_candidate)
+        field[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = vals
+    return field
+
+
+def coarse_shell(medial, xs, offset: float, origin: float, step: float, bounds, refine_band: float,
+                 block=None) -> tuple[torch.Tensor, torch.Tensor, bool]:
+    """The coarse passes of :func:`envelope_grid` on the axis samples ``xs`` (L,) float32 (sample j at
+    ``(j + offset)·step + origin``): ``(field (L, L, L) float32, ijk (M, 3) int64, whole)``.
+
+    ``field`` holds, on every sample outside the shell, the lower bound b(c) − ρ > ``refine_band`` of its
+    block; ``ijk`` lists the shell's samples (those of the blocks no test rejected; their field entries are
+    to be filled). ``whole`` is True when ``block`` = 1 turned the coarse pass off (``ijk`` = every sample).
+    """
     dev = medial.device
     res = int(xs.shape[0])
     s = max(2, res // 32) if block is None else int(block)
@@ -437,10 +457,9 @@ def _coarse_to_fine(radius_fn, medial, xs, offset: float, origin: float, step: f
         raise ValueError(f"block must be >= 1, got {block}")
     field = torch.empty((res, res, res), dtype=torch.float32, device=dev)
     if s == 1:
-        pts = torch.stack(torch.meshgrid(xs, xs, xs, indexing="ij"), -1).reshape(-1, 3)
-        field.view(-1)[:] = envelope_field(radius_fn, medial, pts, bounds, num_candidates, band, exact, chunk,
-                                           per_candidate=per_candidate)
-        return field
+        ar = torch.arange(res, device=dev)
+        ijk = torch.stack(torch.meshgrid(ar, ar, ar, indexing="ij"), -1).reshape(-1, 3)
+        return field, ijk, True
     nb = -(-res // s)
     # block centres: the middle of their s samples (the last block may overhang the grid; harmless)
     bc = (torch.arange(nb, dtype=torch.float32, device=dev) * s + (s - 1) / 2.0 + offset) * step + origin
@@ -463,15 +482,9 @@ def _coarse_to_fine(radius_fn, medial, xs, offset: float, origin: float, step: f
         rej = bm > refine_band
         _fill_blocks(field, child[rej], s, bm[rej])
         coords = child[~rej]
-    if coords.shape[0]:
-        ijk = _block_samples(coords, s, res)
-        pts = xs[ijk]                                                # (A, 3)
-        # the refined samples are a thin shell: size the candidate cells by the voxel (3 voxels measured
-        # fastest at 128^3), not by the shell's bounding box
-        vals = envelope_field(radius_fn, medial, pts, bounds, num_candidates, band, exact, chunk, cell=3 * step,
-                              per_candidate=per_candidate)
-        field[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = vals
-    return field
+    if coords.shape[0] == 0:
+        return field, torch.empty((0, 3), dtype=torch.int64, device=dev), False
+    return field, _block_samples(coords, s, res), False
 
 
 def _block_samples(coords: torch.Tensor, s: int, res: int) -> torch.Tensor:
