@@ -68,14 +68,17 @@ def test_predicted_skeleton_is_saved_beside_each_reconstruction(runs, model_data
     names = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
     assert names == sorted([".gem3d-bench.json", "reconstruct.json"] + [f"{sid}.ply" for sid in sids]
                            + [f"{sid}.skeleton.npy" for sid in sids]), names
-    # score recon matches the meshes only; the skeleton files are listed as unmatched
+    # score recon matches the meshes only; the skeleton files are not candidates (not even unmatched ones)
     import pandas as pd
 
-    from gem3d_bench.scoring.predictions import list_prediction_files, match_recon_predictions
+    from gem3d_bench.scoring import predictions as P
 
-    got = match_recon_predictions(list_prediction_files(out), out, pd.DataFrame({"shape_id": sids}))
+    assert P.SKELETON_SUFFIX == SKELETON_SUFFIX
+    files = P.list_prediction_files(out)
+    assert sorted(f.name for f in files) == ["capsule_b.ply", "torus_b.ply"]
+    got = P.match_recon_predictions(files, out, pd.DataFrame({"shape_id": sids}))
     assert {k: v.name for k, v in got.matched.items()} == {sid: sid.split("/")[1] + ".ply" for sid in sids}
-    assert sorted(got.unmatched) == [f"{sid}.skeleton.npy" for sid in sids] and not got.duplicates
+    assert not got.unmatched and not got.duplicates
     # a resume keeps both files; a kept mesh whose skeleton is missing gets it again, the same bytes
     first = (out / "torus/torus_b.skeleton.npy").read_bytes()
     (out / "torus/torus_b.skeleton.npy").unlink()

@@ -18,7 +18,8 @@ mistake, so it is *not* a :class:`~gem3d_bench.errors.UserError`.
 Naming: reconstructions (``score recon``)
 -----------------------------------------
 Every file under the prediction folder (recursively) with a suffix in :data:`PREDICTION_SUFFIXES` is a
-candidate. It matches the reference shape ``shape_id`` by the first rule that applies:
+candidate, except hidden files and ``*.skeleton.npy`` (the predicted skeletons ``reconstruct --skeleton
+predicted`` writes beside its meshes: inputs of the decoding, not reconstructions). It matches the reference shape ``shape_id`` by the first rule that applies:
 
 1. its path relative to the folder without the suffix equals ``shape_id``
    (``02691156/1a2b.ply`` ↔ ``02691156/1a2b``; ``chairs/a.obj`` ↔ ``chairs/a`` for folder datasets);
@@ -220,8 +221,12 @@ def prediction_rng(seed: int, key: str, purpose: str) -> np.random.Generator:
 
 # --- recon naming -------------------------------------------------------------------------------
 
+SKELETON_SUFFIX = ".skeleton.npy"  # reconstruct's predicted skeletons (model/generate.py), never predictions
+
+
 def _is_candidate(p: Path) -> bool:
-    return p.is_file() and p.suffix.lower() in PREDICTION_SUFFIXES and not p.name.startswith(".")
+    return (p.is_file() and p.suffix.lower() in PREDICTION_SUFFIXES and not p.name.startswith(".")
+            and not p.name.lower().endswith(SKELETON_SUFFIX))
 
 
 def list_prediction_files(root: str | Path, option: str = "--pred") -> list[Path]:
