@@ -1,7 +1,7 @@
 """Per-shape preprocessing cost by stage, and inside the watertight stage, old kernels vs new (issue #12 item 8).
 
 Usage: .venv/bin/python bench/profile_stages.py [--limit N] [--stages load,normalize,watertight,...]
-       [--only-new] [--json]
+       [--only-new] [--baseline all|raypairs] [--json]
 
 Runs the default pipeline on the ShapeNet fixtures in this process (single-threaded workers
 are what a preprocessing run has) and times every stage with ``time.process_time`` (CPU
@@ -18,7 +18,8 @@ Old kernels (the baselines): ``mesh_topology_reference`` (numpy/scipy) for the s
 ``ray_targets_reference`` (one ``first_hit`` call over every pair, embree's full-output query)
 for the raycast stage (and embree's full-output query for every ``first_hit``); embree scenes built from
 the triangle soup, every ray traced to infinity (no ray ends, no occlusion queries; the bounded answer
-taken from the full one) and coverage with the k-nearest query of every sample (``_covered_exact``).
+taken from the full one), coverage with the k-nearest query of every sample (``_covered_exact``), and the
+raypairs stage's pairs, coverage and clamps each casting their own rays (``SHARE_RAYS = False``).
 """
 from __future__ import annotations
 
@@ -50,6 +51,7 @@ import gem3d_bench.geometry.sampling as gsm  # noqa: E402
 import gem3d_bench.geometry.watertight as gwt  # noqa: E402
 import gem3d_bench.pipelines.stages.dense as sdn  # noqa: E402
 import gem3d_bench.pipelines.stages.raycast as src  # noqa: E402
+import gem3d_bench.pipelines.stages.raypairs as srp  # noqa: E402
 import gem3d_bench.pipelines.stages.surface as ssf  # noqa: E402
 import gem3d_bench.pipelines.stages.watertight as swt  # noqa: E402
 from gem3d_bench.datasets.base import list_dataset  # noqa: E402
@@ -101,15 +103,18 @@ def _covered_exact(points, medial, k, raycaster, tol, *, dist="exact"):
 
 
 @contextlib.contextmanager
-def patched(mode: str):
-    """The package as it is (``new``) or with the previous kernels in its place (``old``)."""
+def patched(mode: str, baseline: str = "all"):
+    """The package as it is (``new``) or with the previous kernels in its place (``old``; ``baseline``
+    ``raypairs``: only the raypairs stage's separate casts)."""
     saved = []
 
     def put(mod, name, value):
         saved.append((mod, name, getattr(mod, name)))
         setattr(mod, name, value)
 
-    if mode == "old":
+    if mode == "old" and baseline == "raypairs":
+        put(srp, "SHARE_RAYS", False)
+    elif mode == "old":
         put(swt, "mesh_topology", mesh_topology_reference)
         put(swt, "_distances", _old_distances)
         put(swt, "decimate", old.decimate_old)
@@ -120,6 +125,7 @@ def patched(mode: str):
         put(grc._Raycaster, "first_hit", _first_hit_unbounded)
         put(grc._Raycaster, "any_hit", _any_hit_unbounded)
         put(gmc, "covered", _covered_exact)
+        put(srp, "SHARE_RAYS", False)  # raypairs: pairs, coverage and clamps each cast their own rays
         for mod in (gsm, swt, ssf, sdn):  # medial and raypairs import it from gsm when they run
             put(mod, "sample_surface", gsm.sample_surface_reference)
     try:
@@ -154,11 +160,11 @@ def part_timers(acc: dict):
             setattr(mod, name, fn)
 
 
-def run_shape(cfg, arrays, source, mode: str):
+def run_shape(cfg, arrays, source, mode: str, baseline: str = "all"):
     """One shape through the enabled stages. Returns (row, stage CPU seconds, part CPU seconds)."""
     ctx = ShapeContext(source=source, seed=cfg.seed, dataset_arrays=arrays)
     stages, parts = {}, {}
-    with patched(mode), part_timers(parts):
+    with patched(mode, baseline), part_timers(parts):
         for name, scfg in cfg.stages.items():
             t = time.process_time()
             STAGES[name].run(ctx, scfg)
@@ -196,6 +202,8 @@ def main():
     ap.add_argument("--limit", type=int, default=None, help="first N fixtures only")
     ap.add_argument("--stages", default=None, help="comma list (default: the default pipeline)")
     ap.add_argument("--only-new", action="store_true", help="skip the old kernels (per-stage profile only)")
+    ap.add_argument("--baseline", choices=("all", "raypairs"), default="all",
+                    help="old = every previous kernel (all) or only raypairs' separate casts")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     root = Path(args.shared) / "shapenet" / "ShapeNetCore.v2"
@@ -213,13 +221,13 @@ def main():
     sources = list_dataset("shapenet", str(root)).sources[:args.limit]
     modes = ["new"] if args.only_new else ["old", "new"]
     for m in modes:  # numba compiles / loads its caches outside the timings
-        run_shape(cfg, arrays, sources[0], m)
+        run_shape(cfg, arrays, sources[0], m, args.baseline)
     res = {m: {"stages": [], "parts": []} for m in modes}
     differ = {}
     for i, s in enumerate(sources):
         rows = {}
         for m in (modes if i % 2 == 0 else modes[::-1]):
-            rows[m], st, pt = run_shape(cfg, arrays, s, m)
+            rows[m], st, pt = run_shape(cfg, arrays, s, m, args.baseline)
             res[m]["stages"].append(st)
             res[m]["parts"].append(pt)
         if len(modes) == 2:

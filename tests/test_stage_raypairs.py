@@ -163,3 +163,32 @@ def test_visibility_coverage_column_is_the_issue_definition(two_spheres):
     assert 0.5 < ctx.row["visibility_coverage"] < 1.0  # both outcomes occur
     doc = {c.name: c.doc for c in stage.columns(cfg)}["visibility_coverage"]
     assert "dense surface samples" in doc and "8 nearest" in doc and "one voxel" in doc
+
+
+@pytest.mark.parametrize("num_samples", [3000, 1000])  # 3000: the pairs share the cast too; 1000: they do not
+def test_one_shared_cast_equals_the_three_separate_computations(two_spheres, monkeypatch, num_samples):
+    """shared_released (one cast of the patch rays) against the separate pairs, coverage and clamps."""
+    from gem3d_bench.geometry.sampling import sample_surface
+
+    rng = np.random.default_rng(3)
+    torus = trimesh.creation.torus(0.3, 0.08, major_sections=48, minor_sections=16)
+    ring = np.stack([0.3 * np.cos(a := np.linspace(0, 2 * np.pi, 40, endpoint=False)), 0.3 * np.sin(a),
+                     np.zeros(40)], axis=1) + rng.uniform(-0.03, 0.03, (40, 3))
+    for mesh, med in [(two_spheres, medial_points(rng, per_sphere=24)), (torus, ring)]:
+        dense_pts = sample_surface(mesh, 3000, rng)[0]
+        cfg = stage.RaypairsConfig(num_samples=num_samples, num_pairs=5000, coverage_samples=3000,
+                                   clamp_samples=3000)
+        rows = {}
+        for share in (True, False):
+            monkeypatch.setattr(stage, "SHARE_RAYS", share)
+            ctx = context(mesh, med, len(med))
+            ctx.data["dense_sample"] = (dense_pts, np.zeros_like(dense_pts))
+            assert stage._can_share(cfg, ctx.data["dense_sample"], len(med)) == share
+            stage.run(ctx, cfg)
+            rows[share] = ctx.row
+        a, b = rows[True], rows[False]
+        assert a["ray_pair_count"] == b["ray_pair_count"] > 0
+        assert a["visibility_coverage"] == b["visibility_coverage"] and 0 < a["visibility_coverage"] <= 1
+        for name in ("ray_pair_medial", "ray_pair_points", "ray_clamp"):
+            np.testing.assert_array_equal(a[name], b[name], err_msg=name)  # bit for bit
+        assert np.isfinite(a["ray_clamp"]).sum() > len(med) // 2

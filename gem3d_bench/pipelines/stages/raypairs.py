@@ -47,12 +47,15 @@ from ...geometry.medial_coverage import visibility_coverage, visible_candidates
 from ...geometry.raycast import make_raycaster
 from ...store.schema import Column
 from ..stage import ShapeContext, StageError, StageSpec, register_stage
-from .rayclamp import patch_clamps
+from .rayclamp import grouped_quantile, patch_clamps
 
 RULES = ("released", "visible")
 # per rule: (num_samples, num_pairs) when the config leaves them None
 RULE_DEFAULTS = {"released": (100_000, 40_000), "visible": (2048, 16384)}
 RELEASED_PAIR_K = 2  # the released rule pairs the 2 nearest medial points of a sample
+# one cast of the patch rays for the clamps, the coverage and the pairs (shared_released); False: the three
+# separate computations, kept as the reference (tests and bench/profile_stages.py compare both)
+SHARE_RAYS = True
 
 
 @dataclass(frozen=True)
@@ -110,29 +113,75 @@ def agreeing_pairs(points, medial, raycaster, tol: float) -> tuple[np.ndarray, n
     Returns pairs (Q, 2) int64 (medial indices, nearest first), hit (Q, 3) float64 (the mean of the two
     first-hit points) and sample (Q,) int64 (the point each pair comes from), in sample order.
     """
-    from pykdtree.kdtree import KDTree
-
     x = np.ascontiguousarray(points, dtype=np.float64)
     s = np.ascontiguousarray(medial, dtype=np.float64)
     if len(s) < RELEASED_PAIR_K:
         return np.zeros((0, 2), np.int64), np.zeros((0, 3)), np.zeros(0, np.int64)
-    _, idx = KDTree(s).query(x, k=RELEASED_PAIR_K)
-    idx = np.asarray(idx, dtype=np.int64).reshape(len(x), RELEASED_PAIR_K)
+    return _agreeing(*nearest_rays(x, s, raycaster, RELEASED_PAIR_K), tol)
+
+
+def nearest_rays(x, s, raycaster, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The rays from each point's k nearest medial points towards it, cast once.
+
+    x : (S, 3) float64 points; s : (n, 3) float64 medial points, n >= 1
+
+    Returns idx (S, k') int64 (nearest first, k' = min(k, n)), origins (S, k', 3) float64, vectors
+    (S, k', 3) float64 (x − s, not normalised) and t (S, k') float64: the first-hit distance (``inf`` on a
+    miss and on a zero-length ray).
+    """
+    from pykdtree.kdtree import KDTree
+
+    kk = min(int(k), len(s))
+    _, idx = KDTree(s).query(x, k=kk)
+    idx = np.asarray(idx, dtype=np.int64).reshape(len(x), kk)
     o = s[idx].reshape(-1, 3)
-    v = np.repeat(x, RELEASED_PAIR_K, axis=0) - o
-    length = np.linalg.norm(v, axis=1)
-    ok = length > 0
+    v = np.repeat(x, kk, axis=0) - o
+    ok = np.linalg.norm(v, axis=1) > 0
     t = np.full(len(o), np.inf)
     if ok.any():
         t[ok], _ = raycaster.first_hit(o[ok], v[ok])
-    unit = np.divide(v, length[:, None], out=np.zeros_like(v), where=ok[:, None])
+    return idx, o.reshape(len(x), kk, 3), v.reshape(len(x), kk, 3), t.reshape(len(x), kk)
+
+
+def _agreeing(idx, o, v, t, tol: float):
+    """:func:`agreeing_pairs` from the cast rays of :func:`nearest_rays` (their first two ranks)."""
+    idx, o, v, t = idx[:, :RELEASED_PAIR_K], o[:, :RELEASED_PAIR_K], v[:, :RELEASED_PAIR_K], t[:, :RELEASED_PAIR_K]
+    length = np.linalg.norm(v, axis=2)
+    ok = length > 0
+    unit = np.divide(v, length[..., None], out=np.zeros_like(v), where=ok[..., None])
     with np.errstate(invalid="ignore"):  # inf * 0 on misses; those rows are dropped below
-        ends = (o + t[:, None] * unit).reshape(len(x), RELEASED_PAIR_K, 3)
-    hit = np.isfinite(t).reshape(len(x), RELEASED_PAIR_K).all(axis=1)
+        ends = o + t[..., None] * unit
+    hit = np.isfinite(t).all(axis=1)
     with np.errstate(invalid="ignore"):
         agree = hit & (np.linalg.norm(ends[:, 0] - ends[:, 1], axis=1) < tol)
     sample = np.flatnonzero(agree)
     return idx[sample], ends[sample].mean(axis=1), sample.astype(np.int64)
+
+
+def shared_released(x, medial, raycaster, *, k: int, tol: float, agree_tol: float, quantile: float,
+                    pairs: bool) -> tuple[np.ndarray, float, tuple | None]:
+    """The patch clamps, the visibility coverage and (``pairs``) the released pairs from one cast of rays.
+
+    x : (S, 3) float64 dense samples (the same for all three); medial : (n, 3) float64 distinct, n >= 2;
+    k : nearest medial points of the clamps and the coverage; tol : the coverage's visibility tolerance
+    (absolute); agree_tol : the pair rule's.
+
+    Returns (clamp (n,) float64 as :func:`.rayclamp.patch_clamps`, coverage as
+    :func:`~gem3d_bench.geometry.medial_coverage.visibility_coverage`, pairs as :func:`agreeing_pairs` or
+    None). The separate computations cast the released pairs' 2·S rays, the coverage's S and more, and the
+    patches' k·S: the pairs' 2 nearest are the patches' first two and the coverage's rays are the patches'
+    (a ray seen within tol of its target has its first hit before the bounded cast's end, where the bounded
+    and the unbounded cast agree). Equal results except where a sample has two exactly equidistant medial
+    points, which a k-nearest query may order differently from a 1- or 2-nearest one.
+    """
+    idx, o, v, t = nearest_rays(x, medial, raycaster, k)
+    length = np.linalg.norm(v.reshape(-1, 3), axis=1)
+    ok = length > 0
+    clamp = grouped_quantile(idx.reshape(-1)[ok], t.reshape(-1)[ok], len(medial), quantile)
+    with np.errstate(invalid="ignore"):
+        seen = (ok & np.isfinite(t.reshape(-1)) & (np.abs(t.reshape(-1) - length) <= tol)).reshape(t.shape)
+    coverage = float(np.mean(seen.any(axis=1), dtype=np.float64))
+    return clamp, coverage, (_agreeing(idx, o, v, t, agree_tol) if pairs else None)
 
 
 def visible_pairs(idx: np.ndarray, visible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -172,16 +221,25 @@ def run(ctx: ShapeContext, cfg: RaypairsConfig) -> None:
         rc = make_raycaster(ctx.mesh, cfg.backend)
     extent = float(np.ptp(np.asarray(ctx.mesh.vertices), axis=0).max())
     medial = np.asarray(pts, dtype=np.float64)[:n_valid]
-    if n_valid < 2:  # a single medial point cannot form a pair
-        pairs, points = np.zeros((0, 2), np.int64), np.zeros((0, 3))
-    elif cfg.rule == "released":
-        pairs, points, _ = agreeing_pairs(x, medial, rc, cfg.agree_tolerance)
+    clamp_valid = None
+    if _can_share(cfg, dense, n_valid):  # the default: one cast of the patch rays serves all three
+        share_pairs = cfg.num_samples == cfg.clamp_samples == len(dense[0])  # then x is the dense sample itself
+        clamp_valid, coverage, found = shared_released(
+            np.asarray(dense[0][:cfg.clamp_samples], dtype=np.float64), medial, rc, k=cfg.k,
+            tol=cfg.tolerance * extent, agree_tol=cfg.agree_tolerance, quantile=cfg.clamp_quantile,
+            pairs=share_pairs)
+        pairs, points, _ = found if share_pairs else agreeing_pairs(x, medial, rc, cfg.agree_tolerance)
     else:
-        idx, vis = visible_candidates(x, medial, cfg.k, rc, cfg.tolerance * extent)
-        pairs, sample = visible_pairs(idx, vis)
-        points = x[sample]
-    coverage = visibility_coverage(_dense_points(ctx, dense, cfg.coverage_samples, "raypairs_coverage"), medial,
-                                   rc, cfg.tolerance * extent, k=cfg.k)
+        if n_valid < 2:  # a single medial point cannot form a pair
+            pairs, points = np.zeros((0, 2), np.int64), np.zeros((0, 3))
+        elif cfg.rule == "released":
+            pairs, points, _ = agreeing_pairs(x, medial, rc, cfg.agree_tolerance)
+        else:
+            idx, vis = visible_candidates(x, medial, cfg.k, rc, cfg.tolerance * extent)
+            pairs, sample = visible_pairs(idx, vis)
+            points = x[sample]
+        coverage = visibility_coverage(_dense_points(ctx, dense, cfg.coverage_samples, "raypairs_coverage"),
+                                       medial, rc, cfg.tolerance * extent, k=cfg.k)
     if len(pairs) > cfg.num_pairs:
         keep = np.sort(rng.choice(len(pairs), cfg.num_pairs, replace=False))  # sorted: keeps sample order
         pairs, points = pairs[keep], points[keep]
@@ -198,9 +256,19 @@ def run(ctx: ShapeContext, cfg: RaypairsConfig) -> None:
     ctx.row["visibility_coverage"] = coverage
     if cfg.clamps:
         clamp = np.full(len(pts), np.nan, dtype=np.float32)
-        clamp[:n_valid] = patch_clamps(_dense_points(ctx, dense, cfg.clamp_samples, "raypairs_clamp"), medial, rc,
-                                       k=cfg.clamp_k, quantile=cfg.clamp_quantile)
+        clamp[:n_valid] = clamp_valid if clamp_valid is not None else patch_clamps(
+            _dense_points(ctx, dense, cfg.clamp_samples, "raypairs_clamp"), medial, rc, k=cfg.clamp_k,
+            quantile=cfg.clamp_quantile)
         ctx.row["ray_clamp"] = clamp
+
+
+def _can_share(cfg: RaypairsConfig, dense, n_valid: int) -> bool:
+    """Whether :func:`shared_released` computes this shape's clamps and coverage: the released rule with
+    clamps, the same samples (the stored dense sample's first ``clamp_samples`` = ``coverage_samples``) and
+    the same k for both, and at least 2 medial points."""
+    return (cfg.rule == "released" and cfg.clamps and cfg.clamp_k == cfg.k
+            and cfg.clamp_samples == cfg.coverage_samples and dense is not None
+            and len(dense[0]) >= cfg.clamp_samples and n_valid >= 2 and SHARE_RAYS)
 
 
 def _sample(ctx: ShapeContext, n: int, rng) -> np.ndarray:
