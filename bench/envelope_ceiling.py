@@ -2,7 +2,7 @@
 
 Usage: python bench/envelope_ceiling.py [--quick] [--sets shapenet,cad,thingi,unseen] [--limit N] [--per-category N]
        [--only ID,...] [--medial KEY=VALUE ...] [--baseline KEY=VALUE ...] [--no-solid] [--resolution 128]
-       [--json OUT] [--cache DIR] [--threads T]
+       [--json OUT] [--rows OUT.jsonl] [--table-from ROWS.jsonl] [--mesh KEY=VALUE ...] [--cache DIR] [--threads T]
 
 Per shape: the pipeline's load → normalize → watertight stages (default config; the watertight mesh is cached
 in ``--cache`` as .npz, keyed by set and shape id, so a second run with another ``--medial`` setting only
@@ -20,7 +20,14 @@ redoes the medial stage), then the medial stage (default config, ``--medial`` ov
 * ``F1sol`` — the grid's own ceiling (``perfect_radius.solid_ceiling``: the watertight mesh's signed distance
   on the same cell centres, meshed and scored the same way): walls thinner than a voxel are lost by any
   envelope at that resolution, so ``F1sol − F1`` is what the medial points cost;
+* ``gap`` = ``F1sol − F1`` (what the medial points and the meshing's candidate rule cost, in F1 points) and
+  ``CDsol`` (the solid's CD, ×100);
 * seconds of the medial stage and of the meshing.
+
+``--rows`` appends each shape's row to a JSON-lines file as soon as it is measured (a long run that is stopped
+keeps what it measured); ``--table-from`` prints the table and summary of such a file without measuring.
+``--mesh`` passes options to ``meshing.mesh_envelope`` (e.g. ``quantile=1.0 exact=true``: the paper's true
+bounds and the exact candidate search, under which the envelope is the union of the points' visibility regions).
 
 Sets: ``shapenet`` (the 41 ShapeNet fixtures), ``cad`` (misc/cad), ``thingi`` (the 128 Thingi10K meshes),
 ``unseen`` (``bench/unseen_shapes.py``: thin shells, handles, slats, bowls — procedural, never tuned on; they
@@ -117,14 +124,15 @@ def measure(name, src, cfg, mcfg, args, variant: str = "default") -> dict:
     row["coverage"] = visibility_coverage(fresh, med, rc, tol)
     row["points"] = num_real
     row["miss"] = ctx.row.get("medial_envelope_miss", float("nan"))
-    c = envelope_ceiling(mesh, med, rc, resolution=args.resolution, seed=derive_seed(cfg.seed, src.shape_id, "bench"))
+    c = envelope_ceiling(mesh, med, rc, resolution=args.resolution, seed=derive_seed(cfg.seed, src.shape_id, "bench"),
+                         **args.mesh_options)
     row.update(f1=100 * c["fscore"], cd=100 * c["chamfer_3ds2vs"], far=100 * c["far_share"],
                seconds_mesh=c["seconds_mesh"], rays=c["rays_cast"])
     if args.solid and variant == "default":
         from gem3d_bench.model.perfect_radius import solid_ceiling
 
         s = solid_ceiling(mesh, resolution=args.resolution, seed=derive_seed(cfg.seed, src.shape_id, "bench"))
-        row.update(f1_solid=100 * s["fscore"], far_solid=100 * s["far_share"])
+        row.update(f1_solid=100 * s["fscore"], cd_solid=100 * s["chamfer_3ds2vs"], far_solid=100 * s["far_share"])
     return row
 
 
@@ -139,6 +147,8 @@ def _summary(rows):
                      "shapes": len(ok), "failed": sum(1 for r in rows if r["set"] == name and "error" in r
                                                       and r["variant"] == variant),
                      "f1_solid_min": float(min(solid)) if solid else None,
+                     f"f1_solid_below_{F1_AIM:g}": int(sum(v < F1_AIM for v in solid)),
+                     "gap_max": float(max(r["f1_solid"] - r["f1"] for r in ok if "f1_solid" in r)) if solid else None,
                      "f1_min": float(f1.min()) if ok else None, "f1_mean": float(f1.mean()) if ok else None,
                      f"f1_below_{F1_AIM:g}": int((f1 < F1_AIM).sum()),
                      "coverage_min": float(cov.min()) if ok else None,
@@ -150,13 +160,14 @@ def _summary(rows):
 
 def _print(rows, summary, worst: int):
     print(f"{'set':9s} {'variant':9s} {'shape':42s} {'pts':>5s} {'cover':>7s} {'F1':>6s} {'CD':>6s} {'far%':>6s} "
-          f"{'miss%':>6s} {'F1sol':>6s} {'med s':>6s} {'mesh s':>6s}")
+          f"{'miss%':>6s} {'F1sol':>6s} {'CDsol':>6s} {'gap':>6s} {'med s':>6s} {'mesh s':>6s}")
     for r in rows:
         if "error" in r:
             print(f"{r['set']:9s} {r['variant']:9s} {r['shape'][:42]:42s} failed: {r['error']}")
             continue
         print(f"{r['set']:9s} {r['variant']:9s} {r['shape'][:42]:42s} {r['points']:5d} {r['coverage']:7.4f} "
               f"{r['f1']:6.2f} {r['cd']:6.3f} {r['far']:6.2f} {100 * r['miss']:6.2f} {r.get('f1_solid', np.nan):6.2f} "
+              f"{r.get('cd_solid', np.nan):6.3f} {r.get('f1_solid', np.nan) - r['f1']:6.2f} "
               f"{r['seconds_medial']:6.2f} {r['seconds_mesh']:6.1f}")
     print()
     for name, s in summary.items():
@@ -164,7 +175,9 @@ def _print(rows, summary, worst: int):
               f"{s['f1_mean'] or 0:.2f}, {s[f'f1_below_{F1_AIM:g}']} below {F1_AIM:g}; coverage min "
               f"{s['coverage_min'] or 0:.4f}, {s[f'coverage_below_{COVERAGE_AIM:g}']} below {COVERAGE_AIM:g}; "
               f"medial {s['seconds_medial_mean'] or 0:.2f} s, meshing {s['seconds_mesh_mean'] or 0:.1f} s a shape; "
-              f"grid's own ceiling (solid) F1 min {s['f1_solid_min'] if s['f1_solid_min'] is not None else float('nan'):.2f}")
+              f"grid's own ceiling (solid) F1 min {s['f1_solid_min'] if s['f1_solid_min'] is not None else float('nan'):.2f}, "
+              f"{s[f'f1_solid_below_{F1_AIM:g}']} below {F1_AIM:g}; F1sol - F1 at most "
+              f"{s['gap_max'] if s['gap_max'] is not None else float('nan'):.2f}")
     ok = sorted((r for r in rows if "f1" in r and r["variant"] == "default"), key=lambda r: r["f1"])[:worst]
     print(f"\nworst {len(ok)} by ceiling F1: " + ", ".join(f"{r['shape']} {r['f1']:.2f} (cover {r['coverage']:.4f})"
                                                      for r in ok))
@@ -181,15 +194,25 @@ def main(argv=None):
     ap.add_argument("--baseline", action="append", default=[],
                     help="also run each shape with these medial options KEY=VALUE (variant 'baseline'), same run")
     ap.add_argument("--per-category", type=int, default=None, help="ShapeNet: at most this many shapes a synset")
+    ap.add_argument("--reverse", action="store_true", help="shapes of each set in reverse order (a second process "
+                    "on the same set meets the first in the middle)")
     ap.add_argument("--no-solid", dest="solid", action="store_false",
                     help="skip the grid's own ceiling (the solid's signed distance meshed at the same resolution)")
     ap.add_argument("--resolution", type=int, default=128)
     ap.add_argument("--worst", type=int, default=10)
     ap.add_argument("--json", default=None, help="write rows and summary here")
+    ap.add_argument("--rows", default=None, help="append each row to this JSON-lines file as it is measured")
+    ap.add_argument("--table-from", default=None, help="print the table of a --rows file and stop")
+    ap.add_argument("--mesh", action="append", default=[], help="meshing.mesh_envelope option KEY=VALUE (JSON)")
     ap.add_argument("--cache", default="/tmp/gem3d_envelope_cache", help="watertight mesh cache ('' = none)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads of the meshing")
     args = ap.parse_args(argv)
     args.cache = Path(args.cache) if args.cache else None
+    args.mesh_options = _pairs(args.mesh)
+    if args.table_from:
+        rows = [json.loads(line) for line in Path(args.table_from).read_text().splitlines() if line.strip()]
+        _print(rows, _summary(rows), args.worst)
+        return
     import torch
 
     from gem3d_bench.pipelines.config import resolve_config
@@ -203,13 +226,7 @@ def main(argv=None):
     from gem3d_bench.pipelines.config import default_stage_names
 
     def medial_config(pairs):
-        over = {}
-        for kv in pairs:
-            k, _, v = kv.partition("=")
-            try:
-                over[k] = json.loads(v)
-            except json.JSONDecodeError:
-                over[k] = v
+        over = _pairs(pairs)
         stages = {n: {} for n in default_stage_names()}
         stages["medial"] = over
         return over, resolve_config({"dataset": {"kind": "folder", "root": "."}, "stages": stages})
@@ -227,6 +244,7 @@ def main(argv=None):
         if args.per_category and name == "shapenet":
             seen: dict = {}
             srcs = [s for s in srcs if seen.setdefault(s.synset, []).append(s) or len(seen[s.synset]) <= args.per_category]
+        srcs = srcs[::-1] if args.reverse else srcs
         srcs = srcs[:2 if args.quick else args.limit]
         if not srcs:
             print(f"{name}: no shapes under {shared}", file=sys.stderr)
@@ -235,16 +253,32 @@ def main(argv=None):
             for variant, vcfg in (todo if i % 2 == 0 else todo[::-1]):  # alternating order: fair timings
                 r = measure(name, src, cfg, vcfg, args, variant)
                 rows.append(r)
-                msg = r.get("error") or (f"cover {r['coverage']:.4f} F1 {r['f1']:.2f} far {r['far']:.2f}% "
-                                         f"solid F1 {r.get('f1_solid', float('nan')):.2f} "
+                if args.rows:
+                    with open(args.rows, "a") as f:
+                        f.write(json.dumps(r) + "\n")
+                msg = r.get("error") or (f"cover {r['coverage']:.4f} F1 {r['f1']:.2f} CD {r['cd']:.3f} "
+                                         f"far {r['far']:.2f}% solid F1 {r.get('f1_solid', float('nan')):.2f} "
                                          f"({r['seconds_medial']:.1f} + {r['seconds_mesh']:.1f} s)")
                 print(f"[{name} {i + 1}/{len(srcs)} {variant}] {src.shape_id}: {msg}", file=sys.stderr, flush=True)
     summary = _summary(rows)
     _print(rows, summary, args.worst)
     if args.json:
-        Path(args.json).write_text(json.dumps({"medial": over, "baseline": args.baseline,
-                                               "resolution": args.resolution, "summary": summary,
-                                               "rows": rows}, indent=1))
+        from gem3d_bench.common.atomic import write_json_atomic
+
+        write_json_atomic(args.json, {"medial": over, "baseline": args.baseline, "mesh": args.mesh_options,
+                                      "resolution": args.resolution, "summary": summary, "rows": rows})
+
+
+def _pairs(pairs) -> dict:
+    """``KEY=VALUE`` strings → dict (values JSON where they parse, else strings)."""
+    out = {}
+    for kv in pairs:
+        k, _, v = kv.partition("=")
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import torch
 import trimesh
 
 from gem3d_bench.geometry.medial import extract_medial
-from gem3d_bench.geometry.medial_coverage import envelope_gap, envelope_gap_reference, true_bound_radii
+from gem3d_bench.geometry.medial_envelope import envelope_gap, envelope_gap_reference, true_bound_radii
 from gem3d_bench.geometry.raycast import make_raycaster
 from gem3d_bench.geometry.sampling import sample_surface
 from gem3d_bench.model.perfect_radius import TrueRadius, envelope_ceiling
@@ -108,7 +108,7 @@ def test_envelope_gap_validates():
 
 
 def test_repair_envelope_swaps_fill_points_for_the_lost_surface():
-    from gem3d_bench.geometry.medial_coverage import repair_envelope
+    from gem3d_bench.geometry.medial_envelope import repair_envelope
 
     mesh = _slabs()
     rc = make_raycaster(mesh)
@@ -148,3 +148,37 @@ def test_medial_stage_writes_the_envelope_miss():
         MedialConfig(envelope_budget=2)
     with pytest.raises(ValueError, match=r"quality_samples >= 0 and quality_resolution >= 2, got -1, 128"):
         MedialConfig(quality_samples=-1)
+
+
+def test_smallest_bounds_is_exact_and_a_far_thick_point_takes_the_candidates():
+    from gem3d_bench.geometry.medial_envelope import smallest_bounds, smallest_bounds_reference
+
+    rng = np.random.default_rng(2)
+    x = rng.uniform(-0.5, 0.5, (400, 3))
+    for n, rmax in ((50, 0.3), (600, 0.05), (600, 0.6)):  # all brute force; pruned, mostly exact; pruned, mostly not
+        s, r = rng.uniform(-0.5, 0.5, (n, 3)), rng.uniform(0, rmax, n) ** 2 / rmax  # few large R
+        want = smallest_bounds_reference(x, s, r, 3)
+        for kw in ({}, {"bins": 4, "near": 8, "chunk": 5000}):
+            vals, idx = smallest_bounds(x, s, r, 3, **kw)
+            np.testing.assert_array_equal(idx, want[1])
+            np.testing.assert_allclose(vals, want[0], atol=1e-12)
+    # a thick box 0.02 under a thin plate: the box's points (large R) have smaller bounds on the plate's lower
+    # face than the plate's own points, which are nearer; the 3 candidates are then box points that cannot see
+    # that face (the plate is lost under the meshing's rule), which a search among the nearest points misses
+    box = trimesh.creation.box(extents=[0.6, 0.6, 0.3]).apply_translation([0, 0, -0.15])
+    plate = trimesh.creation.box(extents=[0.6, 0.6, 0.01]).apply_translation([0, 0, 0.025])
+    mesh = trimesh.util.concatenate([box, plate])
+    rc = make_raycaster(mesh)
+    g = np.linspace(-0.25, 0.25, 11)
+    plate_pts = np.stack(np.meshgrid(g, g, [0.025], indexing="ij"), -1).reshape(-1, 3)
+    g3 = np.linspace(-0.1, 0.1, 3)
+    box_pts = np.stack(np.meshgrid(g3, g3, [-0.15], indexing="ij"), -1).reshape(-1, 3)
+    med = np.concatenate([plate_pts, box_pts])
+    bounds = true_bound_radii(med, rc)
+    assert bounds[len(plate_pts):].min() > 3 * bounds[:len(plate_pts)].max()
+    xf = np.stack([rng.uniform(-0.15, 0.15, 200), rng.uniform(-0.15, 0.15, 200), np.full(200, 0.02)], 1)
+    exact = envelope_gap(xf, med, bounds, rc)
+    np.testing.assert_allclose(exact, envelope_gap_reference(xf, med, bounds, rc), atol=1e-6)
+    assert np.all(smallest_bounds(xf, med, bounds, 3)[1] >= len(plate_pts))  # the box's points win
+    assert np.mean(exact > 1 / 128) > 0.9  # the plate's lower face is lost
+    assert np.all(envelope_gap(xf, med, bounds, rc, pool=8) < 1e-5)  # the 8 nearest (plate points) see it

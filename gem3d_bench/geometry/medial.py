@@ -415,6 +415,22 @@ def surface_distance(points, mesh) -> np.ndarray:
     return _NearestSurface(mesh)(points)[0]
 
 
+def _extend(pts, full, xs, xn, raycaster, extra: int, tol: float, k: int, shallow: bool, envelope_samples: int,
+            envelope_resolution: int, mesh) -> tuple[np.ndarray, dict]:
+    """extract_medial's ``max_points`` step: the visibility extension, then the envelope one with what is left."""
+    from .medial_coverage import extend_for_coverage
+    from .medial_envelope import extend_for_envelope
+
+    n0 = len(pts)
+    pts, c1 = extend_for_coverage(full, pts, xs, xn, raycaster, extra=extra, tol=tol, k=k, shallow=shallow)
+    side = float(np.ptp(np.asarray(mesh.vertices), axis=0).max())
+    pts, c2 = extend_for_envelope(pts, full, xs[:envelope_samples], xn[:envelope_samples], raycaster,
+                                  voxel=side / envelope_resolution, extra=extra - (len(pts) - n0))
+    out = {f"extended_{key}": v for key, v in {**c1, **c2}.items()}
+    out["extended"] = len(pts) - n0
+    return pts, out
+
+
 def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 2048, rng: np.random.Generator,
                    raycaster=None, num_rays: int = 50, cone_deg: float = 30.0, k: int = 20, sigma2: float = 0.002,
                    lam: float = 0.1, grad_scale: float = GRAD_SCALE_RELEASED, tau: float = 0.6, iterations: int = 50,
@@ -423,7 +439,8 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
                    selection: str = "coverage", coverage_samples: int | None = None, coverage_budget: float = 0.5,
                    coverage_k: int = 8, coverage_tolerance: float = 1.0 / 256,
                    coverage_shallow: bool = True, envelope_repair: bool = False, envelope_budget: float = 0.1,
-                   envelope_samples: int = 20_000, envelope_resolution: int = 128) -> MedialResult:
+                   envelope_samples: int = 20_000, envelope_resolution: int = 128,
+                   max_points: int | None = None) -> MedialResult:
     """Medial points of a closed, outward-oriented triangle mesh (Algorithm 1).
 
     mesh : trimesh.Trimesh, closed, consistently oriented outward (e.g. the watertight stage's)
@@ -445,14 +462,19 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
     envelope_repair, envelope_budget, envelope_samples, envelope_resolution : after the coverage selection,
         swap up to ``envelope_budget · num_points`` FPS-fill points for points that put surface samples (the
         first ``envelope_samples`` of the selection's) back on the perfect-decoder envelope of the meshing's
-        3-candidate rule (``medial_coverage.repair_envelope``: a patch needs a point that sees it *and* bounds
+        3-candidate rule (``medial_envelope.repair_envelope``: a patch needs a point that sees it *and* bounds
         it; lost = gap over one voxel of ``envelope_resolution``³). Off by default: on 4 ShapeNet fixtures it cut
         the estimated loss by 0.1-0.5 points for +0.5 s a shape, and F1 at 128³ moved by 0.0-0.24 (the grid's own
         ceiling, walls thinner than a voxel, dominates there: ``bench/envelope_ceiling.py``)
+    max_points : a cap above ``num_points`` (None = no cap): after the ``num_points`` selection (unchanged: the
+        result starts with it), up to ``max_points − num_points`` more points where the selection's samples are
+        still not visible from their ``coverage_k`` nearest (``medial_coverage.extend_for_coverage``), then, with
+        what is left, where the decoder's 3-candidate rule loses them (``medial_envelope.extend_for_envelope``);
+        only as many as those samples need (``info["selection_extended"]``). Coverage selection only.
     other parameters : see the module docstring (paper constants by default)
 
     Returns a :class:`MedialResult`: ``points`` (M, 3) float64 and ``radii`` (M,) float64
-    with M = min(num_points, num_full); ``num_full`` = size of the converged set.
+    with M = min(num_points, num_full) (up to ``max_points`` with a cap); ``num_full`` = size of the converged set.
     """
     from .medial_coverage import select_for_coverage
     from .sampling import farthest_point_sample, sample_surface
@@ -465,6 +487,9 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
         raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     if selection not in ("fps", "coverage"):
         raise ValueError(f"selection must be 'fps' or 'coverage', got {selection!r}")
+    if max_points is not None and (num_points is None or max_points < num_points or selection != "coverage"):
+        raise ValueError(f"max_points needs num_points <= max_points and selection='coverage', got max_points="
+                         f"{max_points}, num_points={num_points}, selection={selection!r}")
     t0 = time.perf_counter()
     p, n, _ = sample_surface(mesh, num_samples, rng)
     keep = np.einsum("ij,ij->i", n, n) > 0.5  # degenerate faces have zero normals
@@ -505,13 +530,17 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
             pts, picked = select_for_coverage(full, xs, xn, raycaster, num_points=num_points, tol=tol, start=start,
                                               k=coverage_k, budget=coverage_budget, shallow=coverage_shallow)
             if envelope_repair and picked["filled"] > 0:
-                from .medial_coverage import repair_envelope
+                from .medial_envelope import repair_envelope
 
                 side = float(np.ptp(np.asarray(mesh.vertices), axis=0).max())
                 pts, rep = repair_envelope(pts, picked["filled"], full, xs[:envelope_samples], xn[:envelope_samples],
                                            raycaster, voxel=side / envelope_resolution,
                                            budget=int(envelope_budget * num_points))
                 picked.update(rep)
+            if max_points is not None and max_points > num_points:
+                pts, ext = _extend(pts, full, xs, xn, raycaster, max_points - num_points, tol, coverage_k,
+                                   coverage_shallow, envelope_samples, envelope_resolution, mesh)
+                picked.update(ext)
         else:
             pts = full[farthest_point_sample(full, num_points, start=start)]
     else:

@@ -19,6 +19,9 @@ part's half-thickness (a mug's filled inside next to its wall, a rifle's stock):
 points all lie in the thin part, behind the gap, while the thick part's own medial points, which see the
 face, are farther away than that (on those fixtures the face is seen from one of the 32 or 128 nearest).
 Only points that are not medial could enter the 8 nearest there.
+
+:func:`extend_for_coverage` runs the same rounds from a finished selection (the medial stage's ``max_points``
+cap). The decoder's own rule (3 candidates of smallest bound, not the 8 nearest) is in ``medial_envelope.py``.
 """
 from __future__ import annotations
 
@@ -244,9 +247,26 @@ def select_for_coverage(points, samples, normals, raycaster, *, num_points: int,
     used = np.zeros(len(pts), dtype=bool)
     order = farthest_point_sample(pts, core, start=start)
     used[order] = True
-    chosen = [pts[order]]  # FPS order first: any prefix up to ``core`` is itself an FPS
     counts = {"core": core, "added_set": 0, "added_chord": 0, "added_shallow": 0, "filled": 0, "rounds": 0}
-    cur = chosen[0]
+    # FPS order first: any prefix up to ``core`` is itself an FPS
+    chosen, seer, d_k = _coverage_rounds(pts, used, [pts[order]], x, nx, raycaster, num_points, tol, k, rounds,
+                                         candidates, offset, shallow, counts)
+    cur = np.concatenate(chosen)
+    fragile = np.flatnonzero(seer >= core)  # samples seen from a pick (and from no nearer point)
+    fill, counts["fill_banned"] = _fill_keeping_coverage(pts, np.flatnonzero(~used), cur, num_points - len(cur),
+                                                          x, fragile, d_k, k, raycaster, tol, repairs)
+    counts["filled"] = int(len(fill))
+    return np.concatenate([cur, pts[fill]]), counts
+
+
+def _coverage_rounds(pts, used, chosen: list, x, nx, raycaster, total: int, tol: float, k: int, rounds: int,
+                     candidates: int, offset: float, shallow: bool, counts: dict) -> tuple[list, np.ndarray, np.ndarray]:
+    """The add-and-recheck rounds of :func:`select_for_coverage`, from the points ``chosen`` (a list of (C_j, 3)
+    arrays) up to ``total`` points; ``used`` (N,) bool marks the points of ``pts`` already chosen (updated, as are
+    ``counts``). Returns the new list of chosen arrays, seer (S,) int64 (index into their concatenation of the
+    nearest point that sees each sample, -1 if none) and d_k (S,) float64 (exact where unseen, else an upper bound).
+    """
+    cur = np.concatenate(chosen)
     # each round brings in a fresh share of the samples: fixes made for the earlier ones are then
     # tested on places they were not made for (the fixes are local; on one sample set alone they cover
     # that set and leave gaps between its samples)
@@ -262,7 +282,7 @@ def select_for_coverage(points, samples, normals, raycaster, *, num_points: int,
         seen[sl], d_k[sl], seer[sl] = _covered(x[sl], cur, k, raycaster, tol, "bound")
         # an even share of what is left per round: picks made together push each other out of the
         # samples' k nearest, which only the next round's check sees
-        room = -(-(num_points - len(cur)) // (rounds - r))
+        room = -(-(total - len(cur)) // (rounds - r))
         un = np.flatnonzero(~seen[:chunk[r + 1]])
         if room == 0:
             break
@@ -304,12 +324,7 @@ def select_for_coverage(points, samples, normals, raycaster, *, num_points: int,
         d_new, _ = KDTree(pool[pick]).query(x[:chunk[r + 1]], k=1)
         aff = np.flatnonzero(np.asarray(d_new).reshape(-1) < d_k[:chunk[r + 1]])
         seen[aff], d_k[aff], seer[aff] = _covered(x[aff], cur, k, raycaster, tol, "bound")
-    cur = np.concatenate(chosen)
-    fragile = np.flatnonzero(seer >= core)  # samples seen from a pick (and from no nearer point)
-    fill, counts["fill_banned"] = _fill_keeping_coverage(pts, np.flatnonzero(~used), cur, num_points - len(cur),
-                                                          x, fragile, d_k, k, raycaster, tol, repairs)
-    counts["filled"] = int(len(fill))
-    return np.concatenate([cur, pts[fill]]), counts
+    return chosen, seer, d_k
 
 
 def _fill_keeping_coverage(pts, free, cur, m: int, x, fragile, d_k, k: int, raycaster, tol: float,
@@ -353,155 +368,33 @@ def _fill_keeping_coverage(pts, free, cur, m: int, x, fragile, d_k, k: int, rayc
     return fill, int(banned.sum())
 
 
-def true_bound_radii(medial, raycaster, *, num_dirs: int = 128, quantile: float = 0.8) -> np.ndarray:
-    """Bound radii R_i of a perfect decoder: the ``quantile`` of the first-hit distances from each point.
+def extend_for_coverage(points, chosen, samples, normals, raycaster, *, extra: int, tol: float, k: int = 8,
+                        rounds: int = 8, candidates: int = 16, offset: float = 1e-5,
+                        shallow: bool = True) -> tuple[np.ndarray, dict]:
+    """Up to ``extra`` more points where ``samples`` are still not visible from their k nearest ``chosen`` points.
 
-    medial : (N, 3) float; raycaster : ``geometry.raycast`` ray caster of the mesh. Directions are the first
-    ``num_dirs`` of the Fibonacci pattern the meshing uses (``model/meshing.bound_radii`` takes 1000; 128 give
-    the same candidate rule up to the quantile's sampling noise). Misses count as 0.
-    Returns (N,) float64.
+    points : (N, 3) float64 — the converged medial set; chosen : (M, 3) float64 — a selection (e.g.
+    :func:`select_for_coverage`'s), kept as it is, first; samples, normals : (S, 3) float64 surface samples and
+    outward unit normals; the other parameters as in :func:`select_for_coverage`, whose rounds this runs
+    again from ``chosen`` (candidates: unused points of the set, chord midpoints and, with ``shallow``, chord
+    points at depth ``d_k / 2``). Nothing is added where every sample is seen; there is no fill.
+    Returns (M + a, 3) float64, a ≤ extra, and counts (``added_set``, ``added_chord``, ``added_shallow``, ``rounds``).
     """
-    from .medial import fibonacci_directions
-
-    s = np.ascontiguousarray(medial, dtype=np.float64)
-    if s.ndim != 2 or s.shape[1] != 3 or len(s) == 0:
-        raise ValueError(f"medial must have shape (N, 3) with N > 0, got {s.shape}")
-    if not 0.0 <= quantile <= 1.0:
-        raise ValueError(f"quantile must be in [0, 1], got {quantile}")
-    d = fibonacci_directions(num_dirs)
-    t, hit = raycaster.first_hit(np.repeat(s, num_dirs, axis=0), np.tile(d, (len(s), 1)))
-    t = np.where(hit, t, 0.0).reshape(len(s), num_dirs)
-    return np.quantile(t, quantile, axis=1)
-
-
-def envelope_gap(points, medial, bounds, raycaster, *, num_candidates: int = 3, pool: int = 32) -> np.ndarray:
-    """How far inside its envelope candidates a surface point is left by a perfect decoder (the meshing rule).
-
-    points : (S, 3) float surface points x; medial : (N, 3) float; bounds : (N,) float R_i
-    (:func:`true_bound_radii`). The meshing (``model/meshing.envelope_field``) evaluates, at x, the
-    ``num_candidates`` medial points of smallest bound ``‖x − s_i‖ − R_i``; with true first-hit radii
-    ``f_i(x) = ‖x − s_i‖ − t_i(x̂) ≥ 0`` on the surface, 0 exactly when s_i sees x. The gap is
-    ``min`` over those candidates of ``f_i(x)``: 0 where a medial point sees x *and* bounds it, and about the
-    depth of the envelope under x elsewhere. The candidates are taken among the ``pool`` nearest medial points
-    (an approximation of the meshing's exact search: a point with a large bound farther away can be missed).
-    Returns (S,) float64.
-    """
-    x = np.ascontiguousarray(points, dtype=np.float64)
-    s = np.ascontiguousarray(medial, dtype=np.float64)
-    r = np.asarray(bounds, dtype=np.float64).reshape(-1)
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"points must have shape (S, 3), got {x.shape}")
-    if r.shape != (len(s),):
-        raise ValueError(f"bounds must have shape ({len(s)},) (one per medial point), got {r.shape}")
-    kp = min(pool, len(s))
-    kc = min(num_candidates, kp)
-    dist, idx = KDTree(s).query(x, k=kp)
-    dist = np.asarray(dist, dtype=np.float64).reshape(len(x), kp)
-    idx = np.asarray(idx, dtype=np.int64).reshape(len(x), kp)
-    b = dist - r[idx]
-    sel = np.argpartition(b, kc - 1, axis=1)[:, :kc] if kc < kp else np.broadcast_to(np.arange(kp), (len(x), kp))
-    ci = np.take_along_axis(idx, sel, axis=1).reshape(-1)
-    cd = np.take_along_axis(dist, sel, axis=1).reshape(-1)
-    o = s[ci]
-    v = np.repeat(x, kc, axis=0) - o
-    ok = cd > 0
-    t = np.zeros(len(ci))
-    if ok.any():
-        th, hit = raycaster.first_hit(o[ok], v[ok])
-        t[ok] = np.where(hit, th, 0.0)
-    gap = np.where(ok, cd - t, 0.0)
-    return np.maximum(gap, 0.0).reshape(len(x), kc).min(axis=1)
-
-
-def envelope_gap_reference(points, medial, bounds, raycaster, *, num_candidates: int = 3) -> np.ndarray:
-    """:func:`envelope_gap` with the candidates searched over every medial point, one point at a time (the
-    plain reference: points (S, 3), medial (N, 3), bounds (N,); returns (S,) float64)."""
-    x = np.asarray(points, dtype=np.float64)
-    s = np.asarray(medial, dtype=np.float64)
-    r = np.asarray(bounds, dtype=np.float64)
-    out = np.zeros(len(x))
-    for a in range(len(x)):
-        dist = np.linalg.norm(x[a] - s, axis=1)
-        cand = np.argsort(dist - r, kind="stable")[:num_candidates]
-        best = np.inf
-        for i in cand:
-            if dist[i] == 0:
-                best = 0.0
-                continue
-            t, hit = raycaster.first_hit(s[i:i + 1], (x[a] - s[i])[None])
-            best = min(best, max(dist[i] - (t[0] if hit[0] else 0.0), 0.0))
-        out[a] = best
-    return out
-
-
-def repair_envelope(chosen, removable: int, pool, samples, normals, raycaster, *, voxel: float, budget: int,
-                    rounds: int = 2, candidates: int = 8, max_lost: int = 512, pool_near: int = 2,
-                    offset: float = 1e-5
-                    ) -> tuple[np.ndarray, dict]:
-    """Swap FPS-fill points for points that put unseen surface back on the perfect-decoder envelope.
-
-    chosen : (M, 3) float64, its last ``removable`` rows the FPS fill (last in FPS order last); pool : (P, 3)
-    float64 other inside points (the converged medial set); samples, normals : (S, 3) float64 surface samples
-    and outward unit normals; voxel : the gap (``envelope_gap``) above which a sample counts as lost; budget :
-    at most this many swaps in all.
-
-    The 8-nearest visibility rule is not the decoder's: the meshing evaluates, at x, only the 3 medial points of
-    smallest bound ``‖x − s‖ − R_s``, so a patch needs a point that sees it *and* bounds it. A thick part's
-    point (large R) next to a thin part takes those 3 slots on the thin part's surface without seeing it (on
-    the ShapeNet airplanes 1–1.4 % of the surface, all of it seen by one of the 32 nearest). Per round: the lost
-    samples; candidates for each are the midpoint of its inward chord along −n and the pool points near it;
-    a candidate c covers x when it sees x and ``‖x − c‖ − R_c`` is below x's 3rd smallest bound (it enters
-    the 3 and its f is 0 there); a greedy set cover picks, and as many fill points leave from the end.
-    ``pool_near``: pool points per lost sample (its nearest). At most ``max_lost`` lost samples a round get candidates (the candidates' bound radii are most of the cost).
-    Returns the new (M, 3) set (same size) and counts ``envelope_lost`` (samples lost before), ``envelope_swapped``.
-    """
-    cur = np.array(chosen, dtype=np.float64)
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    cur = np.ascontiguousarray(chosen, dtype=np.float64)
     x = np.ascontiguousarray(samples, dtype=np.float64)
     nx = np.ascontiguousarray(normals, dtype=np.float64)
-    pool = np.ascontiguousarray(pool, dtype=np.float64)
-    r_cur = true_bound_radii(cur, raycaster)
-    counts = {"envelope_lost": 0, "envelope_swapped": 0}
-    left = min(int(budget), int(removable))
-    for r in range(rounds):
-        gap = envelope_gap(x, cur, r_cur, raycaster)
-        lost = np.flatnonzero(gap > voxel)
-        if r == 0:
-            counts["envelope_lost"] = int(len(lost))
-        if len(lost) == 0 or left <= 0:
-            break
-        xl, nl = x[lost[:max_lost]], nx[lost[:max_lost]]  # samples are in random order: an even subset
-        kp = min(32, len(cur))
-        dist, idx = KDTree(cur).query(xl, k=kp)
-        b = np.asarray(dist).reshape(len(xl), kp) - r_cur[np.asarray(idx).reshape(len(xl), kp)]
-        b3 = np.sort(b, axis=1)[:, min(2, kp - 1)]
-        t, hit = raycaster.first_hit(xl - offset * nl, -nl)
-        chord = xl[hit] - (offset + 0.5 * t[hit])[:, None] * nl[hit]
-        near = np.unique(np.asarray(KDTree(pool).query(xl, k=min(pool_near, len(pool)))[1]).reshape(-1))
-        cand = np.concatenate([chord, pool[near]])
-        d0 = np.asarray(KDTree(cur).query(cand, k=1)[0]).reshape(-1)
-        cand = cand[d0 > 0]  # not a point already chosen
-        if len(cand) == 0:
-            break
-        r_cand = true_bound_radii(cand, raycaster)
-        kc = min(candidates, len(cand))
-        dc, ic = KDTree(cand).query(xl, k=kc)
-        dc = np.asarray(dc, dtype=np.float64).reshape(len(xl), kc)
-        ic = np.asarray(ic, dtype=np.int64).reshape(len(xl), kc)
-        ok = dc - r_cand[ic] < b3[:, None]
-        valid = np.zeros_like(ok)
-        valid[ok] = sees(cand[ic[ok]], np.repeat(xl[:, None, :], kc, axis=1)[ok], raycaster, 0.5 * voxel)
-        pick = _greedy_cover(ic, valid, left)
-        if len(pick) == 0:
-            break
-        end = len(cur) - (int(removable) - counts["envelope_swapped"])  # the fill still in place starts here
-        keep = np.ones(len(cur), dtype=bool)
-        keep[len(cur) - len(pick):] = False  # the last fill points (last in FPS order)
-        assert len(cur) - len(pick) >= end
-        cur = np.concatenate([cur[keep], cand[pick]])
-        r_cur = np.concatenate([r_cur[keep], r_cand[pick]])
-        # the swapped-in points now sit at the end: keep them out of the removable tail
-        cur = np.concatenate([cur[:end], cur[len(cur) - len(pick):], cur[end:len(cur) - len(pick)]])
-        r_cur = np.concatenate([r_cur[:end], r_cur[len(r_cur) - len(pick):], r_cur[end:len(r_cur) - len(pick)]])
-        counts["envelope_swapped"] += len(pick)
-        left -= len(pick)
-    return cur, counts
+    if cur.ndim != 2 or cur.shape[1] != 3 or len(cur) == 0:
+        raise ValueError(f"chosen must have shape (M, 3) with M > 0, got {cur.shape}")
+    if x.shape != nx.shape or x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"samples and normals must both have shape (S, 3), got {x.shape} and {nx.shape}")
+    if extra < 0:
+        raise ValueError(f"extra must be >= 0, got {extra}")
+    counts = {"added_set": 0, "added_chord": 0, "added_shallow": 0, "rounds": 0}
+    if extra == 0 or len(x) == 0:
+        return cur.copy(), counts
+    d0 = np.asarray(KDTree(cur).query(pts, k=1)[0], dtype=np.float64).reshape(-1)
+    used = d0 == 0  # the set's points already chosen
+    out, _, _ = _coverage_rounds(pts, used, [cur], x, nx, raycaster, len(cur) + int(extra), tol, k, rounds,
+                                 candidates, offset, shallow, counts)
+    return np.concatenate(out), counts

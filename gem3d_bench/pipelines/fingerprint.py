@@ -33,8 +33,8 @@ from .stage import STAGE_ORDER
 MESH_STAGES = ("load", "normalize", "watertight")
 
 # Bump a stage's number when its code changes its output (datasets made before then recompute it).
-STAGE_VERSIONS = {"load": 1, "normalize": 1, "watertight": 1, "surface": 1, "dense": 1, "medial": 1,
-                  "raycast": 1, "raypairs": 1}
+STAGE_VERSIONS = {"load": 1, "normalize": 1, "watertight": 1, "surface": 1, "dense": 1, "medial": 2,
+                  "raycast": 2, "raypairs": 1}  # raycast 2: ray_distances in the tour_delta layout (#24)
 
 # What each stage reads from earlier stages (ctx.mesh, ctx.data, ctx.row).
 READS: dict[str, tuple] = {

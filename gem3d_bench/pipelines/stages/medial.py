@@ -13,6 +13,13 @@ the 41 ShapeNet fixtures 0-146 per shape, the most on a mug whose filled inside 
 ``num_points`` (tiny shapes) it is padded by repeating random points of it
 (``medial_num_full`` tells); below ``min_points`` the shape fails.
 
+Cap (``max_points`` > ``num_points``, issue #21; 0 = off, the default): ``medial_points`` then has ``max_points``
+rows. The first ``num_points`` are the selection above, unchanged; after them come up to ``max_points −
+num_points`` points only where the selection's samples are still unseen from their 8 nearest, then where the
+decoder's 3-candidate rule loses them (``geometry.medial.extract_medial(max_points=...)``); the remaining rows repeat the
+last real point, and ``medial_num_full`` is then the number of real rows (the model's loaders read ``min(medial_num_full,
+rows)`` real points and mark the repeats invalid). ``raycast.num_points`` must equal ``max_points``.
+
 Leaves ``ctx.data['medial_points']`` (float64) and ``ctx.data['raycaster']`` for the
 ``raycast`` stage. See ``geometry/medial.py`` for the algorithm and its step size.
 """
@@ -23,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...geometry.medial import GRAD_SCALE_RELEASED, extract_medial
-from ...geometry.medial_coverage import envelope_gap, true_bound_radii
+from ...geometry.medial_envelope import envelope_gap, true_bound_radii
 from ...geometry.raycast import make_raycaster
 from ...geometry.sampling import sample_surface
 from ...store.schema import Column
@@ -33,6 +40,7 @@ from ..stage import ShapeContext, StageError, StageSpec, register_stage
 @dataclass(frozen=True)
 class MedialConfig:
     num_points: int = 2048  # FPS size of the stored set
+    max_points: int = 0  # cap on stored rows (0 = num_points): more points only where samples are unseen or lost
     num_samples: int = 6000  # surface samples = initial medial points
     min_points: int = 64  # fewer converged points than this: the shape fails
     num_rays: int = 50  # shape-diameter rays per sample
@@ -58,9 +66,17 @@ class MedialConfig:
     quality_samples: int = 20_000  # surface samples of the envelope-miss estimate (0 = not measured: NaN)
     quality_resolution: int = 128  # the miss is "farther than one voxel of this grid" (the meshing's)
 
+    @property
+    def rows(self) -> int:
+        """Stored rows of ``medial_points``: ``max_points`` when set, else ``num_points``."""
+        return max(self.num_points, self.max_points)
+
     def __post_init__(self):
         if not 1 <= self.min_points <= self.num_points:
             raise ValueError(f"need 1 <= min_points <= num_points, got {self.min_points}, {self.num_points}")
+        if self.max_points and (self.max_points < self.num_points or self.selection != "coverage"):
+            raise ValueError(f"max_points must be 0 or >= num_points = {self.num_points} (coverage selection only), "
+                             f"got {self.max_points} with selection {self.selection!r}")
         if self.num_samples <= self.k:
             raise ValueError(f"num_samples must be > k = {self.k}, got {self.num_samples}")
         if self.selection not in ("coverage", "fps"):
@@ -96,21 +112,27 @@ def run(ctx: ShapeContext, cfg: MedialConfig) -> None:
             keep_inside=cfg.keep_inside, selection=cfg.selection, coverage_samples=cfg.coverage_samples or None,
             coverage_budget=cfg.coverage_budget, coverage_shallow=cfg.coverage_shallow,
             envelope_repair=cfg.envelope_repair, envelope_budget=cfg.envelope_budget,
-            envelope_resolution=cfg.quality_resolution)
+            envelope_resolution=cfg.quality_resolution,
+            max_points=cfg.max_points if cfg.max_points > cfg.num_points else None)
     except ValueError as e:
         raise StageError(f"medial extraction failed: {e}") from None
     pts, radii = res.points, res.radii
     if res.num_full < cfg.min_points:
         raise StageError(f"only {res.num_full} medial points ended inside the mesh (min_points={cfg.min_points})")
-    if len(pts) < cfg.num_points:
-        extra = rng.integers(len(pts), size=cfg.num_points - len(pts))
+    real = len(pts)
+    if len(pts) < cfg.rows:
+        # capped: copies of the last real point (identical consecutive rows, here and in the raycast stage's
+        # distance table, compress to almost nothing); otherwise random repeats, as before
+        extra = (np.full(cfg.rows - len(pts), len(pts) - 1) if cfg.max_points > cfg.num_points
+                 else rng.integers(len(pts), size=cfg.rows - len(pts)))
         pts, radii = np.concatenate([pts, pts[extra]]), np.concatenate([radii, radii[extra]])
     # the stored float32 values: an incremental re-run reads them back from the column
     ctx.data["medial_points"] = pts.astype(np.float32).astype(np.float64)
     ctx.data["raycaster"] = (mesh, rc)
     ctx.row["medial_points"] = pts.astype(np.float32)
     ctx.row["medial_radii"] = radii.astype(np.float32)
-    ctx.row["medial_num_full"] = int(res.num_full)
+    # with a cap: how many of the stored rows are real (the first ones; the rest repeat them)
+    ctx.row["medial_num_full"] = int(real if cfg.max_points > cfg.num_points else res.num_full)
     ctx.row["medial_num_shallow"] = int(res.info.get("selection_added_shallow", 0))
     ctx.row["medial_envelope_miss"] = envelope_miss(mesh, res.points, rc, cfg.quality_samples,
                                                     cfg.quality_resolution, ctx.rng("medial_quality"))
@@ -118,7 +140,8 @@ def run(ctx: ShapeContext, cfg: MedialConfig) -> None:
 
 def envelope_miss(mesh, medial, raycaster, samples: int, resolution: int, rng: np.random.Generator) -> float:
     """Cheap ceiling estimate: share of ``samples`` fresh surface samples whose perfect-decoder envelope gap
-    (``geometry.medial_coverage.envelope_gap``: no medial point among the meshing's 3 candidates sees them)
+    (``geometry.medial_envelope.envelope_gap``: no medial point among the meshing's 3 candidates, the 3 smallest
+    bounds searched over every point since stage version 2, sees them)
     exceeds one voxel of a ``resolution``³ grid over the longest side. medial : (M, 3) float. NaN when
     ``samples`` is 0."""
     if samples == 0:
@@ -130,12 +153,14 @@ def envelope_miss(mesh, medial, raycaster, samples: int, resolution: int, rng: n
 
 
 def columns(cfg: MedialConfig) -> list[Column]:
-    n = cfg.num_points
+    n = cfg.rows
     return [
         Column("medial_points", "float32", (n, 3), doc="GEM3D medial points (Algorithm 1) chosen from the converged "
                f"set ({cfg.selection} selection)"),
         Column("medial_radii", "float32", (n,), doc="distance of each medial point to the surface"),
-        Column("medial_num_full", "int64", doc="size of the converged medial set (< num_points: padded by repeats)"),
+        Column("medial_num_full", "int64", doc="size of the converged medial set (< num_points: padded by repeats)"
+               if n == cfg.num_points else f"real rows of medial_points (the first ones; up to {n}, the cap "
+               "max_points; the rest repeat them)"),
         Column("medial_envelope_miss", "float64", doc=f"ceiling estimate: share of {cfg.quality_samples} surface "
                "samples that no medial point among the meshing's 3 candidates sees (perfect-decoder envelope more "
                f"than one {cfg.quality_resolution}^3 voxel inside; NaN: not measured)"),
