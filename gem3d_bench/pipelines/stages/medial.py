@@ -63,7 +63,10 @@ class MedialConfig:
     backend: str = "auto"  # ray casting backend: auto | embree | open3d
     envelope_repair: bool = False  # swap fill points for ones the decoder's 3-candidate rule needs (geometry/medial.py)
     envelope_budget: float = 0.1  # at most this share of num_points is swapped
-    quality_samples: int = 20_000  # surface samples of the envelope-miss estimate (0 = not measured: NaN)
+    # surface samples of the envelope-miss estimate (0 = not measured: NaN). 5,000: the exact 3-candidate search
+    # costs ~0.13 CPU s a shape (20,000: 0.5-0.7 s, shares within 0.7 points of it on 3 airplanes; the
+    # share's standard error at 5 % is 0.3 points)
+    quality_samples: int = 5_000
     quality_resolution: int = 128  # the miss is "farther than one voxel of this grid" (the meshing's)
 
     @property
