@@ -50,7 +50,8 @@ def test_depth_of_a_sphere_at_the_image_centre():
     assert np.allclose(d - d_off, 1.5 / 256, atol=1e-6)  # the offset moves every pixel towards the camera
 
 
-@pytest.mark.parametrize("name,genus", [("torus", 1), ("box", 0)])
+# the torus (about 25 s) runs in CI (CI=true), the box always
+@pytest.mark.parametrize("name,genus", [pytest.param("torus", 1, marks=pytest.mark.slow), ("box", 0)])
 def test_fusion_gives_a_closed_mesh_near_the_input(name, genus):
     m = (trimesh.creation.torus(0.35, 0.12) if name == "torus" else trimesh.creation.box((1.0, 0.6, 0.3)))
     res = 64

@@ -41,7 +41,9 @@ def _marching_cubes_genus2(n=56):
     return v.astype(np.float64), f[:, ::-1].astype(np.int64)  # outward-facing
 
 
-@pytest.mark.parametrize("jitter", [0.0, 1e-3])
+# jitter 0 (ties of equal costs, about 25 s; test_guarantees_on_marching_cubes has ties too) runs in CI (CI=true),
+# 1e-3 always
+@pytest.mark.parametrize("jitter", [pytest.param(0.0, marks=pytest.mark.slow), 1e-3])
 def test_same_output_as_the_baseline(jitter):
     # the same heap pushes and pops in the same order: the baseline's output bit for bit, down to a
     # coarse mesh (many merged vertices, refused collapses, ties of equal costs without jitter)

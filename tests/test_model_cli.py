@@ -37,6 +37,7 @@ def no_medial_dataset(tmp_path_factory):
     return root / "ds"
 
 
+@pytest.mark.slow  # uses the tiny_runs fixture (three tiny trainings, about 40 s): CI runs it (CI=true)
 def test_sample_writes_gem3d_names_that_score_gen_reads(tiny_runs, model_dataset, tmp_path):
     out = tmp_path / "gen"
     r = run("sample", "--skeleton", tiny_runs["skeleton"][0], "--latent", tiny_runs["latent"][0],
@@ -74,6 +75,7 @@ def test_sample_writes_gem3d_names_that_score_gen_reads(tiny_runs, model_dataset
     assert res["categories"]["torus"]["counts"]["samples"] == len(meshes)
 
 
+@pytest.mark.slow  # uses the tiny_runs fixture (three tiny trainings, about 40 s): CI runs it (CI=true)
 def test_reconstruct_is_matched_by_score_recon(tiny_runs, model_dataset, tmp_path):
     out = tmp_path / "recon"
     r = run("reconstruct", "--autoencoder", tiny_runs["autoencoder"][0], "--data", model_dataset, "--split", "test",
@@ -94,6 +96,7 @@ def test_reconstruct_is_matched_by_score_recon(tiny_runs, model_dataset, tmp_pat
     assert 0 < summary["means"]["chamfer_onet_l1"] < 0.2
 
 
+@pytest.mark.slow  # uses the tiny_runs fixture (three tiny trainings, about 40 s): CI runs it (CI=true)
 def test_one_line_errors(tiny_runs, model_dataset, no_medial_dataset, tmp_path):
     one_line_error(run("train", "autoencoder", "--data", no_medial_dataset, "--out", tmp_path / "a",
                        "--config", "tiny", "--device", "cpu"), "medial")

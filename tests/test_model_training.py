@@ -30,6 +30,7 @@ def ae_run(tiny_runs):
     return tiny_runs["autoencoder"]
 
 
+@pytest.mark.slow  # uses the tiny_runs fixture (three tiny trainings, about 40 s): CI runs it (CI=true)
 def test_tiny_autoencoder_learns_and_beats_constant_radius(ae_run, model_dataset):
     run, summary = ae_run
     first, last = summary["first"]["ray_l1"], summary["last"]["ray_l1"]
@@ -151,6 +152,7 @@ def _fixed_noise_loss(model, kind, dataset, spec, ae=None) -> float:
     return total
 
 
+@pytest.mark.slow  # uses the tiny_runs fixture (three tiny trainings, about 40 s): CI runs it (CI=true)
 @pytest.mark.parametrize("kind", ["skeleton", "latent"])
 def test_tiny_diffusion_fixed_noise_loss_falls(kind, tiny_runs, ae_run, model_dataset):
     from gem3d_bench.model import build
