@@ -1,14 +1,15 @@
 """Per-shape preprocessing cost by stage, and inside the watertight stage, old kernels vs new (issue #12 item 8).
 
 Usage: .venv/bin/python bench/profile_stages.py [--limit N] [--stages load,normalize,watertight,...]
-       [--only-new] [--baseline all|raypairs] [--json]
+       [--only-new] [--baseline all|raypairs|coherent] [--json]
 
 Runs the default pipeline on the ShapeNet fixtures in this process (single-threaded workers
 are what a preprocessing run has) and times every stage with ``time.process_time`` (CPU
 seconds: the machine is shared, wall time is not a measure). Each shape runs twice, once with
 the previous kernels patched in (``old``) and once as the package is (``new``), alternating
 which goes first; the table prints per stage the median / mean / max CPU seconds of both and
-the ratio old / new of the totals, then the same for the parts of the watertight stage. Both
+the ratio old / new of the totals, then the same for the parts of the watertight, medial and raypairs
+stages (``stage: part``; ``rays`` is the CPU time inside the ray casters' calls of that stage). Both
 runs must produce the same row (every column, bit for bit): the bench says so or names the
 columns that differ.
 
@@ -18,8 +19,10 @@ Old kernels (the baselines): ``mesh_topology_reference`` (numpy/scipy) for the s
 ``ray_targets_reference`` (one ``first_hit`` call over every pair, embree's full-output query)
 for the raycast stage (and embree's full-output query for every ``first_hit``); embree scenes built from
 the triangle soup, every ray traced to infinity (no ray ends, no occlusion queries; the bounded answer
-taken from the full one), coverage with the k-nearest query of every sample (``_covered_exact``), and the
-raypairs stage's pairs, coverage and clamps each casting their own rays (``SHARE_RAYS = False``).
+taken from the full one), coverage with the k-nearest query of every sample (``_covered_exact``), the
+raypairs stage's pairs, coverage and clamps each casting their own rays (``SHARE_RAYS = False``), and the
+rays traced in input order with raypairs' numpy path (``--baseline coherent`` alone: ``COHERENT_RAYS = False``
+and ``FAST_PATCH_RAYS = False``, the code before issue #24's second round).
 """
 from __future__ import annotations
 
@@ -45,11 +48,13 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import baseline_kernels as old  # noqa: E402
+import gem3d_bench.geometry.medial as gm  # noqa: E402
 import gem3d_bench.geometry.medial_coverage as gmc  # noqa: E402
 import gem3d_bench.geometry.raycast as grc  # noqa: E402
 import gem3d_bench.geometry.sampling as gsm  # noqa: E402
 import gem3d_bench.geometry.watertight as gwt  # noqa: E402
 import gem3d_bench.pipelines.stages.dense as sdn  # noqa: E402
+import gem3d_bench.pipelines.stages.medial as smd  # noqa: E402
 import gem3d_bench.pipelines.stages.raycast as src  # noqa: E402
 import gem3d_bench.pipelines.stages.raypairs as srp  # noqa: E402
 import gem3d_bench.pipelines.stages.surface as ssf  # noqa: E402
@@ -65,7 +70,17 @@ SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 PARTS = [(swt, "make_watertight"), (gwt, "_clean"), (gwt, "_hole_patches"), (gwt, "band_distance"),
          (gwt, "close_outside"), (gwt, "_flood_outside"), (gwt, "_outside_label"), (gwt, "_sheet_nodes"),
          (gwt, "_marching_cubes"), (gwt, "drop_small_components"), (gwt, "decimate"), (swt, "mesh_topology"),
-         (swt, "sample_surface"), (swt, "_distances")]
+         (swt, "sample_surface"), (swt, "_distances"),
+         (smd, "make_raycaster"), (gm, "shape_diameter"), (gm, "start_inside"), (gm, "medial_iterations"),
+         (gm, "recentre"), (gm, "inside_mask"), (gmc, "select_for_coverage"), (gm._NearestSurface, "__call__"),
+         (smd, "envelope_miss"), (smd, "true_bound_radii"), (smd, "envelope_gap"),
+         (srp, "shared_released"), (srp, "patch_casts"), (srp, "nearest_rays"), (srp, "grouped_quantile"),
+         (srp, "grouped_quantile_reference"), (srp, "_agreeing"),
+         (grc._Raycaster, "first_hit"), (grc._Raycaster, "first_hit_prepared"), (grc._Raycaster, "any_hit")]
+RAY_CALLS = ("first_hit", "first_hit_prepared", "any_hit")  # summed per stage as "rays"
+PART_LABELS = {"__call__": "radii (closest points)"}
+PART_STAGES = ("watertight", "medial", "raypairs")  # stages whose parts are printed
+_STAGE = [""]  # the stage running now (part times are kept per stage)
 
 
 def _old_distances(points, mesh):
@@ -79,9 +94,9 @@ def _old_cast_distance(self, o, d):
 _FIRST_HIT, _COVERED = grc._Raycaster.first_hit, gmc.covered
 
 
-def _first_hit_unbounded(self, origins, directions, *, max_distance=None, return_index=False):
+def _first_hit_unbounded(self, origins, directions, *, max_distance=None, return_index=False, order=None):
     # every ray traced to infinity, a hit not nearer than max_distance dropped afterwards (as the callers did)
-    res = _FIRST_HIT(self, origins, directions, return_index=return_index)
+    res = _FIRST_HIT(self, origins, directions, return_index=return_index, order=order)
     if max_distance is not None:
         far = ~(res[0] < np.asarray(max_distance, dtype=np.float64).astype(np.float32))
         res[0][far] = np.inf
@@ -114,7 +129,12 @@ def patched(mode: str, baseline: str = "all"):
 
     if mode == "old" and baseline == "raypairs":
         put(srp, "SHARE_RAYS", False)
+    elif mode == "old" and baseline == "coherent":
+        put(grc, "COHERENT_RAYS", False)
+        put(srp, "FAST_PATCH_RAYS", False)
     elif mode == "old":
+        put(grc, "COHERENT_RAYS", False)
+        put(srp, "FAST_PATCH_RAYS", False)
         put(swt, "mesh_topology", mesh_topology_reference)
         put(swt, "_distances", _old_distances)
         put(swt, "decimate", old.decimate_old)
@@ -149,7 +169,8 @@ def part_timers(acc: dict):
             try:
                 return _fn(*a, **k)
             finally:
-                acc[_key] = acc.get(_key, 0.0) + time.process_time() - t
+                key = f"{_STAGE[0]}: {'rays' if _key in RAY_CALLS else PART_LABELS.get(_key, _key)}"
+                acc[key] = acc.get(key, 0.0) + time.process_time() - t
 
         saved.append((mod, name, fn))
         setattr(mod, name, timed)
@@ -166,6 +187,7 @@ def run_shape(cfg, arrays, source, mode: str, baseline: str = "all"):
     stages, parts = {}, {}
     with patched(mode, baseline), part_timers(parts):
         for name, scfg in cfg.stages.items():
+            _STAGE[0] = name
             t = time.process_time()
             STAGES[name].run(ctx, scfg)
             stages[name] = time.process_time() - t
@@ -202,8 +224,9 @@ def main():
     ap.add_argument("--limit", type=int, default=None, help="first N fixtures only")
     ap.add_argument("--stages", default=None, help="comma list (default: the default pipeline)")
     ap.add_argument("--only-new", action="store_true", help="skip the old kernels (per-stage profile only)")
-    ap.add_argument("--baseline", choices=("all", "raypairs"), default="all",
-                    help="old = every previous kernel (all) or only raypairs' separate casts")
+    ap.add_argument("--baseline", choices=("all", "raypairs", "coherent"), default="all",
+                    help="old = every previous kernel (all), only raypairs' separate casts (raypairs), or only "
+                         "the input-order rays and raypairs' numpy path (coherent)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     root = Path(args.shared) / "shapenet" / "ShapeNetCore.v2"
@@ -220,6 +243,7 @@ def main():
             arrays.update(STAGES[name].dataset_arrays(scfg, cfg.seed))
     sources = list_dataset("shapenet", str(root)).sources[:args.limit]
     modes = ["new"] if args.only_new else ["old", "new"]
+    load0 = list(os.getloadavg())
     for m in modes:  # numba compiles / loads its caches outside the timings
         run_shape(cfg, arrays, sources[0], m, args.baseline)
     res = {m: {"stages": [], "parts": []} for m in modes}
@@ -237,22 +261,27 @@ def main():
         print(f"[{i + 1}/{len(sources)}] {s.shape_id}: " + ", ".join(
             f"{m} {res[m]['stages'][-1]['total']:.2f} s" for m in modes), file=sys.stderr, flush=True)
     summary = {"shapes": len(sources), "stages": list(res[modes[-1]]["stages"][0]), "modes": modes,
-               "rows_identical": not differ, "rows_differ": differ}
+               "rows_identical": not differ, "rows_differ": differ, "load_average_start": load0,
+               "load_average_end": list(os.getloadavg())}
     for kind in ("stages", "parts"):
         keys = []
         for m in modes:
             for r in res[m][kind]:
                 keys += [k for k in r if k not in keys]
+        if kind == "parts":
+            keys = [k for k in keys if k.split(": ")[0] in PART_STAGES]
         summary[kind] = {k: {m: _stats([r.get(k, 0.0) for r in res[m][kind]]) for m in modes} for k in keys}
     if args.json:
         print(json.dumps(summary, indent=1))
         return
-    print(f"ShapeNet fixtures: {len(sources)} shapes, process CPU seconds per shape, median / mean / max")
-    for kind, title in (("stages", "stage"), ("parts", "watertight part")):
-        print(f"  {title:24s}" + "".join(f"{m + ' med / mean / max':>26s}" for m in modes)
+    print(f"ShapeNet fixtures: {len(sources)} shapes, process CPU seconds per shape, median / mean / max; load "
+          f"average (1, 5, 15 min) at the start {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}, at the end "
+          + " ".join(f"{v:.2f}" for v in summary["load_average_end"]))
+    for kind, title in (("stages", "stage"), ("parts", "stage: part")):
+        print(f"  {title:34s}" + "".join(f"{m + ' med / mean / max':>26s}" for m in modes)
               + ("   old/new (sum)" if len(modes) == 2 else ""))
         for k, by in summary[kind].items():
-            line = f"  {k:24s}" + "".join(f"{by[m][0]:9.3f}{by[m][1]:8.3f}{by[m][2]:8.3f}  " for m in modes)
+            line = f"  {k:34s}" + "".join(f"{by[m][0]:9.3f}{by[m][1]:8.3f}{by[m][2]:8.3f}  " for m in modes)
             if len(modes) == 2:
                 so = sum(r.get(k, 0.0) for r in res["old"][kind])
                 sn = sum(r.get(k, 0.0) for r in res["new"][kind])

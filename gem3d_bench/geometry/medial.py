@@ -80,6 +80,7 @@ from pykdtree.kdtree import KDTree
 
 from .medial_inside import (ACTIVE, CONVERGED, FROZEN, REQUERY, inside_mask, recentre, start_inside,
                             take_back_crossings)
+from .raycast import ray_order
 
 GRAD_SCALE_RELEASED = 2 * 0.003**2 / 0.002  # 2 s² / σ² of the released code (= 0.009)
 
@@ -184,7 +185,8 @@ def shape_diameter(points, normals, raycaster, *, num_rays: int = 50, cone_deg: 
     dirs = (cap[None, :, 0:1] * u1[:, None, :] + cap[None, :, 1:2] * u2[:, None, :]
             + cap[None, :, 2:3] * axis[:, None, :])  # (N, R, 3)
     orig = np.broadcast_to((p - offset * n)[:, None, :], dirs.shape)
-    dist, hit = raycaster.first_hit(orig.reshape(-1, 3), dirs.reshape(-1, 3))
+    # traced in the samples' Morton order (issue #24: the same distances, geometry/raycast.py)
+    dist, hit = raycaster.first_hit(orig.reshape(-1, 3), dirs.reshape(-1, 3), order=ray_order(p, per=num_rays))
     dist = dist.reshape(len(p), num_rays)
     hit = hit.reshape(len(p), num_rays)
     if not hit.any():

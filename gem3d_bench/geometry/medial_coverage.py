@@ -29,6 +29,8 @@ import numba as nb
 import numpy as np
 from pykdtree.kdtree import KDTree
 
+from .raycast import ray_order
+
 
 def visible_candidates(points, medial, k: int, raycaster, tol: float) -> tuple[np.ndarray, np.ndarray]:
     """The k nearest medial points of each surface point and whether each sees it.
@@ -55,13 +57,16 @@ def sees(origins, targets, raycaster, tol: float) -> np.ndarray:
     origins, targets : (R, 3) float. Returns (R,) bool (False where origin = target: no direction).
     """
     o = np.asarray(origins, dtype=np.float64)
-    v = np.asarray(targets, dtype=np.float64) - o
+    x = np.asarray(targets, dtype=np.float64)
+    v = x - o
     length = np.linalg.norm(v, axis=1)
     ok = length > 0
     out = np.zeros(len(o), dtype=bool)
     if ok.any():
-        # the ray may end just past the target: a first hit beyond length + tol never counts
-        t, hit = raycaster.first_hit(o[ok], v[ok], max_distance=(length[ok] + tol) * (1 + 1e-5))
+        # the ray may end just past the target: a first hit beyond length + tol never counts. Traced in the
+        # targets' Morton order (issue #24; the same results as in input order, geometry/raycast.py)
+        t, hit = raycaster.first_hit(o[ok], v[ok], max_distance=(length[ok] + tol) * (1 + 1e-5),
+                                     order=ray_order(x[ok]))
         out[ok] = hit & (np.abs(t - length[ok]) <= tol)
     return out
 

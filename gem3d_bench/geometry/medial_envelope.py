@@ -13,6 +13,7 @@ import numpy as np
 from pykdtree.kdtree import KDTree
 
 from .medial_coverage import _greedy_cover, sees
+from .raycast import ray_order
 
 
 def true_bound_radii(medial, raycaster, *, num_dirs: int = 128, quantile: float = 0.8) -> np.ndarray:
@@ -31,7 +32,9 @@ def true_bound_radii(medial, raycaster, *, num_dirs: int = 128, quantile: float 
     if not 0.0 <= quantile <= 1.0:
         raise ValueError(f"quantile must be in [0, 1], got {quantile}")
     d = fibonacci_directions(num_dirs)
-    t, hit = raycaster.first_hit(np.repeat(s, num_dirs, axis=0), np.tile(d, (len(s), 1)))
+    # traced in the points' Morton order (issue #24: the same distances, geometry/raycast.py)
+    t, hit = raycaster.first_hit(np.repeat(s, num_dirs, axis=0), np.tile(d, (len(s), 1)),
+                                 order=ray_order(s, per=num_dirs))
     t = np.where(hit, t, 0.0).reshape(len(s), num_dirs)
     return np.quantile(t, quantile, axis=1)
 

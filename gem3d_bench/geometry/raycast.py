@@ -26,11 +26,19 @@ import importlib.util
 import os
 from concurrent.futures import ThreadPoolExecutor
 
+import numba as nb
 import numpy as np
 
 BACKENDS = ("embree", "open3d")  # in order of preference for "auto" (see module docstring)
 _CHUNK = 1 << 19  # rays per backend call: bounds temporary memory (embree returns 7 arrays)
 _EMBREE_MISS = np.float32(1e37)  # embreex's initial tfar, kept by rays that hit nothing
+# Issue #24: callers trace large batches of rays in the Morton order of a point each ray belongs to
+# (``ray_order``: its sample, target or origin), so that rays walking similar paths through the BVH follow one
+# another (raypairs' 800k patch rays: 2.4x fewer CPU seconds, bench/profile_stages.py --baseline coherent; a ray's
+# result does not depend on the order).
+# False: input order, the previous path, kept as the reference (the same results bit for bit, tested).
+COHERENT_RAYS = True
+ORDER_MIN = 4096  # fewer rays than this are traced in input order (sorting would cost more than it saves)
 
 
 def available_backends() -> list[str]:
@@ -120,7 +128,7 @@ class _Raycaster:
             raise ValueError(f"nthreads must be >= 1 or None, got {nthreads}")
         self.nthreads = _default_threads() if nthreads is None else int(nthreads)
 
-    def first_hit(self, origins, directions, *, max_distance=None, return_index: bool = False):
+    def first_hit(self, origins, directions, *, max_distance=None, return_index: bool = False, order=None):
         """Distance to the first surface hit along each ray.
 
         origins : (N, 3) float, directions : (N, 3) float, non-zero (normalised here)
@@ -129,6 +137,9 @@ class _Raycaster:
             masked, but the traversal skips everything beyond the end (segments inside a mesh
             cost a fraction of a full ray)
         return_index : also return the hit face index
+        order : None, or (N,) int permutation (e.g. :func:`ray_order`): the order the rays are traced in.
+            Results come back in input order; each ray's result does not depend on the order, so only the
+            speed changes (rays that follow one another walk similar paths through the BVH)
 
         Returns distances (N,) float64 (``inf`` for misses), hit (N,) bool and, with
         ``return_index``, face (N,) int64 (-1 for misses).
@@ -138,10 +149,42 @@ class _Raycaster:
         tfar = None if max_distance is None else _check_ends(max_distance, n)
         dist = np.full(n, np.inf, dtype=np.float64)
         face = np.full(n, -1, dtype=np.int64) if return_index else None
+        if order is not None:
+            perm = np.asarray(order)
+            if (perm.shape != (n,) or not np.issubdtype(perm.dtype, np.integer)
+                    or (n and (perm.min() < 0 or perm.max() >= n or np.bincount(perm, minlength=n).max() > 1))):
+                raise ValueError(f"order must be a permutation of range({n}), got {perm.dtype} array of shape "
+                                 f"{perm.shape}")
+            o, d = o[perm], d[perm]
+            tfar = None if tfar is None else tfar[perm]
         if n:
             self._run_chunks(o, d, dist, face, tfar)
+        if order is not None:  # back to input order
+            back = np.empty(n, dtype=np.int64)
+            back[perm] = np.arange(n)
+            dist = dist[back]
+            face = None if face is None else face[back]
         hit = np.isfinite(dist)
         return (dist, hit, face) if return_index else (dist, hit)
+
+    def first_hit_prepared(self, origins, units) -> np.ndarray:
+        """``first_hit``'s distances for rays already in the casters' form (for callers that build their rays
+        in a compiled loop, e.g. ``pipelines/stages/rayclamp.patch_casts``).
+
+        origins : (N, 3) float32, finite; units : (N, 3) float32, what ``first_hit`` traces for its
+        directions: each row normalised in float64 (the row over its ``np.linalg.norm``), then rounded to float32
+
+        Returns distances (N,) float64 (``inf`` for misses), the values of ``first_hit(origins, d)[0]`` for
+        any float64 directions d whose normalised rows round to ``units``.
+        """
+        o, d = np.asarray(origins), np.asarray(units)
+        if o.dtype != np.float32 or d.dtype != np.float32 or o.ndim != 2 or o.shape[1] != 3 or d.shape != o.shape:
+            raise ValueError(f"origins and units must both be (N, 3) float32, got {o.dtype} {o.shape} and "
+                             f"{d.dtype} {d.shape}")
+        dist = np.full(len(o), np.inf, dtype=np.float64)
+        if len(o):
+            self._run_chunks(np.ascontiguousarray(o), np.ascontiguousarray(d), dist, None)
+        return dist
 
     def any_hit(self, origins, directions, max_distance) -> np.ndarray:
         """Whether each segment ``origin + t · unit(direction)``, ``0 < t < max_distance``, meets the surface.
@@ -315,6 +358,66 @@ class Open3DRaycaster(_Raycaster):
 
 
 _CLASSES = {"embree": EmbreeRaycaster, "open3d": Open3DRaycaster}
+
+
+def ray_order(points, per: int = 1) -> np.ndarray | None:
+    """A coherent trace order for rays grouped by points, for ``first_hit(..., order=)``.
+
+    points : (M, 3) float, the point of each group (a ray's sample, target or origin); rays ``i·per`` …
+    ``i·per + per − 1`` belong to point i. Returns (M·per,) int64: the groups along the points' Morton curve,
+    each group's rays in their order; or None (input order) when :data:`COHERENT_RAYS` is off or there are
+    fewer than :data:`ORDER_MIN` rays.
+    """
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must have shape (M, 3), got {p.shape}")
+    if per < 1:
+        raise ValueError(f"per must be >= 1, got {per}")
+    if not COHERENT_RAYS or len(p) * per < ORDER_MIN or not np.isfinite(p).all():
+        return None
+    perm = _morton_perm(p)
+    return perm if per == 1 else (perm[:, None] * per + np.arange(per)).reshape(-1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _morton_perm(p):  # pragma: no cover - compiled
+    """(M, 3) float64, finite → (M,) int64: the points along a Morton curve on a 1024³ grid over their bounding
+    cube (an LSD radix sort of the 30-bit codes, two passes of 15 bits; ties keep input order). Any order gives
+    the casters the same results: 10 bits an axis are only what coherence needs."""
+    m = p.shape[0]
+    lo = np.empty(3)
+    hi = np.empty(3)
+    for a in range(3):
+        lo[a] = p[0, a] if m else 0.0
+        hi[a] = lo[a]
+    for i in range(m):
+        for a in range(3):
+            lo[a] = min(lo[a], p[i, a])
+            hi[a] = max(hi[a], p[i, a])
+    ext = max(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2])
+    scale = 1024.0 / ext if ext > 0 else 0.0
+    code = np.empty(m, dtype=np.int64)
+    for i in range(m):
+        c = 0
+        for a in range(3):
+            q = min(max(int((p[i, a] - lo[a]) * scale), 0), 1023)
+            for b in range(10):
+                c |= ((q >> b) & 1) << (3 * b + a)
+        code[i] = c
+    src = np.arange(m)
+    dst = np.empty(m, dtype=np.int64)
+    for shift in (0, 15):
+        count = np.zeros(32769, dtype=np.int64)
+        for i in range(m):
+            count[((code[src[i]] >> shift) & 32767) + 1] += 1
+        for b in range(32768):
+            count[b + 1] += count[b]
+        for i in range(m):
+            key = (code[src[i]] >> shift) & 32767
+            dst[count[key]] = src[i]
+            count[key] += 1
+        src, dst = dst, src
+    return src
 
 
 def make_raycaster(mesh, backend: str = "auto", *, nthreads: int | None = None) -> _Raycaster:

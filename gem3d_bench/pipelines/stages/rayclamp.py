@@ -17,6 +17,7 @@ where numpy's quantile over the released list would return inf or NaN.
 """
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 from pykdtree.kdtree import KDTree
 
@@ -40,6 +41,68 @@ def patch_rays(samples, medial, k: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     return owner, origins, np.repeat(x, kk, axis=0) - origins
 
 
+def patch_casts(samples, medial, raycaster, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The patch rays of :func:`patch_rays`, cast: what the raypairs stage needs of them, in input order.
+
+    samples : (S, 3) float; medial : (n, 3) float, n >= 1; raycaster : ``geometry.raycast`` ray caster
+
+    Returns idx (S, k') int64 (each sample's k' = min(k, n) nearest medial points, nearest first),
+    t (S, k') float64 (first-hit distance of the ray from ``medial[idx]`` towards the sample; ``inf`` on a miss
+    and on a zero-length ray) and length (S, k') float64 (``‖x − s‖``).
+
+    Issue #24: the samples are queried and their rays built (one compiled pass: origins, float32 unit
+    directions, lengths) and traced in the samples' Morton order (``geometry.raycast.ray_order``; the dense
+    samples come in random order, and rays of neighbouring samples walk similar paths through the BVH), then
+    put back in input order. The values of the numpy path (``raypairs.nearest_rays`` and ``np.linalg.norm``),
+    bit for bit (tested; the lengths and directions are the same float64 operations in the same order).
+    """
+    from ...geometry.raycast import ray_order
+
+    x = np.ascontiguousarray(samples, dtype=np.float64)
+    s = np.ascontiguousarray(medial, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3 or s.ndim != 2 or s.shape[1] != 3 or len(s) < 1:
+        raise ValueError(f"samples must be (S, 3) and medial (n >= 1, 3), got {x.shape} and {s.shape}")
+    kk = min(int(k), len(s))
+    order = ray_order(x, per=kk)  # None: input order (COHERENT_RAYS off, or few rays)
+    perm = None if order is None else order[::kk] // kk
+    xq = x if perm is None else x[perm]
+    _, idx = KDTree(s).query(xq, k=kk)
+    idx = np.ascontiguousarray(np.asarray(idx, dtype=np.int64).reshape(len(x), kk))
+    o32, d32, length = _patch_ray_kernel(xq, s, idx)
+    t = raycaster.first_hit_prepared(o32, d32)
+    t[~(length > 0)] = np.inf  # zero-length rays (a sample on a medial point) were traced along a dummy
+    t, length = t.reshape(len(x), kk), length.reshape(len(x), kk)
+    if perm is not None:  # back to input order
+        back = np.empty(len(x), dtype=np.int64)
+        back[perm] = np.arange(len(x))
+        idx, t, length = idx[back], t[back], length[back]
+    return idx, t, length
+
+
+@nb.njit(cache=True, nogil=True)
+def _patch_ray_kernel(x, s, idx):  # pragma: no cover - compiled
+    """Origins s[idx] (float32), unit directions of x − s (normalised in float64, then float32; (1, 0, 0) where
+    the length is 0) and lengths ‖x − s‖ (float64): the numpy expressions of ``raycast._unit_directions`` and
+    ``np.linalg.norm``, operation by operation (no fast-math)."""
+    m, kk = idx.shape
+    o32 = np.empty((m * kk, 3), dtype=np.float32)
+    d32 = np.empty((m * kk, 3), dtype=np.float32)
+    length = np.empty(m * kk)
+    for i in range(m):
+        for j in range(kk):
+            r = i * kk + j
+            c = idx[i, j]
+            vx, vy, vz = x[i, 0] - s[c, 0], x[i, 1] - s[c, 1], x[i, 2] - s[c, 2]
+            nrm = np.sqrt(vx * vx + vy * vy + vz * vz)
+            length[r] = nrm
+            o32[r, 0], o32[r, 1], o32[r, 2] = np.float32(s[c, 0]), np.float32(s[c, 1]), np.float32(s[c, 2])
+            if nrm > 0:
+                d32[r, 0], d32[r, 1], d32[r, 2] = np.float32(vx / nrm), np.float32(vy / nrm), np.float32(vz / nrm)
+            else:
+                d32[r, 0], d32[r, 1], d32[r, 2] = np.float32(1.0), np.float32(0.0), np.float32(0.0)
+    return o32, d32, length
+
+
 def patch_hit_lengths(samples, medial, raycaster, k: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """First-hit lengths of the patch rays: (owner (R,) int64, length (R,) float64, inf on a miss).
 
@@ -58,7 +121,54 @@ def grouped_quantile(owner, values, n: int, quantile: float) -> np.ndarray:
     """The ``quantile`` (numpy "linear") of the finite ``values`` of each group 0..n-1; NaN for empty groups.
 
     owner : (R,) int64 in [0, n); values : (R,) float. Returns (n,) float64.
+
+    A counting sort by group and a sort of each group's values in numba (issue #24: the lexsort of the 800k
+    patch lengths was 0.3-0.4 CPU s a shape); the same order statistics and the same interpolation, so the
+    values of :func:`grouped_quantile_reference` bit for bit (tested).
     """
+    if not 0.0 <= quantile <= 1.0:
+        raise ValueError(f"quantile must be in [0, 1], got {quantile}")
+    owner = np.ascontiguousarray(owner, dtype=np.int64)
+    values = np.ascontiguousarray(values, dtype=np.float64)
+    if owner.shape != values.shape or owner.ndim != 1:
+        raise ValueError(f"owner and values must both have shape (R,), got {owner.shape} and {values.shape}")
+    if len(owner) and (owner.min() < 0 or owner.max() >= n):
+        raise ValueError(f"owner must lie in [0, {n}), got range [{owner.min()}, {owner.max()}]")
+    return _grouped_quantile_kernel(owner, values, int(n), float(quantile))
+
+
+@nb.njit(cache=True, nogil=True)
+def _grouped_quantile_kernel(owner, values, n, quantile):  # pragma: no cover - compiled
+    count = np.zeros(n, dtype=np.int64)
+    for i in range(len(owner)):
+        if np.isfinite(values[i]):
+            count[owner[i]] += 1
+    start = np.zeros(n + 1, dtype=np.int64)
+    for g in range(n):
+        start[g + 1] = start[g] + count[g]
+    buf = np.empty(start[n])
+    fill = start[:n].copy()
+    for i in range(len(owner)):
+        if np.isfinite(values[i]):
+            g = owner[i]
+            buf[fill[g]] = values[i]
+            fill[g] += 1
+    out = np.full(n, np.nan)
+    for g in range(n):
+        c = count[g]
+        if c == 0:
+            continue
+        seg = np.sort(buf[start[g]:start[g + 1]])
+        pos = quantile * np.float64(c - 1)
+        lo = np.int64(np.floor(pos))
+        hi = min(lo + 1, c - 1)
+        a, b = seg[lo], seg[hi]
+        out[g] = a + (b - a) * (pos - lo)
+    return out
+
+
+def grouped_quantile_reference(owner, values, n: int, quantile: float) -> np.ndarray:
+    """:func:`grouped_quantile` with a lexsort of all values (the kernel before issue #24, the reference)."""
     if not 0.0 <= quantile <= 1.0:
         raise ValueError(f"quantile must be in [0, 1], got {quantile}")
     owner = np.asarray(owner, dtype=np.int64)

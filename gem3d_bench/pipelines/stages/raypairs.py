@@ -47,7 +47,7 @@ from ...geometry.medial_coverage import visibility_coverage, visible_candidates
 from ...geometry.raycast import make_raycaster
 from ...store.schema import Column
 from ..stage import ShapeContext, StageError, StageSpec, register_stage
-from .rayclamp import grouped_quantile, patch_clamps
+from .rayclamp import grouped_quantile, grouped_quantile_reference, patch_casts, patch_clamps
 
 RULES = ("released", "visible")
 # per rule: (num_samples, num_pairs) when the config leaves them None
@@ -56,6 +56,10 @@ RELEASED_PAIR_K = 2  # the released rule pairs the 2 nearest medial points of a 
 # one cast of the patch rays for the clamps, the coverage and the pairs (shared_released); False: the three
 # separate computations, kept as the reference (tests and bench/profile_stages.py compare both)
 SHARE_RAYS = True
+# issue #24: shared_released builds and traces its rays in the samples' Morton order in compiled passes
+# (rayclamp.patch_casts) and takes the clamps' quantiles with a counting sort (rayclamp.grouped_quantile); False:
+# the numpy path before (nearest_rays, the lexsort quantile), kept as the reference: the same rows bit for bit
+FAST_PATCH_RAYS = True
 
 
 @dataclass(frozen=True)
@@ -174,14 +178,26 @@ def shared_released(x, medial, raycaster, *, k: int, tol: float, agree_tol: floa
     and the unbounded cast agree). Equal results except where a sample has two exactly equidistant medial
     points, which a k-nearest query may order differently from a 1- or 2-nearest one.
     """
-    idx, o, v, t = nearest_rays(x, medial, raycaster, k)
-    length = np.linalg.norm(v.reshape(-1, 3), axis=1)
+    if FAST_PATCH_RAYS:
+        idx, t, length = patch_casts(x, medial, raycaster, k)
+        length = length.reshape(-1)
+        quantile_of = grouped_quantile
+    else:
+        idx, o, v, t = nearest_rays(x, medial, raycaster, k)
+        length = np.linalg.norm(v.reshape(-1, 3), axis=1)
+        quantile_of = grouped_quantile_reference
     ok = length > 0
-    clamp = grouped_quantile(idx.reshape(-1)[ok], t.reshape(-1)[ok], len(medial), quantile)
+    clamp = quantile_of(idx.reshape(-1)[ok], t.reshape(-1)[ok], len(medial), quantile)
     with np.errstate(invalid="ignore"):
         seen = (ok & np.isfinite(t.reshape(-1)) & (np.abs(t.reshape(-1) - length) <= tol)).reshape(t.shape)
     coverage = float(np.mean(seen.any(axis=1), dtype=np.float64))
-    return clamp, coverage, (_agreeing(idx, o, v, t, agree_tol) if pairs else None)
+    if not pairs:
+        return clamp, coverage, None
+    if FAST_PATCH_RAYS:  # the first two ranks' origins and vectors, as nearest_rays makes them
+        r2 = idx[:, :RELEASED_PAIR_K]
+        o = medial[r2]
+        v = np.asarray(x, dtype=np.float64)[:, None, :] - o
+    return clamp, coverage, _agreeing(idx, o, v, t, agree_tol)
 
 
 def visible_pairs(idx: np.ndarray, visible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
