@@ -1,4 +1,4 @@
-"""Bytes per shape of the shapes table in three stored formats, on one preprocessed dataset, in the same run,
+"""Bytes per shape of the shapes table in four stored formats, on one preprocessed dataset, in the same run,
 and checks that every format gives the readers the same values, bit for bit, and the model the same items.
 
 Formats (each column written alone, zstd, the writer's row groups):
@@ -6,16 +6,22 @@ Formats (each column written alone, zstd, the writer's row groups):
 * ``plain``  — every column PLAIN (the writer before issue #24);
 * ``v2``     — the Parquet encodings of schema version 2 (``store.writer.column_encodings``: delta-packed int32
   arrays, ``ray_distances`` float16 with the byte-stream split);
-* ``v3``     — schema version 3, what the writer does now: as ``v2``, ``ray_distances`` in the ``tour_delta``
-  layout (``store/tour_delta.py``: columns along a tour, bit patterns delta-coded, then the byte split).
+* ``v3``     — schema version 3: as ``v2``, ``ray_distances`` in the ``tour_delta`` layout (``store/tour_delta.py``:
+  columns along a tour, bit patterns delta-coded, then the byte split);
+* ``v4``     — schema version 4, what the writer does now: as ``v3``, and the store's formats
+  (``store.schema.STORED_FORMATS``): ``mesh_faces`` / ``mesh_vertices`` / ``dense_points`` in the layouts of
+  ``store/array_delta.py`` (``row_delta``; ``planar``), ``ray_pair_points`` and ``ray_pair_medial`` with the byte
+  split.
 
 Checks: each column read back and decoded (``store.schema.decode_array_column``) equals the dataset's values in
 every format (bit patterns, NaN included); with ``--model-check`` (default) the dataset is written twice, once
-``v2`` and once ``v3``, and ``model.data.ShapeDataset`` (autoencoder, its default options) gives identical items
+``v3`` and once ``v4``, and ``model.data.ShapeDataset`` (autoencoder, its default options) gives identical items
 (every tensor, bit for bit) for every shape in two epochs. Also times encoding (``Column.encode``) and decoding
-of ``ray_distances`` per shape in process CPU seconds.
+per shape in process CPU seconds of ``ray_distances`` and of the ``v4`` layout columns. ``--options`` also sizes
+lossless alternatives for ``dense_points``, ``dense_normals`` and ``ray_pair_points`` (byte split, planar, zstd
+levels 9 and 19) and the columns a training store without ``mesh_*`` / ``dense_normals`` would keep.
 
-Run: .venv/bin/python bench/storage.py --data DATASET [--json] [--no-model-check]
+Run: .venv/bin/python bench/storage.py --data DATASET [--json] [--no-model-check] [--options]
 (without --data: preprocesses the 7 ShapeNet mug fixtures into a temporary folder first, about a minute).
 """
 from __future__ import annotations
@@ -38,13 +44,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from gem3d_bench.store.reader import open_dataset  # noqa: E402
-from gem3d_bench.store.schema import Column, decode_array_column  # noqa: E402
+from gem3d_bench.store.schema import STORED_FORMATS, Column, decode_array_column  # noqa: E402
 from gem3d_bench.store.tour_delta import LAYOUT, encode_table  # noqa: E402
 from gem3d_bench.store.writer import ROW_GROUP_SIZE, column_encodings  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data" / "shapenet"
-FORMATS = ("plain", "v2", "v3")
-CORPUS = 61_000  # ShapeNetCore in the 3DILG lists (~51k) + Thingi10K (10k): docs/SCALING.md
+FORMATS = ("plain", "v2", "v3", "v4")
+CORPUS = {"ShapeNet": 51_209, "Thingi10K": 10_000}  # the 3DILG split lists + Thingi10K: docs/SCALING.md
+LAYOUT_COLUMNS = ("ray_distances", *(c for c, (lay, _) in STORED_FORMATS.items() if lay))  # timed per format
+NOT_FOR_TRAINING = ("mesh_vertices", "mesh_faces", "dense_normals")  # model.data never reads them
 
 
 def column_for(field: pa.Field, fmt: str) -> Column | None:
@@ -55,8 +63,12 @@ def column_for(field: pa.Field, fmt: str) -> Column | None:
     shape = tuple(json.loads(meta[b"gem3d.shape"]))
     dtype = meta[b"gem3d.dtype"].decode()
     enc = meta.get(b"gem3d.encoding", b"").decode()
+    if field.name in STORED_FORMATS:  # a v4 dataset's metadata names the v4 encoding: not the older formats'
+        enc = ""
     if field.name == "ray_distances":
         enc = "BYTE_STREAM_SPLIT"
+    if fmt == "v4":  # the store's choice (layout None), the raycast stage's own layout for its distances
+        return Column(field.name, dtype, shape, encoding=enc, layout=LAYOUT if field.name == "ray_distances" else None)
     layout = LAYOUT if fmt == "v3" and field.name == "ray_distances" else ""
     return Column(field.name, dtype, shape, encoding="" if fmt == "plain" else enc, layout=layout)
 
@@ -70,9 +82,9 @@ def logical(table: pa.Table) -> dict[str, object]:
     return out
 
 
-def encoded(table: pa.Table, values: dict, fmt: str) -> tuple[pa.Table, float]:
-    """The table in format ``fmt`` and the CPU seconds of encoding ``ray_distances``."""
-    arrays, fields, t_rd = [], [], 0.0
+def encoded(table: pa.Table, values: dict, fmt: str) -> tuple[pa.Table, dict]:
+    """The table in format ``fmt`` and the CPU seconds of encoding each of :data:`LAYOUT_COLUMNS`."""
+    arrays, fields, t_rd = [], [], {}
     for f in table.schema:
         c = column_for(f, fmt)
         if c is None:
@@ -82,8 +94,8 @@ def encoded(table: pa.Table, values: dict, fmt: str) -> tuple[pa.Table, float]:
         rows = list(values[f.name])
         t = time.process_time()
         arrays.append(c.encode(rows))
-        if f.name == "ray_distances":
-            t_rd += time.process_time() - t
+        if f.name in LAYOUT_COLUMNS:
+            t_rd[f.name] = time.process_time() - t
         fields.append(c.arrow_field())
     return pa.Table.from_arrays(arrays, schema=pa.schema(fields)), t_rd
 
@@ -116,8 +128,8 @@ def same_values(a, b) -> bool:
 
 def column_sizes(table: pa.Table, values: dict, fmt: str) -> dict:
     t, t_enc = encoded(table, values, fmt)
-    sizes, same = {}, True
-    t_dec = 0.0
+    sizes, same = {}, {}
+    t_dec = {}
     for name in t.column_names:
         raw = write(t.select([name]), fmt)
         sizes[name] = len(raw)
@@ -125,20 +137,46 @@ def column_sizes(table: pa.Table, values: dict, fmt: str) -> dict:
         f = back.schema.field(name)
         tt = time.process_time()
         dec = decode_array_column(back.column(name), f) if b"gem3d.shape" in (f.metadata or {}) else back.column(name)
-        if name == "ray_distances":
-            t_dec += time.process_time() - tt
-        same &= same_values(dec, values[name])
-    return {"bytes": sizes, "identical": bool(same), "table": t, "encode_s": t_enc, "decode_s": t_dec}
+        if name in LAYOUT_COLUMNS:
+            t_dec[name] = time.process_time() - tt
+        same[name] = same_values(dec, values[name])
+    return {"bytes": sizes, "identical": all(same.values()), "different": sorted(c for c, ok in same.items() if not ok),
+            "table": t, "encode_s": t_enc, "decode_s": t_dec}
+
+
+def option_sizes(values: dict, n: int) -> dict:
+    """KiB a shape of lossless alternatives for the large float columns the v4 formats leave (``--options``)."""
+    out = {}
+    for name in ("dense_points", "dense_normals", "ray_pair_points"):
+        if name not in values or not isinstance(values[name], np.ndarray):
+            continue
+        a = values[name]  # (n, N, 3)
+        variants = {"rows": a.reshape(n, -1), "planar": np.ascontiguousarray(a.transpose(0, 2, 1)).reshape(n, -1)}
+        res = {}
+        for vname, flat in variants.items():
+            for enc in ("PLAIN", "BYTE_STREAM_SPLIT"):
+                for level in (None, 9, 19):
+                    arr = pa.FixedSizeListArray.from_arrays(pa.array(flat.reshape(-1)), flat.shape[1])
+                    buf = io.BytesIO()
+                    t = time.process_time()
+                    pq.write_table(pa.table({"c": arr}), buf, compression="zstd", compression_level=level,
+                                   row_group_size=ROW_GROUP_SIZE, use_dictionary=False,
+                                   column_encoding={"c.list.element": enc})
+                    cpu = time.process_time() - t
+                    res[f"{vname} {enc} zstd {level or 'default'}"] = {"kib": len(buf.getvalue()) / n / 1024,
+                                                                       "write_ms": cpu / n * 1e3}
+        out[name] = res
+    return out
 
 
 def model_items_identical(data: Path, tables: dict[str, pa.Table], tmp: Path) -> dict:
-    """Write the dataset in formats v2 and v3 and compare ShapeDataset items, every shape, epochs 0 and 1."""
+    """Write the dataset in formats v3 and v4 and compare ShapeDataset items, every shape, epochs 0 and 1."""
     import torch
 
     from gem3d_bench.model.data import ShapeDataset
 
     paths = {}
-    for fmt in ("v2", "v3"):
+    for fmt in ("v3", "v4"):
         p = tmp / f"ds_{fmt}"
         (p / "shapes").mkdir(parents=True)
         shutil.copy(data / "manifest.json", p / "manifest.json")
@@ -152,7 +190,7 @@ def model_items_identical(data: Path, tables: dict[str, pa.Table], tmp: Path) ->
         m["num_shards"] = n_shards
         (p / "manifest.json").write_text(json.dumps(m))
         paths[fmt] = p
-    a, b = ShapeDataset(paths["v2"], "autoencoder", seed=0), ShapeDataset(paths["v3"], "autoencoder", seed=0)
+    a, b = ShapeDataset(paths["v3"], "autoencoder", seed=0), ShapeDataset(paths["v4"], "autoencoder", seed=0)
     items = rays = 0
     for epoch in (0, 1):
         a.set_epoch(epoch)
@@ -176,6 +214,7 @@ def main() -> None:
     ap.add_argument("--data", help="a preprocessed dataset (all stages)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--no-model-check", action="store_true", help="skip the ShapeDataset comparison")
+    ap.add_argument("--options", action="store_true", help="also size lossless alternatives of the dense columns")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data
@@ -192,35 +231,52 @@ def main() -> None:
         n = table.num_rows
         encode_table(np.zeros((2, 3), np.float16))  # numba loads (or compiles) the tour kernel outside the timing
         res = {fmt: column_sizes(table, values, fmt) for fmt in FORMATS}
-        model = (model_items_identical(Path(data), {f: res[f]["table"] for f in ("v2", "v3")}, Path(tmp))
+        model = (model_items_identical(Path(data), {f: res[f]["table"] for f in ("v3", "v4")}, Path(tmp))
                  if not args.no_model_check else None)
+        options = option_sizes(values, n) if args.options else None
     kib = {fmt: sum(r["bytes"].values()) / n / 1024 for fmt, r in res.items()}
+    training = {fmt: sum(b for c, b in r["bytes"].items() if c not in NOT_FOR_TRAINING) / n / 1024
+                for fmt, r in res.items()}
+    total = sum(CORPUS.values())
     out = {"bench": "storage", "data": str(data), "shapes": n, "schema_version_of_data": ds.schema_version,
            "shards_as_written_kib_per_shape": shards / n / 1024,
            "kib_per_shape": kib, "mb_per_shape": {f: k * 1024 / 1e6 for f, k in kib.items()},
-           "corpus_gb": {f: k * 1024 * CORPUS / 1e9 for f, k in kib.items()},
+           "corpus_gb": {f: {**{c: k * 1024 * m / 1e9 for c, m in CORPUS.items()}, "total": k * 1024 * total / 1e9}
+                         for f, k in kib.items()},
+           "training_columns_kib_per_shape": training,
+           "training_columns_mb_per_shape": {f: k * 1024 / 1e6 for f, k in training.items()},
            "columns_kib_per_shape": {f: {c: b / n / 1024 for c, b in r["bytes"].items()} for f, r in res.items()},
            "values_identical": {f: r["identical"] for f, r in res.items()},
-           "ray_distances_encode_ms_per_shape": {f: r["encode_s"] / n * 1e3 for f, r in res.items()},
-           "ray_distances_decode_ms_per_shape": {f: r["decode_s"] / n * 1e3 for f, r in res.items()},
-           "model_items": model}
+           "values_different": {f: r["different"] for f, r in res.items()},
+           "encode_ms_per_shape": {f: {c: s / n * 1e3 for c, s in r["encode_s"].items()} for f, r in res.items()},
+           "decode_ms_per_shape": {f: {c: s / n * 1e3 for c, s in r["decode_s"].items()} for f, r in res.items()},
+           "model_items": model, "options": options}
     if args.json:
         print(json.dumps(out, indent=1))
         return
     print(f"{n} shapes of {data} (schema version {ds.schema_version}); KiB a shape, each column alone, zstd")
-    print(f"{'column':24s}" + "".join(f"{f:>9s}" for f in FORMATS) + "  v3/v2")
+    print(f"{'column':24s}" + "".join(f"{f:>9s}" for f in FORMATS) + "  v4/v3")
     cols = out["columns_kib_per_shape"]
     for c in sorted(cols["plain"], key=lambda c: -cols["plain"][c]):
         if cols["plain"][c] >= 1:
-            print(f"{c:24s}" + "".join(f"{cols[f][c]:9.1f}" for f in FORMATS) + f"  {cols['v3'][c] / cols['v2'][c]:5.2f}")
-    print(f"{'total':24s}" + "".join(f"{kib[f]:9.1f}" for f in FORMATS) + f"  {kib['v3'] / kib['v2']:5.2f}")
+            print(f"{c:24s}" + "".join(f"{cols[f][c]:9.1f}" for f in FORMATS) + f"  {cols['v4'][c] / cols['v3'][c]:5.2f}")
+    print(f"{'total':24s}" + "".join(f"{kib[f]:9.1f}" for f in FORMATS) + f"  {kib['v4'] / kib['v3']:5.2f}")
+    print(f"{'without mesh_*, dense_normals':24s}" + "".join(f"{training[f]:9.1f}" for f in FORMATS)
+          + f"  {training['v4'] / training['v3']:5.2f}")
     print("MB a shape: " + ", ".join(f"{f} {out['mb_per_shape'][f]:.2f}" for f in FORMATS)
-          + f"; shards as written: {shards / n / 1e6:.2f} MB; corpus ({CORPUS:,} shapes): "
-          + ", ".join(f"{f} {out['corpus_gb'][f]:.0f} GB" for f in FORMATS))
-    print("ray_distances CPU ms a shape, encode / decode: " + ", ".join(
-        f"{f} {out['ray_distances_encode_ms_per_shape'][f]:.1f} / {out['ray_distances_decode_ms_per_shape'][f]:.1f}"
-        for f in FORMATS))
-    print(f"values read back identical: {out['values_identical']}; model items (v2 vs v3): {model}")
+          + f" (without mesh_*, dense_normals: " + ", ".join(
+              f"{f} {out['training_columns_mb_per_shape'][f]:.2f}" for f in FORMATS)
+          + f"); shards as written: {shards / n / 1e6:.2f} MB")
+    print(f"corpus GB ({' + '.join(f'{c} {m:,}' for c, m in CORPUS.items())} = {total:,} shapes): " + ", ".join(
+        f"{f} {g['total']:.0f} ({' + '.join(f'{g[c]:.0f}' for c in CORPUS)})" for f, g in out["corpus_gb"].items()))
+    for kind in ("encode", "decode"):
+        print(f"CPU ms a shape, {kind}: " + "; ".join(
+            f"{f} " + ", ".join(f"{c} {v:.1f}" for c, v in out[f"{kind}_ms_per_shape"][f].items())
+            for f in FORMATS if out[f"{kind}_ms_per_shape"][f]))
+    print(f"values read back identical: {out['values_identical']} (different: {out['values_different']}); "
+          f"model items (v3 vs v4): {model}")
+    for name, res_o in (options or {}).items():
+        print(f"{name}: " + "; ".join(f"{k} {v['kib']:.1f} KiB ({v['write_ms']:.0f} ms)" for k, v in res_o.items()))
 
 
 if __name__ == "__main__":

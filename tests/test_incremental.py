@@ -186,3 +186,28 @@ def test_cli_dry_run_shows_the_plan_and_inspect_the_fingerprints(meshes, tmp_pat
     assert "update" not in m and m["status"] == "complete"  # a dry run writes nothing
     r = subprocess.run(cli("inspect", out, "--json"), capture_output=True, text=True)
     assert r.returncode == 0 and json.loads(r.stdout)["stage_fingerprints"] == m["stage_fingerprints"]
+
+
+def test_kept_columns_of_an_older_layout_are_recoded_not_relabelled(meshes, tmp_path, monkeypatch):
+    """A dataset written before schema 4 stores mesh_faces / mesh_vertices / dense_points plain; an update that
+    keeps the watertight and dense stages writes them in today's layouts with the same values (a cast would keep
+    the plain values under the new label: planar keeps the Arrow type, so they would read back wrong)."""
+    from gem3d_bench.store import schema as sch
+
+    out = tmp_path / "ds"
+    with monkeypatch.context() as m:
+        m.setattr(sch, "STORED_FORMATS", {})  # the layouts of schema 3: every array column plain
+        run_preprocess(cfg(meshes, SMALL), out)
+    before = table(out)
+    assert b"gem3d.layout" not in (before.schema.field("mesh_faces").metadata or {})
+    s = run_preprocess(cfg(meshes, CHANGED), out)
+    assert s.stage_runs == {"medial": 3, "raycast": 3, "raypairs": 3}
+    after = table(out)
+    for c in ("mesh_faces", "mesh_vertices", "dense_points"):
+        f = after.schema.field(c)
+        assert f.metadata[b"gem3d.layout"] == sch.STORED_FORMATS[c][0].encode(), c
+        old = sch.decode_array_column(before.column(c), before.schema.field(c))
+        new = sch.decode_array_column(after.column(c), f)
+        assert len(old) == len(new) == 3
+        for a, b in zip(old, new):
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), c

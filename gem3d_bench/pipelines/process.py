@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from ..store.writer import work_file, write_ipc_atomic  # noqa: F401 (re-exported)
+from ..store.writer import recode_layouts, work_file, write_ipc_atomic  # noqa: F401 (re-exported)
 from ..store.schema import BASE_COLUMNS, FAILURE_COLUMNS, Column, arrow_schema
 from .config import RunConfig, resolve_config
 from .fingerprint import mesh_stage, stage_fingerprints
@@ -140,7 +140,11 @@ class ShapePipeline:
         if previous is not None:
             kept = [n for st, names in self.stage_columns.items()
                     if actions.get(st if st != "finalize" else last_mesh, "run") != "run" for n in names]
-            row["__kept__"] = previous.arrays(kept)
+            # kept columns stored in an older layout (a dataset of an earlier schema version) are re-coded into
+            # this run's: a cast would keep the old codes under the new label (planar keeps the Arrow type)
+            prev = recode_layouts(previous.table.select([n for n in kept if n in previous.table.column_names]),
+                                  self.schema)
+            row["__kept__"] = {n: prev.column(n).combine_chunks() for n in prev.column_names}
             # the compute behind the row: the kept stages' stored times plus this run's
             old = previous.values_of([f"seconds_{s}" for s in self.cfg.stages])
             row["seconds_total"] = float(sum(seconds[s] if actions.get(s) == "run" else

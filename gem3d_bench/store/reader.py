@@ -196,17 +196,19 @@ class Dataset:
 
 def _check_same_layouts(path: Path, tables: list[pa.Table]) -> None:
     """One line naming the column and the stage to recompute when shards store an array column in two layouts
-    (a run resumed by a gem3d-bench of another schema version: ``ray_distances`` before and after version 3)."""
+    (a run resumed by a gem3d-bench of another schema version: ``ray_distances`` before and after version 3, the
+    mesh and ``dense_points`` before and after version 4). The layouts are compared by name too: ``planar``
+    keeps the Arrow type, and concatenated shards would be decoded by the first one's field metadata."""
     if len(tables) < 2:
         return
     first = tables[0].schema
     for t in tables[1:]:
         for f in t.schema:
             g = first.field(f.name) if f.name in first.names else None
-            if g is None or g.type == f.type:
+            if g is None:
                 continue
             lay = [(x.metadata or {}).get(b"gem3d.layout", b"").decode() or "plain" for x in (g, f)]
-            if lay == ["plain", "plain"]:  # not a layout change: concat_tables says what differs
+            if lay[0] == lay[1]:  # not a layout change (another type: concat_tables says what differs)
                 continue
             stage = STAGE_OF_COLUMN.get(f.name, "that writes it")
             raise UserError(f"{path}: the shards store column {f.name} in two layouts ({lay[0]} {g.type} and "
@@ -214,7 +216,8 @@ def _check_same_layouts(path: Path, tables: list[pa.Table]) -> None:
 
 
 # the stage to recompute when a column's stored layout is mixed (named in _check_same_layouts' message)
-STAGE_OF_COLUMN = {"ray_distances": "raycast"}
+STAGE_OF_COLUMN = {"ray_distances": "raycast", "mesh_vertices": "watertight", "mesh_faces": "watertight",
+                   "dense_points": "dense"}
 
 
 def table_to_frame(t: pa.Table) -> pd.DataFrame:

@@ -15,8 +15,11 @@ along the last axis; ``shape`` is the unpacked shape.
 A column with a ``layout`` (field metadata ``gem3d.layout``) stores its rows transformed, losslessly:
 ``tour_delta`` (:mod:`.tour_delta`, ``ray_distances`` since schema version 3) stores an (M, D) float16 table
 as ``fixed_size_list<uint16>[D + M + M·D]`` (column and row orders, then the coded bit patterns);
-:func:`decode_array_column` gives the float16 table back, bit for bit. Plain Parquet readers see the uint16
-codes.
+``row_delta`` / ``planar`` (:mod:`.array_delta`, since schema version 4: ``mesh_faces``; ``mesh_vertices``,
+``dense_points``) store an (n, k) array in its order as uint32 differences along the rows (``list<uint32>``), or
+transposed (the same dtype). :func:`decode_array_column` gives the arrays back, bit for
+bit. Plain Parquet readers see the codes. Which columns get a layout is the store's choice
+(:data:`STORED_FORMATS`, by column name), unless a stage names one.
 """
 from __future__ import annotations
 
@@ -26,13 +29,18 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
+from . import array_delta
 from .tour_delta import LAYOUT, MAX_SIDE, decode_tables, encode_table, stored_size
 
 # 2: durations named seconds_<what> (failures.seconds → seconds_total); watertight_genus and
 #    watertight_seconds dropped (duplicates of genus and seconds_watertight). Readers of version 1: reader.py.
 # 3: ray_distances stored in the tour_delta layout (issue #24; the same float16 values). The layout is named in
 #    each shard's field metadata, so version 2 shards (plain float16) read as before.
-SCHEMA_VERSION = 3
+# 4: mesh_faces, mesh_vertices and dense_points stored in the layouts of store/array_delta.py (issue #24; the
+#    same values, in the same order), chosen by STORED_FORMATS; ray_pair_points and ray_pair_medial with the
+#    byte-stream split (an encoding: any Parquet reader reads them as before).
+#    Version 3 shards read as before (the layouts are named per shard).
+SCHEMA_VERSION = 4
 
 _SCALARS = {
     "string": pa.string(),
@@ -51,6 +59,27 @@ _ARRAY_DTYPES = {
     "uint8": pa.uint8(),
     "bits": pa.uint8(),
 }
+_LAYOUT_CHILD = {LAYOUT: pa.uint16(), array_delta.ROW_DELTA: pa.uint32()}
+
+# The store's stored format of array columns by name (layout, Parquet encoding), used where a stage's Column
+# leaves ``layout`` unset (None) and the dtype fits; measured by bench/storage.py (docs/SCALING.md, issue #24).
+STORED_FORMATS = {
+    "mesh_faces": (array_delta.ROW_DELTA, "BYTE_STREAM_SPLIT"),
+    "mesh_vertices": (array_delta.PLANAR, "BYTE_STREAM_SPLIT"),
+    "dense_points": (array_delta.PLANAR, "BYTE_STREAM_SPLIT"),
+    "ray_pair_points": ("", "BYTE_STREAM_SPLIT"),
+    "ray_pair_medial": ("", "BYTE_STREAM_SPLIT"),  # int32 indices < 2^16: two zero byte streams (was delta-packed)
+}
+
+
+def _format_fits(layout: str, dtype: str, shape: tuple[int, ...]) -> bool:
+    if layout == LAYOUT:
+        return dtype == "float16" and len(shape) == 2 and shape[0] > 0 and max(shape) <= MAX_SIDE
+    if layout == array_delta.ROW_DELTA:
+        return len(shape) == 2 and dtype == "int32"
+    if layout == array_delta.PLANAR:
+        return len(shape) == 2 and dtype in ("float16", "float32", "float64", "int32", "int64")
+    return layout == ""
 
 
 @dataclass(frozen=True)
@@ -64,8 +93,9 @@ class Column:
     doc : one line for ``inspect`` and the docs
     encoding : Parquet encoding of an array column's values ("" = the writer's rule for its dtype,
         ``store.writer.ARRAY_ENCODINGS``); kept in the field metadata (``gem3d.encoding``) for the writer
-    layout : "" (values as they are) or ``tour_delta`` (float16 (M, D) tables, :mod:`.tour_delta`); readers
-        decode it from the field metadata (``gem3d.layout``)
+    layout : None (the default: the store's choice, :data:`STORED_FORMATS`, which also sets an unset
+        ``encoding``), "" (values as they are), ``tour_delta`` (float16 (M, D) tables, :mod:`.tour_delta`) or a
+        layout of :mod:`.array_delta`; readers decode it from the field metadata (``gem3d.layout``)
     """
 
     name: str
@@ -73,9 +103,15 @@ class Column:
     shape: tuple[int, ...] | None = None
     doc: str = ""
     encoding: str = ""
-    layout: str = ""
+    layout: str | None = None
 
     def __post_init__(self):
+        if self.layout is None:  # the store's choice for this name, where it fits the dtype and shape
+            lay, enc = STORED_FORMATS.get(self.name, ("", ""))
+            fits = self.shape is not None and _format_fits(lay, self.dtype, self.shape)
+            object.__setattr__(self, "layout", lay if fits else "")
+            if fits and not self.encoding:
+                object.__setattr__(self, "encoding", enc)
         if self.shape is None:
             assert self.dtype in _SCALARS, (self.name, self.dtype)
         else:
@@ -84,9 +120,8 @@ class Column:
             assert all(s > 0 for s in self.shape[1:]), self.shape
             assert self.shape[0] == -1 or self.shape[0] > 0, self.shape
         if self.layout:
-            assert self.layout == LAYOUT and self.dtype == "float16", (self.name, self.layout, self.dtype)
-            assert self.shape is not None and len(self.shape) == 2 and self.shape[0] > 0, (self.name, self.shape)
-            assert max(self.shape) <= MAX_SIDE, (self.name, self.shape)
+            assert self.shape is not None and _format_fits(self.layout, self.dtype, self.shape), \
+                (self.name, self.layout, self.dtype, self.shape)
 
     @property
     def fixed(self) -> bool:
@@ -95,7 +130,7 @@ class Column:
     def stored_inner(self) -> int:
         """Number of stored elements per unit of the leading dimension (fixed: per row)."""
         assert self.shape is not None
-        if self.layout:
+        if self.layout == LAYOUT:
             return stored_size(self.shape)
         dims = list(self.shape)
         if self.dtype == "bits":
@@ -105,7 +140,7 @@ class Column:
     def arrow_field(self) -> pa.Field:
         if self.shape is None:
             return pa.field(self.name, _SCALARS[self.dtype], nullable=True)
-        child = pa.uint16() if self.layout else _ARRAY_DTYPES[self.dtype]
+        child = self._child()
         typ = pa.list_(child, self.stored_inner()) if self.fixed else pa.list_(child)
         meta = {b"gem3d.shape": json.dumps(list(self.shape)).encode(), b"gem3d.dtype": self.dtype.encode()}
         if self.encoding:
@@ -114,14 +149,18 @@ class Column:
             meta[b"gem3d.layout"] = self.layout.encode()
         return pa.field(self.name, typ, nullable=True, metadata=meta)
 
+    def _child(self) -> pa.DataType:
+        """The Arrow type of the stored values (a layout's codes, else the dtype's)."""
+        return _LAYOUT_CHILD.get(self.layout, _ARRAY_DTYPES[self.dtype])
+
     # -- encoding ---------------------------------------------------------------------
     def encode(self, values: list) -> pa.Array:
         """values : list of per-row values (scalars or numpy arrays of ``shape``; None = null)."""
         field = self.arrow_field()
         if self.shape is None:
             return pa.array(values, type=field.type)
-        child = pa.uint16() if self.layout else _ARRAY_DTYPES[self.dtype]
-        np_dtype = np.uint8 if self.dtype == "bits" else np.uint16 if self.layout else np.dtype(self.dtype)
+        child = self._child()
+        np_dtype = np.uint8 if self.dtype == "bits" else child.to_pandas_dtype()
         flat_parts, lengths, valid = [], [], []
         for v in values:
             if v is None:
@@ -132,8 +171,10 @@ class Column:
             self.check(a)
             if self.dtype == "bits":
                 a = np.packbits(a.astype(bool), axis=-1)
-            elif self.layout:
+            elif self.layout == LAYOUT:
                 a = encode_table(a.astype(np.float16, copy=False))
+            elif self.layout:
+                a = array_delta.encode(self.layout, a.astype(self.dtype, copy=False))
             a = np.ascontiguousarray(a, dtype=np_dtype).reshape(-1)
             flat_parts.append(a)
             lengths.append(a.size)
@@ -159,6 +200,16 @@ class Column:
             arr = pa.ListArray.from_arrays(pa.array(offsets, pa.int32()), values_arr, mask=mask)
         return arr
 
+    @classmethod
+    def from_field(cls, field: pa.Field) -> "Column":
+        """The array Column that wrote ``field`` (shape, dtype, encoding and layout from its metadata; no layout
+        named = none, not the store's choice). ValueError naming the field when it is not a gem3d array column."""
+        meta = field.metadata or {}
+        if b"gem3d.shape" not in meta or b"gem3d.dtype" not in meta:
+            raise ValueError(f"field {field.name} ({field.type}) has no gem3d.shape / gem3d.dtype metadata")
+        return cls(field.name, meta[b"gem3d.dtype"].decode(), tuple(json.loads(meta[b"gem3d.shape"])),
+                   encoding=meta.get(b"gem3d.encoding", b"").decode(), layout=meta.get(b"gem3d.layout", b"").decode())
+
     def check(self, a: np.ndarray) -> None:
         assert self.shape is not None
         want = self.shape
@@ -180,10 +231,11 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
     n = len(arr)
     null_mask = arr.is_null().to_numpy(zero_copy_only=False) if arr.null_count else None
     layout = meta.get(b"gem3d.layout", b"").decode()
-    if layout:
-        if layout != LAYOUT or not pa.types.is_fixed_size_list(arr.type):
-            raise ValueError(f"column {field.name}: stored layout {layout!r} of type {arr.type} is not one this "
-                             f"gem3d-bench reads ({LAYOUT!r}, fixed-size lists); upgrade gem3d-bench")
+    if layout and not _layout_readable(layout, arr.type, shape):
+        raise ValueError(f"column {field.name}: stored layout {layout!r} of type {arr.type} is not one this "
+                         f"gem3d-bench reads ({LAYOUT!r} in fixed-size lists, "
+                         f"{', '.join(array_delta.LAYOUTS)} of 2-D arrays); upgrade gem3d-bench")
+    if layout == LAYOUT:
         flat = arr.flatten() if arr.null_count == 0 else arr.values[arr.offset * arr.type.list_size:
                                                                     (arr.offset + n) * arr.type.list_size]
         if flat.null_count:  # a null row read back from Parquet has null children: its zero padding
@@ -199,7 +251,10 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
         stored = list(shape)
         if dtype == "bits":
             stored[-1] = (stored[-1] + 7) // 8
-        out = values.reshape(n, *stored)
+        if layout == array_delta.PLANAR:  # (n, k, N) → (n, N, k), one transpose of the block
+            out = np.ascontiguousarray(values.reshape(n, stored[1], stored[0]).transpose(0, 2, 1))
+        else:
+            out = values.reshape(n, *stored)
         if dtype == "bits":
             out = np.unpackbits(out, axis=-1, count=shape[-1]).astype(bool)
         if null_mask is None:
@@ -218,12 +273,26 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
         if null_mask is not None and null_mask[i]:
             res.append(None)
             continue
-        a = p.reshape(-1, *inner) if inner else p
+        if layout:  # one row's codes → its (m, k) array, in its order
+            a = array_delta.decode(layout, p, (len(p) // k, k), np.dtype(dtype))
+        else:
+            a = p.reshape(-1, *inner) if inner else p
         if dtype == "bits":
             a = np.unpackbits(a, axis=-1, count=shape[-1]).astype(bool)
         res.append(a)
     assert k > 0
     return res
+
+
+def _layout_readable(layout: str, typ: pa.DataType, shape: list) -> bool:
+    """Whether this gem3d-bench decodes ``layout`` stored as Arrow type ``typ`` for the logical ``shape``."""
+    if layout == LAYOUT:
+        return pa.types.is_fixed_size_list(typ)
+    if layout not in array_delta.LAYOUTS or len(shape) != 2:
+        return False
+    if layout == array_delta.PLANAR:
+        return pa.types.is_fixed_size_list(typ) or pa.types.is_list(typ)
+    return pa.types.is_list(typ) and typ.value_type == pa.uint32()
 
 
 # Columns every shapes table has, whatever stages ran (the #2 contract).

@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 
 from ..common.atomic import atomic_file
 from .failures import is_retryable
+from .schema import Column, decode_array_column
 
 ROW_GROUP_SIZE = 8  # shapes per row group: iterating a shard never holds more than this many in memory
 # Parquet encodings of array columns by their gem3d dtype (the rest PLAIN unless the Column names one, as
@@ -24,6 +25,8 @@ ROW_GROUP_SIZE = 8  # shapes per row group: iterating a shard never holds more t
 # the normals larger. Readers need nothing: these are standard Parquet encodings, the values are the same.
 # Since schema version 3 the byte split of ray_distances applies to the uint16 codes of its tour_delta layout
 # (store/tour_delta.py; 2960 -> 2123 KiB a shape on the 41 fixtures), which readers decode (store/schema.py).
+# Since schema version 4 the store's STORED_FORMATS (store/schema.py) name the byte split for mesh_faces (its
+# row_delta codes), mesh_vertices and dense_points (planar, store/array_delta.py) and ray_pair_points.
 ARRAY_ENCODINGS = {"int32": "DELTA_BINARY_PACKED"}
 
 
@@ -90,7 +93,7 @@ def assemble_shard(out: Path, i: int, n: int, shapes_schema: pa.Schema, failures
     md = {k.encode(): v.encode() for k, v in metadata.items()}
 
     def _concat(tables, schema):
-        tables = [with_retryable(t) if "retryable" in schema.names else t for t in tables]
+        tables = [with_retryable(t) if "retryable" in schema.names else recode_layouts(t, schema) for t in tables]
         t = pa.concat_tables(tables) if tables else schema.empty_table()
         t = t.cast(schema) if t.schema != schema else t
         if t.num_rows:
@@ -103,6 +106,30 @@ def assemble_shard(out: Path, i: int, n: int, shapes_schema: pa.Schema, failures
     write_parquet_atomic(shapes, out / "shapes" / shard_name(i, n))
     shutil.rmtree(work_dir, ignore_errors=True)
     return shapes.num_rows, failures.num_rows
+
+
+def _layout(field: pa.Field) -> str:
+    return (field.metadata or {}).get(b"gem3d.layout", b"").decode()
+
+
+def recode_layouts(t: pa.Table, schema: pa.Schema) -> pa.Table:
+    """``t`` with every array column whose stored layout (``gem3d.layout``) differs from ``schema``'s re-coded into
+    ``schema``'s: decoded with ``t``'s field, encoded with ``schema``'s, the same values.
+
+    A per-shape work file left by a run of an older schema version (a resumed run) or a shard reopened by
+    ``--retry-failed`` may store a column in another layout; a cast to ``schema`` would keep the codes and relabel
+    them (``planar`` keeps the Arrow type: read back, the values would be wrong, silently).
+    """
+    for f in schema:
+        if f.name not in t.column_names or b"gem3d.shape" not in (f.metadata or {}):
+            continue
+        g = t.schema.field(f.name)
+        if b"gem3d.shape" not in (g.metadata or {}) or _layout(g) == _layout(f):
+            continue
+        values = decode_array_column(t.column(f.name), g)
+        col = Column.from_field(f).encode(list(values))
+        t = t.set_column(t.column_names.index(f.name), f, col)
+    return t
 
 
 def with_retryable(t: pa.Table) -> pa.Table:
