@@ -6,7 +6,9 @@ Prints throughput and ratios for
 2. 256^3 occupancy of a watertight ShapeNet-sized mesh vs open3d's compute_occupancy on the
    same cell centres (goal: <= 0.15 s);
 3. approximate EMD at 2048 points vs a direct numpy port of Fan et al.'s matcher and vs the previous
-   numba kernel (``emd.approx_match_cost``, same run; issue #24 goal: >= 60 pairs/s).
+   numba kernel (``emd.approx_match_cost``, same run; issue #24 goal: >= 60 pairs/s);
+4. (issue #24) where a float32 Chamfer matrix's time goes (builds, kernel, a call's fixed cost), and
+   ``nearest_neighbor``'s two-point index kernel against the one-point one (``chamfer._batch_nn``).
 Uses the ShapeNet fixtures in ../shared/data when present, procedural shapes otherwise.
 Run: .venv/bin/python bench/metrics_recon.py [--quick] [--no-occupancy]
 """
@@ -150,6 +152,113 @@ def bench_chamfer(meshes):
           f"(best {max(pps['float32'], pps['float64']):,.0f})")
     t_b, _ = timed(lambda: chamfer_distance(S, R, convention="3ds2vs"), reps=3)
     print(f"    batched chamfer_distance (paired, builds included) {k / t_b:,.0f} pairs/s")
+    chamfer_breakdown(S, R)
+    bench_nearest(S, R)
+
+
+def chamfer_breakdown(S, R):
+    """Where a float32 Chamfer matrix's time goes: index builds, float32 copies, the kernel, one call's dispatch.
+
+    One numba thread, process CPU seconds, best of 5 (issue #24).
+    """
+    import numba
+
+    from gem3d_bench.metrics.chamfer import build_index
+    from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE
+    from gem3d_bench.metrics.pairwise import _tile_sums32
+
+    k = len(S)
+    ln = np.full(k, S.shape[1])
+
+    def cpu(fn, reps=5):
+        fn()
+        best = np.inf
+        for _ in range(reps):
+            c = time.process_time()
+            fn()
+            best = min(best, time.process_time() - c)
+        return best
+
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        t_build = cpu(lambda: (build_index(S, ln, F32_LEAF_SIZE), build_index(R, ln, F32_LEAF_SIZE)))
+        si, ri = build_index(S, ln, F32_LEAF_SIZE), build_index(R, ln, F32_LEAF_SIZE)
+        t_cast = cpu(lambda: (si.pts.astype(np.float32), ri.pts.astype(np.float32), si.boxt.astype(np.float32),
+                              ri.boxt.astype(np.float32)))
+        sp, rp, sbt, rbt = si.pts.astype(np.float32), ri.pts.astype(np.float32), si.boxt.astype(np.float32), \
+            ri.boxt.astype(np.float32)
+        ia = np.arange(k)
+        sums = np.empty((k, k, 4))
+        t_kernel = cpu(lambda: _tile_sums32(ia, sp, si.start, si.nleaf, si.box, si.boxt, sbt, si.lengths,
+                                            ia, rp, ri.start, ri.nleaf, ri.box, ri.boxt, rbt, ri.lengths, sums))
+        one = np.zeros((1, 1, 3))
+        ti = build_index(one, np.array([1]), F32_LEAF_SIZE)
+        tp, tbt = ti.pts.astype(np.float32), ti.boxt.astype(np.float32)
+        s1 = np.empty((1, 1, 4))
+        i0 = np.arange(1)
+        t_call = cpu(lambda: [_tile_sums32(i0, tp, ti.start, ti.nleaf, ti.box, ti.boxt, tbt, ti.lengths, i0, tp,
+                                           ti.start, ti.nleaf, ti.box, ti.boxt, tbt, ti.lengths, s1)
+                              for _ in range(100)]) / 100
+        t_all = cpu(lambda: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32"))
+    finally:
+        numba.set_num_threads(old)
+    print(f"    float32 matrix {k}x{k}, one thread, CPU s: all {t_all * 1e3:.1f} ms = builds {t_build * 1e3:.1f} "
+          f"({t_build / t_all:.0%}) + float32 copies {t_cast * 1e3:.2f} + kernel {t_kernel * 1e3:.1f} "
+          f"({t_kernel / t_all:.0%}; {t_kernel / (k * k) * 1e6:.0f} us a pair) + one kernel call's fixed cost "
+          f"{t_call * 1e6:.0f} us (one call per 64x64 tile)")
+
+
+def bench_nearest(S, R):
+    """nearest_neighbor (distances and indices): the two-point block with the index kept against the one-point
+    loop (chamfer._batch_nn, the reference), same run, alternating, medians of 3 (issue #24)."""
+    from gem3d_bench.metrics.chamfer import _batch_nn, build_index, nearest_neighbor
+
+    ln = np.full(len(S), S.shape[1])
+
+    def previous():
+        xi, yi = build_index(S, ln), build_index(R, ln)
+        d2, idx = np.full(S.shape[:2], np.nan), np.full(S.shape[:2], -1, np.int64)
+        _batch_nn(xi.pts, xi.start, xi.nleaf, xi.box, xi.lengths, xi.perm, yi.pts, yi.start, yi.nleaf, yi.boxt,
+                  yi.perm, d2, idx)
+        return d2, idx
+
+    t_new, t_old = [], []
+    for _ in range(3):
+        t, new = timed(lambda: nearest_neighbor(S, R), label=f"nearest_neighbor two-point, {len(S)} pairs")
+        t_new.append(t)
+        t, old = timed(previous, label=f"nearest_neighbor one-point (previous), {len(S)} pairs")
+        t_old.append(t)
+    same = np.array_equal(new[0], old[0]) and np.array_equal(new[1], old[1])
+    tn, to = float(np.median(t_new)), float(np.median(t_old))
+    print(f"[nearest_neighbor, 2048 pts, with indices] two-point block {len(S) / tn:,.0f} clouds/s vs one-point "
+          f"(previous) {len(S) / to:,.0f} -> ratio {to / tn:.2f}x (builds included); distances and indices "
+          f"bit-identical: {same}")
+    # the kernels alone (indices built once), one numba thread, process CPU seconds, best of 5, alternating
+    import numba
+
+    from gem3d_bench.metrics.chamfer_ordered import batch_nn_idx2
+
+    xi, yi = build_index(S, ln), build_index(R, ln)
+    d2, idx = np.full(S.shape[:2], np.nan), np.full(S.shape[:2], -1, np.int64)
+    args = (xi.pts, xi.start, xi.nleaf, xi.box, xi.lengths, xi.perm, yi.pts, yi.start, yi.nleaf, yi.boxt, yi.perm,
+            d2, idx)
+    best = {"two-point": np.inf, "one-point": np.inf}
+    old_threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        batch_nn_idx2(*args)
+        _batch_nn(*args)
+        for _ in range(5):
+            for name, fn in (("two-point", batch_nn_idx2), ("one-point", _batch_nn)):
+                c = time.process_time()
+                fn(*args)
+                best[name] = min(best[name], time.process_time() - c)
+    finally:
+        numba.set_num_threads(old_threads)
+    two, one = best["two-point"], best["one-point"]
+    print(f"    kernels alone, one thread: two-point {two / len(S) * 1e3:.2f} ms a cloud vs one-point "
+          f"{one / len(S) * 1e3:.2f} (CPU s, best of 5) -> ratio {one / two:.2f}x")
 
 
 def watertight_mesh(mesh: trimesh.Trimesh, res: int = 192) -> trimesh.Trimesh:
@@ -209,14 +318,23 @@ def bench_emd(meshes):
     def previous():
         return _approx(xs, ys, lens, lens, previous=True)[0].reshape(k, 4)
 
-    t_new, t_old = [], []
+    t_new, t_old, t_32 = [], [], []
+    c_new, c_old, c_32 = [], [], []
     for _ in range(3):  # alternating, medians of 3
         t, mat = timed(lambda: pairwise_emd(S, R, method="approx"),
                        label=f"ours approx EMD (gathered), {k * 4} pairs")
         t_new.append(t)
+        c_new.append(LAST_CPU[0])
         t, mat_old = timed(previous, label=f"previous approx EMD kernel, {k * 4} pairs")
         t_old.append(t)
+        c_old.append(LAST_CPU[0])
+        t, mat32 = timed(lambda: pairwise_emd(S, R, method="approx", precision="float32"),
+                         label=f"ours approx EMD, float32 weights, {k * 4} pairs")
+        t_32.append(t)
+        c_32.append(LAST_CPU[0])
     t_ours, t_prev = float(np.median(t_new)), float(np.median(t_old))
+    t32 = float(np.median(t_32))
+    cn, co, c32 = (float(np.median(v)) for v in (c_new, c_old, c_32))
     pps = k * 4 / t_ours
     err = max(abs(mat[i, i] - ref[i]) / ref[i] for i in range(2))
     err_prev = float(np.max(np.abs(mat - mat_old) / mat_old))
@@ -224,7 +342,13 @@ def bench_emd(meshes):
           f"{k * 4 / t_prev:,.1f} pairs/s -> ratio new/previous {t_prev / t_ours:.2f}x; numpy port "
           f"{2 / t_np:.2f} pairs/s -> ratio {pps * t_np / 2:.0f}x")
     print(f"    max rel diff vs numpy port {err:.1e}, vs previous kernel {err_prev:.1e}")
-    print(f"    goal >= 60 pairs/s: {'met' if pps >= 60 else 'NOT met'}")
+    rel32 = float(np.max(np.abs(mat32 - mat) / mat))
+    print(f"    precision='float32' (float32 weights): {k * 4 / t32:,.1f} pairs/s -> ratio vs float64 (gathered) "
+          f"{t_ours / t32:.2f}x, vs previous {t_prev / t32:.2f}x; process CPU s a pair: float32 {c32 / (k * 4):.4f}, "
+          f"float64 {cn / (k * 4):.4f}, previous {co / (k * 4):.4f} -> CPU ratios {cn / c32:.2f}x / {co / c32:.2f}x; "
+          f"max rel diff vs float64 {rel32:.1e}")
+    best = max(pps, k * 4 / t32)
+    print(f"    goal >= 60 pairs/s: {'met' if best >= 60 else 'NOT met'} (best {best:,.1f})")
 
 
 def main():

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gem3d_bench.metrics import chamfer_distance, pairwise_chamfer
+from gem3d_bench.metrics import chamfer_distance, nearest_neighbor, pairwise_chamfer
 from gem3d_bench.metrics.chamfer import CONVENTIONS, _batch_sums, build_index
 from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE
 from gem3d_bench.metrics.chamfer_ordered import ORDERED_RTOL, nn_pair32_ordered, nn_pair_ordered
@@ -92,3 +92,64 @@ def test_ordered_independent_of_layout_and_threads():
     # a pair's value does not depend on its position in the matrix
     one = pairwise_chamfer(S[2:3], R[1:2], convention="3ds2vs", precision="float32")
     assert one[0, 0] == ref[2, 1]
+
+
+def _nn_previous(x, y, xl, yl):
+    """The one-point index kernel (chamfer._batch_nn, the reference of nearest_neighbor's two-point one)."""
+    from gem3d_bench.metrics.chamfer import _batch_nn
+
+    xi, yi = build_index(x, xl), build_index(y, yl)
+    d2, idx = np.full(x.shape[:2], np.nan), np.full(x.shape[:2], -1, np.int64)
+    _batch_nn(xi.pts, xi.start, xi.nleaf, xi.box, xi.lengths, xi.perm, yi.pts, yi.start, yi.nleaf, yi.boxt, yi.perm,
+              d2, idx)
+    return d2, idx
+
+
+def test_nearest_neighbor_two_point_block_same_distances_and_indices():
+    rng = np.random.default_rng(11)
+    # the rounded sphere has duplicate points and exact ties; odd leaf sizes exercise the one-point remainder
+    X = np.stack([_surface(rng, "torus", 700), _surface(rng, "sphere", 700), _surface(rng, "ellipsoid", 700)])
+    Y = np.stack([_surface(rng, "sphere", 531), _surface(rng, "sphere", 531), np.round(_surface(rng, "torus", 531), 1)])
+    xl, yl = np.array([700, 699, 650]), np.array([531, 17, 531])
+    d2, idx = nearest_neighbor(X, Y, x_lengths=xl, y_lengths=yl)
+    d2_old, idx_old = _nn_previous(X, Y, xl, yl)
+    assert np.array_equal(d2, d2_old, equal_nan=True)
+    assert np.array_equal(idx, idx_old)
+    for b in range(3):  # exact against the brute force; a tie may pick any of the nearest points
+        n, m = xl[b], yl[b]
+        assert np.array_equal(d2[b, :n], _brute(X[b, :n], Y[b, :m]))
+        assert np.array_equal(((X[b, :n] - Y[b, idx[b, :n]]) ** 2).sum(-1), d2[b, :n])
+        assert np.isnan(d2[b, n:]).all() and (idx[b, n:] == -1).all()
+    ties = (((X[2, :650, None] - Y[2, None, :531]) ** 2).sum(-1) == d2[2, :650, None]).sum(1) > 1
+    assert ties.sum() > 20  # the case is about ties
+
+
+def test_nearest_neighbor_ties_hand_case():
+    # one query point, equidistant from four points (two of them duplicates): one leaf, first in leaf order wins
+    x = np.array([[0.0, 0.0, 0.0]])
+    y = np.array([[0.0, 0.0, 2.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    d2, idx = nearest_neighbor(x, y)
+    assert d2[0] == 1.0 and idx[0] in (1, 2, 3, 4)
+    yi = build_index(y[None], np.array([5]))
+    first_in_leaf_order = next(int(p) for p in yi.perm[0] if p != 0)
+    assert idx[0] == first_in_leaf_order  # the one-point loop's rule, kept: the first one met with a strict <
+    assert idx[0] == _nn_previous(x[None], y[None], np.array([1]), np.array([5]))[1][0, 0]
+
+
+def test_nearest_neighbor_independent_of_layout_batch_position_and_threads():
+    import numba
+
+    rng = np.random.default_rng(2)
+    X, Y = rng.random((3, 300, 3)), np.round(rng.random((3, 257, 3)), 1)
+    d2, idx = nearest_neighbor(X, Y)
+    big = np.zeros((3, 514, 6))
+    big[:, ::2, ::2] = Y
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        d2b, idxb = nearest_neighbor(np.asfortranarray(X), big[:, ::2, ::2])
+    finally:
+        numba.set_num_threads(old)
+    assert np.array_equal(d2, d2b) and np.array_equal(idx, idxb)
+    d2c, idxc = nearest_neighbor(X[1], Y[1])
+    assert np.array_equal(d2c, d2[1]) and np.array_equal(idxc, idx[1])

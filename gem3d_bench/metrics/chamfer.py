@@ -490,19 +490,24 @@ def nearest_neighbor(x, y, *, x_lengths=None, y_lengths=None, backend: str | Non
     x : (B, N, 3) or (N, 3); y : (B, M, 3) or (M, 3) (numpy or torch); optional lengths (B,)
 
     Returns sqdist (B, N) or (N,) float64 (squared Euclidean distance; NaN for padding) and
-    index (B, N) or (N,) int64 into y (-1 for padding).
+    index (B, N) or (N,) int64 into y (-1 for padding). Ties: within a leaf of y the point met first in leaf order
+    wins, the nearest-centre leaf is searched first, then the others by index (numba backend; the kernel
+    :func:`.chamfer_ordered.nn_pair_idx2` gives :func:`nn_pair`'s distances and indices bit for bit).
     """
     backend = _check_backend(backend)
     xa, ya, xl, yl, batched = as_point_pair(x, y, x_lengths, y_lengths)
     if backend == "torch":
         d2, idx = _torch_nn_batch(xa, ya, xl, yl, _torch_device(x, y, device))
     else:
+        # the two-point blocks with the index kept (issue #24): _batch_nn's distances and indices, bit for bit
+        from .chamfer_ordered import batch_nn_idx2
+
         xi = build_index(xa, xl)
         yi = build_index(ya, yl)
         d2 = np.full(xa.shape[:2], np.nan)
         idx = np.full(xa.shape[:2], -1, np.int64)
-        _batch_nn(xi.pts, xi.start, xi.nleaf, xi.box, xi.lengths, xi.perm,
-                  yi.pts, yi.start, yi.nleaf, yi.boxt, yi.perm, d2, idx)
+        batch_nn_idx2(xi.pts, xi.start, xi.nleaf, xi.box, xi.lengths, xi.perm,
+                      yi.pts, yi.start, yi.nleaf, yi.boxt, yi.perm, d2, idx)
     if not batched:
         return d2[0], idx[0]
     return d2, idx

@@ -36,6 +36,8 @@ Kernels: every public approximate EMD runs :func:`.emd_gather.approx_match_cost_
 the live columns of each leaf gathered into contiguous scratch, one pass less per row), within
 ``emd_gather.GATHER_RTOL`` of :func:`approx_match_cost` here, the previous kernel, which stays as its
 reference (``emd_approx_pair_previous``; tests/test_metrics_emd_gather.py, bench/metrics_recon.py).
+``pairwise_emd(..., precision="float32")`` runs :mod:`.emd_f32` instead (float32 weights, within
+``emd_f32.F32_EMD_RTOL`` of the gathered kernel).
 """
 from __future__ import annotations
 

@@ -8,9 +8,10 @@ the inputs plus the output matrix. With ``device=`` (a torch device such as ``"c
 pairs are evaluated as blocked float64 brute force on that device instead, with at most
 ``max_block_bytes`` of distance matrices alive at once.
 
-``pairwise_emd(S, R, method="approx")`` runs Fan et al.'s matcher (:mod:`.emd_gather`'s kernel) on every pair,
-in parallel over cores; ``method="exact"`` solves one assignment problem per pair (slow:
-about a second per pair at 2048 points) in a thread pool.
+``pairwise_emd(S, R, method="approx")`` runs Fan et al.'s matcher (:mod:`.emd_gather`'s kernel; with
+``precision="float32"`` :mod:`.emd_f32`'s float32-weight one) on every pair, in parallel over cores;
+``method="exact"`` solves one assignment problem per pair (slow: about a second per pair at 2048 points) in a
+thread pool.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from .chamfer import CONVENTIONS, LEAF_SIZE, build_index, combine, pair_sums
 from .chamfer_f32 import F32_LEAF_SIZE, pair_sums32
 from .chamfer_ordered import ORDERED_LEAF_SIZE, pair_sums32_ordered, pair_sums_ordered
 from .emd import METHODS, emd_exact_pair
+from .emd_f32 import approx_match_cost_f32
 from .emd_gather import GATHER_LEAF_SIZE, approx_match_cost_gathered
 
 PRECISIONS = ("float64", "float32")
@@ -135,6 +137,20 @@ def _tile_emd(si, sp, ss, snl, sb, sl, ri, rp, rs, rnl, rb, rl, out):
         i = si[a]
         j = ri[b]
         c, _ = approx_match_cost_gathered(sp[i], ss[i], snl[i], sb[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rl[j])
+        out[a, b] = c / max(sl[i], rl[j])
+
+
+@nb.njit(cache=True, parallel=True)
+def _tile_emd32(si, sp, ss, snl, sb, sl, ri, rp, rs, rnl, rb, rl, out):
+    """As :func:`_tile_emd` with the float32-weight kernel (:func:`.emd_f32.approx_match_cost_f32`)."""
+    na = si.shape[0]
+    nb_ = ri.shape[0]
+    for t in nb.prange(na * nb_):
+        a = t // nb_
+        b = t % nb_
+        i = si[a]
+        j = ri[b]
+        c, _ = approx_match_cost_f32(sp[i], ss[i], snl[i], sb[i], sl[i], rp[j], rs[j], rnl[j], rb[j], rl[j])
         out[a, b] = c / max(sl[i], rl[j])
 
 
@@ -277,16 +293,22 @@ def _cpu_chamfer_matrix(sa, sl, ra, rl, convention: str, precision: str, previou
     return out
 
 
-def pairwise_emd(S, R, *, method: str, S_lengths=None, R_lengths=None, n_threads: int | None = None) -> np.ndarray:
+def pairwise_emd(S, R, *, method: str, S_lengths=None, R_lengths=None, n_threads: int | None = None,
+                 precision: str = "float64") -> np.ndarray:
     """Earth mover's distance (mean per point) between every cloud of S and every cloud of R.
 
     S : (|S|, N, 3), R : (|R|, M, 3) float (numpy or torch); optional lengths
     method : "approx" (Fan et al. 2017, as PointFlow) or "exact" (needs equal sizes); required
     n_threads : threads for this call (default: all numba threads / CPU cores)
+    precision : "approx" only: "float64" (the default kernel, :mod:`.emd_gather`) or "float32" (float32 weights,
+        everything else float64: within ``emd_f32.F32_EMD_RTOL`` relative of "float64", faster; issue #24)
 
     Returns D (|S|, |R|) float64.
     """
     check_choice(method, "method", METHODS)
+    check_choice(precision, "precision", PRECISIONS)
+    if method == "exact" and precision != "float64":
+        raise ValueError(f"precision {precision!r} applies to method='approx' only (exact EMD is float64)")
     sa, sl, ra, rl = _sets(S, R, S_lengths, R_lengths)
     if method == "exact":
         if np.any(sl[:, None] != rl[None, :]):
@@ -310,7 +332,8 @@ def pairwise_emd(S, R, *, method: str, S_lengths=None, R_lengths=None, n_threads
         out = np.empty((len(sa), len(ra)))
         for ia, ib in _tiles(len(sa), len(ra)):
             block = np.empty((len(ia), len(ib)))
-            _tile_emd(ia, si.pts, si.start, si.nleaf, si.box, si.lengths,
-                      ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.lengths, block)
+            (_tile_emd32 if precision == "float32" else _tile_emd)(
+                ia, si.pts, si.start, si.nleaf, si.box, si.lengths, ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.lengths,
+                block)
             out[np.ix_(ia, ib)] = block
     return out

@@ -1,0 +1,109 @@
+"""The float32-weight approximate EMD kernel (``pairwise_emd(..., precision="float32")``, issue #24).
+
+Its reference is the float64 kernel (``emd_gather.approx_match_cost_gathered``, the default), itself tested against
+the previous kernel and the dense numpy transcription (tests/test_metrics_emd_gather.py).
+"""
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+import pytest
+
+from gem3d_bench.metrics import pairwise_emd
+from gem3d_bench.metrics.emd_f32 import CUTOFF32, F32_EMD_RTOL, exp_neg32
+from gem3d_bench.metrics.reference import numpy_approxmatch
+
+
+def _surface(rng, kind, n):
+    u, v = rng.random(n) * 2 * np.pi, rng.random(n) * 2 * np.pi
+    if kind == "torus":
+        return np.stack([(0.3 + 0.1 * np.cos(v)) * np.cos(u), (0.3 + 0.1 * np.cos(v)) * np.sin(u),
+                         0.1 * np.sin(v)], 1)
+    p = rng.standard_normal((n, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    return p * np.array([0.45, 0.2, 0.1])
+
+
+def _cases():
+    rng = np.random.default_rng(24)
+    yield "uniform", rng.random((300, 3)) - 0.5, rng.random((300, 3)) - 0.5
+    yield "sizes differ", rng.random((257, 3)) * 0.5, rng.random((130, 3)) * 0.5 + 0.05
+    yield "surfaces", _surface(rng, "torus", 1024), _surface(rng, "ellipsoid", 1024)
+    t = _surface(rng, "torus", 400)
+    yield "identical", t, t.copy()
+    yield "duplicates", np.round(rng.random((200, 3)) * 4) / 4, np.round(rng.random((200, 3)) * 4) / 4
+    yield "far apart", rng.random((90, 3)) * 0.2, rng.random((70, 3)) * 0.2 + np.array([1.5, 0.0, 0.0])
+    yield "one point", np.zeros((1, 3)), rng.random((5, 3))
+
+
+def _both(x, y):
+    S, R = x[None], y[None]
+    return (pairwise_emd(S, R, method="approx", precision="float32")[0, 0],
+            pairwise_emd(S, R, method="approx")[0, 0])
+
+
+@pytest.mark.parametrize("name,x,y", list(_cases()), ids=[c[0] for c in _cases()])
+def test_float32_weights_within_tolerance_of_float64_kernel(name, x, y):
+    f32, f64 = _both(x, y)
+    assert f32 == pytest.approx(f64, rel=F32_EMD_RTOL, abs=1e-300), name
+    if len(x) * len(y) <= 300 * 300:
+        assert f32 == pytest.approx(numpy_approxmatch(x, y), rel=F32_EMD_RTOL), name
+
+
+def test_it_is_the_float32_kernel_that_ran():
+    rng = np.random.default_rng(1)
+    f32, f64 = _both(_surface(rng, "torus", 700), _surface(rng, "ellipsoid", 650))
+    assert f32 != f64 and abs(f32 - f64) < 1e-7 * f64  # differs, well within the tolerance
+
+
+def test_hand_computed_single_points():
+    # one point each, 0.1 apart: as in tests/test_metrics_emd_gather.py, the cost is the moved mass (<= 1) times
+    # the distance 0.1 (float32 square root), and the flat levels move all but a negligible rest
+    f32, _ = _both(np.zeros((1, 3)), np.array([[0.1, 0.0, 0.0]]))
+    assert 0.1 * (1 - 1e-6) < f32 <= 0.1 * (1 + 2e-8)
+
+
+@nb.njit
+def _exp32_array(z, out):
+    for i in range(z.shape[0]):
+        out[i] = exp_neg32(z[i])
+
+
+def test_exp_neg32_against_numpy():
+    z = np.concatenate([-np.geomspace(1e-8, 86.9, 5000), [0.0, -0.5, -1.0]]).astype(np.float32)
+    got = np.empty_like(z)
+    _exp32_array(z, got)  # float32 in, float32 out
+    ref = np.exp(z.astype(np.float64))
+    assert np.max(np.abs(got - ref) / ref) < 3e-7
+    assert exp_neg32(np.float32(CUTOFF32 - 0.5)) == 0.0 and exp_neg32(np.float32(-1e4)) == 0.0
+    assert exp_neg32(np.float32(0.0)) == 1.0
+
+
+def test_independent_of_layout_batch_position_and_threads():
+    rng = np.random.default_rng(7)
+    x, y = _surface(rng, "torus", 500), _surface(rng, "ellipsoid", 450)
+    S = np.stack([rng.random((500, 3)), x])
+    R = np.zeros((3, 450, 3))
+    R[0], R[1], R[2] = rng.random((450, 3)), y, rng.random((450, 3))
+    ref = pairwise_emd(S, R, method="approx", precision="float32", n_threads=2)
+    one = pairwise_emd(S, R, method="approx", precision="float32", n_threads=1)
+    assert np.array_equal(ref, one)
+    big = np.zeros((3, 900, 6))
+    big[:, ::2, ::2] = R
+    got = pairwise_emd(np.asfortranarray(S), big[:, ::2, ::2], method="approx", precision="float32")
+    assert np.array_equal(got, ref)
+    alone = pairwise_emd(x[None], y[None], method="approx", precision="float32")
+    assert alone[0, 0] == ref[1, 1]  # the pair's position in the matrix does not matter
+    # padding: a shorter cloud padded with anything gives its own value
+    Rp = np.full((1, 470, 3), 7.0)
+    Rp[0, :450] = y
+    padded = pairwise_emd(x[None], Rp, method="approx", precision="float32", R_lengths=np.array([450]))
+    assert padded[0, 0] == ref[1, 1]
+
+
+def test_bad_precision_arguments():
+    x = np.zeros((1, 4, 3))
+    with pytest.raises(ValueError, match=r"precision 'float32' applies to method='approx' only"):
+        pairwise_emd(x, x, method="exact", precision="float32")
+    with pytest.raises(ValueError, match=r"precision"):
+        pairwise_emd(x, x, method="approx", precision="float16")
