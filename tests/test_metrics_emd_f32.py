@@ -107,3 +107,47 @@ def test_bad_precision_arguments():
         pairwise_emd(x, x, method="exact", precision="float32")
     with pytest.raises(ValueError, match=r"precision"):
         pairwise_emd(x, x, method="approx", precision="float16")
+
+
+def test_set_metrics_and_score_pairs_take_the_float32_variant_by_name():
+    """emd="approx_f32" (score gen / score recon --emd approx_f32) is the float32-weight kernel: each pair within
+    F32_EMD_RTOL of "approx" in the same argument order, the set metrics within it too, the method recorded."""
+    from gem3d_bench.metrics.emd import emd_approx_pair
+    from gem3d_bench.metrics.generative import emd_pair_function, generative_point_metrics_detailed
+    from gem3d_bench.metrics.registry import lookup
+
+    rng = np.random.default_rng(7)
+    s = rng.normal(size=(5, 256, 3)) * [1.0, 0.5, 0.3]
+    r = rng.normal(size=(6, 256, 3)) * [0.8, 0.6, 0.3] + 0.1
+    fn, backend = emd_pair_function("approx_f32")
+    assert "float32" in backend
+    for a, b in ((s[0], r[0]), (r[1], s[2])):
+        want = emd_approx_pair(a, b)
+        assert fn(a, b) == pytest.approx(want, rel=F32_EMD_RTOL)
+    assert abs(fn(s[0], r[0]) - fn(r[0], s[0])) > 1e-12  # the approximate matcher is not symmetric: order kept
+    f64 = generative_point_metrics_detailed(s, r, chamfer=None, emd="approx")
+    f32 = generative_point_metrics_detailed(s, r, chamfer=None, emd="approx_f32")
+    assert f32.metrics["mmd_emd"] == pytest.approx(f64.metrics["mmd_emd"], rel=F32_EMD_RTOL)
+    assert f32.metrics["cov_emd"] == f64.metrics["cov_emd"] and f32.metrics["1nna_emd"] == f64.metrics["1nna_emd"]
+    assert f32.details["emd"]["method"] == "approx_f32"
+    assert lookup("emd_approx_f32").higher_is_better is False and "f32" in lookup("emd_approx_f32").label
+    with pytest.raises(ValueError, match="emd must be 'exact', 'approx', 'approx_f32' or None, got 'f16'"):
+        generative_point_metrics_detailed(s, r, chamfer=None, emd="f16")
+
+
+def test_score_recon_names_the_float32_column_and_fills_it(tmp_path):
+    import trimesh
+
+    from gem3d_bench.scoring.config import ReconConfig
+    from gem3d_bench.scoring.predictions import Prediction
+    from gem3d_bench.scoring.recon_metrics import metric_names, score_pair
+
+    cfg = ReconConfig(pred=str(tmp_path), ref=str(tmp_path), emd="approx_f32")
+    assert metric_names(cfg)["emd_approx_f32"] == "emd_approx_f32"
+    box = trimesh.creation.box((1.0, 0.8, 0.6))
+    ref = Prediction(vertices=np.asarray(box.vertices, float), faces=np.asarray(box.faces, np.int64))
+    pred = Prediction(vertices=np.asarray(box.vertices, float) * 1.05, faces=np.asarray(box.faces, np.int64))
+    out, _ = score_pair(ref, pred, cfg, np.random.default_rng(0))
+    out64, _ = score_pair(ref, pred, ReconConfig(pred=str(tmp_path), ref=str(tmp_path), emd="approx"), np.random.default_rng(0))
+    assert out["emd_approx_f32"] == pytest.approx(out64["emd_approx"], rel=F32_EMD_RTOL)
+    assert out["emd_approx_f32"] > 0.005  # a 5 % larger box is not matched onto itself

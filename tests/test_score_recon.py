@@ -288,7 +288,7 @@ def test_cli_user_errors(tmp_path, capsys):
     assert main(["score", "recon", "--pred", str(tmp_path / "nope"), "--ref", str(tmp_path)]) == 2
     assert "not a folder" in capsys.readouterr().err
     assert main(["score", "recon", "--pred", str(tmp_path), "--ref", str(tmp_path), "--emd", "x"]) == 2
-    assert "--emd must be one of none, approx, exact, got 'x'" in capsys.readouterr().err
+    assert "--emd must be one of none, approx, exact, approx_f32, got 'x'" in capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")
@@ -438,7 +438,7 @@ def test_a_bug_inside_scoring_raises_instead_of_becoming_a_status(tmp_path, monk
 
 def test_config_checks_name_the_option(tmp_path):
     for kw, msg in [({"points": 0}, "--points must be a positive integer, got 0"),
-                    ({"emd": "fast"}, "--emd must be one of none, approx, exact, got 'fast'"),
+                    ({"emd": "fast"}, "--emd must be one of none, approx, exact, approx_f32, got 'fast'"),
                     ({"eval_frame": "cube"}, "--eval-frame must be one of unit_cube, sym_unit_cube, got 'cube'"),
                     ({"fscore_threshold": -1.0}, "--fscore-threshold must be positive, got -1.0"),
                     ({"iou_resolution": 0}, "--iou-resolution must be in [1, 1024], got 0")]:

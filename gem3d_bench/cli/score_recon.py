@@ -92,7 +92,8 @@ def register(score_app: typer.Typer) -> None:
                                            help="IoU grid resolution"),
         emd: str = typer.Option(default(D, "emd"), "--emd",
                                 help=f"EMD on FPS-2048 samples: {' | '.join(EMD_CHOICES)} "
-                                     "(approx = Fan et al., as PointFlow)"),
+                                     "(approx = Fan et al., as PointFlow; approx_f32 = the same with float32 weights, within "
+                                     "5e-6 relative, ~1.6x faster)"),
         method: Optional[str] = typer.Option(None, "--method", help="method name (default: the --pred folder name)"),
         seed: int = typer.Option(default(D, "seed"), "--seed", help="seed of surface sampling"),
         category: Optional[str] = typer.Option(None, "--category", help="only these categories (comma-separated)"),

@@ -49,7 +49,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .emd import emd_approx_pair, emd_exact_pair
-from .pairwise import pairwise_chamfer
+from .pairwise import pairwise_chamfer, pairwise_emd
 from .sets import coverage, mmd, nearest_reference, one_nna, one_nna_from_minima
 
 CHAMFER_CONVENTIONS = ("pointflow", "onet_l1", "3ds2vs")
@@ -102,13 +102,24 @@ def chamfer_self_matrix(x: np.ndarray, convention: str, block: int = 128, device
     return out
 
 
+EMD_METHODS = ("exact", "approx", "approx_f32")
+
+
+def emd_approx_f32_pair(a: np.ndarray, b: np.ndarray) -> float:
+    """a : (N, 3), b : (M, 3) → Fan et al.'s approximate EMD with float32 weights (``metrics.emd_f32``), mean per
+    point: within ``emd_f32.F32_EMD_RTOL`` relative of ``emd_approx_pair`` and about 1.6x faster (issue #24)."""
+    return float(pairwise_emd(a[None], b[None], method="approx", precision="float32")[0, 0])
+
+
 def emd_pair_function(method: str):
-    """Pair function (x (N,3), y (N,3)) → float for "exact" or "approx", and its backend name."""
+    """Pair function (x (N,3), y (N,3)) → float for "exact", "approx" or "approx_f32", and its backend name."""
     if method == "exact":
         return (lambda a, b: float(emd_exact_pair(a, b))), "metrics.emd.emd_exact_pair"
     if method == "approx":
         return (lambda a, b: float(emd_approx_pair(a, b))), "metrics.emd.emd_approx_pair"
-    raise ValueError(f"emd must be 'exact', 'approx' or None, got {method!r}")
+    if method == "approx_f32":
+        return emd_approx_f32_pair, "metrics.generative.emd_approx_f32_pair (float32 weights)"
+    raise ValueError(f"emd must be 'exact', 'approx', 'approx_f32' or None, got {method!r}")
 
 
 # --- exact nearest neighbours under EMD -------------------------------------------------------
@@ -361,8 +372,8 @@ def generative_point_metrics_detailed(samples, refs, *, chamfer: str | None = "p
     r = _check_clouds("refs", refs)
     if chamfer is not None and chamfer not in CHAMFER_CONVENTIONS:
         raise ValueError(f"chamfer must be one of {CHAMFER_CONVENTIONS} or None, got {chamfer!r}")
-    if emd not in (None, "exact", "approx"):
-        raise ValueError(f"emd must be 'exact', 'approx' or None, got {emd!r}")
+    if emd is not None and emd not in EMD_METHODS:
+        raise ValueError(f"emd must be 'exact', 'approx', 'approx_f32' or None, got {emd!r}")
     if emd_search not in ("pruned", "brute"):
         raise ValueError(f"emd_search must be 'pruned' or 'brute', got {emd_search!r}")
     _check_order(emd_order)

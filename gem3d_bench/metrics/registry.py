@@ -70,6 +70,8 @@ for _info in [
     MetricInfo("iou", True, 1e2, "IoU ×10²", "volume IoU on a resolution^3 grid (suffix: resolution)", _R),
     MetricInfo("emd_exact", False, 1e2, "EMD ×10²", "exact optimal bijection, mean unsquared matched distance", _R),
     MetricInfo("emd_approx", False, 1e2, "EMD~ ×10²", "Fan et al. 2017 approximate matcher, mean unsquared distance", _R),
+    MetricInfo("emd_approx_f32", False, 1e2, "EMD~(f32) ×10²",
+               "emd_approx with float32 weights (metrics.emd_f32: within 5e-6 relative of emd_approx)", _R),
     MetricInfo("normal_consistency", True, 1e2, "NC ×10²", "Occupancy Networks normal consistency", _R),
     MetricInfo("normal_fscore", True, 1e2, "NF1 ×10²",
                "normal-aware F-score: F1 counting a point only when its nearest neighbour is within the threshold "

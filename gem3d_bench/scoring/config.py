@@ -16,7 +16,7 @@ from ..errors import UserError
 from ..geometry.normalize import FRAMES
 
 PRED_FRAMES = (*FRAMES, "raw")
-EMD_CHOICES = ("none", "approx", "exact")
+EMD_CHOICES = ("none", "approx", "exact", "approx_f32")  # approx_f32: float32 weights (metrics.emd_f32)
 EMD_ORDER_CHOICES = ("pointflow", "sample_ref_triangle")  # the same tuple as metrics.generative.EMD_ORDERS
 CHAMFER_CHOICES = ("pointflow", "onet_l1", "3ds2vs")  # the same tuple as metrics.chamfer.CONVENTIONS
 NORMALIZE_MODES = ("none", "unit_cube", "sym_unit_cube", "unit_sphere")

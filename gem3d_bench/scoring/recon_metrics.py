@@ -97,10 +97,10 @@ def score_pair(ref: Prediction, pred: Prediction, cfg: ReconConfig, rng: np.rand
     out["iou"] = _iou(ref, pred, cfg, notes)
     if cfg.emd != "none":
         from ..geometry.sampling import farthest_point_sample
-        from ..metrics.emd import emd_approx_pair, emd_exact_pair
+        from ..metrics.generative import emd_pair_function
 
         k = min(EMD_POINTS, len(pp), len(rp))
         a = pp[farthest_point_sample(pp, k, start=int(rng.integers(len(pp))))]
         b = rp[farthest_point_sample(rp, k, start=int(rng.integers(len(rp))))]
-        out[f"emd_{cfg.emd}"] = emd_approx_pair(a, b) if cfg.emd == "approx" else emd_exact_pair(a, b)
+        out[f"emd_{cfg.emd}"] = emd_pair_function(cfg.emd)[0](a, b)
     return {k: float(v) for k, v in out.items()}, notes
