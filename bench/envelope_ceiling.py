@@ -3,6 +3,7 @@
 Usage: python bench/envelope_ceiling.py [--quick] [--sets shapenet,cad,thingi,unseen] [--limit N] [--per-category N]
        [--only ID,...] [--medial KEY=VALUE ...] [--baseline KEY=VALUE ...] [--no-solid] [--resolution 128]
        [--json OUT] [--rows OUT.jsonl] [--table-from ROWS.jsonl] [--mesh KEY=VALUE ...] [--cache DIR] [--threads T]
+       [--candidates 3,exact,shrinking]
 
 Per shape: the pipeline's load → normalize → watertight stages (default config; the watertight mesh is cached
 in ``--cache`` as .npz, keyed by set and shape id, so a second run with another ``--medial`` setting only
@@ -28,6 +29,12 @@ redoes the medial stage), then the medial stage (default config, ``--medial`` ov
 keeps what it measured); ``--table-from`` prints the table and summary of such a file without measuring.
 ``--mesh`` passes options to ``meshing.mesh_envelope`` (e.g. ``quantile=1.0 exact=true``: the paper's true
 bounds and the exact candidate search, under which the envelope is the union of the points' visibility regions).
+``--candidates`` meshes each shape once per listed rule, in order, from the same medial points (one medial stage,
+one solid ceiling; each rule with a fresh radius function, so no rays are shared and the seconds compare): ``3``
+(the released rule, variant ``default``), ``exact`` (``exact=True``, ``reconstruct --candidates exact``; variant
+``default/exact``) and ``shrinking`` (the exact search stopped early per sample, ``exact="shrinking"``; not exact
+under the released bounds). Rows of a rule run without the solid (``--no-solid``) take the shape's grid ceiling
+from another row of the same shape in the table.
 
 Sets: ``shapenet`` (the 41 ShapeNet fixtures), ``cad`` (misc/cad), ``thingi`` (the 128 Thingi10K meshes),
 ``unseen`` (``bench/unseen_shapes.py``: thin shells, handles, slats, bowls — procedural, never tuned on; they
@@ -52,6 +59,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 SETS = ("shapenet", "cad", "thingi", "unseen")
 F1_AIM, COVERAGE_AIM = 99.0, 0.99
+# --candidates: the released 3-candidate rule | every point whose bound is below the 3-candidate value (exact=True,
+# `--candidates exact` of reconstruct/sample) | that search stopped early per sample (not exact, measured only)
+RULES = {"3": {}, "exact": {"exact": True}, "shrinking": {"exact": "shrinking"}}
 
 
 def _sources(name: str, shared: Path):
@@ -95,8 +105,9 @@ def _watertight(name, src, cfg, cache: Path | None):
     return mesh
 
 
-def measure(name, src, cfg, mcfg, args, variant: str = "default") -> dict:
-    """One shape's row (see the module docstring); a failing stage gives a row with ``error``."""
+def measure(name, src, cfg, mcfg, args, variant: str = "default", on_row=None) -> list[dict]:
+    """One shape's rows, one per ``--candidates`` rule (see the module docstring), each also passed to ``on_row``
+    as it is measured; a failing stage gives one row with ``error``."""
     from gem3d_bench.common.seeds import derive_seed
     from gem3d_bench.geometry.medial_coverage import visibility_coverage
     from gem3d_bench.geometry.raycast import make_raycaster
@@ -114,7 +125,9 @@ def measure(name, src, cfg, mcfg, args, variant: str = "default") -> dict:
         row["seconds_medial"] = time.perf_counter() - t
     except (StageError, ValueError) as e:
         row["error"] = f"{type(e).__name__}: {e}"[:200]
-        return row
+        if on_row is not None:
+            on_row(row)
+        return [row]
     med = ctx.row["medial_points"].astype(np.float64)
     num_real = min(int(ctx.row["medial_num_full"]), len(med))  # the rest pads by repeats
     med = med[:num_real]
@@ -124,16 +137,23 @@ def measure(name, src, cfg, mcfg, args, variant: str = "default") -> dict:
     row["coverage"] = visibility_coverage(fresh, med, rc, tol)
     row["points"] = num_real
     row["miss"] = ctx.row.get("medial_envelope_miss", float("nan"))
-    c = envelope_ceiling(mesh, med, rc, resolution=args.resolution, seed=derive_seed(cfg.seed, src.shape_id, "bench"),
-                         **args.mesh_options)
-    row.update(f1=100 * c["fscore"], cd=100 * c["chamfer_3ds2vs"], far=100 * c["far_share"],
-               seconds_mesh=c["seconds_mesh"], rays=c["rays_cast"])
+    solid = {}
     if args.solid and variant == "default":
         from gem3d_bench.model.perfect_radius import solid_ceiling
 
         s = solid_ceiling(mesh, resolution=args.resolution, seed=derive_seed(cfg.seed, src.shape_id, "bench"))
-        row.update(f1_solid=100 * s["fscore"], cd_solid=100 * s["chamfer_3ds2vs"], far_solid=100 * s["far_share"])
-    return row
+        solid = dict(f1_solid=100 * s["fscore"], cd_solid=100 * s["chamfer_3ds2vs"], far_solid=100 * s["far_share"])
+    rows = []
+    for rule in args.candidates:  # each rule meshes with a fresh radius function: no cache shared, fair seconds
+        c = envelope_ceiling(mesh, med, rc, resolution=args.resolution,
+                             seed=derive_seed(cfg.seed, src.shape_id, "bench"), **{**args.mesh_options, **RULES[rule]})
+        one = dict(row, variant=variant if rule == "3" else f"{variant}/{rule}")
+        one.update(f1=100 * c["fscore"], cd=100 * c["chamfer_3ds2vs"], far=100 * c["far_share"],
+                   seconds_mesh=c["seconds_mesh"], rays=c["rays_cast"], **solid)
+        rows.append(one)
+        if on_row is not None:
+            on_row(one)
+    return rows
 
 
 def _summary(rows):
@@ -158,14 +178,22 @@ def _summary(rows):
     return out
 
 
+def _with_solid(rows):
+    """Rows of a rule without the solid's ceiling take it from a row of the same shape (another rule or run)."""
+    solid = {(r["set"], r["shape"]): r for r in rows if "f1_solid" in r}
+    keys = ("f1_solid", "cd_solid", "far_solid")
+    return [r if "f1_solid" in r or (r["set"], r["shape"]) not in solid
+            else dict(r, **{k: solid[(r["set"], r["shape"])][k] for k in keys}) for r in rows]
+
+
 def _print(rows, summary, worst: int):
-    print(f"{'set':9s} {'variant':9s} {'shape':42s} {'pts':>5s} {'cover':>7s} {'F1':>6s} {'CD':>6s} {'far%':>6s} "
+    print(f"{'set':9s} {'variant':17s} {'shape':42s} {'pts':>5s} {'cover':>7s} {'F1':>6s} {'CD':>6s} {'far%':>6s} "
           f"{'miss%':>6s} {'F1sol':>6s} {'CDsol':>6s} {'gap':>6s} {'med s':>6s} {'mesh s':>6s}")
     for r in rows:
         if "error" in r:
-            print(f"{r['set']:9s} {r['variant']:9s} {r['shape'][:42]:42s} failed: {r['error']}")
+            print(f"{r['set']:9s} {r['variant']:17s} {r['shape'][:42]:42s} failed: {r['error']}")
             continue
-        print(f"{r['set']:9s} {r['variant']:9s} {r['shape'][:42]:42s} {r['points']:5d} {r['coverage']:7.4f} "
+        print(f"{r['set']:9s} {r['variant']:17s} {r['shape'][:42]:42s} {r['points']:5d} {r['coverage']:7.4f} "
               f"{r['f1']:6.2f} {r['cd']:6.3f} {r['far']:6.2f} {100 * r['miss']:6.2f} {r.get('f1_solid', np.nan):6.2f} "
               f"{r.get('cd_solid', np.nan):6.3f} {r.get('f1_solid', np.nan) - r['f1']:6.2f} "
               f"{r['seconds_medial']:6.2f} {r['seconds_mesh']:6.1f}")
@@ -204,13 +232,19 @@ def main(argv=None):
     ap.add_argument("--rows", default=None, help="append each row to this JSON-lines file as it is measured")
     ap.add_argument("--table-from", default=None, help="print the table of a --rows file and stop")
     ap.add_argument("--mesh", action="append", default=[], help="meshing.mesh_envelope option KEY=VALUE (JSON)")
+    ap.add_argument("--candidates", default="3", help="comma-separated candidate rules meshed per shape, in this "
+                    f"order, each its own row (variant '<variant>/<rule>' but for 3): {' | '.join(RULES)}")
     ap.add_argument("--cache", default="/tmp/gem3d_envelope_cache", help="watertight mesh cache ('' = none)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads of the meshing")
     args = ap.parse_args(argv)
     args.cache = Path(args.cache) if args.cache else None
     args.mesh_options = _pairs(args.mesh)
+    args.candidates = [c for c in args.candidates.split(",") if c]
+    if not args.candidates or set(args.candidates) - set(RULES):
+        raise SystemExit(f"--candidates must list some of {list(RULES)}, got {args.candidates}")
     if args.table_from:
-        rows = [json.loads(line) for line in Path(args.table_from).read_text().splitlines() if line.strip()]
+        rows = _with_solid([json.loads(line) for line in Path(args.table_from).read_text().splitlines()
+                            if line.strip()])
         _print(rows, _summary(rows), args.worst)
         return
     import torch
@@ -251,15 +285,19 @@ def main(argv=None):
         for i, src in enumerate(srcs):
             todo = [("default", mcfg)] + ([("baseline", base)] if base is not None else [])
             for variant, vcfg in (todo if i % 2 == 0 else todo[::-1]):  # alternating order: fair timings
-                r = measure(name, src, cfg, vcfg, args, variant)
-                rows.append(r)
-                if args.rows:
-                    with open(args.rows, "a") as f:
-                        f.write(json.dumps(r) + "\n")
-                msg = r.get("error") or (f"cover {r['coverage']:.4f} F1 {r['f1']:.2f} CD {r['cd']:.3f} "
-                                         f"far {r['far']:.2f}% solid F1 {r.get('f1_solid', float('nan')):.2f} "
-                                         f"({r['seconds_medial']:.1f} + {r['seconds_mesh']:.1f} s)")
-                print(f"[{name} {i + 1}/{len(srcs)} {variant}] {src.shape_id}: {msg}", file=sys.stderr, flush=True)
+                def on_row(r, i=i, src=src, name=name):
+                    rows.append(r)
+                    if args.rows:
+                        with open(args.rows, "a") as f:
+                            f.write(json.dumps(r) + "\n")
+                    msg = r.get("error") or (f"cover {r['coverage']:.4f} F1 {r['f1']:.2f} CD {r['cd']:.3f} "
+                                             f"far {r['far']:.2f}% solid F1 {r.get('f1_solid', float('nan')):.2f} "
+                                             f"({r['seconds_medial']:.1f} + {r['seconds_mesh']:.1f} s)")
+                    print(f"[{name} {i + 1}/{len(srcs)} {r['variant']}] {src.shape_id}: {msg}", file=sys.stderr,
+                          flush=True)
+
+                measure(name, src, cfg, vcfg, args, variant, on_row)
+    rows = _with_solid(rows)
     summary = _summary(rows)
     _print(rows, summary, args.worst)
     if args.json:

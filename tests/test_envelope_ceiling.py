@@ -182,3 +182,49 @@ def test_smallest_bounds_is_exact_and_a_far_thick_point_takes_the_candidates():
     assert np.all(smallest_bounds(xf, med, bounds, 3)[1] >= len(plate_pts))  # the box's points win
     assert np.mean(exact > 1 / 128) > 0.9  # the plate's lower face is lost
     assert np.all(envelope_gap(xf, med, bounds, rc, pool=8) < 1e-5)  # the 8 nearest (plate points) see it
+
+
+def test_thin_slab_beside_a_thick_block_is_recovered_by_the_exact_candidates():
+    # a 0.4 block holding 27 medial points of large bound radius, a 0.05 slab 0.04 above it with 16 points in its
+    # mid-plane: near the slab the block's points take the 3 candidate slots without seeing it (the mug and
+    # airplane fixtures' failure, issue 21); the exact candidate search evaluates the slab's points there too
+    from gem3d_bench.model.perfect_radius import solid_ceiling
+
+    block = trimesh.creation.box((0.4, 0.4, 0.4)).apply_translation((0, 0, -0.15))
+    slab = trimesh.creation.box((0.7, 0.7, 0.05)).apply_translation((0, 0, 0.115))
+    mesh = trimesh.util.concatenate([block, slab])
+    rc = make_raycaster(mesh)
+    g = np.linspace(-0.1, 0.1, 3)
+    h = np.arange(-0.3, 0.301, 0.2)
+    med = np.concatenate([np.stack(np.meshgrid(g, g, g - 0.15, indexing="ij"), -1).reshape(-1, 3),
+                          np.stack(np.meshgrid(h, h, [0.115], indexing="ij"), -1).reshape(-1, 3)])
+    grid = solid_ceiling(mesh, resolution=64)["fscore"]
+    three = envelope_ceiling(mesh, med, rc, resolution=64)
+    exact = envelope_ceiling(mesh, med, rc, resolution=64, exact=True)
+    assert grid > 0.99
+    assert three["fscore"] < grid - 0.1 and three["recall"] < 0.8   # the 3-candidate rule loses the slab's parts
+    assert exact["fscore"] > grid - 0.02 and exact["far_share"] < 0.02
+
+
+def test_bench_table_joins_the_solid_ceiling_of_other_rules_and_checks_candidates(tmp_path, capsys):
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "envelope_ceiling.py"
+    spec = importlib.util.spec_from_file_location("envelope_ceiling_bench", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    base = {"set": "shapenet", "shape": "a/b", "points": 2048, "coverage": 1.0, "cd": 1.0, "far": 0.0, "miss": 0.0,
+            "seconds_medial": 1.0, "seconds_mesh": 2.0}
+    rows = [dict(base, variant="default", f1=71.0, f1_solid=99.8, cd_solid=0.9, far_solid=0.0),
+            dict(base, variant="default/exact", f1=99.7)]   # a second run without the solid (--no-solid)
+    f = tmp_path / "rows.jsonl"
+    f.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    bench.main(["--table-from", str(f)])
+    out = capsys.readouterr().out
+    exact_line = next(line for line in out.splitlines() if line.split()[1:2] == ["default/exact"])
+    assert "99.70" in exact_line and "99.80" in exact_line and "0.10" in exact_line  # F1, F1sol, gap
+    assert "shapenet/default/exact: 1 shapes" in out
+    with pytest.raises(SystemExit, match=r"--candidates must list some of \['3', 'exact', 'shrinking'\], got \['4'\]"):
+        bench.main(["--candidates", "4", "--sets", "unseen"])

@@ -18,6 +18,9 @@ from ..model.generate_settings import MAX_NUM, RESOLUTION_RANGE, ReconstructSett
 _MESHING = ("default (today's rule) | cpu (today's mesh in fewer decoder calls; with --bound-dirs 250 the "
             "CPU path of issue 20) | released (the released scripts' directions, per-candidate band, 2 "
             "candidates for reconstruct / 3 for sample, and grid)")
+_CANDIDATES = ("the meshing's candidate rule (--meshing default): 3 (the released rule: the decoder runs for the 3 "
+               "medial points of smallest bound) | exact (also every point whose bound is below that value: recovers "
+               "thin parts next to thick ones, at many more decoder calls; docs/MODEL.md)")
 _RES = f"marching-cubes grid, {RESOLUTION_RANGE[0]}..{RESOLUTION_RANGE[1]} (the paper: 128 or 256)"
 
 
@@ -53,6 +56,7 @@ def register(app: typer.Typer) -> None:
                                        help="directions per medial point for the bound radii"),
         batch_size: int = typer.Option(S.batch_size, "--batch-size", help="skeletons sampled together"),
         meshing: str = typer.Option(S.meshing, "--meshing", help=_MESHING),
+        candidates: str = typer.Option(S.candidates, "--candidates", help=_CANDIDATES),
         clip_skeleton: bool = typer.Option(S.clip_skeleton, "--clip-skeleton/--no-clip-skeleton",
                                            help="clip sampled skeleton points into the frame (count reported)"),
         device: str = typer.Option(S.device, "--device", help=DEVICE_HELP),
@@ -62,7 +66,7 @@ def register(app: typer.Typer) -> None:
         settings = S(num=num, seed=seed, seeds=_parse_seeds(seeds), per_skeleton=per_skeleton,
                      num_points=num_points, skeleton_steps=skeleton_steps, latent_steps=latent_steps,
                      resolution=resolution, bound_dirs=bound_dirs, batch_size=batch_size, device=device,
-                     meshing=meshing, clip_skeleton=clip_skeleton)
+                     meshing=meshing, candidates=candidates, clip_skeleton=clip_skeleton)
         from ..model.generate import sample as run_sample  # torch loads only once the options are good
 
         s = run_sample(skeleton, latent, category, out=out, settings=settings)
@@ -89,6 +93,7 @@ def register(app: typer.Typer) -> None:
         skeleton_run: Optional[Path] = typer.Option(None, "--skeleton-run", help="skeleton_predictor run "
                                                     "(train skeleton_predictor / import-released)"),
         meshing: str = typer.Option(R.meshing, "--meshing", help=_MESHING),
+        candidates: str = typer.Option(R.candidates, "--candidates", help=_CANDIDATES),
         device: str = typer.Option(R.device, "--device", help=DEVICE_HELP),
         as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
     ) -> None:
@@ -96,7 +101,7 @@ def register(app: typer.Typer) -> None:
         cats = [c.strip() for c in category.split(",") if c.strip()] if category is not None else None
         settings = R(split=None if split == "all" else split, categories=cats, resolution=resolution,
                      num_medial=num_medial, bound_dirs=bound_dirs, device=device, limit=limit, skeleton=skeleton,
-                     meshing=meshing)
+                     meshing=meshing, candidates=candidates)
         from ..model.generate import reconstruct as run_reconstruct  # torch loads only once the options are good
 
         s = run_reconstruct(autoencoder, data, out, settings=settings, skeleton_run=skeleton_run)

@@ -115,11 +115,13 @@ def _stderr(msg: str) -> None:
 
 
 def _decode_or_reason(decoder, medial, latents, resolution, half_extent, bound_dirs, meshing="default",
-                      use="reconstruct"):
-    """(mesh, None), or (None, reason) when the field has no surface: that item fails, the run goes on."""
+                      use="reconstruct", candidates="3"):
+    """(mesh, None), or (None, reason) when the field has no surface: that item fails, the run goes on.
+    ``candidates`` "exact" (settings: with meshing "default" only) meshes with ``exact=True``."""
+    extra = {"exact": True} if candidates == "exact" else {}
     try:
         return decode_mesh(decoder, medial, latents, resolution=resolution, half_extent=half_extent,
-                           num_dirs=bound_dirs, meshing=meshing, use=use), None
+                           num_dirs=bound_dirs, meshing=meshing, use=use, **extra), None
     except UserError:  # a UserError is a ValueError too, but it stops the run
         raise
     except ValueError as e:
@@ -203,7 +205,7 @@ def _sample_locked(st, run, skel, lat, ae, skel_cfg, lat_cfg, cat_idx, file_key,
                 for j, s in enumerate(chunk):
                     prog.update(n=0, extra=f"meshing seed {s}, k={k}")
                     mesh, reason = _decode_or_reason(ae.decoder, skels[j], z[j], st.resolution, half, st.bound_dirs,
-                                                     st.meshing, "generate")
+                                                     st.meshing, "generate", st.candidates)
                     path = folder / f"{file_key}-{s}-{k}.ply"
                     if mesh is None:  # no surface in the field: record, go on
                         failures.append({"seed": s, "k": k, "reason": reason})
@@ -227,7 +229,8 @@ def _sample_locked(st, run, skel, lat, ae, skel_cfg, lat_cfg, cat_idx, file_key,
                "seed_range": [st.seed, st.seed + st.num] if st.seeds is None else None,
                "per_skeleton": st.per_skeleton, "num_points": st.num_points, "skeleton_steps": st.skeleton_steps,
                "latent_steps": st.latent_steps, "resolution": st.resolution, "bound_dirs": st.bound_dirs,
-               "batch_size": st.batch_size, "meshing": st.meshing, "clip_skeleton": st.clip_skeleton,
+               "batch_size": st.batch_size, "meshing": st.meshing, "candidates": st.candidates,
+               "clip_skeleton": st.clip_skeleton,
                "skeleton_points_clipped": sum(clipped.values()),
                "skeleton_points_clipped_by_seed": {str(s): c for s, c in clipped.items()},
                "device": str(dev), "skeleton_run": str(Path(skeleton_run).resolve()),
@@ -333,7 +336,7 @@ def predicted_skeleton(predictor, surface: torch.Tensor, num_medial: int | None 
     return pred
 
 
-def _check_same_skeleton(summary_path: Path, which: str, meshing: str) -> None:
+def _check_same_skeleton(summary_path: Path, which: str, meshing: str, candidates: str = "3") -> None:
     """A resumed reconstruct keeps finished meshes: refuse when they were made with another skeleton or
     meshing rule than this run's (one line naming both)."""
     import json
@@ -349,11 +352,15 @@ def _check_same_skeleton(summary_path: Path, which: str, meshing: str) -> None:
         raise UserError(f"{summary_path.parent} holds reconstructions made with --skeleton {was[0]} --meshing "
                         f"{was[1]}; this run uses --skeleton {which} --meshing {meshing}: use another --out "
                         "(or delete the folder)")
+    old_candidates = str(old.get("candidates", "3"))  # folders made before --candidates: the 3-candidate rule
+    if old_candidates != candidates:
+        raise UserError(f"{summary_path.parent} holds reconstructions made with --candidates {old_candidates}; "
+                        f"this run uses --candidates {candidates}: use another --out (or delete the folder)")
 
 
 def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, progress, log, skel) -> dict:
     which, predictor, skeleton_run = skel
-    _check_same_skeleton(out / "reconstruct.json", which, st.meshing)
+    _check_same_skeleton(out / "reconstruct.json", which, st.meshing, st.candidates)
     t0 = time.monotonic()
     failures, todo, kept, incomplete, skeleton_only = [], [], 0, 0, []
     with machine_errors(f"preparing {out}"):
@@ -400,7 +407,7 @@ def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, 
             with torch.no_grad():
                 z = ae.encode(surface[None], medial[None])[0]
             mesh, reason = _decode_or_reason(ae.decoder, medial, z, st.resolution, ds.frame_half_extent,
-                                             st.bound_dirs, st.meshing, "reconstruct")
+                                             st.bound_dirs, st.meshing, "reconstruct", st.candidates)
             if mesh is None:
                 failures.append({"shape_id": sid, "reason": reason})
             else:
@@ -414,7 +421,7 @@ def _reconstruct_locked(st, run, out, ae, items, ids, ds, dev, autoencoder_run, 
                "resolution": st.resolution, "shapes": len(ids), "num_medial": st.num_medial,
                "num_surface": st.num_surface, "bound_dirs": st.bound_dirs, "skeleton": which,
                "skeleton_run": str(Path(skeleton_run).resolve()) if which == "predicted" else None,
-               "meshing": st.meshing,
+               "meshing": st.meshing, "candidates": st.candidates,
                "skeleton_file": f"<shape_id>{SKELETON_SUFFIX}" if which == "predicted" else None,
                "skeletons_written": skeletons,
                "written": written, "kept_existing": kept, "redone_incomplete": incomplete, "failures": failures,

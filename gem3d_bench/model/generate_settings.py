@@ -20,6 +20,8 @@ MAX_SEED = 2**63 - 1  # seeds feed derive_seed and torch generators: non-negativ
 SEEDS_LISTED = 100_000  # samples.json lists the seeds up to this many; a longer range is recorded as [start, stop)
 MESHING = ("default", "released", "cpu")  # today's rule (meshing.py) | the released scripts' (meshing_released.py)
 # | today's mesh in fewer radius evaluations (meshing_cpu.py)
+CANDIDATES = ("3", "exact")  # the meshing's candidate rule: the released 3 smallest bounds | also every medial point
+# whose bound is below that 3-candidate value (meshing.py exact=True; issue 21; --meshing default only)
 SKELETONS = ("predicted", "stored")  # reconstruct: the skeleton predictor's | the dataset's extracted medial points
 RESOLUTION_RANGE = (8, 1024)  # marching-cubes grid: below 8 nothing is resolved, 1024³ is already 4 GiB of field
 MAX_PER_SKELETON = 10_000
@@ -52,6 +54,17 @@ def _choice(obj, field: str, allowed: tuple[str, ...]) -> None:
     v = getattr(obj, field)
     if v not in allowed:
         raise UserError(f"{option_name(field)} must be one of {', '.join(allowed)}, got {v!r}")
+
+
+def _candidates(obj) -> None:
+    """``candidates`` is one of CANDIDATES (an int 3 reads as "3"); "exact" needs ``meshing`` "default"."""
+    v = obj.candidates
+    if isinstance(v, numbers.Integral) and not isinstance(v, bool):
+        v = str(int(v))
+    object.__setattr__(obj, "candidates", v)
+    _choice(obj, "candidates", CANDIDATES)
+    if v == "exact" and obj.meshing != "default":
+        raise UserError(f"--candidates exact works with --meshing default only, got --meshing {obj.meshing}")
 
 
 def _device(obj) -> None:
@@ -92,6 +105,7 @@ class SampleSettings:
     batch_size: int = 8
     device: str = "auto"
     meshing: str = "default"
+    candidates: str = "3"
     clip_skeleton: bool = True  # clip sampled skeleton points into the dataset frame (the count is reported)
 
     def __post_init__(self):
@@ -114,6 +128,7 @@ class SampleSettings:
         _int(self, "bound_dirs", 1)
         _int(self, "batch_size", 1)
         _choice(self, "meshing", MESHING)
+        _candidates(self)
         if not isinstance(self.clip_skeleton, bool):
             raise UserError(f"clip_skeleton must be True or False, got {self.clip_skeleton!r}")
         _device(self)
@@ -138,6 +153,7 @@ class ReconstructSettings:
     limit: int | None = None
     skeleton: str | None = None  # None: "predicted" when a skeleton-predictor run is given, else "stored"
     meshing: str = "default"
+    candidates: str = "3"
 
     def __post_init__(self):
         self.validate()
@@ -160,6 +176,7 @@ class ReconstructSettings:
         if self.skeleton is not None:
             _choice(self, "skeleton", SKELETONS)
         _choice(self, "meshing", MESHING)
+        _candidates(self)
         _device(self)
         return self
 

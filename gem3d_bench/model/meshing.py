@@ -308,7 +308,9 @@ def envelope_field(radius_fn: RadiusFn, medial: torch.Tensor, points: torch.Tens
     medial : (N, 3); points : (P, 3); bounds : (N,) float32 (:func:`bound_radii`). Returns (P,) float32:
     the minimum of f_i over the ``num_candidates`` smallest bounds b_i where min_i b_i ≤ ``band``, and
     min_i b_i elsewhere. ``exact=True`` also evaluates every i with b_i(x) below that minimum, which makes
-    F̃ = F wherever b ≤ band when ``bounds`` are true bounds.
+    F̃ = F wherever b ≤ band when ``bounds`` are true bounds (:func:`.meshing_exact.exact_pass`).
+    ``exact="shrinking"`` stops each sample early (:func:`.meshing_exact.exact_pass_shrinking`; not exact
+    under the released bounds, for measurements).
 
     ``per_candidate=True`` is the released rule (``utils/reconstruction.py``,
     ``get_if_values_on_queries_spheres``): over the ``num_candidates`` smallest bounds, candidate j
@@ -337,7 +339,10 @@ def envelope_field(radius_fn: RadiusFn, medial: torch.Tensor, points: torch.Tens
         r = _call_radius(radius_fn, ci.reshape(-1), dirs.reshape(-1, 3), chunk).reshape(ci.shape)
         out[sel] = (dist - r).amin(1)
     if exact:
-        _exact_pass(radius_fn, medial, points, bounds, act, out, chunk)
+        from . import meshing_exact  # exact_pass: _exact_pass's values, streamed (tested equal)
+
+        run = meshing_exact.exact_pass_shrinking if exact == "shrinking" else meshing_exact.exact_pass
+        run(radius_fn, medial, points, bounds, act, out, chunk)
     return out
 
 
@@ -355,7 +360,8 @@ def _per_candidate_field(radius_fn, medial, points, values, index, band, chunk) 
 
 
 def _exact_pass(radius_fn, medial, points, bounds, act, out, chunk) -> None:
-    """Lower ``out[act]`` to the minimum over every i with b_i(x) < out(x) (in place)."""
+    """Lower ``out[act]`` to the minimum over every i with b_i(x) < out(x) (in place): the reference of
+    :func:`.meshing_exact.exact_pass` (which ``exact=True`` runs), with the dense (p, N) bound matrix."""
     n = medial.shape[0]
     per = max(1, _PAIR_BUDGET // n)
     for a in range(0, act.shape[0], per):
