@@ -206,11 +206,15 @@ def test_thin_slab_beside_a_thick_block_is_recovered_by_the_exact_candidates():
     assert exact["fscore"] > grid - 0.02 and exact["far_share"] < 0.02
 
 
-def test_bench_table_joins_the_solid_ceiling_of_other_rules_and_checks_candidates(tmp_path, capsys):
+def test_bench_table_joins_the_solid_ceiling_of_other_rules_and_checks_candidates(tmp_path, capsys, monkeypatch):
     import importlib.util
     import json
+    import sys
     from pathlib import Path
 
+    # the bench puts bench/ first on sys.path, where bench/ray.py would shadow the ray package for every process
+    # spawned later in this session (multiprocessing hands sys.path on): put the path back after the test
+    monkeypatch.setattr(sys, "path", list(sys.path))
     path = Path(__file__).resolve().parents[1] / "bench" / "envelope_ceiling.py"
     spec = importlib.util.spec_from_file_location("envelope_ceiling_bench", path)
     bench = importlib.util.module_from_spec(spec)
