@@ -125,7 +125,9 @@ def test_identical_to_local_all_stages_and_shipped_inputs(cluster, demo_meshes, 
 
 @pytest.mark.slow  # about 30 s on 2 cores (every stage on the cluster): CI runs it (CI=true)
 def test_faults_become_failure_rows_as_locally(cluster, demo_meshes, tmp_path, monkeypatch):
-    base = dict(workers=2, timeout=6.0, max_memory_mb=HOG_MB - 300)
+    # 20 s: on a VM whose first-touch page faults are slow (1.5 GB took 15 s on one) the hog must pass its cap
+    # before the timeout, or it is reported as a hang
+    base = dict(workers=2, timeout=20.0, max_memory_mb=HOG_MB - 300)
     monkeypatch.setattr(runner_mod, "worker_process", local_faulty)
     s_local = run_preprocess(cfg_for(demo_meshes, **base), tmp_path / "local")
     monkeypatch.setattr(ray_backend, "process_task", ray_faulty)
@@ -138,11 +140,11 @@ def test_faults_become_failure_rows_as_locally(cluster, demo_meshes, tmp_path, m
         got = {r.shape_id: (r.stage, r.error_type) for r in f.itertuples()}
         assert got == want, (name, got)
         msgs = dict(zip(f.shape_id, f.message))
-        assert msgs[HANG_ID] == "exceeded the per-shape timeout of 6 s (worker killed)"
+        assert msgs[HANG_ID] == "exceeded the per-shape timeout of 20 s (worker killed)"
         assert msgs[HOG_ID] == f"worker memory over {HOG_MB - 300} MB (worker killed)"
         assert msgs[EXIT_ID].startswith("worker process died (")
         assert s.ok == 10 and s.failed == 3 and s.failed_by_stage == {"worker": 1, "timeout": 1, "memory": 1}
-    # queued shapes did not time out (13 shapes x >= 0.1 s + a 6 s hang on 2 workers queue past 6 s)
+    # queued shapes did not time out: the timeout counts from a task's start, not from its queueing
     assert read_all(tmp_path / "local").equals(read_all(tmp_path / "ray"))
 
 
