@@ -13,27 +13,7 @@ from gem3d_bench.metrics import pairwise_emd
 from gem3d_bench.metrics.emd_f32 import CUTOFF32, F32_EMD_RTOL, exp_neg32
 from gem3d_bench.metrics.reference import numpy_approxmatch
 
-
-def _surface(rng, kind, n):
-    u, v = rng.random(n) * 2 * np.pi, rng.random(n) * 2 * np.pi
-    if kind == "torus":
-        return np.stack([(0.3 + 0.1 * np.cos(v)) * np.cos(u), (0.3 + 0.1 * np.cos(v)) * np.sin(u),
-                         0.1 * np.sin(v)], 1)
-    p = rng.standard_normal((n, 3))
-    p /= np.linalg.norm(p, axis=1, keepdims=True)
-    return p * np.array([0.45, 0.2, 0.1])
-
-
-def _cases():
-    rng = np.random.default_rng(24)
-    yield "uniform", rng.random((300, 3)) - 0.5, rng.random((300, 3)) - 0.5
-    yield "sizes differ", rng.random((257, 3)) * 0.5, rng.random((130, 3)) * 0.5 + 0.05
-    yield "surfaces", _surface(rng, "torus", 1024), _surface(rng, "ellipsoid", 1024)
-    t = _surface(rng, "torus", 400)
-    yield "identical", t, t.copy()
-    yield "duplicates", np.round(rng.random((200, 3)) * 4) / 4, np.round(rng.random((200, 3)) * 4) / 4
-    yield "far apart", rng.random((90, 3)) * 0.2, rng.random((70, 3)) * 0.2 + np.array([1.5, 0.0, 0.0])
-    yield "one point", np.zeros((1, 3)), rng.random((5, 3))
+from emd_cases import emd_cases, surface
 
 
 def _both(x, y):
@@ -42,7 +22,7 @@ def _both(x, y):
             pairwise_emd(S, R, method="approx")[0, 0])
 
 
-@pytest.mark.parametrize("name,x,y", list(_cases()), ids=[c[0] for c in _cases()])
+@pytest.mark.parametrize("name,x,y", list(emd_cases()), ids=[c[0] for c in emd_cases()])
 def test_float32_weights_within_tolerance_of_float64_kernel(name, x, y):
     f32, f64 = _both(x, y)
     assert f32 == pytest.approx(f64, rel=F32_EMD_RTOL, abs=1e-300), name
@@ -52,7 +32,7 @@ def test_float32_weights_within_tolerance_of_float64_kernel(name, x, y):
 
 def test_it_is_the_float32_kernel_that_ran():
     rng = np.random.default_rng(1)
-    f32, f64 = _both(_surface(rng, "torus", 700), _surface(rng, "ellipsoid", 650))
+    f32, f64 = _both(surface(rng, "torus", 700), surface(rng, "ellipsoid", 650))
     assert f32 != f64 and abs(f32 - f64) < 1e-7 * f64  # differs, well within the tolerance
 
 
@@ -81,7 +61,7 @@ def test_exp_neg32_against_numpy():
 
 def test_independent_of_layout_batch_position_and_threads():
     rng = np.random.default_rng(7)
-    x, y = _surface(rng, "torus", 500), _surface(rng, "ellipsoid", 450)
+    x, y = surface(rng, "torus", 500), surface(rng, "ellipsoid", 450)
     S = np.stack([rng.random((500, 3)), x])
     R = np.zeros((3, 450, 3))
     R[0], R[1], R[2] = rng.random((450, 3)), y, rng.random((450, 3))

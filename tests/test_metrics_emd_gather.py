@@ -14,31 +14,10 @@ from gem3d_bench.metrics.emd import emd_approx_pair_previous
 from gem3d_bench.metrics.emd_gather import GATHER_RTOL
 from gem3d_bench.metrics.reference import numpy_approxmatch
 
-
-def _surface(rng, kind, n):
-    u, v = rng.random(n) * 2 * np.pi, rng.random(n) * 2 * np.pi
-    if kind == "torus":
-        return np.stack([(0.3 + 0.1 * np.cos(v)) * np.cos(u), (0.3 + 0.1 * np.cos(v)) * np.sin(u),
-                         0.1 * np.sin(v)], 1)
-    p = rng.standard_normal((n, 3))
-    p /= np.linalg.norm(p, axis=1, keepdims=True)
-    return p * np.array([0.45, 0.2, 0.1])
+from emd_cases import emd_cases, surface
 
 
-def _cases():
-    rng = np.random.default_rng(24)
-    yield "uniform", rng.random((300, 3)) - 0.5, rng.random((300, 3)) - 0.5
-    yield "sizes differ", rng.random((257, 3)) * 0.5, rng.random((130, 3)) * 0.5 + 0.05
-    yield "surfaces", _surface(rng, "torus", 1024), _surface(rng, "ellipsoid", 1024)
-    t = _surface(rng, "torus", 400)
-    yield "identical", t, t.copy()
-    yield "duplicates", np.round(rng.random((200, 3)) * 4) / 4, np.round(rng.random((200, 3)) * 4) / 4
-    # far apart: the sharp levels see no column at all (rows with no run), the flat ones some
-    yield "far apart", rng.random((90, 3)) * 0.2, rng.random((70, 3)) * 0.2 + np.array([1.5, 0.0, 0.0])
-    yield "one point", np.zeros((1, 3)), rng.random((5, 3))
-
-
-@pytest.mark.parametrize("name,x,y", list(_cases()), ids=[c[0] for c in _cases()])
+@pytest.mark.parametrize("name,x,y", list(emd_cases()), ids=[c[0] for c in emd_cases()])
 def test_gathered_matches_previous_kernel_and_numpy(name, x, y):
     new, old = emd_approx_pair(x, y), emd_approx_pair_previous(x, y)
     assert new == pytest.approx(old, rel=GATHER_RTOL, abs=1e-300), name
@@ -60,7 +39,7 @@ def test_hand_computed_single_points():
 
 def test_independent_of_layout_batch_position_and_threads():
     rng = np.random.default_rng(7)
-    x, y = _surface(rng, "torus", 500), _surface(rng, "ellipsoid", 450)
+    x, y = surface(rng, "torus", 500), surface(rng, "ellipsoid", 450)
     ref = emd_approx_pair(x, y)
     assert emd_approx_pair(np.asfortranarray(x), np.asfortranarray(y)) == ref
     big = np.zeros((1000, 6))
