@@ -21,8 +21,15 @@ per shape in process CPU seconds of ``ray_distances`` and of the ``v4`` layout c
 lossless alternatives for ``dense_points``, ``dense_normals`` and ``ray_pair_points`` (byte split, planar, zstd
 levels 9 and 19) and the columns a training store without ``mesh_*`` / ``dense_normals`` would keep.
 
+``--compare-store`` (the training store, ``preprocess --store training``: no ``mesh_vertices`` / ``mesh_faces`` /
+``dense_normals``) instead preprocesses the mug fixtures twice in the same run, with the default store and with
+``--store training``, and reports each folder's bytes a shape (all files, and ``shapes/``), the preprocess wall
+time of each, that every column the training store keeps is identical (NaN included), and that
+``model.data.ShapeDataset`` gives identical items (autoencoder and latent, default options, 2 epochs) from both.
+
 Run: .venv/bin/python bench/storage.py --data DATASET [--json] [--no-model-check] [--options]
-(without --data: preprocesses the 7 ShapeNet mug fixtures into a temporary folder first, about a minute).
+(without --data: preprocesses the 7 ShapeNet mug fixtures into a temporary folder first, about a minute);
+.venv/bin/python bench/storage.py --compare-store [--json] (about two minutes).
 """
 from __future__ import annotations
 
@@ -209,13 +216,96 @@ def model_items_identical(data: Path, tables: dict[str, pa.Table], tmp: Path) ->
     return {"identical": True, "items": items, "ray_targets": rays}
 
 
+def folder_bytes(path: Path) -> dict:
+    """Bytes of every file under ``path`` and of its ``shapes/`` shards."""
+    files = [f for f in path.rglob("*") if f.is_file()]
+    return {"all": sum(f.stat().st_size for f in files),
+            "shapes": sum(f.stat().st_size for f in (path / "shapes").glob("part-*.parquet"))}
+
+
+def same_tables(a: pa.Table, b: pa.Table, columns: list[str]) -> list[str]:
+    """The columns whose decoded values differ (bit patterns, NaN included)."""
+    va, vb = logical(a.select(columns)), logical(b.select(columns))
+    return [c for c in columns if not same_values(va[c], vb[c])]
+
+
+def items_identical(a_path: Path, b_path: Path, task: str) -> dict:
+    """ShapeDataset items (``task``, default options) of two datasets, every shape, epochs 0 and 1."""
+    import torch
+
+    from gem3d_bench.model.data import ShapeDataset
+
+    a, b = ShapeDataset(a_path, task, seed=0), ShapeDataset(b_path, task, seed=0)
+    if len(a) != len(b):
+        return {"identical": False, "items": 0, "first_difference": "length"}
+    items = 0
+    for epoch in (0, 1):
+        a.set_epoch(epoch)
+        b.set_epoch(epoch)
+        for i in range(len(a)):
+            ia, ib = a[i], b[i]
+            for k in set(ia) | set(ib):
+                va, vb = ia.get(k), ib.get(k)
+                ok = (isinstance(vb, torch.Tensor) and va.dtype == vb.dtype and torch.equal(va, vb)
+                      if isinstance(va, torch.Tensor) else va == vb)
+                if not ok:
+                    return {"identical": False, "items": items, "first_difference": [i, k]}
+            items += 1
+    return {"identical": True, "items": items}
+
+
+def compare_store(tmp: Path) -> dict:
+    """Preprocess the mug fixtures with the default store and with ``--store training`` (same run) and compare."""
+    runs = {}
+    for name, extra in (("full", []), ("training", ["--store", "training"])):
+        out = tmp / name
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "gem3d_bench", "preprocess", "--dataset", "shapenet",
+                        "--root", str(SHARED / "ShapeNetCore.v2"), "--splits", str(SHARED / "splits"),
+                        "--categories", "mug", "--out", str(out), "--workers", "1", *extra], check=True, cwd=ROOT,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        runs[name] = {"seconds_preprocess": time.perf_counter() - t, **folder_bytes(out)}
+    full, train = open_dataset(tmp / "full"), open_dataset(tmp / "training")
+    n = len(full)
+    ta, tb = full.table(), train.table()
+    kept = [c for c in tb.column_names if not c.startswith("seconds_")]
+    res = {"shapes": n, "left_out": [c for c in ta.column_names if c not in tb.column_names],
+           "kept_columns_different": same_tables(ta, tb, kept),
+           "model_items": {task: items_identical(tmp / "full", tmp / "training", task)
+                           for task in ("autoencoder", "latent")}}
+    for name, r in runs.items():
+        res[name] = {**r, "kib_per_shape": r["all"] / n / 1024, "shapes_kib_per_shape": r["shapes"] / n / 1024,
+                     "mb_per_shape": r["all"] / n / 1e6}
+    res["ratio_training_to_full"] = runs["training"]["all"] / runs["full"]["all"]
+    res["corpus_gb"] = {name: res[name]["mb_per_shape"] * sum(CORPUS.values()) / 1e3 for name in runs}
+    return res
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", help="a preprocessed dataset (all stages)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--no-model-check", action="store_true", help="skip the ShapeDataset comparison")
     ap.add_argument("--options", action="store_true", help="also size lossless alternatives of the dense columns")
+    ap.add_argument("--compare-store", action="store_true",
+                    help="instead: preprocess the mug fixtures with and without --store training and compare")
     args = ap.parse_args()
+    if args.compare_store:
+        with tempfile.TemporaryDirectory() as tmp:
+            res = {"bench": "storage --compare-store", **compare_store(Path(tmp))}
+        if args.json:
+            print(json.dumps(res, indent=1))
+            return
+        print(f"{res['shapes']} mug fixtures, preprocessed twice in this run; --store training leaves out "
+              f"{', '.join(res['left_out'])}")
+        for name in ("full", "training"):
+            r = res[name]
+            print(f"{name:9s} {r['kib_per_shape']:8.1f} KiB a shape (folder; shapes/ {r['shapes_kib_per_shape']:.1f}), "
+                  f"{r['mb_per_shape']:.2f} MB, preprocess {r['seconds_preprocess']:.0f} s; corpus "
+                  f"{res['corpus_gb'][name]:.0f} GB")
+        print(f"training / full: {res['ratio_training_to_full']:.3f}; kept columns different: "
+              f"{res['kept_columns_different']}; model items: {res['model_items']}")
+        return
     with tempfile.TemporaryDirectory() as tmp:
         data = args.data
         if data is None:

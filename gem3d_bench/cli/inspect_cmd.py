@@ -50,6 +50,7 @@ def _worst_quality(df) -> list[dict]:
 
 
 def dataset_report(path: str) -> dict:
+    from ..pipelines.process import unstored_columns
     from ..store.reader import open_dataset
 
     ds = open_dataset(path)
@@ -69,6 +70,8 @@ def dataset_report(path: str) -> dict:
         # per-stage fingerprints (datasets made before them: none): what a changed config recomputes
         "stage_fingerprints": ds.manifest.get("stage_fingerprints", {}),
         "columns": _columns(ds), "seconds_by_stage": {},
+        # columns the storage options left out (a training store: stages.watertight.store_mesh=false ...)
+        "not_stored": unstored_columns(ds.config.get("stages", {})),
         "by_category_split": {}, "by_genus": {}, "by_license": {}, "failures_by_stage": {},
         "missing_from_disk": listing.get("missing_from_disk", {}),
         # what the listing left out or decided (absent from datasets written before they were counted)
@@ -133,6 +136,9 @@ def register(app: typer.Typer) -> None:
                   f"failures={rep['failures']}  shards={rep['shards']['complete']}/{rep['shards']['planned']}  "
                   f"frame={rep['frame']}  config={rep['config_hash']}")
         con.print(f"stages: {esc(', '.join(rep['stages']))}")
+        if rep["not_stored"]:
+            con.print(f"not stored (storage options; the model does not read them, score recon needs the mesh): "
+                      f"{esc(', '.join(rep['not_stored']))}", soft_wrap=True)
         if rep["stage_fingerprints"]:
             con.print("stage fingerprints: " + esc(", ".join(f"{k} {v}" for k, v in rep["stage_fingerprints"].items())),
                       soft_wrap=True)

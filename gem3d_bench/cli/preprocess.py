@@ -15,10 +15,15 @@ def _split_list(s: str | None) -> list[str] | None:
     return [x.strip() for x in s.split(",") if x.strip()] if s else None
 
 
+# --store NAME: the storage options it sets on the enabled stages (before --set, which may override them)
+STORE_PROFILES = {"full": {},
+                  "training": {"watertight": {"store_mesh": False}, "dense": {"store_normals": False}}}
+
+
 def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, split=None, metadata=None,
                      category=None, stages=None, config_file=None, sets=(), seed=None, shard_size=None,
                      workers=None, timeout=None, max_memory_mb=None, executor=None, ray_address=None,
-                     ship_inputs=None, strict_splits=None, uids=None, licenses=None) -> dict:
+                     ship_inputs=None, strict_splits=None, uids=None, licenses=None, store=None) -> dict:
     from ..pipelines.config import set_by_path
 
     from ..common.config import read_config_file, require_table
@@ -46,6 +51,18 @@ def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, s
                  ("executor", executor), ("address", ray_address), ("ship_inputs", ship_inputs)]:
         if v is not None:
             runner[k] = v
+    if store is not None:
+        if store not in STORE_PROFILES:
+            raise UserError(f"--store must be one of {', '.join(STORE_PROFILES)}, got {store!r}")
+        if STORE_PROFILES[store]:
+            if not isinstance(raw.get("stages"), dict):
+                from ..pipelines.config import default_stage_names
+
+                names = raw["stages"] if isinstance(raw.get("stages"), (list, tuple)) else default_stage_names()
+                raw["stages"] = {n: {} for n in names}
+            for name, opts in STORE_PROFILES[store].items():
+                if name in raw["stages"]:  # (a stage not enabled stays off)
+                    raw["stages"][name] = {**require_table(raw["stages"][name], f"stages.{name}"), **opts}
     for s in sets:
         if "=" not in s:
             raise UserError(f"--set expects KEY=VALUE, got {s!r}")
@@ -194,6 +211,11 @@ def register(app: typer.Typer) -> None:
         stages: Optional[str] = typer.Option(None, help="comma list of stages (default: all)"),
         config: Optional[str] = typer.Option(None, help="JSON or TOML config file"),
         set_: list[str] = typer.Option([], "--set", help="override, e.g. stages.watertight.resolution=128"),
+        store: Optional[str] = typer.Option(None, "--store",
+                                            help="full (default) | training: no mesh_vertices / mesh_faces / "
+                                                 "dense_normals, which the model never reads (sets "
+                                                 "stages.watertight.store_mesh and stages.dense.store_normals "
+                                                 "to false; score recon then refuses the dataset)"),
         seed: Optional[int] = typer.Option(None, help="run seed (per-shape seeds derive from it)"),
         shard_size: Optional[int] = typer.Option(None, help="shapes per Parquet shard"),
         workers: Optional[int] = typer.Option(None, help="worker processes (default: cores)"),
@@ -232,7 +254,7 @@ def register(app: typer.Typer) -> None:
                                sets=set_, seed=seed, shard_size=shard_size, workers=workers, timeout=timeout,
                                max_memory_mb=max_memory_mb, executor=executor, ray_address=ray_address,
                                ship_inputs=ship_inputs, strict_splits=strict_splits, uids=uids,
-                               licenses=licenses)
+                               licenses=licenses, store=store)
         cfg = resolve_config(raw)
         err.print("[bold]resolved config[/bold] (hash " + cfg.hash() + ")")
         err.print_json(json.dumps(cfg.to_dict()))

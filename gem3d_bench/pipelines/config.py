@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 from ..common.config import check_type as _check_type, coerce as _coerce, plain as _plain, set_by_path
 from ..common.errors import ConfigError
+from .fingerprint import stage_config_dict
 from .stage import STAGE_ORDER, STAGES
 
 __all__ = ["ConfigError", "DatasetConfig", "RunConfig", "RunnerConfig", "resolve_config", "set_by_path"]
@@ -92,7 +93,8 @@ class RunConfig:
             "dataset": self.dataset.to_dict(hashed=not runner),
             "seed": self.seed,
             "shard_size": self.shard_size,
-            "stages": {k: _plain(dataclasses.asdict(v)) for k, v in self.stages.items()},
+            # (storage options, e.g. stages.watertight.store_mesh, out of the hashed form at their default)
+            "stages": {k: stage_config_dict(v, hashed=not runner) for k, v in self.stages.items()},
         }
         if runner:
             d["runner"] = dataclasses.asdict(self.runner)

@@ -20,6 +20,14 @@ to each stage:
 ``replay``   kept, but what later stages read is not stored (the loaded and normalised input mesh): re-run,
              and its stored columns are kept
 ``copy``     kept and nothing recomputed reads it
+
+Storage options (a stage config's ``STORAGE_OPTIONS``: ``stages.watertight.store_mesh``,
+``stages.dense.store_normals``) choose which columns a stage stores, not their values, so they are left out of
+its fingerprint: turning one off keeps the stage (an update copies the other columns), turning one on recomputes
+the stage (its stored columns are then not what it writes: ``kept_types_ok``) and nothing that reads it. A kept
+stage whose restorer needs a column the dataset does not store (the watertight mesh of a training store) is
+replayed instead of restored (``restorable``): re-run, its stored columns kept; the stage is deterministic, so it
+hands later stages the same mesh.
 """
 from __future__ import annotations
 
@@ -53,6 +61,20 @@ READS: dict[str, tuple] = {
 # the mesh (same seed, same draw); the medial points come from their column, their ray caster from the mesh.
 RESTORE_READS: dict[str, tuple] = {"watertight": (), "surface": ("mesh",), "dense": (), "medial": ("mesh",),
                                    "raycast": (), "raypairs": ()}
+
+
+def stage_config_dict(cfg, *, hashed: bool = False, fingerprint: bool = False) -> dict:
+    """A resolved stage config (dataclass) as a plain dict.
+
+    ``fingerprint`` leaves out its ``STORAGE_OPTIONS`` (module docstring); ``hashed`` (the saved and hashed run
+    config) leaves them out only at their default, so datasets made before an option existed keep their config
+    hash (and a changed option is a changed config: a resume of an unfinished run with another value is refused).
+    """
+    d = plain(dataclasses.asdict(cfg))
+    for k in getattr(type(cfg), "STORAGE_OPTIONS", ()):
+        if fingerprint or (hashed and d[k] == getattr(type(cfg), k)):
+            d.pop(k)
+    return d
 
 
 def mesh_stage(enabled: list[str], before: str | None) -> str | None:
@@ -94,7 +116,7 @@ def stage_fingerprints(stages: dict, seed: int) -> dict[str, str]:
         key = (name, fields)
         if key in memo:
             return memo[key]
-        cfg = plain(dataclasses.asdict(stages[name]))
+        cfg = stage_config_dict(stages[name], fingerprint=True)
         if fields is not None:
             cfg = {k: cfg[k] for k in fields}
         reads = {k: (fp(s, f) if s is not None else None) for k, s, f in _deps(name, enabled)}
@@ -107,12 +129,15 @@ def stage_fingerprints(stages: dict, seed: int) -> dict[str, str]:
     return {name: fp(name, None) for name in enabled}
 
 
-def plan_actions(new: dict[str, str], old: dict[str, str], kept_types_ok=lambda stage: True) -> dict[str, str]:
+def plan_actions(new: dict[str, str], old: dict[str, str], kept_types_ok=lambda stage: True,
+                 restorable=lambda stage: True) -> dict[str, str]:
     """What happens to each enabled stage on a re-run over a dataset whose stages had fingerprints ``old``.
 
     new, old : stage → fingerprint (the run's and the dataset's)
     kept_types_ok : stage → False when its stored columns' Arrow types differ from what the stage writes now
         (a stage must then be recomputed even with an equal fingerprint)
+    restorable : stage → False when the dataset lacks a column its restorer reads (the watertight mesh of a
+        dataset preprocessed with ``stages.watertight.store_mesh=false``): it is replayed instead
     Returns stage → ``run | restore | replay | copy`` (module docstring), in execution order.
     """
     enabled = list(new)
@@ -130,7 +155,7 @@ def plan_actions(new: dict[str, str], old: dict[str, str], kept_types_ok=lambda 
             reads = [d for d in _deps(s, enabled) if d[0] in RESTORE_READS[s]]
         for _, d, _ in reads:
             if d is not None and actions[d] == "copy":
-                actions[d] = "restore" if d in RESTORE_READS else "replay"
+                actions[d] = "restore" if d in RESTORE_READS and restorable(d) else "replay"
             if d is not None:
                 todo.append(d)
     return actions

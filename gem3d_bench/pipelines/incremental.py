@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pyarrow as pa
@@ -59,6 +60,16 @@ def _nothing(ctx, cfg, row: dict) -> None:
 
 RESTORERS = {"watertight": _restore_watertight, "surface": _restore_surface, "medial": _restore_medial,
              "dense": _nothing, "raycast": _nothing, "raypairs": _nothing}
+# the stored columns each restorer reads; a dataset without them (stages.watertight.store_mesh=false) replays
+# the stage instead (fingerprint.plan_actions' ``restorable``). They are read from the previous row even when
+# this run does not store them (an update that turns store_mesh off restores from the mesh stored before).
+RESTORE_COLUMNS = {"watertight": ("mesh_vertices", "mesh_faces"), "medial": ("medial_points",)}
+
+
+def restorable_in(stored_columns) -> Callable[[str], bool]:
+    """stage → whether a dataset whose shapes table has ``stored_columns`` (names) holds what its restorer reads."""
+    have = set(stored_columns)
+    return lambda stage: all(c in have for c in RESTORE_COLUMNS.get(stage, ()))
 
 
 # ---- the previous generation of shards ---------------------------------------------------------------
@@ -130,6 +141,10 @@ class Previous:
 
     def values(self, stage: str) -> dict:
         return decode_row(self.table, self.stage_columns[stage])
+
+    def restore_values(self, stage: str) -> dict:
+        """The stage's columns as this run stores them, and what its restorer reads (stored before)."""
+        return self.values_of(dict.fromkeys([*self.stage_columns[stage], *RESTORE_COLUMNS.get(stage, ())]))
 
     def values_of(self, names) -> dict:
         return decode_row(self.table, [n for n in names if n in self.table.column_names])

@@ -33,6 +33,11 @@ PROCESSED_COLUMNS = [
 ]
 
 
+# base columns written by the load stage, not the listing: the input's hash, and the attribution a glTF's
+# asset.extras gives where the dataset does not
+LOAD_BASE_COLUMNS = ("source_sha256", "source_title", "source_author", "source_url")
+
+
 def shapes_columns(cfg: RunConfig) -> list[Column]:
     """All columns of the shapes table for a resolved config (order is the table's order)."""
     cols = list(BASE_COLUMNS)
@@ -53,7 +58,32 @@ def stage_columns(cfg: RunConfig) -> dict[str, list[str]]:
     processed-mesh columns (they follow the stage that left the final mesh)."""
     out = {name: [c.name for c in STAGES[name].columns(scfg)] + [f"seconds_{name}"]
            for name, scfg in cfg.stages.items()}
+    if "load" in out:  # base columns the load stage fills (an update that copies it keeps them)
+        out["load"] += list(LOAD_BASE_COLUMNS)
     out["finalize"] = [c.name for c in PROCESSED_COLUMNS]
+    return out
+
+
+def unstored_columns(stages: dict) -> list[str]:
+    """The columns a saved config's stages (stage name → settings, a manifest's ``config.stages``) leave out
+    through their storage options (``STORAGE_OPTIONS``: ``stages.watertight.store_mesh=false`` → the mesh,
+    ``stages.dense.store_normals=false`` → ``dense_normals``), in stage order."""
+    import dataclasses
+
+    from ..common.config import coerce
+    from .config import load_stage_modules
+
+    load_stage_modules()
+    out = []
+    for name, raw in stages.items():
+        spec = STAGES.get(name)
+        opts = getattr(spec.config_cls, "STORAGE_OPTIONS", ()) if spec is not None else ()
+        if not opts or not isinstance(raw, dict):
+            continue
+        cfg = coerce(spec.config_cls, raw, f"stages.{name}")
+        full = dataclasses.replace(cfg, **{k: True for k in opts})
+        have = {c.name for c in spec.columns(cfg)}
+        out += [c.name for c in spec.columns(full) if c.name not in have]
     return out
 
 
@@ -105,8 +135,9 @@ class ShapePipeline:
                     STAGES[stage].run(ctx, scfg)
                     seconds[stage] = time.perf_counter() - t0
                 elif act == "restore":
-                    ctx.row.update(previous.values(stage))
-                    RESTORERS[stage](ctx, scfg, ctx.row)
+                    stored = previous.restore_values(stage)
+                    ctx.row.update({k: stored[k] for k in previous.stage_columns[stage] if k in stored})
+                    RESTORERS[stage](ctx, scfg, stored)
                 if self.max_memory_mb:
                     # the parent also polls, but a short-lived peak can slip between its polls
                     rss = current_rss_mb()

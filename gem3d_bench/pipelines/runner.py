@@ -43,7 +43,7 @@ from .config import ConfigError, RunConfig, resolve_config
 from .executors import InlineExecutor, LocalProcessExecutor, RayExecutor
 from .failures import machine_error
 from .fingerprint import plan_actions, reuses_something, stage_fingerprints
-from .incremental import PREVIOUS, finish_update, start_update
+from .incremental import PREVIOUS, finish_update, restorable_in, start_update
 from .process import (ShapePipeline, lost_task_failure, shapes_columns, stage_columns, work_file, worker_init,
                       worker_process)
 from .progress import Progress
@@ -238,7 +238,8 @@ def update_plan(old: dict, cfg: RunConfig, lhash: str, out) -> dict:
         raise _refuse(out, old, cfg, lhash, "; keeping stages of an existing dataset runs with --executor "
                                             "local or inline (the workers read the previous shards)")
     new_fp = stage_fingerprints(cfg.stages, cfg.seed)
-    actions = plan_actions(new_fp, old_fp, _types_ok(old, cfg))
+    actions = plan_actions(new_fp, old_fp, _types_ok(old, cfg),
+                           restorable_in(c["name"] for c in old.get("columns", [])))  # (no mesh stored: replay)
     if not reuses_something(actions):
         changed = [k for k in new_fp if old_fp.get(k) != new_fp[k]]
         raise _refuse(out, old, cfg, lhash, f"; nothing can be kept: stage(s) {', '.join(changed)} changed and "

@@ -218,6 +218,17 @@ def _load_rows(ds, ids: list[str], columns: list[str], categories: list[str] | N
     return rows[rows["shape_id"].isin(want)].set_index("shape_id", drop=False)
 
 
+def _unstored_mesh_note(ds, available: list[str]) -> str:
+    """A sentence when the dataset's watertight stage ran without storing its mesh (a training store)."""
+    config = getattr(ds, "config", None)
+    stages = config.get("stages") if isinstance(config, dict) else None
+    wt = stages.get("watertight") if isinstance(stages, dict) else None
+    if not isinstance(wt, dict) or wt.get("store_mesh", True) is not False or "mesh_faces" in available:
+        return ""
+    return (" The dataset does not store the watertight mesh (stages.watertight.store_mesh=false), so no mesh is "
+            "drawn.")
+
+
 def gallery_html(dataset, tables: list[Table], results: list, n: int = 6, genus_column: str = "source_genus") -> str:
     """Renders of ``n`` shapes of ``dataset`` (a path or an object with ``.shapes(columns=...)``),
     preferring shapes in the compared results, with their per-method values of the first metric."""
@@ -226,6 +237,7 @@ def gallery_html(dataset, tables: list[Table], results: list, n: int = 6, genus_
     if "shape_id" not in available:
         return '<p class="sub">The dataset has no shape_id column; no gallery.</p>'
     draw = [c for c in GALLERY_COLUMNS if c in available]
+    unstored = _unstored_mesh_note(ds, available)
     if not draw:
         return ('<p class="sub">The dataset has none of the columns '
                 f'{", ".join(GALLERY_COLUMNS)}; no gallery.</p>')
@@ -301,7 +313,8 @@ def gallery_html(dataset, tables: list[Table], results: list, n: int = 6, genus_
         what.append("the medial points over a faint surface" if what else "the medial points")
     sides = ("left: " + what[0] + "; right: " + what[1]) if len(what) == 2 else what[0] if what else ""
     return (f'<p class="sub">{len(figs)} shapes from the dataset (columns drawn: {_e(drawn)}); {_e(sides)}.'
-            f'{_e(note)} Click a shape for an interactive 3D view of its (decimated) mesh and medial points.</p>'
+            f'{_e(note)}{_e(unstored)} Click a shape for an interactive 3D view of its (decimated) mesh and medial '
+            'points.</p>'
             f'<div class="gallery">{"".join(figs)}</div>{viewer.DIALOG}')
 
 

@@ -14,7 +14,9 @@ source mesh's coordinates; default the dataset's frame) are scaled into it
 drawn from ``prediction_rng(seed, shape_id, "score_recon")`` (reference first, then prediction);
 point-cloud predictions are used as given (randomly subsampled to ``points`` when larger). IoU needs
 both sides to be watertight meshes (the reference is the dataset's watertight mesh when the dataset
-has ``mesh_vertices``/``mesh_faces``, else its normalised source mesh, which is rarely watertight);
+has ``mesh_vertices``/``mesh_faces``, else, for a dataset preprocessed without the watertight stage, its normalised
+source mesh, which is rarely watertight; a dataset whose watertight stage ran without storing its mesh,
+``stages.watertight.store_mesh=false``, is refused: :func:`check_reference_mesh`);
 otherwise IoU is NaN with the reason in the ``reason`` column, as the paper does for Thingi10K. EMD
 (optional) runs on farthest-point samples of 2048 points of each side. Every number comes from the
 metrics package (:mod:`gem3d_bench.scoring.recon_metrics`).
@@ -74,6 +76,24 @@ def _ref_rows(dataset, cfg: ReconConfig) -> pd.DataFrame:
     return df
 
 
+def check_reference_mesh(dataset) -> None:
+    """Refuse (UserError) a dataset whose watertight stage ran but stored no mesh (a training store,
+    ``stages.watertight.store_mesh=false``): the source-mesh fallback would score against another surface."""
+    config = getattr(dataset, "config", None)
+    stages = config.get("stages", {}) if isinstance(config, dict) else {}
+    if not isinstance(stages, dict) or "watertight" not in stages:
+        return  # no watertight stage: the normalised source mesh is the reference (module docstring)
+    missing = [c for c in _MESH_COLUMNS if c not in dataset.columns]
+    if missing:
+        wt = stages["watertight"] if isinstance(stages["watertight"], dict) else {}
+        why = ("stages.watertight.store_mesh=false" if wt.get("store_mesh", True) is False
+               else "its watertight stage stored no mesh")
+        raise UserError(f"reference dataset {getattr(dataset, 'path', '')} has no {' / '.join(missing)} ({why}: a "
+                        "training store); score recon needs the watertight mesh as the reference: preprocess the "
+                        "references with stages.watertight.store_mesh=true (the default; an update of this dataset "
+                        "recomputes only the watertight stage)")
+
+
 def _iter_references(dataset, refs: pd.DataFrame, cfg: ReconConfig):
     """Yield the rows of ``refs`` in order, each with its ``mesh_vertices``/``mesh_faces`` (None when the
     dataset has none), read one shape at a time: a reference mesh is alive only while it is scored, so
@@ -127,6 +147,7 @@ def score_recon(cfg: ReconConfig, dataset=None, log=None) -> tuple[pd.DataFrame,
         from ..store.reader import open_dataset
 
         dataset = open_dataset(cfg.ref)
+    check_reference_mesh(dataset)
     log = log or (lambda msg: None)
     refs = _ref_rows(dataset, cfg)
     files = list_prediction_files(cfg.pred)

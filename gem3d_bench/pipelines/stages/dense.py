@@ -18,6 +18,9 @@ from ..stage import ShapeContext, StageError, StageSpec, register_stage
 class DenseConfig:
     num_points: int = 100_000
     dtype: str = "float16"  # float16 (like pointcloud.npz) or float32
+    store_normals: bool = True  # False: no dense_normals column (a training store: the model never reads it)
+
+    STORAGE_OPTIONS = ("store_normals",)  # chooses the stored columns, not their values (pipelines/fingerprint.py)
 
     def __post_init__(self):
         if self.dtype not in ("float16", "float32"):
@@ -36,14 +39,15 @@ def run(ctx: ShapeContext, cfg: DenseConfig) -> None:
         except ValueError as e:
             raise StageError(f"cannot sample surface: {e}") from None
     ctx.row["dense_points"] = pts.astype(cfg.dtype)
-    ctx.row["dense_normals"] = nrm.astype(cfg.dtype)
+    if cfg.store_normals:
+        ctx.row["dense_normals"] = nrm.astype(cfg.dtype)
 
 
 def columns(cfg: DenseConfig) -> list[Column]:
-    return [
-        Column("dense_points", cfg.dtype, (cfg.num_points, 3), doc="uniform surface sample"),
-        Column("dense_normals", cfg.dtype, (cfg.num_points, 3), doc="unit normals at dense_points"),
-    ]
+    cols = [Column("dense_points", cfg.dtype, (cfg.num_points, 3), doc="uniform surface sample")]
+    if cfg.store_normals:
+        cols.append(Column("dense_normals", cfg.dtype, (cfg.num_points, 3), doc="unit normals at dense_points"))
+    return cols
 
 
 register_stage(StageSpec("dense", DenseConfig, run, columns, doc="dense uniform surface sample"))

@@ -55,6 +55,13 @@ class WatertightConfig:
     # narrower than the closing width get bridges, so the junctions of such cracks are sealed too
     double_layers: bool = True
     bridge_gaps: bool = True
+    # False: the mesh is handed on to later stages but mesh_vertices / mesh_faces are not stored (a training
+    # store: the model never reads them; score recon then refuses the dataset as a reference)
+    store_mesh: bool = True
+
+    # fields that choose which columns are stored, not their values: out of the stage fingerprint, and out of the
+    # hashed config at their default (pipelines/fingerprint.py: stage_config_dict)
+    STORAGE_OPTIONS = ("store_mesh",)
 
     def __post_init__(self):
         if self.resolution < 8:
@@ -162,8 +169,9 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
     ctx.mesh = out
     ctx.data["topology"] = (out, topo)  # finalize reuses it while ctx.mesh is this mesh (saves ~0.5 s)
     r = ctx.row
-    r["mesh_vertices"] = np.asarray(out.vertices, dtype=np.float32)
-    r["mesh_faces"] = np.asarray(out.faces, dtype=np.int32)
+    if cfg.store_mesh:
+        r["mesh_vertices"] = np.asarray(out.vertices, dtype=np.float32)
+        r["mesh_faces"] = np.asarray(out.faces, dtype=np.int32)
     r["watertight_num_components"] = int(topo["num_components"])
     r["watertight_num_specks"] = int(topo["num_specks"])
     r["volume"] = volume
@@ -183,9 +191,11 @@ def run(ctx: ShapeContext, cfg: WatertightConfig) -> None:
 
 
 def columns(cfg: WatertightConfig) -> list[Column]:
-    return [
+    mesh = [
         Column("mesh_vertices", "float32", (-1, 3), doc="watertight mesh vertices (normalised frame)"),
         Column("mesh_faces", "int32", (-1, 3), doc="watertight mesh triangles, outward oriented"),
+    ]
+    return (mesh if cfg.store_mesh else []) + [
         Column("watertight_num_components", "int64", doc="components of the watertight mesh (specks dropped)"),
         Column("watertight_num_specks", "int64", doc="components below speck_voxels ignored by the counts"),
         Column("volume", "float64", doc="enclosed volume of the watertight mesh (frame units³)"),
