@@ -191,8 +191,13 @@ def test_score_recon_disk_full_and_read_only(small, tmpfs):
 
 def test_score_gen_over_the_file_size_limit_is_one_line(small, tmp_path):
     out = tmp_path / "g.json"
-    r = run("score", "gen", "--samples", small["samples"], "--ref", small["gds"], "--category", "m", "--split", "all",
-            "--emd", "none", "--out", out, limit=2000)
+    args = ("score", "gen", "--samples", small["samples"], "--ref", small["gds"], "--category", "m", "--split", "all",
+            "--emd", "none")
+    # first without the limit, so that numba's cache of the matrix kernels is written (a cold cache is a file the
+    # limited run would have to write first; with test files in parallel no other test need have compiled them)
+    warm = run(*args, "--out", tmp_path / "warm" / "g.json")
+    assert warm.returncode == 0, warm.stderr[-2000:]
+    r = run(*args, "--out", out, limit=2000)
     line = one_error_line(r)
     assert "machine error" in line and "File too large" in line and str(out) in line
     assert not out.exists() and not temps(tmp_path)
