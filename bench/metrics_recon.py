@@ -7,8 +7,10 @@ Prints throughput and ratios for
    same cell centres (goal: <= 0.15 s);
 3. approximate EMD at 2048 points vs a direct numpy port of Fan et al.'s matcher and vs the previous
    numba kernel (``emd.approx_match_cost``, same run; issue #24 goal: >= 60 pairs/s);
-4. (issue #24) where a float32 Chamfer matrix's time goes (builds, kernel, a call's fixed cost), and
-   ``nearest_neighbor``'s two-point index kernel against the one-point one (``chamfer._batch_nn``).
+4. (issue #24) where a float32 Chamfer matrix's time goes (builds, kernel, a call's fixed cost), the vector
+   float32 kernel (``chamfer_simd``) against the ordered one it replaced (one thread, CPU seconds), the matrix's
+   wall time on 1 and 2 numba threads, and ``nearest_neighbor``'s
+   two-point index kernel against the one-point one (``chamfer._batch_nn``).
 Uses the ShapeNet fixtures in ../shared/data when present, procedural shapes otherwise.
 Run: .venv/bin/python bench/metrics_recon.py [--quick] [--no-occupancy]
 """
@@ -129,6 +131,7 @@ def bench_chamfer(meshes):
         "float64 previous": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float64", previous=True),
         "float64": lambda: pairwise_chamfer(S, R, convention="3ds2vs"),
         "float32 previous": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float32", previous=True),
+        "float32 ordered": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float32", kernel="ordered"),
         "float32": lambda: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32"),
     }
     times = {name: [] for name in variants}
@@ -144,6 +147,11 @@ def bench_chamfer(meshes):
         print(f"    precision={p}: {pps[p]:,.0f} pairs/s vs previous (index-order) kernel {pps[p + ' previous']:,.0f} "
               f"pairs/s (medians of 3, alternating) -> ratio new/previous {pps[p] / pps[p + ' previous']:.2f}x; "
               f"bit-identical: {same} (max rel diff {rel:.1e})")
+    rel_o = float(np.max(np.abs(mats["float32"] - mats["float32 ordered"]) / mats["float32 ordered"]))
+    print(f"    float32 vector kernel (chamfer_simd, the default) vs the ordered float32 kernel it replaced: "
+          f"{pps['float32']:,.0f} vs {pps['float32 ordered']:,.0f} pairs/s -> ratio "
+          f"{pps['float32'] / pps['float32 ordered']:.2f}x (max rel diff {rel_o:.1e}; index-order float32: "
+          f"{pps['float32'] / pps['float32 previous']:.2f}x)")
     print(f"    float32 (new) vs float64 previous (the default before issue #24): ratio "
           f"{pps['float32'] / pps['float64 previous']:.2f}x")
     print(f"    float32 vs float64 (new kernels): ratio {pps['float32'] / pps['float64']:.2f}x; max rel diff "
@@ -153,6 +161,7 @@ def bench_chamfer(meshes):
     t_b, _ = timed(lambda: chamfer_distance(S, R, convention="3ds2vs"), reps=3)
     print(f"    batched chamfer_distance (paired, builds included) {k / t_b:,.0f} pairs/s")
     chamfer_breakdown(S, R)
+    chamfer_threads(S, R)
     bench_nearest(S, R)
 
 
@@ -165,7 +174,8 @@ def chamfer_breakdown(S, R):
 
     from gem3d_bench.metrics.chamfer import build_index
     from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE
-    from gem3d_bench.metrics.pairwise import _tile_sums32
+    from gem3d_bench.metrics.chamfer_simd import split_halves
+    from gem3d_bench.metrics.pairwise import _tile_sums32, _tile_sums32_simd
 
     k = len(S)
     ln = np.full(k, S.shape[1])
@@ -182,23 +192,39 @@ def chamfer_breakdown(S, R):
     old = numba.get_num_threads()
     numba.set_num_threads(1)
     try:
-        t_build = cpu(lambda: (build_index(S, ln, F32_LEAF_SIZE), build_index(R, ln, F32_LEAF_SIZE)))
-        si, ri = build_index(S, ln, F32_LEAF_SIZE), build_index(R, ln, F32_LEAF_SIZE)
+        t_build = cpu(lambda: (split_halves(build_index(S, ln, F32_LEAF_SIZE)),
+                               split_halves(build_index(R, ln, F32_LEAF_SIZE))))
+        si, ri = split_halves(build_index(S, ln, F32_LEAF_SIZE)), split_halves(build_index(R, ln, F32_LEAF_SIZE))
         t_cast = cpu(lambda: (si.pts.astype(np.float32), ri.pts.astype(np.float32), si.boxt.astype(np.float32),
                               ri.boxt.astype(np.float32)))
         sp, rp, sbt, rbt = si.pts.astype(np.float32), ri.pts.astype(np.float32), si.boxt.astype(np.float32), \
             ri.boxt.astype(np.float32)
         ia = np.arange(k)
         sums = np.empty((k, k, 4))
-        t_kernel = cpu(lambda: _tile_sums32(ia, sp, si.start, si.nleaf, si.box, si.boxt, sbt, si.lengths,
-                                            ia, rp, ri.start, ri.nleaf, ri.box, ri.boxt, rbt, ri.lengths, sums))
+        tile_args = (ia, sp, si.start, si.nleaf, si.box, si.boxt, sbt, si.lengths,
+                     ia, rp, ri.start, ri.nleaf, ri.box, ri.boxt, rbt, ri.lengths, sums)
+        # the kernels alone, alternating, best of 5 each: the vector kernel (fused, the default; exact, the same
+        # distances as the ordered kernel) and the ordered one it replaced (the same indices: the per-point work
+        # does not depend on the order of the points inside a leaf)
+        kern = {"simd": lambda: _tile_sums32_simd(*tile_args, True, 1),
+                "simd exact": lambda: _tile_sums32_simd(*tile_args, False, 1),
+                "ordered": lambda: _tile_sums32(*tile_args)}
+        for fn in kern.values():
+            fn()
+        best = {name: np.inf for name in kern}
+        for _ in range(5):
+            for name, fn in kern.items():
+                c = time.process_time()
+                fn()
+                best[name] = min(best[name], time.process_time() - c)
+        t_kernel = best["simd"]
         one = np.zeros((1, 1, 3))
         ti = build_index(one, np.array([1]), F32_LEAF_SIZE)
         tp, tbt = ti.pts.astype(np.float32), ti.boxt.astype(np.float32)
         s1 = np.empty((1, 1, 4))
         i0 = np.arange(1)
-        t_call = cpu(lambda: [_tile_sums32(i0, tp, ti.start, ti.nleaf, ti.box, ti.boxt, tbt, ti.lengths, i0, tp,
-                                           ti.start, ti.nleaf, ti.box, ti.boxt, tbt, ti.lengths, s1)
+        t_call = cpu(lambda: [_tile_sums32_simd(i0, tp, ti.start, ti.nleaf, ti.box, ti.boxt, tbt, ti.lengths, i0,
+                                                tp, ti.start, ti.nleaf, ti.box, ti.boxt, tbt, ti.lengths, s1, True, 1)
                               for _ in range(100)]) / 100
         t_all = cpu(lambda: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32"))
     finally:
@@ -207,6 +233,30 @@ def chamfer_breakdown(S, R):
           f"({t_build / t_all:.0%}) + float32 copies {t_cast * 1e3:.2f} + kernel {t_kernel * 1e3:.1f} "
           f"({t_kernel / t_all:.0%}; {t_kernel / (k * k) * 1e6:.0f} us a pair) + one kernel call's fixed cost "
           f"{t_call * 1e6:.0f} us (one call per 64x64 tile)")
+    us = {name: v / (k * k) * 1e6 for name, v in best.items()}
+    print(f"    kernel alone, one thread, CPU us a pair (best of 5, alternating): vector fused {us['simd']:.0f}, "
+          f"vector exact {us['simd exact']:.0f}, ordered (previous default) {us['ordered']:.0f} -> ratios "
+          f"{us['ordered'] / us['simd']:.2f}x / {us['ordered'] / us['simd exact']:.2f}x")
+
+
+def chamfer_threads(S, R):
+    """Wall seconds of one float32 matrix on 1 and 2 numba threads, alternating, medians of 3, with the process CPU
+    seconds (how many cores the run got) (issue #24)."""
+    import numba
+
+    k = len(S)
+    res = {1: [], 2: []}
+    for _ in range(3):
+        for threads in (1, 2):
+            t, _ = timed(lambda: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32", n_threads=threads),
+                         label=f"float32 matrix, {threads} thread(s)")
+            res[threads].append((t, LAST_CPU[0]))
+    one, two = (float(np.median([t for t, _ in res[n]])) for n in (1, 2))
+    cpu2 = float(np.median([c for _, c in res[2]]))
+    print(f"    float32 matrix {k}x{k} wall (medians of 3): 1 thread {one:.3f} s ({k * k / one:,.0f} pairs/s), "
+          f"2 threads {two:.3f} s ({k * k / two:,.0f} pairs/s, {one / two:.2f}x; process CPU {cpu2:.3f} s = "
+          f"{cpu2 / two:.2f} cores busy on average; numba threads available {numba.config.NUMBA_NUM_THREADS}; the "
+          f"pairs are handed to the threads one at a time)")
 
 
 def bench_nearest(S, R):

@@ -38,7 +38,10 @@ def _sets():
 def test_ordered_matrix_is_bit_identical_to_index_order(precision):
     S, R, sl, rl = _sets()
     for conv in CONVENTIONS:
-        new = pairwise_chamfer(S, R, convention=conv, S_lengths=sl, R_lengths=rl, precision=precision)
+        # float32: the ordered kernel by name (the float32 default is now chamfer_simd's, test_metrics_chamfer_simd)
+        new = _cpu_chamfer_matrix(S, sl, R, rl, conv, precision, kernel="ordered")
+        if precision == "float64":
+            assert np.array_equal(new, pairwise_chamfer(S, R, convention=conv, S_lengths=sl, R_lengths=rl))
         old = _cpu_chamfer_matrix(S, sl, R, rl, conv, precision, previous=True)
         if precision == "float32":
             assert np.array_equal(new, old), conv  # same leaves: the same bits
@@ -81,16 +84,25 @@ def test_chamfer_distance_uses_ordered_kernel_same_bits():
 
 
 def test_ordered_independent_of_layout_and_threads():
+    import numba
+
     S, R, sl, rl = _sets()
-    ref = pairwise_chamfer(S, R, convention="3ds2vs", S_lengths=sl, R_lengths=rl, precision="float32")
+    ref = _cpu_chamfer_matrix(S, sl, R, rl, "3ds2vs", "float32", kernel="ordered")
     Sf = np.asfortranarray(S)
     big = np.zeros((3, 1600, 6))
     big[:, ::2, ::2] = R
-    got = pairwise_chamfer(Sf, big[:, ::2, ::2], convention="3ds2vs", S_lengths=sl, R_lengths=rl, precision="float32",
-                           n_threads=1)
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:  # _cpu_chamfer_matrix takes validated arrays: the layouts go through pairwise_chamfer's validation
+        from gem3d_bench.metrics.pairwise import _sets as validated
+
+        sa, sl2, ra, rl2 = validated(Sf, big[:, ::2, ::2], sl, rl)
+        got = _cpu_chamfer_matrix(sa, sl2, ra, rl2, "3ds2vs", "float32", kernel="ordered")
+    finally:
+        numba.set_num_threads(old)
     assert np.array_equal(got, ref)
     # a pair's value does not depend on its position in the matrix
-    one = pairwise_chamfer(S[2:3], R[1:2], convention="3ds2vs", precision="float32")
+    one = _cpu_chamfer_matrix(S[2:3], np.array([800]), R[1:2], np.array([800]), "3ds2vs", "float32", kernel="ordered")
     assert one[0, 0] == ref[2, 1]
 
 

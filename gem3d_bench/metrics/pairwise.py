@@ -1,12 +1,14 @@
 """All-pairs Chamfer and EMD matrices between two sets of point clouds (for MMD, COV, 1-NNA).
 
 ``pairwise_chamfer(S, R)`` builds the kd-leaf index of every cloud once (|S| + |R| builds,
-see :mod:`.chamfer`; the kernels of :mod:`.chamfer_ordered`, the index-order ones of :mod:`.chamfer` and
-:mod:`.chamfer_f32` staying as references) and then evaluates the |S| x |R| pairs tile by tile, in parallel over the
-CPU cores (numba threads); scratch memory is O(N) per thread, so memory stays at the size of
-the inputs plus the output matrix. With ``device=`` (a torch device such as ``"cuda"``) the
-pairs are evaluated as blocked float64 brute force on that device instead, with at most
-``max_block_bytes`` of distance matrices alive at once.
+see :mod:`.chamfer`; float64: the kernels of :mod:`.chamfer_ordered`, float32: the vector blocks of
+:mod:`.chamfer_simd`; the ordered float32 kernel and the index-order ones of :mod:`.chamfer` and
+:mod:`.chamfer_f32` staying as references) and then evaluates the |S| x |R| pairs tile by tile, in
+parallel over the CPU cores (numba threads; float32: pairs handed out one at a time, so a thread on a
+busy core takes fewer); scratch memory is O(N) per thread, so memory stays at the size of the inputs
+plus the output matrix. With ``device=`` (a torch
+device such as ``"cuda"``) the pairs are evaluated as blocked float64 brute force on that device instead,
+with at most ``max_block_bytes`` of distance matrices alive at once.
 
 ``pairwise_emd(S, R, method="approx")`` runs Fan et al.'s matcher (:mod:`.emd_gather`'s kernel; with
 ``precision="float32"`` :mod:`.emd_f32`'s float32-weight one) on every pair, in parallel over cores;
@@ -25,12 +27,17 @@ from ._validate import as_batched_points, check_choice, describe
 from .chamfer import CONVENTIONS, LEAF_SIZE, build_index, combine, pair_sums
 from .chamfer_f32 import F32_LEAF_SIZE, pair_sums32
 from .chamfer_ordered import ORDERED_LEAF_SIZE, pair_sums32_ordered, pair_sums_ordered
+from .chamfer_simd import _take, pair_sums32_simd, split_halves
 from .emd import METHODS, emd_exact_pair
 from .emd_f32 import approx_match_cost_f32
 from .emd_gather import GATHER_LEAF_SIZE, approx_match_cost_gathered
 
 PRECISIONS = ("float64", "float32")
 TILE = 64  # clouds per tile side: a tile's indices stay in the L2/L3 caches
+# the CPU matrix kernels (_cpu_chamfer_matrix's ``kernel``): float32 "simd" (default, fused distances), "simd_exact"
+# (the per-point distances of "ordered", bit for bit), "ordered", "index" (the index-order kernels, previous=True);
+# float64 "ordered" (default) and "index"
+KERNELS = {"float32": ("simd", "simd_exact", "ordered", "index"), "float64": ("ordered", "index")}
 
 
 @nb.njit(cache=True, parallel=True)
@@ -102,6 +109,43 @@ def _tile_sums32(si, sp, ss, snl, sb, sbt, sbt32, sl, ri, rp, rs, rnl, rb, rbt, 
         out[a, b, 1] = r[1]
         out[a, b, 2] = r[2]
         out[a, b, 3] = r[3]
+
+
+@nb.njit(cache=True, parallel=True)
+def _tile_sums32_simd(si, sp, ss, snl, sb, sbt, sbt32, sl, ri, rp, rs, rnl, rb, rbt, rbt32, rl, out, fused,
+                      workers):
+    """As :func:`_tile_sums32` with :mod:`.chamfer_simd`'s kernel (indices from :func:`.chamfer_simd.split_halves`).
+
+    workers : one per numba thread (``numba.get_num_threads()``). The pairs are handed out one at a time from an
+    atomic counter (:func:`.chamfer_simd._take`), not in equal static shares, so a thread whose core is busy with
+    other work takes fewer pairs; each pair's value is computed on its own, so the matrix does not depend on which
+    thread took which pair.
+    """
+    na = si.shape[0]
+    nb_ = ri.shape[0]
+    nmax = max(sp.shape[2], rp.shape[2])
+    lmax = max(sb.shape[1], rb.shape[1])
+    counter = np.zeros(1, np.int64)
+    for _w in nb.prange(workers):
+        d2buf = np.empty(nmax, np.float32)
+        lb = np.empty(lmax)
+        cd = np.empty(lmax)
+        order = np.empty(lmax, np.int64)
+        ic = np.empty(lmax, np.int64)
+        sqbuf = np.empty(nmax)
+        t = _take(counter)
+        while t < na * nb_:
+            a = t // nb_
+            b = t % nb_
+            i = si[a]
+            j = ri[b]
+            r = pair_sums32_simd(sp[i], ss[i], snl[i], sb[i], sbt[i], sbt32[i], sl[i], rp[j], rs[j], rnl[j], rb[j],
+                                 rbt[j], rbt32[j], rl[j], d2buf, lb, cd, order, ic, sqbuf, fused)
+            out[a, b, 0] = r[0]
+            out[a, b, 1] = r[1]
+            out[a, b, 2] = r[2]
+            out[a, b, 3] = r[3]
+            t = _take(counter)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -248,8 +292,8 @@ def pairwise_chamfer(S, R, *, convention: str, S_lengths=None, R_lengths=None, d
     n_threads : numba threads for this call (default: numba's setting)
     max_block_bytes : memory cap of one block of distance matrices on a torch device
     precision : CPU kernel: "float64" (exact distances) or "float32" (float32 distances, float64 sums: within
-        ``chamfer_f32.F32_RTOL`` relative of "float64"; faster, bench/metrics_recon.py). Both run the
-        two-point leaf blocks of :mod:`.chamfer_ordered` (issue #24)
+        ``chamfer_f32.F32_RTOL`` relative of "float64"; faster, bench/metrics_recon.py). float64 runs the
+        two-point leaf blocks of :mod:`.chamfer_ordered`, float32 the vector blocks of :mod:`.chamfer_simd` (issue #24)
 
     Returns D (|S|, |R|) float64, D[i, j] = CD(S[i], R[j]).
     """
@@ -262,29 +306,43 @@ def pairwise_chamfer(S, R, *, convention: str, S_lengths=None, R_lengths=None, d
         return _cpu_chamfer_matrix(sa, sl, ra, rl, convention, precision)
 
 
-def _cpu_chamfer_matrix(sa, sl, ra, rl, convention: str, precision: str, previous: bool = False) -> np.ndarray:
+def _cpu_chamfer_matrix(sa, sl, ra, rl, convention: str, precision: str, previous: bool = False,
+                        kernel: str | None = None) -> np.ndarray:
     """Validated (|S|, N, 3), (|R|, M, 3) float64 + lengths → (|S|, |R|) float64 on the numba kernels.
 
-    previous : the index-order kernels :func:`.chamfer.pair_sums` (16-point leaves) / :func:`.chamfer_f32.pair_sums32`
-    (the references, bench/metrics_recon.py) instead of :mod:`.chamfer_ordered`'s. float32: the same bits;
-    float64: the same distance for every point, summed in the order of ``ORDERED_LEAF_SIZE``-point leaves, so
-    within ``chamfer_ordered.ORDERED_RTOL`` (tests/test_metrics_chamfer_ordered.py).
+    kernel : one of ``KERNELS[precision]`` (None: the first, the default); previous=True means "index": the
+    index-order kernels :func:`.chamfer.pair_sums` (16-point leaves) / :func:`.chamfer_f32.pair_sums32` (the
+    references, bench/metrics_recon.py). float64 "ordered": the same distance for every point as "index", summed in
+    the order of ``ORDERED_LEAF_SIZE``-point leaves, so within ``chamfer_ordered.ORDERED_RTOL``
+    (tests/test_metrics_chamfer_ordered.py). float32: "ordered" gives "index"'s bits; "simd_exact" the same
+    per-point distances, summed in the order of :func:`.chamfer_simd.split_halves` (within 1e-12 relative);
+    "simd" fused distances (within ``chamfer_simd.FUSED_ULPS`` per point, tests/test_metrics_chamfer_simd.py).
     """
-    leaf = F32_LEAF_SIZE if precision == "float32" else LEAF_SIZE if previous else ORDERED_LEAF_SIZE
+    if kernel is None:
+        kernel = "index" if previous else KERNELS[precision][0]
+    check_choice(kernel, f"kernel (precision {precision})", KERNELS[precision])
+    leaf = F32_LEAF_SIZE if precision == "float32" else LEAF_SIZE if kernel == "index" else ORDERED_LEAF_SIZE
     si = build_index(sa, sl, leaf)
     ri = build_index(ra, rl, leaf)
+    simd = kernel.startswith("simd")
+    if simd:
+        si, ri = split_halves(si, copy=False), split_halves(ri, copy=False)
     if precision == "float32":
         sp32, rp32 = si.pts.astype(np.float32), ri.pts.astype(np.float32)
         sbt32, rbt32 = si.boxt.astype(np.float32), ri.boxt.astype(np.float32)
     out = np.empty((len(sa), len(ra)))
     for ia, ib in _tiles(len(sa), len(ra)):
         sums = np.empty((len(ia), len(ib), 4))
-        if precision == "float32":
-            (_tile_sums32_previous if previous else _tile_sums32)(
+        if simd:
+            _tile_sums32_simd(ia, sp32, si.start, si.nleaf, si.box, si.boxt, sbt32, si.lengths, ib, rp32,
+                              ri.start, ri.nleaf, ri.box, ri.boxt, rbt32, ri.lengths, sums, kernel == "simd",
+                              nb.get_num_threads())
+        elif precision == "float32":
+            (_tile_sums32_previous if kernel == "index" else _tile_sums32)(
                 ia, sp32, si.start, si.nleaf, si.box, si.boxt, sbt32, si.lengths,
                 ib, rp32, ri.start, ri.nleaf, ri.box, ri.boxt, rbt32, ri.lengths, sums)
         else:
-            (_tile_sums_previous if previous else _tile_sums)(
+            (_tile_sums_previous if kernel == "index" else _tile_sums)(
                 ia, si.pts, si.start, si.nleaf, si.box, si.boxt, si.lengths,
                 ib, ri.pts, ri.start, ri.nleaf, ri.box, ri.boxt, ri.lengths, sums)
         out[np.ix_(ia, ib)] = combine(
