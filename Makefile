@@ -35,15 +35,11 @@ demo: $(STAMP)
 # `make test` leaves out the tests marked slow (the README walkthrough, the Ray cluster, long trainings) unless
 # CI=true: CI runs everything (.ci/run sets it), and so does `make test-all`. The 10 slowest are listed.
 SLOW := $(if $(filter true 1,$(CI)),,-m "not slow")
-# Test files run in TEST_WORKERS processes (pytest-xdist), each file whole on one worker so that its module
-# fixtures (a Ray cluster, a preprocessed dataset) are built once; TEST_WORKERS=0 runs them in this process.
-TEST_WORKERS ?= 2
-XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 test: $(STAMP) browser
-	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=10 $(XDIST) $(SLOW) tests
+	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=10 $(SLOW) tests
 
 test-all: $(STAMP) browser
-	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=10 $(XDIST) tests
+	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=10 tests
 
 bench: $(STAMP)
 	for f in bench/*.py; do $(BIN)/python $$f || exit 1; done
