@@ -17,7 +17,7 @@ import pytest
 from gem3d_bench.pipelines.executors import available_executors
 from pipeline_helpers import cli, read_all
 
-pytestmark = pytest.mark.timeout(420)
+pytestmark = [pytest.mark.timeout(420), pytest.mark.slow]  # a two-node cluster, about a minute: CI runs it (CI=true)
 
 if "ray" not in available_executors():  # ray is in the [test] extra: a missing install must be visible
     pytest.skip("ray is not installed (pip install -e '.[test]')", allow_module_level=True)
