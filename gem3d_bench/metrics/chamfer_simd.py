@@ -319,6 +319,19 @@ def _hits_loop(x0, x1, x2, na, od, yboxt32, bl):
     return hit > 0
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _leaf_step(xp, a0, yp, b0, b1, out_d2, halves, x0, x1, x2, na, od, vec, fused):
+    """One block of query leaf ``a0`` against reference points ``yp[:, b0:b1]``: the vector block of ``halves``
+    (``vec``: a full leaf; ``fused`` picks the formula) or the loop form. Returns the leaf's worst distance
+    (float32)."""
+    if vec:
+        if fused:
+            return _block_fused(xp, a0, yp, b0, b1, out_d2, halves)
+        return _block_exact(xp, a0, yp, b0, b1, out_d2, halves)
+    _leaf_block2(x0, x1, x2, na, yp, b0, b1, od)
+    return _max4_32(od, na)
+
+
 @nb.njit(cache=True, nogil=True)
 def nn_pair32_simd(xp, xstart, xnl, xbox, yp, ystart, ynl, yboxt, yboxt32, out_d2, lb, cd, order, ic, fused):
     """xp : (3, Nx), yp : (3, Ny) float32 → out_d2 (Nx,) float32: nearest squared distances, vector blocks.
@@ -342,14 +355,8 @@ def nn_pair32_simd(xp, xstart, xnl, xbox, yp, ystart, ynl, yboxt, yboxt32, out_d
         for q in range(na):
             od[q] = np.float32(np.inf)
         vec = na == SIMD_LEAF
-        if vec:
-            if fused:
-                w = _block_fused(xp, a0, yp, ystart[first], ystart[first + 1], out_d2, ALL_HALVES)
-            else:
-                w = _block_exact(xp, a0, yp, ystart[first], ystart[first + 1], out_d2, ALL_HALVES)
-        else:
-            _leaf_block2(x0, x1, x2, na, yp, ystart[first], ystart[first + 1], od)
-            w = _max4_32(od, na)
+        w = _leaf_step(xp, a0, yp, ystart[first], ystart[first + 1], out_d2, ALL_HALVES, x0, x1, x2, na, od, vec,
+                       fused)
         worst = np.float64(w) * (1.0 + 1e-6)  # float32 rounding: never prune a closer leaf (as nn_pair32)
         nc = _candidates_ranked(lb, ynl, first, worst, order, cd, ic)  # cd is free once first is known
         for c in range(nc):
@@ -363,14 +370,7 @@ def nn_pair32_simd(xp, xstart, xnl, xbox, yp, ystart, ynl, yboxt, yboxt32, out_d
                 hit = np.int64(_hits_loop(x0, x1, x2, na, od, yboxt32, bl))
             if hit == 0:
                 continue
-            if vec:
-                if fused:
-                    w = _block_fused(xp, a0, yp, ystart[bl], ystart[bl + 1], out_d2, hit)
-                else:
-                    w = _block_exact(xp, a0, yp, ystart[bl], ystart[bl + 1], out_d2, hit)
-            else:
-                _leaf_block2(x0, x1, x2, na, yp, ystart[bl], ystart[bl + 1], od)
-                w = _max4_32(od, na)
+            w = _leaf_step(xp, a0, yp, ystart[bl], ystart[bl + 1], out_d2, hit, x0, x1, x2, na, od, vec, fused)
             worst = np.float64(w) * (1.0 + 1e-6)
 
 
