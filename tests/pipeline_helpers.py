@@ -8,6 +8,39 @@ import pyarrow.parquet as pq
 CHEAP_STAGES = {"load": {}, "normalize": {}, "surface": {"num_points": 128, "dense_points": 4000}}
 
 
+def folder_cfg(root, stages, **runner) -> dict:
+    """A raw run config over the meshes of folder ``root``: 2 shapes a shard, inline, no progress."""
+    return {"dataset": {"kind": "folder", "root": str(root)}, "stages": stages, "shard_size": 2,
+            "runner": {"progress": False, "executor": "inline", **runner}}
+
+
+def write_procedural_meshes(d) -> None:
+    """A torus, a capsule and a plate with two holes (genus 1, 0, 2) as PLY files in folder ``d``."""
+    import numpy as np
+
+    from gem3d_bench.datasets import procedural as P
+
+    P.torus(np.random.default_rng(0)).export(d / "torus.ply")
+    P.capsule(np.random.default_rng(1)).export(d / "capsule.ply")
+    P.plate_with_holes(2, rng=np.random.default_rng(2)).export(d / "plate.ply")
+
+
+def counting(monkeypatch, name) -> list:
+    """Stage ``name`` records the shape id of every run in the returned list (for this test only)."""
+    import dataclasses
+
+    from gem3d_bench.pipelines.stage import STAGES
+
+    calls = []
+    spec = STAGES[name]
+
+    def run(ctx, c):
+        calls.append(ctx.source.shape_id)
+        return spec.run(ctx, c)
+    monkeypatch.setitem(STAGES, name, dataclasses.replace(spec, run=run))
+    return calls
+
+
 def cli(*args):
     return [sys.executable, "-m", "gem3d_bench", *map(str, args)]
 

@@ -23,7 +23,8 @@ from gem3d_bench.pipelines.fingerprint import plan_actions, reuses_something, st
 from gem3d_bench.pipelines.runner import plan_preprocess
 from gem3d_bench.pipelines.stage import STAGES
 
-from pipeline_helpers import cli
+from pipeline_helpers import cli, counting, write_procedural_meshes
+from pipeline_helpers import folder_cfg as cfg
 
 SMALL = {"load": {}, "normalize": {}, "watertight": {"resolution": 32, "quality_points": 500},
          "surface": {"num_points": 128, "dense_points": 3000}, "dense": {"num_points": 2000},
@@ -37,20 +38,11 @@ RECOMPUTED = ["medial_points", "medial_radii", "medial_num_full", "ray_distances
               "ray_pair_points", "ray_pair_count", "visibility_coverage"]
 
 
-def cfg(root, stages, **runner):
-    return {"dataset": {"kind": "folder", "root": str(root)}, "stages": stages, "shard_size": 2,
-            "runner": {"progress": False, "executor": "inline", **runner}}
-
-
 @pytest.fixture(scope="module")
 def meshes(tmp_path_factory):
-    from gem3d_bench.datasets import procedural as P
-
     d = tmp_path_factory.mktemp("inc") / "meshes"
     d.mkdir()
-    P.torus(np.random.default_rng(0)).export(d / "torus.ply")
-    P.capsule(np.random.default_rng(1)).export(d / "capsule.ply")
-    P.plate_with_holes(2, rng=np.random.default_rng(2)).export(d / "plate.ply")
+    write_procedural_meshes(d)
     return d
 
 
@@ -64,17 +56,6 @@ def scratch(meshes, tmp_path_factory):
 
 def table(out):
     return pa.concat_tables([pq.read_table(f) for f in sorted((out / "shapes").glob("*.parquet"))])
-
-
-def counting(monkeypatch, name):
-    calls = []
-    spec = STAGES[name]
-
-    def run(ctx, c):
-        calls.append(ctx.source.shape_id)
-        return spec.run(ctx, c)
-    monkeypatch.setitem(STAGES, name, dataclasses.replace(spec, run=run))
-    return calls
 
 
 def test_medial_change_recomputes_only_downstream(meshes, scratch, tmp_path, monkeypatch):

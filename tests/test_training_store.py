@@ -30,7 +30,8 @@ from gem3d_bench.pipelines.runner import plan_preprocess
 from gem3d_bench.pipelines.stage import STAGES
 from gem3d_bench.store.reader import open_dataset
 
-from pipeline_helpers import CHEAP_STAGES, cli, one_error_line
+from pipeline_helpers import CHEAP_STAGES, cli, counting, one_error_line, read_all, write_procedural_meshes
+from pipeline_helpers import folder_cfg as cfg
 
 SMALL = {"load": {}, "normalize": {}, "watertight": {"resolution": 32, "quality_points": 500},
          "surface": {"num_points": 128, "dense_points": 3000}, "dense": {"num_points": 2000},
@@ -43,18 +44,8 @@ CHANGED = {**TRAIN, "medial": {**SMALL["medial"], "iterations": 4}}
 LEFT_OUT = ["mesh_vertices", "mesh_faces", "dense_normals"]
 
 
-def cfg(root, stages, **runner):
-    return {"dataset": {"kind": "folder", "root": str(root)}, "stages": stages, "shard_size": 2,
-            "runner": {"progress": False, "executor": "inline", **runner}}
-
-
 def quiet(*a, **k):
     return run_preprocess(*a, log=lambda msg: None, **k)
-
-
-def table(out) -> pa.Table:
-    t = pa.concat_tables([pq.read_table(f) for f in sorted((out / "shapes").glob("*.parquet"))])
-    return t.drop([c for c in t.column_names if c.startswith("seconds")]).replace_schema_metadata(None)
 
 
 def same(a: pa.ChunkedArray, b: pa.ChunkedArray) -> bool:
@@ -66,26 +57,11 @@ def differing(a: pa.Table, b: pa.Table, columns=None) -> list[str]:
     return [c for c in (columns or a.column_names) if not same(a.column(c), b.column(c))]
 
 
-def counting(monkeypatch, name):
-    calls = []
-    spec = STAGES[name]
-
-    def run(ctx, c):
-        calls.append(ctx.source.shape_id)
-        return spec.run(ctx, c)
-    monkeypatch.setitem(STAGES, name, dataclasses.replace(spec, run=run))
-    return calls
-
-
 @pytest.fixture(scope="module")
 def meshes(tmp_path_factory):
-    from gem3d_bench.datasets import procedural as P
-
     d = tmp_path_factory.mktemp("ts") / "meshes"
     d.mkdir()
-    P.torus(np.random.default_rng(0)).export(d / "torus.ply")
-    P.capsule(np.random.default_rng(1)).export(d / "capsule.ply")
-    P.plate_with_holes(2, rng=np.random.default_rng(2)).export(d / "plate.ply")
+    write_procedural_meshes(d)
     return d
 
 
@@ -127,7 +103,7 @@ def test_options_are_config_but_not_fingerprint(meshes):
 
 
 def test_training_store_columns_equal_the_full_store(full, train):
-    a, b = table(full), table(train)
+    a, b = read_all(full), read_all(train)
     assert [c for c in a.column_names if c not in b.column_names] == LEFT_OUT
     assert not [c for c in b.column_names if c not in a.column_names]
     assert differing(b, a) == []  # every stored column byte for byte (the mesh is still handed on in memory)
@@ -173,9 +149,9 @@ def test_update_of_a_later_stage_replays_watertight(meshes, train, changed, tmp_
     s = quiet(cfg(meshes, CHANGED), out)
     assert sorted(wt) == ["capsule", "plate", "torus"]  # no stored mesh: the stage is re-run, not restored
     assert s.ok == 3 and s.failed == 0
-    after, before = table(out), table(train)
-    assert after.column_names == table(ref).column_names
-    assert differing(after, table(ref)) == []  # the update equals the fresh run, every column
+    after, before = read_all(out), read_all(train)
+    assert after.column_names == read_all(ref).column_names
+    assert differing(after, read_all(ref)) == []  # the update equals the fresh run, every column
     kept = [c for c in before.column_names if not c.startswith(("medial", "ray_", "visibility", "stage_f"))]
     assert differing(after, before, kept) == []  # the kept stages' columns are the stored ones
     assert not same(after.column("medial_points"), before.column("medial_points"))
@@ -190,7 +166,7 @@ def test_turning_the_options_off_with_a_later_change_restores_from_the_old_mesh(
     wt = counting(monkeypatch, "watertight")
     quiet(cfg(meshes, CHANGED), out)
     assert wt == []
-    assert table(out).column_names == table(changed).column_names and differing(table(out), table(changed)) == []
+    assert read_all(out).column_names == read_all(changed).column_names and differing(read_all(out), read_all(changed)) == []
 
 
 def test_toggling_the_options(meshes, full, train, tmp_path, monkeypatch):
@@ -201,7 +177,7 @@ def test_toggling_the_options(meshes, full, train, tmp_path, monkeypatch):
     assert {d["action"] for d in plan["stages"].values()} == {"copy"}
     s = quiet(cfg(meshes, TRAIN), out)
     assert s.stage_runs == {}
-    assert table(out).column_names == table(train).column_names and differing(table(out), table(train)) == []
+    assert read_all(out).column_names == read_all(train).column_names and differing(read_all(out), read_all(train)) == []
     # on again: the watertight and dense stages run (their stored columns are not what they write now); what
     # reads the mesh is kept, and the re-run mesh is the one stored before, bit for bit (deterministic)
     on = tmp_path / "on"
@@ -213,7 +189,7 @@ def test_toggling_the_options(meshes, full, train, tmp_path, monkeypatch):
     medial = counting(monkeypatch, "medial")
     quiet(cfg(meshes, SMALL), on)
     assert medial == []
-    assert table(on).column_names == table(full).column_names and differing(table(on), table(full)) == []
+    assert read_all(on).column_names == read_all(full).column_names and differing(read_all(on), read_all(full)) == []
 
 
 def test_resume_with_the_other_setting_is_refused(meshes, train, tmp_path, monkeypatch):
@@ -236,7 +212,7 @@ def test_resume_with_the_other_setting_is_refused(meshes, train, tmp_path, monke
     quiet(cfg(meshes, TRAIN), out)
     shards = [pq.read_schema(f).names for f in sorted((out / "shapes").glob("*.parquet"))]
     assert len(shards) == 2 and all(not set(LEFT_OUT) & set(n) for n in shards)
-    assert differing(table(out), table(train)) == []
+    assert differing(read_all(out), read_all(train)) == []
 
 
 def test_retry_failed_gives_the_fresh_values(meshes, train, tmp_path, monkeypatch):
@@ -256,7 +232,7 @@ def test_retry_failed_gives_the_fresh_values(meshes, train, tmp_path, monkeypatc
     s = quiet(cfg(meshes, TRAIN), out, retry_failed=True)
     assert s.retried == 1 and s.ok == 1
     assert open_dataset(out).failures().empty
-    assert differing(table(out), table(train)) == []
+    assert differing(read_all(out), read_all(train)) == []
 
 
 def test_score_recon_refuses_a_training_store(full, train, tmp_path):
