@@ -220,10 +220,11 @@ def _load_rows(ds, ids: list[str], columns: list[str], categories: list[str] | N
 
 def _unstored_mesh_note(ds, available: list[str]) -> str:
     """A sentence when the dataset's watertight stage ran without storing its mesh (a training store)."""
+    from ..pipelines.process import unstored_columns
+
     config = getattr(ds, "config", None)
     stages = config.get("stages") if isinstance(config, dict) else None
-    wt = stages.get("watertight") if isinstance(stages, dict) else None
-    if not isinstance(wt, dict) or wt.get("store_mesh", True) is not False or "mesh_faces" in available:
+    if not isinstance(stages, dict) or "mesh_faces" in available or "mesh_faces" not in unstored_columns(stages):
         return ""
     return (" The dataset does not store the watertight mesh (stages.watertight.store_mesh=false), so no mesh is "
             "drawn.")

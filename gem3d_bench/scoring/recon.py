@@ -85,8 +85,9 @@ def check_reference_mesh(dataset) -> None:
         return  # no watertight stage: the normalised source mesh is the reference (module docstring)
     missing = [c for c in _MESH_COLUMNS if c not in dataset.columns]
     if missing:
-        wt = stages["watertight"] if isinstance(stages["watertight"], dict) else {}
-        why = ("stages.watertight.store_mesh=false" if wt.get("store_mesh", True) is False
+        from ..pipelines.process import unstored_columns
+
+        why = ("stages.watertight.store_mesh=false" if "mesh_faces" in unstored_columns(stages)
                else "its watertight stage stored no mesh")
         raise UserError(f"reference dataset {getattr(dataset, 'path', '')} has no {' / '.join(missing)} ({why}: a "
                         "training store); score recon needs the watertight mesh as the reference: preprocess the "
