@@ -71,6 +71,7 @@ def unstored_columns(stages: dict) -> list[str]:
     import dataclasses
 
     from ..common.config import coerce
+    from ..common.errors import ConfigError
     from .config import load_stage_modules
 
     load_stage_modules()
@@ -80,7 +81,10 @@ def unstored_columns(stages: dict) -> list[str]:
         opts = getattr(spec.config_cls, "STORAGE_OPTIONS", ()) if spec is not None else ()
         if not opts or not isinstance(raw, dict):
             continue
-        cfg = coerce(spec.config_cls, raw, f"stages.{name}")
+        try:
+            cfg = coerce(spec.config_cls, raw, f"stages.{name}")
+        except ConfigError:  # a config saved by another version (keys since renamed): nothing to say about it
+            continue
         full = dataclasses.replace(cfg, **{k: True for k in opts})
         have = {c.name for c in spec.columns(cfg)}
         out += [c.name for c in spec.columns(full) if c.name not in have]
