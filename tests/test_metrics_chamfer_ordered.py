@@ -14,17 +14,7 @@ from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE
 from gem3d_bench.metrics.chamfer_ordered import ORDERED_RTOL, nn_pair32_ordered, nn_pair_ordered
 from gem3d_bench.metrics.pairwise import _cpu_chamfer_matrix
 
-
-def _surface(rng, kind, n):
-    u, v = rng.random(n) * 2 * np.pi, rng.random(n) * 2 * np.pi
-    if kind == "torus":
-        return np.stack([(0.3 + 0.1 * np.cos(v)) * np.cos(u), (0.3 + 0.1 * np.cos(v)) * np.sin(u),
-                         0.1 * np.sin(v)], 1)
-    p = rng.standard_normal((n, 3))
-    p /= np.linalg.norm(p, axis=1, keepdims=True)
-    if kind == "ellipsoid":
-        return p * np.array([0.45, 0.2, 0.1])
-    return np.round(p * 0.4, 2)  # duplicate points and exact ties
+from chamfer_cases import surface as _surface
 
 
 def _sets():

@@ -18,17 +18,7 @@ from gem3d_bench.metrics.chamfer_simd import (FUSED_ULPS, LANES, SIMD_LEAF, _can
                                               _hits_simd, nn_pair32_simd, split_halves)
 from gem3d_bench.metrics.pairwise import TILE, _cpu_chamfer_matrix
 
-
-def _surface(rng, kind, n):
-    u, v = rng.random(n) * 2 * np.pi, rng.random(n) * 2 * np.pi
-    if kind == "torus":
-        return np.stack([(0.3 + 0.1 * np.cos(v)) * np.cos(u), (0.3 + 0.1 * np.cos(v)) * np.sin(u),
-                         0.1 * np.sin(v)], 1)
-    p = rng.standard_normal((n, 3))
-    p /= np.linalg.norm(p, axis=1, keepdims=True)
-    if kind == "ellipsoid":
-        return p * np.array([0.45, 0.2, 0.1])
-    return np.round(p * 0.4, 2)  # duplicate points and exact ties
+from chamfer_cases import surface as _surface
 
 
 def _brute32(x, y):
