@@ -405,7 +405,7 @@ def pair_sums32_simd(xp32, xs, xnl, xb, xbt, xbt32, xn, yp32, ys, ynl, yb, ybt, 
 
 
 @intrinsic
-def _take(typingctx, counter):
+def take_next(typingctx, counter):
     """counter : (1,) int64 → int64: the counter's value before adding 1, atomically (work handed out by count)."""
     if not (isinstance(counter, types.Array) and counter.ndim == 1 and counter.dtype == types.int64):
         return None

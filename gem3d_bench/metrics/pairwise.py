@@ -27,7 +27,7 @@ from ._validate import as_batched_points, check_choice, describe
 from .chamfer import CONVENTIONS, LEAF_SIZE, build_index, combine, pair_sums
 from .chamfer_f32 import F32_LEAF_SIZE, pair_sums32
 from .chamfer_ordered import ORDERED_LEAF_SIZE, pair_sums32_ordered, pair_sums_ordered
-from .chamfer_simd import _take, pair_sums32_simd, split_halves
+from .chamfer_simd import pair_sums32_simd, split_halves, take_next
 from .emd import METHODS, emd_exact_pair
 from .emd_f32 import approx_match_cost_f32
 from .emd_gather import GATHER_LEAF_SIZE, approx_match_cost_gathered
@@ -117,7 +117,7 @@ def _tile_sums32_simd(si, sp, ss, snl, sb, sbt, sbt32, sl, ri, rp, rs, rnl, rb, 
     """As :func:`_tile_sums32` with :mod:`.chamfer_simd`'s kernel (indices from :func:`.chamfer_simd.split_halves`).
 
     workers : one per numba thread (``numba.get_num_threads()``). The pairs are handed out one at a time from an
-    atomic counter (:func:`.chamfer_simd._take`), not in equal static shares, so a thread whose core is busy with
+    atomic counter (:func:`.chamfer_simd.take_next`), not in equal static shares, so a thread whose core is busy with
     other work takes fewer pairs; each pair's value is computed on its own, so the matrix does not depend on which
     thread took which pair.
     """
@@ -133,7 +133,7 @@ def _tile_sums32_simd(si, sp, ss, snl, sb, sbt, sbt32, sl, ri, rp, rs, rnl, rb, 
         order = np.empty(lmax, np.int64)
         ic = np.empty(lmax, np.int64)
         sqbuf = np.empty(nmax)
-        t = _take(counter)
+        t = take_next(counter)
         while t < na * nb_:
             a = t // nb_
             b = t % nb_
@@ -145,7 +145,7 @@ def _tile_sums32_simd(si, sp, ss, snl, sb, sbt, sbt32, sl, ri, rp, rs, rnl, rb, 
             out[a, b, 1] = r[1]
             out[a, b, 2] = r[2]
             out[a, b, 3] = r[3]
-            t = _take(counter)
+            t = take_next(counter)
 
 
 @nb.njit(cache=True, parallel=True)
