@@ -56,3 +56,19 @@ def test_preprocess_inspect_json(shared_data, tmp_path):
 def test_module_entry_point():
     r = run("--help")
     assert r.returncode == 0 and "preprocess" in r.stdout and "inspect" in r.stdout
+
+
+def test_set_of_a_stage_that_stages_leaves_out_is_refused(tmp_path):
+    from gem3d_bench.cli.preprocess import build_raw_config
+    from gem3d_bench.common.errors import UserError
+
+    with pytest.raises(UserError, match=r"--set stages.medial.num_points=512: stage 'medial' is not enabled "
+                                        r"\(stages: load, normalize, surface\); add it to --stages"):
+        build_raw_config(dataset="folder", root=str(tmp_path), stages="load,normalize,surface",
+                         sets=["stages.medial.num_points=512"])
+    # a stage that is enabled takes the key; without --stages every stage is enabled
+    raw = build_raw_config(dataset="folder", root=str(tmp_path), stages="load,normalize,surface",
+                           sets=["stages.surface.num_points=64"])
+    assert raw["stages"] == {"load": {}, "normalize": {}, "surface": {"num_points": 64}}
+    raw = build_raw_config(dataset="folder", root=str(tmp_path), sets=["stages.medial.num_points=512"])
+    assert raw["stages"]["medial"] == {"num_points": 512} and "raycast" in raw["stages"]

@@ -71,6 +71,12 @@ def build_raw_config(*, dataset: str, root: str, splits=None, categories=None, s
             from ..pipelines.config import default_stage_names
 
             raw["stages"] = {n: {} for n in default_stage_names()}
+        parts = k.strip().split(".")
+        if (len(parts) >= 3 and parts[0] == "stages" and isinstance(raw.get("stages"), dict)
+                and parts[1] not in raw["stages"]):
+            # setting a key must not switch on a stage that --stages (or the config file) leaves out
+            raise UserError(f"--set {s.strip()}: stage {parts[1]!r} is not enabled (stages: "
+                            f"{', '.join(raw['stages'])}); add it to --stages or drop this --set")
         set_by_path(raw, k.strip(), v.strip())
     return raw
 
