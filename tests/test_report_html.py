@@ -317,6 +317,8 @@ def test_report_from_a_preprocessed_dataset(demo_dataset, tmp_path):
     assert "columns drawn: surface_points" in text or "columns drawn: mesh_vertices" in text
     if "medial_points" in open_dataset(demo_dataset).columns:
         assert "medial_points" in text and text.count("medial points") >= 1
+        if "mesh_faces" in open_dataset(demo_dataset).columns:
+            assert "interactive 3D view of its (decimated) mesh and medial points." in text
     doc = json.loads((out / "report.json").read_text())
     cat, gen = doc["tables"]
     assert [r["label"] for r in cat["rows"]][-1] == "mean (all categories)"

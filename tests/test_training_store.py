@@ -289,6 +289,7 @@ def test_inspect_and_report_on_a_training_store(full, train, tmp_path):
     text = written["html"].read_text()
     assert text.count('<figure class="shape" data-shape=') == 3  # drawn from the surface and medial points
     assert "does not store the watertight mesh (stages.watertight.store_mesh=false)" in text
+    assert "interactive 3D view of its surface points and medial points." in text and "(decimated) mesh" not in text
 
 
 def test_store_flag_sets_both_options(tmp_path):

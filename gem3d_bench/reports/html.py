@@ -312,10 +312,13 @@ def gallery_html(dataset, tables: list[Table], results: list, n: int = 6, genus_
         what.append("the surface points")
     if "medial_points" in draw:
         what.append("the medial points over a faint surface" if what else "the medial points")
+    has_mesh = "mesh_faces" in draw and "mesh_vertices" in draw
+    shown = ["(decimated) mesh" if has_mesh else "surface points" if "surface_points" in draw else ""]
+    shown += ["medial points"] if "medial_points" in draw else []
+    viewed = " and ".join(x for x in shown if x) or "points"  # what the viewer can show: only stored columns
     sides = ("left: " + what[0] + "; right: " + what[1]) if len(what) == 2 else what[0] if what else ""
     return (f'<p class="sub">{len(figs)} shapes from the dataset (columns drawn: {_e(drawn)}); {_e(sides)}.'
-            f'{_e(note)}{_e(unstored)} Click a shape for an interactive 3D view of its (decimated) mesh and medial '
-            'points.</p>'
+            f'{_e(note)}{_e(unstored)} Click a shape for an interactive 3D view of its {viewed}.</p>'
             f'<div class="gallery">{"".join(figs)}</div>{viewer.DIALOG}')
 
 
