@@ -7,12 +7,13 @@ Prints throughput and ratios for
    same cell centres (goal: <= 0.15 s);
 3. approximate EMD at 2048 points vs a direct numpy port of Fan et al.'s matcher and vs the previous
    numba kernel (``emd.approx_match_cost``, same run; issue #24 goal: >= 60 pairs/s);
-4. (issue #24) where a float32 Chamfer matrix's time goes (builds, kernel, a call's fixed cost), the vector
-   float32 kernel (``chamfer_simd``) against the ordered one it replaced (one thread, CPU seconds), the matrix's
+4. (issue #24) where a float32 Chamfer matrix's time goes (builds, kernel, a call's fixed cost), the keyed
+   float32 kernel (``chamfer_keyed``) against the vector one it replaced (``chamfer_simd``) and the ordered one
+   (one thread, CPU seconds; two threads, wall), the matrix's
    wall time on 1 and 2 numba threads, and ``nearest_neighbor``'s
    two-point index kernel against the one-point one (``chamfer._batch_nn``).
 Uses the ShapeNet fixtures in ../shared/data when present, procedural shapes otherwise.
-Run: .venv/bin/python bench/metrics_recon.py [--quick] [--no-occupancy]
+Run: .venv/bin/python bench/metrics_recon.py [--quick] [--no-occupancy] [--chamfer-only (no occupancy, no EMD)]
 """
 from __future__ import annotations
 
@@ -132,6 +133,7 @@ def bench_chamfer(meshes):
         "float64": lambda: pairwise_chamfer(S, R, convention="3ds2vs"),
         "float32 previous": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float32", previous=True),
         "float32 ordered": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float32", kernel="ordered"),
+        "float32 simd": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float32", kernel="simd"),
         "float32": lambda: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32"),
     }
     times = {name: [] for name in variants}
@@ -148,10 +150,12 @@ def bench_chamfer(meshes):
               f"pairs/s (medians of 3, alternating) -> ratio new/previous {pps[p] / pps[p + ' previous']:.2f}x; "
               f"bit-identical: {same} (max rel diff {rel:.1e})")
     rel_o = float(np.max(np.abs(mats["float32"] - mats["float32 ordered"]) / mats["float32 ordered"]))
-    print(f"    float32 vector kernel (chamfer_simd, the default) vs the ordered float32 kernel it replaced: "
-          f"{pps['float32']:,.0f} vs {pps['float32 ordered']:,.0f} pairs/s -> ratio "
-          f"{pps['float32'] / pps['float32 ordered']:.2f}x (max rel diff {rel_o:.1e}; index-order float32: "
-          f"{pps['float32'] / pps['float32 previous']:.2f}x)")
+    rel_s = float(np.max(np.abs(mats["float32"] - mats["float32 simd"]) / mats["float32 simd"]))
+    print(f"    float32 keyed kernel (chamfer_keyed, the default) vs the vector kernel it replaced "
+          f"(chamfer_simd): {pps['float32']:,.0f} vs {pps['float32 simd']:,.0f} pairs/s -> ratio "
+          f"{pps['float32'] / pps['float32 simd']:.2f}x (max rel diff {rel_s:.1e}); vs the ordered float32 kernel "
+          f"{pps['float32 ordered']:,.0f} pairs/s -> {pps['float32'] / pps['float32 ordered']:.2f}x (max rel diff "
+          f"{rel_o:.1e}); index-order float32: {pps['float32'] / pps['float32 previous']:.2f}x")
     print(f"    float32 (new) vs float64 previous (the default before issue #24): ratio "
           f"{pps['float32'] / pps['float64 previous']:.2f}x")
     print(f"    float32 vs float64 (new kernels): ratio {pps['float32'] / pps['float64']:.2f}x; max rel diff "
@@ -166,77 +170,90 @@ def bench_chamfer(meshes):
 
 
 def chamfer_breakdown(S, R):
-    """Where a float32 Chamfer matrix's time goes: index builds, float32 copies, the kernel, one call's dispatch.
+    """Where a float32 Chamfer matrix's time goes (index builds, the kernel, one call's fixed cost), the keyed kernel
+    (``chamfer_keyed``, the default) against the vector one it replaced (``chamfer_simd``) and the ordered one on the
+    same index.
 
-    One numba thread, process CPU seconds, best of 5 (issue #24).
+    One numba thread: process CPU seconds, medians of 5 alternating runs; two threads: wall seconds, medians of 5
+    (issue #24).
     """
     import numba
 
     from gem3d_bench.metrics.chamfer import build_index
     from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE
     from gem3d_bench.metrics.chamfer_simd import split_halves
-    from gem3d_bench.metrics.pairwise import _tile_sums32, _tile_sums32_simd
+    from gem3d_bench.metrics.pairwise import _tile_sums32, _tile_sums32_keyed, _tile_sums32_simd
 
     k = len(S)
     ln = np.full(k, S.shape[1])
 
-    def cpu(fn, reps=5):
-        fn()
-        best = np.inf
-        for _ in range(reps):
-            c = time.process_time()
-            fn()
-            best = min(best, time.process_time() - c)
-        return best
+    def builds():
+        out = []
+        for X in (S, R):
+            ix = split_halves(build_index(X, ln, F32_LEAF_SIZE), copy=False)
+            out.append((ix, ix.pts.astype(np.float32), ix.boxt.astype(np.float32)))
+        return out
 
+    (si, sp, sbt), (ri, rp, rbt) = builds()
+    ia = np.arange(k)
+    sums = np.empty((k, k, 4))
+    tile_args = (ia, sp, si.start, si.nleaf, si.box, si.boxt, sbt, si.lengths,
+                 ia, rp, ri.start, ri.nleaf, ri.box, ri.boxt, rbt, ri.lengths, sums)
+    one = np.zeros((1, 1, 3))
+    ti = build_index(one, np.array([1]), F32_LEAF_SIZE)
+    tp, tbt = ti.pts.astype(np.float32), ti.boxt.astype(np.float32)
+    s1 = np.empty((1, 1, 4))
+    i0 = np.arange(1)
+    one_args = (i0, tp, ti.start, ti.nleaf, ti.box, ti.boxt, tbt, ti.lengths, i0, tp, ti.start, ti.nleaf, ti.box,
+                ti.boxt, tbt, ti.lengths, s1, True)
+    fns = {
+        # the kernels alone on the same (split_halves) index: the per-point work does not depend on the order of
+        # the points inside a leaf
+        "keyed": lambda th: _tile_sums32_keyed(*tile_args, True, th),
+        "keyed exact": lambda th: _tile_sums32_keyed(*tile_args, False, th),
+        "simd": lambda th: _tile_sums32_simd(*tile_args, True, th),
+        "simd exact": lambda th: _tile_sums32_simd(*tile_args, False, th),
+        "ordered": lambda th: _tile_sums32(*tile_args),
+        "builds": lambda th: builds(),
+        "100 calls, 1 pair of 1 point": lambda th: [_tile_sums32_keyed(*one_args, th) for _ in range(100)],
+        "matrix": lambda th: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32"),
+    }
     old = numba.get_num_threads()
-    numba.set_num_threads(1)
+    res = {}
     try:
-        t_build = cpu(lambda: (split_halves(build_index(S, ln, F32_LEAF_SIZE)),
-                               split_halves(build_index(R, ln, F32_LEAF_SIZE))))
-        si, ri = split_halves(build_index(S, ln, F32_LEAF_SIZE)), split_halves(build_index(R, ln, F32_LEAF_SIZE))
-        t_cast = cpu(lambda: (si.pts.astype(np.float32), ri.pts.astype(np.float32), si.boxt.astype(np.float32),
-                              ri.boxt.astype(np.float32)))
-        sp, rp, sbt, rbt = si.pts.astype(np.float32), ri.pts.astype(np.float32), si.boxt.astype(np.float32), \
-            ri.boxt.astype(np.float32)
-        ia = np.arange(k)
-        sums = np.empty((k, k, 4))
-        tile_args = (ia, sp, si.start, si.nleaf, si.box, si.boxt, sbt, si.lengths,
-                     ia, rp, ri.start, ri.nleaf, ri.box, ri.boxt, rbt, ri.lengths, sums)
-        # the kernels alone, alternating, best of 5 each: the vector kernel (fused, the default; exact, the same
-        # distances as the ordered kernel) and the ordered one it replaced (the same indices: the per-point work
-        # does not depend on the order of the points inside a leaf)
-        kern = {"simd": lambda: _tile_sums32_simd(*tile_args, True, 1),
-                "simd exact": lambda: _tile_sums32_simd(*tile_args, False, 1),
-                "ordered": lambda: _tile_sums32(*tile_args)}
-        for fn in kern.values():
-            fn()
-        best = {name: np.inf for name in kern}
-        for _ in range(5):
-            for name, fn in kern.items():
-                c = time.process_time()
-                fn()
-                best[name] = min(best[name], time.process_time() - c)
-        t_kernel = best["simd"]
-        one = np.zeros((1, 1, 3))
-        ti = build_index(one, np.array([1]), F32_LEAF_SIZE)
-        tp, tbt = ti.pts.astype(np.float32), ti.boxt.astype(np.float32)
-        s1 = np.empty((1, 1, 4))
-        i0 = np.arange(1)
-        t_call = cpu(lambda: [_tile_sums32_simd(i0, tp, ti.start, ti.nleaf, ti.box, ti.boxt, tbt, ti.lengths, i0,
-                                                tp, ti.start, ti.nleaf, ti.box, ti.boxt, tbt, ti.lengths, s1, True, 1)
-                              for _ in range(100)]) / 100
-        t_all = cpu(lambda: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32"))
+        for th in (1, 2):
+            numba.set_num_threads(th)
+            for fn in fns.values():
+                fn(th)
+            cpu = {name: [] for name in fns}
+            wall = {name: [] for name in fns}
+            for _ in range(5):
+                for name, fn in fns.items():
+                    c, w = time.process_time(), time.perf_counter()
+                    fn(th)
+                    cpu[name].append(time.process_time() - c)
+                    wall[name].append(time.perf_counter() - w)
+            res[th] = ({n: float(np.median(v)) for n, v in cpu.items()},
+                       {n: float(np.median(v)) for n, v in wall.items()})
     finally:
         numba.set_num_threads(old)
-    print(f"    float32 matrix {k}x{k}, one thread, CPU s: all {t_all * 1e3:.1f} ms = builds {t_build * 1e3:.1f} "
-          f"({t_build / t_all:.0%}) + float32 copies {t_cast * 1e3:.2f} + kernel {t_kernel * 1e3:.1f} "
-          f"({t_kernel / t_all:.0%}; {t_kernel / (k * k) * 1e6:.0f} us a pair) + one kernel call's fixed cost "
-          f"{t_call * 1e6:.0f} us (one call per 64x64 tile)")
-    us = {name: v / (k * k) * 1e6 for name, v in best.items()}
-    print(f"    kernel alone, one thread, CPU us a pair (best of 5, alternating): vector fused {us['simd']:.0f}, "
-          f"vector exact {us['simd exact']:.0f}, ordered (previous default) {us['ordered']:.0f} -> ratios "
-          f"{us['ordered'] / us['simd']:.2f}x / {us['ordered'] / us['simd exact']:.2f}x")
+    c1, _ = res[1]
+    _, w2 = res[2]
+    us = {name: c1[name] / (k * k) * 1e6 for name in ("keyed", "keyed exact", "simd", "simd exact", "ordered")}
+    print(f"    float32 matrix {k}x{k}, one thread, CPU ms (medians of 5, alternating): all {c1['matrix'] * 1e3:.1f} = "
+          f"index builds (build_index + split_halves + float32 copies) {c1['builds'] * 1e3:.1f} "
+          f"({c1['builds'] / c1['matrix']:.0%}) + kernel {c1['keyed'] * 1e3:.1f} "
+          f"({c1['keyed'] / c1['matrix']:.0%}) + the rest (tiling, sums to distances, Python) "
+          f"{(c1['matrix'] - c1['builds'] - c1['keyed']) * 1e3:.1f}; one kernel call's fixed cost "
+          f"{c1['100 calls, 1 pair of 1 point'] * 1e4:.0f} us (one call per 64x64 tile)")
+    print(f"    kernel alone, one thread, CPU us a pair: keyed {us['keyed']:.0f} (exact {us['keyed exact']:.0f}), "
+          f"simd (previous default) {us['simd']:.0f} (exact {us['simd exact']:.0f}), ordered {us['ordered']:.0f} -> "
+          f"keyed vs simd {us['simd'] / us['keyed']:.2f}x (exact {us['simd exact'] / us['keyed exact']:.2f}x), vs "
+          f"ordered {us['ordered'] / us['keyed']:.2f}x")
+    print(f"    two threads, wall ms (medians of 5): all {w2['matrix'] * 1e3:.1f} "
+          f"({k * k / w2['matrix']:,.0f} pairs/s) = "
+          f"index builds {w2['builds'] * 1e3:.1f} + kernel "
+          f"{w2['keyed'] * 1e3:.1f} (simd {w2['simd'] * 1e3:.1f}; {w2['simd'] / w2['keyed']:.2f}x)")
 
 
 def chamfer_threads(S, R):
@@ -407,9 +424,10 @@ def main():
     print(f"numba threads: {numba.config.NUMBA_NUM_THREADS}, cpu count: {os.cpu_count()}")
     meshes = shapes(8)
     bench_chamfer(meshes)
-    if "--no-occupancy" not in sys.argv:
+    if "--no-occupancy" not in sys.argv and "--chamfer-only" not in sys.argv:
         bench_occupancy(meshes)
-    bench_emd(meshes)
+    if "--chamfer-only" not in sys.argv:
+        bench_emd(meshes)
     print("timings (wall vs this process's CPU; CPU > wall means parallel, CPU << wall means a busy machine):")
     for line in CPU_LOG:
         print("   ", line)

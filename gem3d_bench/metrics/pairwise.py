@@ -2,7 +2,8 @@
 
 ``pairwise_chamfer(S, R)`` builds the kd-leaf index of every cloud once (|S| + |R| builds,
 see :mod:`.chamfer`; float64: the kernels of :mod:`.chamfer_ordered`, float32: the vector blocks of
-:mod:`.chamfer_simd`; the ordered float32 kernel and the index-order ones of :mod:`.chamfer` and
+:mod:`.chamfer_simd` visited in the order of :mod:`.chamfer_keyed`; the previous vector kernel, the ordered
+float32 kernel and the index-order ones of :mod:`.chamfer` and
 :mod:`.chamfer_f32` staying as references) and then evaluates the |S| x |R| pairs tile by tile, in
 parallel over the CPU cores (numba threads; float32: pairs handed out one at a time, so a thread on a
 busy core takes fewer); scratch memory is O(N) per thread, so memory stays at the size of the inputs
@@ -27,6 +28,7 @@ from ._validate import as_batched_points, check_choice, describe
 from .chamfer import CONVENTIONS, LEAF_SIZE, build_index, combine, pair_sums
 from .chamfer_f32 import F32_LEAF_SIZE, pair_sums32
 from .chamfer_ordered import ORDERED_LEAF_SIZE, pair_sums32_ordered, pair_sums_ordered
+from .chamfer_keyed import pair_sums32_keyed, scan_keys
 from .chamfer_simd import pair_sums32_simd, split_halves, take_next
 from .emd import METHODS, emd_exact_pair
 from .emd_f32 import approx_match_cost_f32
@@ -34,10 +36,12 @@ from .emd_gather import GATHER_LEAF_SIZE, approx_match_cost_gathered
 
 PRECISIONS = ("float64", "float32")
 TILE = 64  # clouds per tile side: a tile's indices stay in the L2/L3 caches
-# the CPU matrix kernels (_cpu_chamfer_matrix's ``kernel``): float32 "simd" (default, fused distances), "simd_exact"
-# (the per-point distances of "ordered", bit for bit), "ordered", "index" (the index-order kernels, previous=True);
-# float64 "ordered" (default) and "index"
-KERNELS = {"float32": ("simd", "simd_exact", "ordered", "index"), "float64": ("ordered", "index")}
+# the CPU matrix kernels (_cpu_chamfer_matrix's ``kernel``): float32 "keyed" (default, fused distances, the leaves
+# picked by integer keys, chamfer_keyed), "keyed_exact" (the per-point distances of "ordered", bit for bit), "simd"
+# (the previous default: fused), "simd_exact", "ordered", "index" (the index-order kernels, previous=True); float64
+# "ordered" (default) and "index"
+KERNELS = {"float32": ("keyed", "keyed_exact", "simd", "simd_exact", "ordered", "index"),
+           "float64": ("ordered", "index")}
 
 
 @nb.njit(cache=True, parallel=True)
@@ -141,6 +145,36 @@ def _tile_sums32_simd(si, sp, ss, snl, sb, sbt, sbt32, sl, ri, rp, rs, rnl, rb, 
             j = ri[b]
             r = pair_sums32_simd(sp[i], ss[i], snl[i], sb[i], sbt[i], sbt32[i], sl[i], rp[j], rs[j], rnl[j], rb[j],
                                  rbt[j], rbt32[j], rl[j], d2buf, lb, cd, order, ic, sqbuf, fused)
+            out[a, b, 0] = r[0]
+            out[a, b, 1] = r[1]
+            out[a, b, 2] = r[2]
+            out[a, b, 3] = r[3]
+            t = take_next(counter)
+
+
+@nb.njit(cache=True, parallel=True)
+def _tile_sums32_keyed(si, sp, ss, snl, sb, sbt, sbt32, sl, ri, rp, rs, rnl, rb, rbt, rbt32, rl, out, fused, workers):
+    """As :func:`_tile_sums32_simd` with :mod:`.chamfer_keyed`'s kernel (the pairs handed out one at a time)."""
+    na = si.shape[0]
+    nb_ = ri.shape[0]
+    nmax = max(sp.shape[2], rp.shape[2])
+    lmax = max(sb.shape[1], rb.shape[1])
+    counter = np.zeros(1, np.int64)
+    for _w in nb.prange(workers):
+        d2buf = np.empty(nmax, np.float32)
+        lb = np.empty(lmax)
+        cd = np.empty(lmax)
+        keys = np.empty(scan_keys(lmax), np.int64)
+        bound = np.empty(1)
+        sqbuf = np.empty(nmax)
+        t = take_next(counter)
+        while t < na * nb_:
+            a = t // nb_
+            b = t % nb_
+            i = si[a]
+            j = ri[b]
+            r = pair_sums32_keyed(sp[i], ss[i], snl[i], sb[i], sbt[i], sbt32[i], sl[i], rp[j], rs[j], rnl[j], rb[j],
+                                  rbt[j], rbt32[j], rl[j], d2buf, lb, cd, keys, bound, sqbuf, fused)
             out[a, b, 0] = r[0]
             out[a, b, 1] = r[1]
             out[a, b, 2] = r[2]
@@ -293,7 +327,8 @@ def pairwise_chamfer(S, R, *, convention: str, S_lengths=None, R_lengths=None, d
     max_block_bytes : memory cap of one block of distance matrices on a torch device
     precision : CPU kernel: "float64" (exact distances) or "float32" (float32 distances, float64 sums: within
         ``chamfer_f32.F32_RTOL`` relative of "float64"; faster, bench/metrics_recon.py). float64 runs the
-        two-point leaf blocks of :mod:`.chamfer_ordered`, float32 the vector blocks of :mod:`.chamfer_simd` (issue #24)
+        two-point leaf blocks of :mod:`.chamfer_ordered`, float32 the vector blocks of :mod:`.chamfer_simd` with the
+        leaves picked by integer keys (:mod:`.chamfer_keyed`; issue #24)
 
     Returns D (|S|, |R|) float64, D[i, j] = CD(S[i], R[j]).
     """
@@ -316,7 +351,10 @@ def _cpu_chamfer_matrix(sa, sl, ra, rl, convention: str, precision: str, previou
     the order of ``ORDERED_LEAF_SIZE``-point leaves, so within ``chamfer_ordered.ORDERED_RTOL``
     (tests/test_metrics_chamfer_ordered.py). float32: "ordered" gives "index"'s bits; "simd_exact" the same
     per-point distances, summed in the order of :func:`.chamfer_simd.split_halves` (within 1e-12 relative);
-    "simd" fused distances (within ``chamfer_simd.FUSED_ULPS`` per point, tests/test_metrics_chamfer_simd.py).
+    "simd" fused distances (within ``chamfer_simd.FUSED_ULPS`` per point, tests/test_metrics_chamfer_simd.py);
+    "keyed" / "keyed_exact" the same kernels with the leaves picked by integer keys (:mod:`.chamfer_keyed`), on the
+    same index: per-point distances within ``FUSED_ULPS`` of "simd" / bit for bit those of "simd_exact"
+    (tests/test_metrics_chamfer_keyed.py).
     """
     if kernel is None:
         kernel = "index" if previous else KERNELS[precision][0]
@@ -324,8 +362,9 @@ def _cpu_chamfer_matrix(sa, sl, ra, rl, convention: str, precision: str, previou
     leaf = F32_LEAF_SIZE if precision == "float32" else LEAF_SIZE if kernel == "index" else ORDERED_LEAF_SIZE
     si = build_index(sa, sl, leaf)
     ri = build_index(ra, rl, leaf)
+    keyed = kernel.startswith("keyed")
     simd = kernel.startswith("simd")
-    if simd:
+    if keyed or simd:
         si, ri = split_halves(si, copy=False), split_halves(ri, copy=False)
     if precision == "float32":
         sp32, rp32 = si.pts.astype(np.float32), ri.pts.astype(np.float32)
@@ -333,7 +372,11 @@ def _cpu_chamfer_matrix(sa, sl, ra, rl, convention: str, precision: str, previou
     out = np.empty((len(sa), len(ra)))
     for ia, ib in _tiles(len(sa), len(ra)):
         sums = np.empty((len(ia), len(ib), 4))
-        if simd:
+        if keyed:
+            _tile_sums32_keyed(ia, sp32, si.start, si.nleaf, si.box, si.boxt, sbt32, si.lengths, ib, rp32,
+                               ri.start, ri.nleaf, ri.box, ri.boxt, rbt32, ri.lengths, sums, kernel == "keyed",
+                               nb.get_num_threads())
+        elif simd:
             _tile_sums32_simd(ia, sp32, si.start, si.nleaf, si.box, si.boxt, sbt32, si.lengths, ib, rp32,
                               ri.start, ri.nleaf, ri.box, ri.boxt, rbt32, ri.lengths, sums, kernel == "simd",
                               nb.get_num_threads())
