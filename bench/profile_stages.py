@@ -1,7 +1,7 @@
 """Per-shape preprocessing cost by stage, and inside the watertight stage, old kernels vs new (issue #12 item 8).
 
 Usage: .venv/bin/python bench/profile_stages.py [--limit N] [--stages load,normalize,watertight,...]
-       [--only-new] [--baseline all|raypairs|coherent] [--json]
+       [--only-new] [--baseline all|raypairs|coherent|queries] [--json]
 
 Runs the default pipeline on the ShapeNet fixtures in this process (single-threaded workers
 are what a preprocessing run has) and times every stage with ``time.process_time`` (CPU
@@ -22,7 +22,10 @@ the triangle soup, every ray traced to infinity (no ray ends, no occlusion queri
 taken from the full one), coverage with the k-nearest query of every sample (``_covered_exact``), the
 raypairs stage's pairs, coverage and clamps each casting their own rays (``SHARE_RAYS = False``), and the
 rays traced in input order with raypairs' numpy path (``--baseline coherent`` alone: ``COHERENT_RAYS = False``
-and ``FAST_PATCH_RAYS = False``, the code before issue #24's second round).
+and ``FAST_PATCH_RAYS = False``, the code before issue #24's second round), the medial iterations' k-NN cache
+refreshed through pykdtree (``FAST_REQUERY = False``), ``points_mesh_distance``'s queries in input order
+(``COHERENT_QUERIES = False``) and ``first_hit``'s numpy preparation of its rays (``FUSED_RAY_PREP = False``;
+``--baseline queries`` alone: these three, the code before issue #24's third round).
 """
 from __future__ import annotations
 
@@ -48,6 +51,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import baseline_kernels as old  # noqa: E402
+import gem3d_bench.geometry.distance as gdi  # noqa: E402
 import gem3d_bench.geometry.medial as gm  # noqa: E402
 import gem3d_bench.geometry.medial_coverage as gmc  # noqa: E402
 import gem3d_bench.geometry.raycast as grc  # noqa: E402
@@ -72,7 +76,7 @@ PARTS = [(swt, "make_watertight"), (gwt, "_clean"), (gwt, "_hole_patches"), (gwt
          (gwt, "_marching_cubes"), (gwt, "drop_small_components"), (gwt, "decimate"), (swt, "mesh_topology"),
          (swt, "sample_surface"), (swt, "_distances"),
          (smd, "make_raycaster"), (gm, "shape_diameter"), (gm, "start_inside"), (gm, "medial_iterations"),
-         (gm, "recentre"), (gm, "inside_mask"), (gmc, "select_for_coverage"), (gm._NearestSurface, "__call__"),
+         (gm, "recentre"), (gm, "inside_mask"), (gm, "requery_candidates"), (gmc, "select_for_coverage"), (gm._NearestSurface, "__call__"),
          (smd, "envelope_miss"), (smd, "true_bound_radii"), (smd, "envelope_gap"),
          (srp, "shared_released"), (srp, "patch_casts"), (srp, "nearest_rays"), (srp, "grouped_quantile"),
          (srp, "grouped_quantile_reference"), (srp, "_agreeing"),
@@ -129,10 +133,17 @@ def patched(mode: str, baseline: str = "all"):
 
     if mode == "old" and baseline == "raypairs":
         put(srp, "SHARE_RAYS", False)
+    elif mode == "old" and baseline == "queries":
+        put(gm, "FAST_REQUERY", False)
+        put(gdi, "COHERENT_QUERIES", False)
+        put(grc, "FUSED_RAY_PREP", False)
     elif mode == "old" and baseline == "coherent":
         put(grc, "COHERENT_RAYS", False)
         put(srp, "FAST_PATCH_RAYS", False)
     elif mode == "old":
+        put(gm, "FAST_REQUERY", False)
+        put(gdi, "COHERENT_QUERIES", False)
+        put(grc, "FUSED_RAY_PREP", False)
         put(grc, "COHERENT_RAYS", False)
         put(srp, "FAST_PATCH_RAYS", False)
         put(swt, "mesh_topology", mesh_topology_reference)
@@ -224,9 +235,11 @@ def main():
     ap.add_argument("--limit", type=int, default=None, help="first N fixtures only")
     ap.add_argument("--stages", default=None, help="comma list (default: the default pipeline)")
     ap.add_argument("--only-new", action="store_true", help="skip the old kernels (per-stage profile only)")
-    ap.add_argument("--baseline", choices=("all", "raypairs", "coherent"), default="all",
-                    help="old = every previous kernel (all), only raypairs' separate casts (raypairs), or only "
-                         "the input-order rays and raypairs' numpy path (coherent)")
+    ap.add_argument("--baseline", choices=("all", "raypairs", "coherent", "queries"), default="all",
+                    help="old = every previous kernel (all), only raypairs' separate casts (raypairs), only "
+                         "the input-order rays and raypairs' numpy path (coherent), or only pykdtree for the medial "
+                         "re-queries, the input-order mesh distances and first_hit's numpy ray preparation "
+                         "(queries)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     root = Path(args.shared) / "shapenet" / "ShapeNetCore.v2"

@@ -179,3 +179,44 @@ def test_medial_points_do_not_depend_on_the_ray_order(torus, monkeypatch):
     np.testing.assert_array_equal(a.radii, b.radii)
     np.testing.assert_array_equal(ra, rb)
     assert (ra > 0).all()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_fused_ray_preparation_equals_the_numpy_path(torus, backend, monkeypatch):
+    # issue #24, third round: first_hit's compiled preparation (FUSED_RAY_PREP) against the numpy path
+    rc = make_raycaster(torus, backend, nthreads=1)
+    rng = np.random.default_rng(4)
+    o = rng.uniform(-0.5, 0.5, (6000, 3))
+    d = rng.normal(size=(6000, 3)) * rng.uniform(1e-3, 1e3, (6000, 1))  # unnormalised, of any length
+    ends = rng.uniform(0.05, 1.0, 6000)
+    perm = rng.permutation(6000)
+    cases = [(o, d, {}), (o, d, {"max_distance": ends, "return_index": True, "order": perm}),
+             (o.astype(np.float32), d.astype(np.float32), {"order": ray_order(o)}),
+             (np.broadcast_to(o[:1], o.shape), d[:, ::-1], {"max_distance": ends}),  # non-contiguous inputs
+             (o[:0], d[:0], {"max_distance": ends[:0], "order": perm[:0]})]
+    for oo, dd, kw in cases:
+        got = rc.first_hit(oo, dd, **kw)
+        monkeypatch.setattr(grc, "FUSED_RAY_PREP", False)
+        want = rc.first_hit(oo, dd, **kw)
+        monkeypatch.setattr(grc, "FUSED_RAY_PREP", True)
+        assert len(got) == len(want)
+        for x, y in zip(got, want):
+            assert x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y)
+    # the same errors, in the same precedence (directions, origins, ends, order)
+    bad_o, bad_d, bad_t, bad_p = o.copy(), d.copy(), ends.copy(), perm.copy()
+    bad_o[5, 1] = 1e39  # finite in float64, inf in float32
+    bad_d[7] = 0.0
+    bad_t[9] = np.nan
+    bad_p[0] = bad_p[1]
+    for args, kw, msg in [((o, bad_d), {"max_distance": bad_t, "order": bad_p}, "directions must be finite and non-zero"),
+                          ((bad_o, d), {"max_distance": bad_t, "order": bad_p}, "origins contain NaN or inf"),
+                          ((o, d), {"max_distance": bad_t, "order": bad_p}, r"max_distance must be > 0 \(and not NaN\)"),
+                          ((o, d), {"order": bad_p}, r"order must be a permutation of range\(6000\), got int64 array"),
+                          ((o, d), {"order": perm + 1}, r"order must be a permutation of range\(6000\)"),
+                          ((o, d[:10]), {}, r"directions must have the shape of origins \(6000, 3\), got \(10, 3\)"),
+                          ((o, d), {"max_distance": ends[:5]}, r"max_distance must have shape \(6000,\)")]:
+        for fused in (True, False):
+            monkeypatch.setattr(grc, "FUSED_RAY_PREP", fused)
+            with pytest.raises(ValueError, match=msg), np.errstate(over="ignore"):  # 1e39 to float32
+                rc.first_hit(*args, **kw)

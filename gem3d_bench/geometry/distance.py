@@ -13,6 +13,13 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+# Issue #24: points_mesh_distance answers its queries in the points' Morton order (neighbouring queries read the
+# same cells and triangles: 2.3x fewer CPU seconds on the watertight stage's 10k-sample figures, measured on 6
+# ShapeNet fixtures). Each query's value does not depend on the order; False: input order, the previous path,
+# kept as the reference (the same distances bit for bit, tested).
+COHERENT_QUERIES = True
+COHERENT_MIN = 1024  # fewer queries than this run in input order
+
 
 # ---------------------------------------------------------------------------------------------
 # exact point–triangle distance (numba)
@@ -367,7 +374,8 @@ def points_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.nda
     Triangles are hashed into a uniform grid of about 2F cells (at most 64 per side) and each
     point searches shells of cells around its own until no unsearched cell can be closer; in a
     cell it tests each triangle once and only when its bounding box is closer than the best so
-    far (the same minimum as testing them all: ``bench/profile_stages.py`` times both).
+    far (the same minimum as testing them all: ``bench/profile_stages.py`` times both). The queries run in
+    the points' Morton order (:data:`COHERENT_QUERIES`; the same values as in input order).
     """
     pts = np.ascontiguousarray(points, dtype=np.float64)
     v = np.ascontiguousarray(vertices, dtype=np.float64)
@@ -386,4 +394,11 @@ def points_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.nda
     cell = ext / side
     dims = np.maximum(np.ceil((hi - lo) / cell).astype(np.int64), 1)
     start, items = _hash_triangles(tris, bmin, bmax, lo, cell, dims)
+    if COHERENT_QUERIES and len(pts) >= COHERENT_MIN and np.isfinite(pts).all():
+        from .raycast import morton_perm
+
+        order = morton_perm(pts)
+        out = np.empty(len(pts))
+        out[order] = _hashed_distance_sq(pts[order], tris, bmin, bmax, lo, cell, dims, start, items)
+        return np.sqrt(out)
     return np.sqrt(_hashed_distance_sq(pts, tris, bmin, bmax, lo, cell, dims, start, items))

@@ -66,8 +66,9 @@ The iteration stops when no point is left active.
 
 k-NN: each point caches its ``candidates`` nearest samples (pykdtree); the k nearest
 are chosen among them while that provably equals the exact k-NN (the k-th candidate
-distance is ≤ the cache radius minus the drift since the query), else it is re-queried.
-The result is identical to querying the tree at every step (tested).
+distance is ≤ the cache radius minus the drift since the query), else it is re-queried
+(``geometry/knn.py``'s compiled search bounded by the previous candidates, pykdtree's answer bit for bit;
+``FAST_REQUERY = False``: pykdtree). The result is identical to querying the tree at every step (tested).
 """
 from __future__ import annotations
 
@@ -78,11 +79,17 @@ import numba as nb
 import numpy as np
 from pykdtree.kdtree import KDTree
 
+from .knn import build_knn_tree, requery_candidates
 from .medial_inside import (ACTIVE, CONVERGED, FROZEN, REQUERY, inside_mask, recentre, start_inside,
                             take_back_crossings)
-from .raycast import ray_order
+from .raycast import morton_perm, ray_order
 
 GRAD_SCALE_RELEASED = 2 * 0.003**2 / 0.002  # 2 s² / σ² of the released code (= 0.009)
+# Issue #24: the k-NN cache of medial_iterations is refreshed by the compiled kd-tree of geometry/knn.py, each
+# re-query bounded by the point's previous candidates (pykdtree's candidates bit for bit; ties go to pykdtree).
+# False: every query through pykdtree, the previous path, kept as the reference (the same points, tested).
+FAST_REQUERY = True
+REQUERY_LEAF = 64  # leaf size of that tree: a re-query's ball holds 50-150 samples (16: 9.5 µs a re-query, 64: 7.1)
 
 
 @dataclass
@@ -330,11 +337,20 @@ def medial_iterations(p, n, beta, q0, *, k: int = 20, sigma2: float = 0.002, lam
         raise ValueError(f"need at least k = {k} surface samples, got {ns}")
     kc = min(max(candidates, k), ns)
     tree = KDTree(p)
+    ktree = build_knn_tree(p, leaf_size=REQUERY_LEAF) if FAST_REQUERY else None
     cand = np.zeros((nq, kc), dtype=np.int64)
     cand_c = q.copy()
     cand_r = np.zeros(nq)
 
-    def query(ids):
+    def query(ids, warm=True):
+        if ktree is not None and kc < ns and (warm or np.isfinite(q[ids]).all()):
+            # the compiled search from the cached candidates (or, cold, along a Morton curve from the previous
+            # point's); ties are left to pykdtree
+            if not warm:
+                ids = ids[morton_perm(q[ids])]
+            ids = ids[requery_candidates(ktree, q, ids, cand, cand_c, cand_r, warm)]
+            if len(ids) == 0:
+                return
         dist, nb = tree.query(q[ids], k=kc)
         dist, nb = dist.reshape(len(ids), kc), nb.reshape(len(ids), kc)
         cand[ids] = nb
@@ -348,7 +364,7 @@ def medial_iterations(p, n, beta, q0, *, k: int = 20, sigma2: float = 0.002, lam
     crossed = np.zeros(nq, dtype=np.bool_)
     args = (k, float(sigma2), float(lam * grad_scale), float(tol * tol), bool(step_control), float(growth),
             float(max_mult))
-    query(np.arange(nq))
+    query(np.arange(nq), warm=False)
     it = requeries = backtracked = 0
     for it in range(1, iterations + 1):
         act = np.flatnonzero(status == ACTIVE)

@@ -39,6 +39,11 @@ _EMBREE_MISS = np.float32(1e37)  # embreex's initial tfar, kept by rays that hit
 # False: input order, the previous path, kept as the reference (the same results bit for bit, tested).
 COHERENT_RAYS = True
 ORDER_MIN = 4096  # fewer rays than this are traced in input order (sorting would cost more than it saves)
+# Issue #24 (third round): first_hit validates, normalises, rounds to float32 and permutes its rays in one compiled
+# pass (``_prepare_rays``: the numpy path's operations in its order) and puts the results back with one scatter;
+# the numpy passes cost about 150 ns a ray (40 ms of 155 for 262k rays). False: the numpy path, kept as the
+# reference (the same rays and results bit for bit, and the same errors, tested).
+FUSED_RAY_PREP = True
 
 
 def available_backends() -> list[str]:
@@ -144,6 +149,8 @@ class _Raycaster:
         Returns distances (N,) float64 (``inf`` for misses), hit (N,) bool and, with
         ``return_index``, face (N,) int64 (-1 for misses).
         """
+        if FUSED_RAY_PREP and np.asarray(origins).dtype in (np.float32, np.float64):
+            return self._first_hit_fused(origins, directions, max_distance, return_index, order)
         o, d = _check_rays(origins, directions)
         n = len(o)
         tfar = None if max_distance is None else _check_ends(max_distance, n)
@@ -164,6 +171,52 @@ class _Raycaster:
             back[perm] = np.arange(n)
             dist = dist[back]
             face = None if face is None else face[back]
+        hit = np.isfinite(dist)
+        return (dist, hit, face) if return_index else (dist, hit)
+
+    def _first_hit_fused(self, origins, directions, max_distance, return_index: bool, order):
+        """first_hit with the rays prepared by ``_prepare_rays`` (the same checks, messages and values)."""
+        o = np.asarray(origins)
+        d = np.asarray(directions)
+        if o.ndim != 2 or o.shape[1] != 3:
+            raise ValueError(f"origins must have shape (N, 3), got {o.shape}")
+        if d.shape != o.shape:
+            raise ValueError(f"directions must have the shape of origins {o.shape}, got {d.shape}")
+        n = len(o)
+        t = np.zeros(0)
+        if max_distance is not None:
+            t = np.asarray(max_distance, dtype=np.float64)
+            if t.shape != (n,):
+                raise ValueError(f"max_distance must have shape ({n},), one end per ray, got {t.shape}")
+        perm = np.zeros(0, dtype=np.int64)
+        if order is not None:
+            perm = np.asarray(order)
+            if perm.shape != (n,) or not np.issubdtype(perm.dtype, np.integer):
+                raise ValueError(f"order must be a permutation of range({n}), got {perm.dtype} array of shape "
+                                 f"{perm.shape}")
+        o32, d32, t32, bad = _prepare_rays(np.asarray(o, dtype=np.float64), np.asarray(d, dtype=np.float64), t,
+                                           np.asarray(perm, dtype=np.int64), order is not None)
+        if bad == 1:
+            raise ValueError("directions must be finite and non-zero")
+        if bad == 2:
+            raise ValueError("origins contain NaN or inf")
+        if bad == 3:
+            raise ValueError("max_distance must be > 0 (and not NaN) for every ray")
+        if bad == 4:
+            raise ValueError(f"order must be a permutation of range({n}), got {perm.dtype} array of shape "
+                             f"{perm.shape}")
+        dist = np.full(n, np.inf, dtype=np.float64)
+        face = np.full(n, -1, dtype=np.int64) if return_index else None
+        if n:
+            self._run_chunks(o32, d32, dist, face, None if max_distance is None else t32)
+        if order is not None:  # back to input order
+            back = np.empty(n, dtype=np.float64)
+            back[perm] = dist
+            dist = back
+            if face is not None:
+                fb = np.empty(n, dtype=np.int64)
+                fb[perm] = face
+                face = fb
         hit = np.isfinite(dist)
         return (dist, hit, face) if return_index else (dist, hit)
 
@@ -377,6 +430,68 @@ def ray_order(points, per: int = 1) -> np.ndarray | None:
         return None
     perm = _morton_perm(p)
     return perm if per == 1 else (perm[:, None] * per + np.arange(per)).reshape(-1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _prepare_rays(o, d, t, perm, permuted):  # pragma: no cover - compiled
+    """The rays as first_hit's numpy path traces them, in trace order (``perm`` when ``permuted``): origins
+    (N, 3) float32, unit directions (N, 3) float32 (each row over its float64 norm ``sqrt((x·x + y·y) + z·z)``,
+    then rounded), ends (N,) float32 (t (N,) float64, or empty: none) and an error code: 0 none, 1 a direction
+    not finite or zero, 2 an origin not finite in float32, 3 an end not > 0, 4 ``perm`` not a permutation (the
+    numpy path's checks, in its order of precedence)."""
+    n = o.shape[0]
+    o32 = np.empty((n, 3), dtype=np.float32)
+    d32 = np.empty((n, 3), dtype=np.float32)
+    has_t = t.shape[0] > 0 or n == 0
+    t32 = np.empty(n if has_t else 0, dtype=np.float32)
+    bad_dir = bad_orig = bad_end = bad_perm = False
+    seen = np.zeros(n if permuted else 0, dtype=np.bool_)
+    for r in range(n):
+        i = r
+        if permuted:
+            i = perm[r]
+            if i < 0 or i >= n or seen[i]:
+                bad_perm = True
+                break
+            seen[i] = True
+        x, y, z = d[i, 0], d[i, 1], d[i, 2]
+        nrm = np.sqrt(x * x + y * y + z * z)
+        if np.isfinite(nrm) and nrm > 0:
+            d32[r, 0], d32[r, 1], d32[r, 2] = np.float32(x / nrm), np.float32(y / nrm), np.float32(z / nrm)
+        else:
+            bad_dir = True
+        a, b, c = np.float32(o[i, 0]), np.float32(o[i, 1]), np.float32(o[i, 2])
+        if not (np.isfinite(a) and np.isfinite(b) and np.isfinite(c)):
+            bad_orig = True
+        o32[r, 0], o32[r, 1], o32[r, 2] = a, b, c
+        if has_t:
+            if not t[i] > 0:
+                bad_end = True
+            t32[r] = np.float32(t[i])
+    if bad_perm:  # the numpy path tests the order last: the rest of the rays decide the other errors
+        for i in range(n):
+            x, y, z = d[i, 0], d[i, 1], d[i, 2]
+            nrm = np.sqrt(x * x + y * y + z * z)
+            if not (np.isfinite(nrm) and nrm > 0):
+                bad_dir = True
+            if not (np.isfinite(np.float32(o[i, 0])) and np.isfinite(np.float32(o[i, 1]))
+                    and np.isfinite(np.float32(o[i, 2]))):
+                bad_orig = True
+            if has_t and not t[i] > 0:
+                bad_end = True
+    code = 1 if bad_dir else 2 if bad_orig else 3 if bad_end else 4 if bad_perm else 0
+    return o32, d32, t32, code
+
+
+def morton_perm(points) -> np.ndarray:
+    """points : (M, 3) float, finite → (M,) int64 permutation along a Morton curve (1024³ grid over their
+    bounding cube; ties keep input order): a coherent order for per-point queries (rays, closest points)."""
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must have shape (M, 3), got {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError("points contain NaN or inf")
+    return _morton_perm(p)
 
 
 @nb.njit(cache=True, nogil=True)
