@@ -1,4 +1,4 @@
-"""Bytes per shape of the shapes table in four stored formats, on one preprocessed dataset, in the same run,
+"""Bytes per shape of the shapes table in five stored formats, on one preprocessed dataset, in the same run,
 and checks that every format gives the readers the same values, bit for bit, and the model the same items.
 
 Formats (each column written alone, zstd, the writer's row groups):
@@ -8,16 +8,20 @@ Formats (each column written alone, zstd, the writer's row groups):
   arrays, ``ray_distances`` float16 with the byte-stream split);
 * ``v3``     — schema version 3: as ``v2``, ``ray_distances`` in the ``tour_delta`` layout (``store/tour_delta.py``:
   columns along a tour, bit patterns delta-coded, then the byte split);
-* ``v4``     — schema version 4, what the writer does now: as ``v3``, and the store's formats
-  (``store.schema.STORED_FORMATS``): ``mesh_faces`` / ``mesh_vertices`` / ``dense_points`` in the layouts of
-  ``store/array_delta.py`` (``row_delta``; ``planar``), ``ray_pair_points`` and ``ray_pair_medial`` with the byte
-  split.
+* ``v4``     — schema version 4: as ``v3``, and the store's formats (``store.schema.STORED_FORMATS``):
+  ``mesh_faces`` / ``mesh_vertices`` / ``dense_points`` in the layouts of ``store/array_delta.py`` (``row_delta``;
+  ``planar``), ``ray_pair_points`` and ``ray_pair_medial`` with the byte split;
+* ``v5``     — schema version 5, what the store chooses now: as ``v4``, ``ray_distances`` in the ``tour_entropy``
+  layout (``store/tour_entropy.py``: the ``tour_delta`` residuals Huffman-coded per context, one byte string a row).
 
 Checks: each column read back and decoded (``store.schema.decode_array_column``) equals the dataset's values in
 every format (bit patterns, NaN included); with ``--model-check`` (default) the dataset is written twice, once
-``v3`` and once ``v4``, and ``model.data.ShapeDataset`` (autoencoder, its default options) gives identical items
+``v4`` and once ``v5``, and ``model.data.ShapeDataset`` (autoencoder, its default options) gives identical items
 (every tensor, bit for bit) for every shape in two epochs. Also times encoding (``Column.encode``) and decoding
-per shape in process CPU seconds of ``ray_distances`` and of the ``v4`` layout columns. ``--options`` also sizes
+per shape in process CPU seconds of ``ray_distances`` and of the layout columns, and (``ray_timing``) the
+``ray_distances`` of ``v4`` (``tour_delta``) against ``v5`` (``tour_entropy``) alternating in the same run:
+encoding a shape, and reading (Parquet, the writer's settings, 8 shapes a file) plus decoding, best of 3
+rounds. ``--options`` also sizes
 lossless alternatives for ``dense_points``, ``dense_normals`` and ``ray_pair_points`` (byte split, planar, zstd
 levels 9 and 19) and the columns a training store without ``mesh_*`` / ``dense_normals`` would keep.
 
@@ -36,6 +40,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -52,11 +57,12 @@ sys.path.insert(0, str(ROOT))
 
 from gem3d_bench.store.reader import open_dataset  # noqa: E402
 from gem3d_bench.store.schema import STORED_FORMATS, Column, decode_array_column  # noqa: E402
+from gem3d_bench.store import tour_entropy  # noqa: E402
 from gem3d_bench.store.tour_delta import LAYOUT, encode_table  # noqa: E402
 from gem3d_bench.store.writer import ROW_GROUP_SIZE, column_encodings  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data" / "shapenet"
-FORMATS = ("plain", "v2", "v3", "v4")
+FORMATS = ("plain", "v2", "v3", "v4", "v5")
 CORPUS = {"ShapeNet": 51_209, "Thingi10K": 10_000}  # the 3DILG split lists + Thingi10K: docs/SCALING.md
 LAYOUT_COLUMNS = ("ray_distances", *(c for c, (lay, _) in STORED_FORMATS.items() if lay))  # timed per format
 NOT_FOR_TRAINING = ("mesh_vertices", "mesh_faces", "dense_normals")  # model.data never reads them
@@ -76,6 +82,8 @@ def column_for(field: pa.Field, fmt: str) -> Column | None:
         enc = "BYTE_STREAM_SPLIT"
     if fmt == "v4":  # the store's choice (layout None), the raycast stage's own layout for its distances
         return Column(field.name, dtype, shape, encoding=enc, layout=LAYOUT if field.name == "ray_distances" else None)
+    if fmt == "v5":  # the store's choice for every column (ray_distances: tour_entropy)
+        return Column(field.name, dtype, shape, encoding=enc, layout=None)
     layout = LAYOUT if fmt == "v3" and field.name == "ray_distances" else ""
     return Column(field.name, dtype, shape, encoding="" if fmt == "plain" else enc, layout=layout)
 
@@ -176,14 +184,67 @@ def option_sizes(values: dict, n: int) -> dict:
     return out
 
 
+def ray_timing(values: dict, rounds: int = 3) -> dict:
+    """CPU ms a shape of ``ray_distances`` in ``tour_delta`` (v4) and ``tour_entropy`` (v5), alternating in one
+    run: encoding (``Column.encode``, each shape, both layouts in turn) and reading + decoding (Parquet files of 8
+    shapes, one row group, written as the writer does; ``pq.read_table`` + ``decode_array_column``), each file in
+    both layouts in turn (the order swapped every round), the best of ``rounds`` rounds over all files; also the
+    Parquet bytes a shape of the v5 column with and without zstd (``compression="none"``)."""
+    rows = list(values["ray_distances"])
+    shape = tuple(rows[0].shape)
+    cols = {"tour_delta": Column("ray_distances", "float16", shape, encoding="BYTE_STREAM_SPLIT", layout=LAYOUT),
+            "tour_entropy": Column("ray_distances", "float16", shape, layout=tour_entropy.LAYOUT)}
+    enc = {k: 0.0 for k in cols}
+    files = {k: [] for k in cols}
+    raw_bytes = 0
+    for g in range(0, len(rows), ROW_GROUP_SIZE):
+        group = rows[g:g + ROW_GROUP_SIZE]
+        arrays = {k: [] for k in cols}
+        for r in group:
+            for k, c in cols.items():
+                t = time.process_time()
+                arrays[k].append(c.encode([r]))
+                enc[k] += time.process_time() - t
+        for k, c in cols.items():
+            t = pa.table({"ray_distances": pa.concat_arrays(arrays[k])}, schema=pa.schema([c.arrow_field()]))
+            buf = io.BytesIO()
+            pq.write_table(t, buf, compression="zstd", row_group_size=ROW_GROUP_SIZE, use_dictionary=False,
+                           column_encoding=column_encodings(t.schema) or None)
+            files[k].append(buf.getvalue())
+            if k == "tour_entropy":
+                raw = io.BytesIO()
+                pq.write_table(t, raw, compression="none", row_group_size=ROW_GROUP_SIZE, use_dictionary=False)
+                raw_bytes += len(raw.getvalue())
+    best = {k: float("inf") for k in cols}
+    for rnd in range(rounds):
+        spent = {k: 0.0 for k in cols}
+        for i in range(len(files["tour_delta"])):
+            for k in (list(cols) if rnd % 2 == 0 else list(cols)[::-1]):
+                t = time.process_time()
+                back = pq.read_table(io.BytesIO(files[k][i]))
+                dec = decode_array_column(back.column("ray_distances"), back.schema.field("ray_distances"))
+                spent[k] += time.process_time() - t
+                want = rows[i * ROW_GROUP_SIZE:(i + 1) * ROW_GROUP_SIZE]
+                assert all(np.array_equal(np.asarray(d).view(np.uint16), np.asarray(r).view(np.uint16))
+                           for d, r in zip(dec, want))
+        best = {k: min(best[k], spent[k]) for k in cols}
+    n = len(rows)
+    return {"encode_ms": {k: v / n * 1e3 for k, v in enc.items()},
+            "read_decode_ms": {k: v / n * 1e3 for k, v in best.items()},
+            "ratio_encode": enc["tour_entropy"] / enc["tour_delta"],
+            "ratio_read_decode": best["tour_entropy"] / best["tour_delta"],
+            "tour_entropy_kib_zstd": sum(map(len, files["tour_entropy"])) / n / 1024,
+            "tour_entropy_kib_no_zstd": raw_bytes / n / 1024, "load_average": os.getloadavg()}
+
+
 def model_items_identical(data: Path, tables: dict[str, pa.Table], tmp: Path) -> dict:
-    """Write the dataset in formats v3 and v4 and compare ShapeDataset items, every shape, epochs 0 and 1."""
+    """Write the dataset in formats v4 and v5 and compare ShapeDataset items, every shape, epochs 0 and 1."""
     import torch
 
     from gem3d_bench.model.data import ShapeDataset
 
     paths = {}
-    for fmt in ("v3", "v4"):
+    for fmt in ("v4", "v5"):
         p = tmp / f"ds_{fmt}"
         (p / "shapes").mkdir(parents=True)
         shutil.copy(data / "manifest.json", p / "manifest.json")
@@ -197,7 +258,7 @@ def model_items_identical(data: Path, tables: dict[str, pa.Table], tmp: Path) ->
         m["num_shards"] = n_shards
         (p / "manifest.json").write_text(json.dumps(m))
         paths[fmt] = p
-    a, b = ShapeDataset(paths["v3"], "autoencoder", seed=0), ShapeDataset(paths["v4"], "autoencoder", seed=0)
+    a, b = ShapeDataset(paths["v4"], "autoencoder", seed=0), ShapeDataset(paths["v5"], "autoencoder", seed=0)
     items = rays = 0
     for epoch in (0, 1):
         a.set_epoch(epoch)
@@ -319,9 +380,11 @@ def main() -> None:
         shards = sum(f.stat().st_size for f in (Path(data) / "shapes").glob("part-*.parquet"))
         values = logical(table)
         n = table.num_rows
-        encode_table(np.zeros((2, 3), np.float16))  # numba loads (or compiles) the tour kernel outside the timing
+        encode_table(np.zeros((2, 3), np.float16))  # numba loads (or compiles) the kernels outside the timing
+        tour_entropy.decode_tables([tour_entropy.encode_table(np.zeros((2, 3), np.float16))], (2, 3))
         res = {fmt: column_sizes(table, values, fmt) for fmt in FORMATS}
-        model = (model_items_identical(Path(data), {f: res[f]["table"] for f in ("v3", "v4")}, Path(tmp))
+        timing = ray_timing(values) if "ray_distances" in values else None
+        model = (model_items_identical(Path(data), {f: res[f]["table"] for f in ("v4", "v5")}, Path(tmp))
                  if not args.no_model_check else None)
         options = option_sizes(values, n) if args.options else None
     kib = {fmt: sum(r["bytes"].values()) / n / 1024 for fmt, r in res.items()}
@@ -340,19 +403,20 @@ def main() -> None:
            "values_different": {f: r["different"] for f, r in res.items()},
            "encode_ms_per_shape": {f: {c: s / n * 1e3 for c, s in r["encode_s"].items()} for f, r in res.items()},
            "decode_ms_per_shape": {f: {c: s / n * 1e3 for c, s in r["decode_s"].items()} for f, r in res.items()},
-           "model_items": model, "options": options}
+           "ray_timing": timing, "model_items": model, "options": options}
     if args.json:
         print(json.dumps(out, indent=1))
         return
     print(f"{n} shapes of {data} (schema version {ds.schema_version}); KiB a shape, each column alone, zstd")
-    print(f"{'column':24s}" + "".join(f"{f:>9s}" for f in FORMATS) + "  v4/v3")
+    print(f"{'column':24s}" + "".join(f"{f:>9s}" for f in FORMATS) + "  v5/v4")
     cols = out["columns_kib_per_shape"]
     for c in sorted(cols["plain"], key=lambda c: -cols["plain"][c]):
         if cols["plain"][c] >= 1:
-            print(f"{c:24s}" + "".join(f"{cols[f][c]:9.1f}" for f in FORMATS) + f"  {cols['v4'][c] / cols['v3'][c]:5.2f}")
-    print(f"{'total':24s}" + "".join(f"{kib[f]:9.1f}" for f in FORMATS) + f"  {kib['v4'] / kib['v3']:5.2f}")
+            print(f"{c:24s}" + "".join(f"{cols[f][c]:9.1f}" for f in FORMATS)
+                  + f"  {cols['v5'][c] / cols['v4'][c]:5.2f}")
+    print(f"{'total':24s}" + "".join(f"{kib[f]:9.1f}" for f in FORMATS) + f"  {kib['v5'] / kib['v4']:5.2f}")
     print(f"{'without mesh_*, dense_normals':24s}" + "".join(f"{training[f]:9.1f}" for f in FORMATS)
-          + f"  {training['v4'] / training['v3']:5.2f}")
+          + f"  {training['v5'] / training['v4']:5.2f}")
     print("MB a shape: " + ", ".join(f"{f} {out['mb_per_shape'][f]:.2f}" for f in FORMATS)
           + f" (without mesh_*, dense_normals: " + ", ".join(
               f"{f} {out['training_columns_mb_per_shape'][f]:.2f}" for f in FORMATS)
@@ -363,8 +427,15 @@ def main() -> None:
         print(f"CPU ms a shape, {kind}: " + "; ".join(
             f"{f} " + ", ".join(f"{c} {v:.1f}" for c, v in out[f"{kind}_ms_per_shape"][f].items())
             for f in FORMATS if out[f"{kind}_ms_per_shape"][f]))
+    if timing:
+        print("ray_distances, alternating in this run (CPU ms a shape): encode " + ", ".join(
+            f"{k} {v:.1f}" for k, v in timing["encode_ms"].items()) + f" ({timing['ratio_encode']:.2f}x); read + "
+              "decode " + ", ".join(f"{k} {v:.1f}" for k, v in timing["read_decode_ms"].items())
+              + f" ({timing['ratio_read_decode']:.2f}x); tour_entropy KiB a shape with zstd "
+              f"{timing['tour_entropy_kib_zstd']:.1f}, without {timing['tour_entropy_kib_no_zstd']:.1f}; load average "
+              f"{timing['load_average'][0]:.1f}")
     print(f"values read back identical: {out['values_identical']} (different: {out['values_different']}); "
-          f"model items (v3 vs v4): {model}")
+          f"model items (v4 vs v5): {model}")
     for name, res_o in (options or {}).items():
         print(f"{name}: " + "; ".join(f"{k} {v['kib']:.1f} KiB ({v['write_ms']:.0f} ms)" for k, v in res_o.items()))
 

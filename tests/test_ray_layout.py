@@ -2,7 +2,8 @@
 
 The kernels are checked against their plain references; a hand-made table pins the stored array; every float16
 bit pattern survives; the model's items (model/data.py) are the same, bit for bit, whether a dataset stores
-ray_distances plain (schema version 2) or in the layout; a dataset whose shards mix the two says so in one line.
+ray_distances plain (schema version 2) or in the layout; a dataset whose shards mix the two reads (since schema
+version 5 the reader re-codes ray_distances when its shards mix layouts: test_store_tour_entropy.py).
 """
 import json
 
@@ -12,7 +13,6 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from gem3d_bench.errors import UserError
 from gem3d_bench.model import data as D
 from gem3d_bench.pipelines.fingerprint import STAGE_VERSIONS
 from gem3d_bench.pipelines.stages.raycast import RaycastConfig, columns as raycast_columns
@@ -106,19 +106,17 @@ def test_bad_inputs_name_what_they_got():
 def test_the_raycast_column_is_stored_in_the_layout_through_parquet(tmp_path):
     cfg = RaycastConfig(num_points=6, num_directions=10)
     col = next(c for c in raycast_columns(cfg) if c.name == "ray_distances")
-    assert col.layout == T.LAYOUT and col.dtype == "float16" and col.shape == (6, 10)
+    assert col.layout == "tour_entropy" and col.dtype == "float16" and col.shape == (6, 10)  # the store's choice
     field = col.arrow_field()
-    assert field.type == pa.list_(pa.uint16(), 10 + 6 + 60) and field.metadata[b"gem3d.layout"] == b"tour_delta"
-    assert column_encodings(pa.schema([field])) == {"ray_distances.list.element": "BYTE_STREAM_SPLIT"}
-    assert STAGE_VERSIONS["raycast"] >= 2 and SCHEMA_VERSION >= 3  # the stored column changed
+    assert field.type == pa.large_binary() and field.metadata[b"gem3d.layout"] == b"tour_entropy"
+    assert column_encodings(pa.schema([field])) == {}  # entropy-coded bytes: no Parquet encoding of values
+    assert STAGE_VERSIONS["raycast"] >= 2 and SCHEMA_VERSION >= 5  # the stored column changed
     rng = np.random.default_rng(3)
     vals = [np.where(rng.random((6, 10)) < 0.1, np.inf, rng.uniform(0, 1, (6, 10))).astype(np.float16)
             for _ in range(3)]
     cols = [Column("shape_id", "string"), col]
     t = pa.table([cols[0].encode(["a", "b", "c"]), col.encode([vals[0], None, vals[2]])], schema=arrow_schema(cols))
     write_parquet_atomic(t, tmp_path / "x.parquet")
-    md = pq.ParquetFile(tmp_path / "x.parquet").metadata.row_group(0)
-    assert "BYTE_STREAM_SPLIT" in md.column(1).encodings
     back = pq.read_table(tmp_path / "x.parquet")
     dec = decode_array_column(back.column("ray_distances"), back.schema.field("ray_distances"))
     assert dec[1] is None and dec[0].dtype == np.float16 and dec[0].shape == (6, 10)
@@ -129,6 +127,9 @@ def test_the_raycast_column_is_stored_in_the_layout_through_parquet(tmp_path):
 
 LAYOUT_COLUMNS = [Column(c.name, c.dtype, c.shape, layout="tour_delta", encoding="BYTE_STREAM_SPLIT")
                   if c.name == "ray_distances" else c for c in ARRAY_COLUMNS]
+# ray_distances plain (schema version 2; ARRAY_COLUMNS leave the layout to the store: tour_entropy since version 5)
+PLAIN_COLUMNS = [Column(c.name, c.dtype, c.shape, layout="") if c.name == "ray_distances" else c
+                 for c in ARRAY_COLUMNS]
 
 
 def write(path, rows, array_columns, *, shard_size=3, group_size=2):
@@ -160,7 +161,7 @@ def rows():
 
 
 def test_model_items_are_bit_identical_in_either_layout(tmp_path, rows):
-    plain = write(tmp_path / "plain", rows, ARRAY_COLUMNS)
+    plain = write(tmp_path / "plain", rows, PLAIN_COLUMNS)
     coded = write(tmp_path / "coded", rows, LAYOUT_COLUMNS)
     fp = pq.ParquetFile(next((coded / "shapes").glob("*.parquet")))
     assert fp.schema_arrow.field("ray_distances").type == pa.list_(pa.uint16(), N_DIRS + N_STORED + N_STORED * N_DIRS)
@@ -189,13 +190,11 @@ def test_model_items_are_bit_identical_in_either_layout(tmp_path, rows):
     assert db[0]["ray_target"].numel() > 0
 
 
-def test_shards_in_two_layouts_fail_in_one_line_naming_the_stage(tmp_path, rows):
-    mixed = write(tmp_path / "mixed", rows, (ARRAY_COLUMNS, LAYOUT_COLUMNS))
-    with pytest.raises(UserError) as e:
-        open_dataset(mixed).shapes(columns=["ray_distances"])
-    msg = str(e.value)
-    assert "\n" not in msg and "column ray_distances in two layouts" in msg and "recompute stage raycast" in msg
-    # other columns, and reading shard by shard, still work
+def test_shards_in_two_layouts_read(tmp_path, rows):
+    # before schema version 5 this failed in one line naming the raycast stage; now the reader re-codes the column
+    mixed = write(tmp_path / "mixed", rows, (PLAIN_COLUMNS, LAYOUT_COLUMNS))
+    got = open_dataset(mixed).shapes(columns=["ray_distances"]).ray_distances
+    assert all(np.array_equal(bits(g), bits(r["ray_distances"])) for g, r in zip(got, rows))
     assert len(open_dataset(mixed).shapes(columns=["shape_id"])) == 5
     got = [r["ray_distances"] for r in open_dataset(mixed).iter_shapes(columns=["ray_distances"])]
     assert all(np.array_equal(bits(g), bits(r["ray_distances"])) for g, r in zip(got, rows))

@@ -130,6 +130,7 @@ class Dataset:
             columns = self.columns  # (for old datasets: without the retired columns)
         tables = [self._read(f, columns=columns, filters=self._filters(categories, splits))
                   for f in self._shape_files]
+        tables = _plain_where_mixed(tables)
         _check_same_layouts(self.path, tables)
         return pa.concat_tables(tables)
 
@@ -196,9 +197,10 @@ class Dataset:
 
 def _check_same_layouts(path: Path, tables: list[pa.Table]) -> None:
     """One line naming the column and the stage to recompute when shards store an array column in two layouts
-    (a run resumed by a gem3d-bench of another schema version: ``ray_distances`` before and after version 3, the
-    mesh and ``dense_points`` before and after version 4). The layouts are compared by name too: ``planar``
-    keeps the Arrow type, and concatenated shards would be decoded by the first one's field metadata."""
+    (a run resumed by a gem3d-bench of another schema version: the mesh and ``dense_points`` before and after
+    version 4; ``ray_distances`` in two layouts is re-coded by :func:`_plain_where_mixed` first). The layouts are
+    compared by name too: ``planar`` keeps the Arrow type, and concatenated shards would be decoded by the first
+    one's field metadata."""
     if len(tables) < 2:
         return
     first = tables[0].schema
@@ -213,6 +215,33 @@ def _check_same_layouts(path: Path, tables: list[pa.Table]) -> None:
             stage = STAGE_OF_COLUMN.get(f.name, "that writes it")
             raise UserError(f"{path}: the shards store column {f.name} in two layouts ({lay[0]} {g.type} and "
                             f"{lay[1]} {f.type}); recompute stage {stage}: re-run preprocess with --overwrite")
+
+
+# columns whose shards may mix stored layouts (the tables are re-coded plain when they do; reading shard by shard
+# needs nothing): ray_distances, tour_delta (schema 3, 4) and tour_entropy (5), the most expensive stage to rerun
+MIXED_LAYOUTS_READ = ("ray_distances",)
+
+
+def _plain_where_mixed(tables: list[pa.Table]) -> list[pa.Table]:
+    """``tables`` with each column of :data:`MIXED_LAYOUTS_READ` whose stored layout differs between them
+    decoded and stored plain (layout "", the same values, bit for bit) in every table, so that they concatenate."""
+    from .schema import Column
+
+    for name in MIXED_LAYOUTS_READ:
+        fields = [t.schema.field(name) for t in tables if name in t.schema.names]
+        if len({(f.metadata or {}).get(b"gem3d.layout", b"") for f in fields}) < 2:
+            continue
+        out = []
+        for t in tables:
+            if name in t.schema.names:
+                f = t.schema.field(name)
+                plain = Column.from_field(f)
+                plain = Column(name, plain.dtype, plain.shape, layout="")
+                dec = decode_array_column(t.column(name), f) if t.num_rows else []  # (filters may empty a shard)
+                t = t.set_column(t.schema.get_field_index(name), plain.arrow_field(), plain.encode(list(dec)))
+            out.append(t)
+        tables = out
+    return tables
 
 
 # the stage to recompute when a column's stored layout is mixed (named in _check_same_layouts' message)

@@ -17,7 +17,9 @@ A column with a ``layout`` (field metadata ``gem3d.layout``) stores its rows tra
 as ``fixed_size_list<uint16>[D + M + M·D]`` (column and row orders, then the coded bit patterns);
 ``row_delta`` / ``planar`` (:mod:`.array_delta`, since schema version 4: ``mesh_faces``; ``mesh_vertices``,
 ``dense_points``) store an (n, k) array in its order as uint32 differences along the rows (``list<uint32>``), or
-transposed (the same dtype). :func:`decode_array_column` gives the arrays back, bit for
+transposed (the same dtype); ``tour_entropy`` (:mod:`.tour_entropy`, ``ray_distances`` since schema version 5)
+stores the same tours and residuals as ``tour_delta``, Huffman-coded per context, one ``large_binary`` value a row.
+:func:`decode_array_column` gives the arrays back, bit for
 bit. Plain Parquet readers see the codes. Which columns get a layout is the store's choice
 (:data:`STORED_FORMATS`, by column name), unless a stage names one.
 """
@@ -29,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from . import array_delta
+from . import array_delta, tour_entropy
 from .tour_delta import LAYOUT, MAX_SIDE, decode_tables, encode_table, stored_size
 
 # 2: durations named seconds_<what> (failures.seconds → seconds_total); watertight_genus and
@@ -40,7 +42,11 @@ from .tour_delta import LAYOUT, MAX_SIDE, decode_tables, encode_table, stored_si
 #    same values, in the same order), chosen by STORED_FORMATS; ray_pair_points and ray_pair_medial with the
 #    byte-stream split (an encoding: any Parquet reader reads them as before).
 #    Version 3 shards read as before (the layouts are named per shard).
-SCHEMA_VERSION = 4
+# 5: ray_distances stored in the tour_entropy layout (issue #24; the tour_delta residuals Huffman-coded per
+#    context, one large_binary value a row; the same float16 values), the store's choice (STORED_FORMATS) where
+#    the stage leaves the layout unset. Shards of versions 3 and 4 read as before; a dataset whose shards mix
+#    tour_delta and tour_entropy (a run resumed across versions) reads too (reader.py re-codes the column).
+SCHEMA_VERSION = 5
 
 _SCALARS = {
     "string": pa.string(),
@@ -64,6 +70,7 @@ _LAYOUT_CHILD = {LAYOUT: pa.uint16(), array_delta.ROW_DELTA: pa.uint32()}
 # The store's stored format of array columns by name (layout, Parquet encoding), used where a stage's Column
 # leaves ``layout`` unset (None) and the dtype fits; measured by bench/storage.py (docs/SCALING.md, issue #24).
 STORED_FORMATS = {
+    "ray_distances": (tour_entropy.LAYOUT, ""),  # an entropy-coded byte string: no Parquet encoding applies
     "mesh_faces": (array_delta.ROW_DELTA, "BYTE_STREAM_SPLIT"),
     "mesh_vertices": (array_delta.PLANAR, "BYTE_STREAM_SPLIT"),
     "dense_points": (array_delta.PLANAR, "BYTE_STREAM_SPLIT"),
@@ -73,7 +80,7 @@ STORED_FORMATS = {
 
 
 def _format_fits(layout: str, dtype: str, shape: tuple[int, ...]) -> bool:
-    if layout == LAYOUT:
+    if layout in (LAYOUT, tour_entropy.LAYOUT):
         return dtype == "float16" and len(shape) == 2 and shape[0] > 0 and max(shape) <= MAX_SIDE
     if layout == array_delta.ROW_DELTA:
         return len(shape) == 2 and dtype == "int32"
@@ -94,8 +101,9 @@ class Column:
     encoding : Parquet encoding of an array column's values ("" = the writer's rule for its dtype,
         ``store.writer.ARRAY_ENCODINGS``); kept in the field metadata (``gem3d.encoding``) for the writer
     layout : None (the default: the store's choice, :data:`STORED_FORMATS`, which also sets an unset
-        ``encoding``), "" (values as they are), ``tour_delta`` (float16 (M, D) tables, :mod:`.tour_delta`) or a
-        layout of :mod:`.array_delta`; readers decode it from the field metadata (``gem3d.layout``)
+        ``encoding``), "" (values as they are), ``tour_delta`` (float16 (M, D) tables, :mod:`.tour_delta`),
+        ``tour_entropy`` (the same tables, :mod:`.tour_entropy`; stored as ``large_binary``, ``encoding`` ignored)
+        or a layout of :mod:`.array_delta`; readers decode it from the field metadata (``gem3d.layout``)
     """
 
     name: str
@@ -112,6 +120,8 @@ class Column:
             object.__setattr__(self, "layout", lay if fits else "")
             if fits and not self.encoding:
                 object.__setattr__(self, "encoding", enc)
+        if self.layout == tour_entropy.LAYOUT:  # byte strings: no Parquet encoding of values applies
+            object.__setattr__(self, "encoding", "")
         if self.shape is None:
             assert self.dtype in _SCALARS, (self.name, self.dtype)
         else:
@@ -140,9 +150,12 @@ class Column:
     def arrow_field(self) -> pa.Field:
         if self.shape is None:
             return pa.field(self.name, _SCALARS[self.dtype], nullable=True)
+        meta = {b"gem3d.shape": json.dumps(list(self.shape)).encode(), b"gem3d.dtype": self.dtype.encode()}
+        if self.layout == tour_entropy.LAYOUT:  # one byte string a row; no Parquet encoding of values
+            meta[b"gem3d.layout"] = self.layout.encode()
+            return pa.field(self.name, pa.large_binary(), nullable=True, metadata=meta)
         child = self._child()
         typ = pa.list_(child, self.stored_inner()) if self.fixed else pa.list_(child)
-        meta = {b"gem3d.shape": json.dumps(list(self.shape)).encode(), b"gem3d.dtype": self.dtype.encode()}
         if self.encoding:
             meta[b"gem3d.encoding"] = self.encoding.encode()
         if self.layout:
@@ -159,6 +172,15 @@ class Column:
         field = self.arrow_field()
         if self.shape is None:
             return pa.array(values, type=field.type)
+        if self.layout == tour_entropy.LAYOUT:
+            rows = []
+            for v in values:
+                if v is not None:
+                    v = np.asarray(v)
+                    self.check(v)
+                    v = tour_entropy.encode_table(v.astype(np.float16, copy=False))
+                rows.append(v)
+            return pa.array(rows, type=pa.large_binary())
         child = self._child()
         np_dtype = np.uint8 if self.dtype == "bits" else child.to_pandas_dtype()
         flat_parts, lengths, valid = [], [], []
@@ -233,8 +255,19 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
     layout = meta.get(b"gem3d.layout", b"").decode()
     if layout and not _layout_readable(layout, arr.type, shape):
         raise ValueError(f"column {field.name}: stored layout {layout!r} of type {arr.type} is not one this "
-                         f"gem3d-bench reads ({LAYOUT!r} in fixed-size lists, "
+                         f"gem3d-bench reads ({LAYOUT!r} in fixed-size lists, {tour_entropy.LAYOUT!r} in binary, "
                          f"{', '.join(array_delta.LAYOUTS)} of 2-D arrays); upgrade gem3d-bench")
+    if layout == tour_entropy.LAYOUT:  # one byte string a row: decoded from the Arrow buffers, no copy
+        if n == 0:
+            return np.zeros((0, *shape), np.float16)
+        wide = pa.types.is_large_binary(arr.type)
+        offsets = np.frombuffer(arr.buffers()[1], np.int64 if wide else np.int32)[arr.offset:arr.offset + n + 1]
+        data = arr.buffers()[2]
+        out = tour_entropy.decode_rows(np.frombuffer(data, np.uint8) if data is not None else np.zeros(0, np.uint8),
+                                       offsets.astype(np.int64), tuple(shape), null=null_mask)
+        if null_mask is None:
+            return out
+        return [None if null_mask[i] else out[i] for i in range(n)]
     if layout == LAYOUT:
         flat = arr.flatten() if arr.null_count == 0 else arr.values[arr.offset * arr.type.list_size:
                                                                     (arr.offset + n) * arr.type.list_size]
@@ -288,6 +321,8 @@ def _layout_readable(layout: str, typ: pa.DataType, shape: list) -> bool:
     """Whether this gem3d-bench decodes ``layout`` stored as Arrow type ``typ`` for the logical ``shape``."""
     if layout == LAYOUT:
         return pa.types.is_fixed_size_list(typ)
+    if layout == tour_entropy.LAYOUT:
+        return (pa.types.is_large_binary(typ) or pa.types.is_binary(typ)) and len(shape) == 2
     if layout not in array_delta.LAYOUTS or len(shape) != 2:
         return False
     if layout == array_delta.PLANAR:

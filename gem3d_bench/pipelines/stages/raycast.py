@@ -4,11 +4,12 @@ For every medial point and each of D fixed unit directions (one set per dataset,
 stored once in the manifest as ``ray_directions`` (D, 3) float32): the distance to the
 first surface hit (``ray_distances``, float16, ``inf`` where the ray missed) and
 whether it hit (``ray_hit``, packed bits). Medial points are inside the closed mesh,
-so misses only come from leaks. ``ray_distances`` is stored in the ``tour_delta`` layout
-(:mod:`gem3d_bench.store.tour_delta`: its columns and rows along tours of similar ones, the float16 bit
-patterns coded by a 2-D prediction) with Parquet's byte-stream split: readers get the same float16 values back,
-bit for bit, in the manifest's direction order (``bench/storage.py``: 0.72x the bytes of the byte-split float16
-column of schema version 2, which readers still read).
+so misses only come from leaks. ``ray_distances`` is stored in the layout the store chooses for it
+(``store.schema.STORED_FORMATS``; since schema version 5 ``tour_entropy``, :mod:`gem3d_bench.store.tour_entropy`:
+its columns and rows along tours of similar ones, the float16 bit patterns coded by a 2-D prediction and the
+residuals Huffman-coded per context): readers get the same float16 values back, bit for bit, in the manifest's
+direction order (``bench/storage.py``: 0.81x the bytes of the ``tour_delta`` layout of schema 3-4, itself 0.72x
+the byte-split float16 column of schema 2; readers still read both).
 
 Optional clamp (``clamp=True``, off by default; our reading of the released code,
 which clamps each medial point's distances at the 0.99-quantile of its hits toward
@@ -129,7 +130,7 @@ def run(ctx: ShapeContext, cfg: RaycastConfig) -> None:
 def columns(cfg: RaycastConfig) -> list[Column]:
     shape = (cfg.num_points, cfg.num_directions)
     return [
-        Column("ray_distances", "float16", shape, encoding="BYTE_STREAM_SPLIT", layout="tour_delta",
+        Column("ray_distances", "float16", shape,  # layout and encoding: the store's choice (STORED_FORMATS)
                doc="first-hit distance from each medial point along each manifest ray_directions entry "
                    "(inf = miss" + (", clamped" if cfg.clamp else "") + ")"),
         Column("ray_hit", "bits", shape, doc="whether that ray hit the surface"),
