@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
+from gem3d_bench.common.errors import UserError
 from gem3d_bench.model import data as D
 from gem3d_bench.pipelines.fingerprint import STAGE_VERSIONS
 from gem3d_bench.pipelines.stages.raycast import RaycastConfig, columns as raycast_columns
@@ -99,8 +100,13 @@ def test_bad_inputs_name_what_they_got():
     field = pa.field("d", pa.list_(pa.uint16(), 9), metadata={b"gem3d.shape": b"[2, 3]", b"gem3d.dtype": b"float16",
                                                                 b"gem3d.layout": b"tour_delta_v9"})
     arr = pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(9, np.uint16)), 9)
-    with pytest.raises(ValueError, match="column d: stored layout 'tour_delta_v9'.*upgrade gem3d-bench"):
+    # a dataset written by a newer gem3d-bench: a user error (one line from the commands), not a crash
+    with pytest.raises(UserError, match="column d: stored layout 'tour_delta_v9'.*upgrade gem3d-bench"):
         decode_array_column(arr, field)
+    # a shard a filter left without rows decodes to an empty block of the table's shape
+    ok = field.with_metadata({**field.metadata, b"gem3d.layout": b"tour_delta"})
+    empty = decode_array_column(pa.FixedSizeListArray.from_arrays(pa.array(np.zeros(0, np.uint16)), 11), ok)
+    assert empty.shape == (0, 2, 3) and empty.dtype == np.float16
 
 
 def test_the_raycast_column_is_stored_in_the_layout_through_parquet(tmp_path):

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
+from ..common.errors import UserError
 from . import array_delta, tour_entropy
 from .tour_delta import LAYOUT, MAX_SIDE, decode_tables, encode_table, stored_size
 
@@ -254,7 +255,7 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
     null_mask = arr.is_null().to_numpy(zero_copy_only=False) if arr.null_count else None
     layout = meta.get(b"gem3d.layout", b"").decode()
     if layout and not _layout_readable(layout, arr.type, shape):
-        raise ValueError(f"column {field.name}: stored layout {layout!r} of type {arr.type} is not one this "
+        raise UserError(f"column {field.name}: stored layout {layout!r} of type {arr.type} is not one this "
                          f"gem3d-bench reads ({LAYOUT!r} in fixed-size lists, {tour_entropy.LAYOUT!r} in binary, "
                          f"{', '.join(array_delta.LAYOUTS)} of 2-D arrays); upgrade gem3d-bench")
     if layout == tour_entropy.LAYOUT:  # one byte string a row: decoded from the Arrow buffers, no copy
@@ -269,6 +270,8 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
             return out
         return [None if null_mask[i] else out[i] for i in range(n)]
     if layout == LAYOUT:
+        if n == 0:  # (a filter may leave a shard no row)
+            return np.zeros((0, *shape), np.float16)
         flat = arr.flatten() if arr.null_count == 0 else arr.values[arr.offset * arr.type.list_size:
                                                                     (arr.offset + n) * arr.type.list_size]
         if flat.null_count:  # a null row read back from Parquet has null children: its zero padding
