@@ -418,7 +418,7 @@ def main() -> None:
     print(f"{'without mesh_*, dense_normals':24s}" + "".join(f"{training[f]:9.1f}" for f in FORMATS)
           + f"  {training['v5'] / training['v4']:5.2f}")
     print("MB a shape: " + ", ".join(f"{f} {out['mb_per_shape'][f]:.2f}" for f in FORMATS)
-          + f" (without mesh_*, dense_normals: " + ", ".join(
+          + " (without mesh_*, dense_normals: " + ", ".join(
               f"{f} {out['training_columns_mb_per_shape'][f]:.2f}" for f in FORMATS)
           + f"); shards as written: {shards / n / 1e6:.2f} MB")
     print(f"corpus GB ({' + '.join(f'{c} {m:,}' for c, m in CORPUS.items())} = {total:,} shapes): " + ", ".join(
