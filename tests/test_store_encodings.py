@@ -31,9 +31,11 @@ def test_encodings_per_column():
     enc = column_encodings(arrow_schema(COLS))
     # int32 arrays: delta packing by the dtype rule; a Column's own encoding wins (PLAIN = none named)
     assert enc == {"faces.list.element": "DELTA_BINARY_PACKED", "dist.list.element": "BYTE_STREAM_SPLIT"}
-    # the raycast stage names the byte split for its distances, nothing for the packed hits
-    rc = column_encodings(arrow_schema(raycast_columns(RaycastConfig(num_points=8, num_directions=4))))
-    assert rc == {"ray_distances.list.element": "BYTE_STREAM_SPLIT"}
+    # the raycast stage's distances are entropy-coded bytes since schema 5 (tour_entropy: no Parquet encoding of
+    # values), its packed hits get none either
+    cols = raycast_columns(RaycastConfig(num_points=8, num_directions=4))
+    assert [c.layout for c in cols if c.name == "ray_distances"] == ["tour_entropy"]
+    assert column_encodings(arrow_schema(cols)) == {}
     with pytest.raises(AssertionError):
         Column("x", "float32", (3,), encoding="RLE_DICTIONARY")
 
