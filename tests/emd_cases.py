@@ -3,15 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def surface(rng, kind, n):
-    u, v = rng.random(n) * 2 * np.pi, rng.random(n) * 2 * np.pi
-    if kind == "torus":
-        return np.stack([(0.3 + 0.1 * np.cos(v)) * np.cos(u), (0.3 + 0.1 * np.cos(v)) * np.sin(u),
-                         0.1 * np.sin(v)], 1)
-    p = rng.standard_normal((n, 3))
-    p /= np.linalg.norm(p, axis=1, keepdims=True)
-    return p * np.array([0.45, 0.2, 0.1])
+from chamfer_cases import surface
 
 
 def emd_cases():

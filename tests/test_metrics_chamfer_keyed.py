@@ -12,79 +12,29 @@ import pytest
 
 from gem3d_bench.metrics import pairwise_chamfer
 from gem3d_bench.metrics.chamfer import CONVENTIONS, build_index
-from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE, F32_RTOL, nn_pair32
-from gem3d_bench.metrics.chamfer_keyed import (SCAN_LEAVES, _first_leaf, _smallest_above, key_bits,
-                                               nn_pair32_keyed, scan_keys)
-from gem3d_bench.metrics.chamfer_simd import FUSED_ULPS, nn_pair32_simd, split_halves
+from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE, F32_RTOL
+from gem3d_bench.metrics.chamfer_keyed import SCAN_LEAVES, _first_leaf, _smallest_above, key_bits, scan_keys
+from gem3d_bench.metrics.chamfer_simd import FUSED_ULPS
 from gem3d_bench.metrics.pairwise import TILE, _cpu_chamfer_matrix
 
-from chamfer_cases import surface
+from chamfer_cases import brute32, kernel_cases, nn32
 
 
-def _brute32(x, y):
-    """Squared nearest distances of float32 points, float64 arithmetic (x (n, 3), y (m, 3))."""
-    x, y = x.astype(np.float32).astype(np.float64), y.astype(np.float32).astype(np.float64)
-    return np.concatenate([((x[s:s + 256, None] - y[None]) ** 2).sum(-1).min(1) for s in range(0, len(x), 256)])
-
-
-def _nn(x, y, kernel):
-    """Per-point squared distances (float32, x's input order) of one direction: "index" (chamfer_f32.nn_pair32 on
-    build_index), "simd" / "simd_exact" and "keyed" / "keyed_exact" (on split_halves of it)."""
-    xi = build_index(x[None], np.array([len(x)]), F32_LEAF_SIZE)
-    yi = build_index(y[None], np.array([len(y)]), F32_LEAF_SIZE)
-    if kernel != "index":
-        xi, yi = split_halves(xi), split_halves(yi)
-    xp, yp, ybt32 = xi.pts[0].astype(np.float32), yi.pts[0].astype(np.float32), yi.boxt[0].astype(np.float32)
-    lmax = max(xi.box.shape[1], yi.box.shape[1])
-    lb, cd = np.empty(lmax), np.empty(lmax)
-    d2 = np.full(len(x), np.nan, np.float32)
-    args = (xp, xi.start[0], xi.nleaf[0], xi.box[0], yp, yi.start[0], yi.nleaf[0], yi.boxt[0], ybt32, d2, lb, cd)
-    if kernel == "index":
-        nn_pair32(*args)
-    elif kernel.startswith("simd"):
-        nn_pair32_simd(*args, np.empty(lmax, np.int64), np.empty(lmax, np.int64), kernel == "simd")
-    else:
-        nn_pair32_keyed(*args, np.empty(scan_keys(lmax), np.int64), np.empty(1), kernel == "keyed")
-    out = np.empty_like(d2)
-    out[xi.perm[0]] = d2
-    return out
-
-
-def _cases():
-    rng = np.random.default_rng(2424)
-    far = surface(rng, "ellipsoid", 512) + 3.0
-    same = surface(rng, "torus", 1024)
-    return {
-        "surfaces": (surface(rng, "torus", 2048), surface(rng, "ellipsoid", 2048)),
-        "duplicates and ties": (surface(rng, "sphere", 1024), surface(rng, "sphere", 1024)),
-        "uneven leaves": (surface(rng, "torus", 700), surface(rng, "ellipsoid", 333)),  # leaves of 21-22 points
-        "mixed leaves": (surface(rng, "torus", 2016), surface(rng, "sphere", 1000)),  # leaves of 31 and 32 points
-        "identical": (same, same.copy()),
-        "far apart": (surface(rng, "torus", 512), far),
-        "uniform": (rng.random((1024, 3)), rng.random((1024, 3))),
-        "one point": (rng.random((1, 3)), rng.random((64, 3))),
-        "one point each": (rng.random((1, 3)), rng.random((1, 3))),
-        "tiny reference": (rng.random((512, 3)), rng.random((3, 3))),
-        # 256 leaves of 32 points: more than SCAN_LEAVES, so the gathered candidate keys, on the vector path
-        "many leaves": (surface(rng, "torus", 8192), surface(rng, "ellipsoid", 8192)),
-    }
-
-
-@pytest.mark.parametrize("name", list(_cases()))
+@pytest.mark.parametrize("name", list(kernel_cases(2424, many_leaves=True)))
 def test_keyed_distances_match_the_previous_kernels(name):
-    x, y = _cases()[name]
+    x, y = kernel_cases(2424, many_leaves=True)[name]
     for a, b in ((x, y), (y, x)):
-        ref = _nn(a, b, "index")
-        assert np.array_equal(_nn(a, b, "keyed_exact"), ref), name  # the plain formula: the same bits
+        ref = nn32(a, b, "index")
+        assert np.array_equal(nn32(a, b, "keyed_exact"), ref), name  # the plain formula: the same bits
         ulp = np.spacing(ref.astype(np.float32)).astype(np.float64)
-        fused = _nn(a, b, "keyed")
+        fused = nn32(a, b, "keyed")
         assert np.all(np.abs(fused.astype(np.float64) - ref) <= FUSED_ULPS * ulp), name
-        prev = _nn(a, b, "simd")  # the previous default, fused
+        prev = nn32(a, b, "simd")  # the previous default, fused
         assert np.all(np.abs(fused.astype(np.float64) - prev) <= FUSED_ULPS * ulp), name
         sub = slice(0, 1024)  # the brute force on a subset (the 8192-point case would take seconds)
-        np.testing.assert_allclose(fused[sub], _brute32(a[sub], b), rtol=2e-6, atol=1e-12)
+        np.testing.assert_allclose(fused[sub], brute32(a[sub], b), rtol=2e-6, atol=1e-12)
     if name == "identical":
-        assert not _nn(x, y, "keyed").any()  # every point finds itself: exact zeros
+        assert not nn32(x, y, "keyed").any()  # every point finds itself: exact zeros
     if name == "many leaves":
         assert build_index(y[None], np.array([len(y)]), F32_LEAF_SIZE).nleaf[0] > SCAN_LEAVES  # the gathered path
 
@@ -95,7 +45,7 @@ def test_hand_case_on_the_vector_path():
     x = np.stack([np.arange(32.0), np.zeros(32), np.zeros(32)], 1)
     y = x + np.array([0.0, 3.0, 4.0])
     for kernel in ("keyed", "keyed_exact"):
-        assert np.array_equal(_nn(x, y, kernel), np.full(32, 25.0, np.float32))
+        assert np.array_equal(nn32(x, y, kernel), np.full(32, 25.0, np.float32))
     d = pairwise_chamfer(x[None], y[None], convention="3ds2vs", precision="float32")
     assert d[0, 0] == 10.0  # mean 5 + mean 5
 
@@ -122,7 +72,7 @@ def test_keys_order_as_the_bounds_and_carry_the_leaf():
 
 
 def test_matrix_kernels_agree_and_stay_within_float32_tolerance():
-    cases = _cases()
+    cases = kernel_cases(2424, many_leaves=True)
     S = np.stack([cases["surfaces"][0][:2016], cases["mixed leaves"][0], cases["duplicates and ties"][0]
                   .repeat(2, 0)[:2016]])
     R = np.stack([cases["surfaces"][1][:1100], cases["mixed leaves"][1].repeat(2, 0)[:1100],

@@ -12,84 +12,38 @@ import pytest
 
 from gem3d_bench.metrics import pairwise_chamfer
 from gem3d_bench.metrics.chamfer import CONVENTIONS, build_index
-from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE, F32_RTOL, nn_pair32
-from gem3d_bench.metrics.chamfer_ordered import _candidates, nn_pair32_ordered
+from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE, F32_RTOL
+from gem3d_bench.metrics.chamfer_ordered import _candidates
 from gem3d_bench.metrics.chamfer_simd import (FUSED_ULPS, LANES, SIMD_LEAF, _candidates_ranked, _hits_loop,
-                                              _hits_simd, nn_pair32_simd, split_halves)
+                                              _hits_simd, split_halves)
 from gem3d_bench.metrics.pairwise import TILE, _cpu_chamfer_matrix
 
+from chamfer_cases import brute32, kernel_cases, nn32
 from chamfer_cases import surface as _surface
 
 
-def _brute32(x, y):
-    """Squared nearest distances of float32 points, float64 arithmetic (x (n, 3), y (m, 3))."""
-    x, y = x.astype(np.float32).astype(np.float64), y.astype(np.float32).astype(np.float64)
-    return np.concatenate([((x[s:s + 256, None] - y[None]) ** 2).sum(-1).min(1) for s in range(0, len(x), 256)])
-
-
-def _nn(x, y, kernel):
-    """Per-point squared distances (float32, x's input order) of one direction with one kernel."""
-    xi, yi = build_index(x[None], np.array([len(x)]), F32_LEAF_SIZE), build_index(y[None], np.array([len(y)]),
-                                                                                  F32_LEAF_SIZE)
-    if kernel.startswith("simd"):
-        xi, yi = split_halves(xi), split_halves(yi)
-    lmax = max(xi.box.shape[1], yi.box.shape[1])
-    lb, cd, order, ic = np.empty(lmax), np.empty(lmax), np.empty(lmax, np.int64), np.empty(lmax, np.int64)
-    d2 = np.full(len(x), np.nan, np.float32)
-    xp, yp = xi.pts[0].astype(np.float32), yi.pts[0].astype(np.float32)
-    args = (xp, xi.start[0], xi.nleaf[0], xi.box[0], yp, yi.start[0], yi.nleaf[0], yi.boxt[0],
-            yi.boxt[0].astype(np.float32), d2)
-    if kernel == "index":
-        nn_pair32(*args, lb, cd)
-    elif kernel == "ordered":
-        nn_pair32_ordered(*args, lb, cd, order)
-    else:
-        nn_pair32_simd(*args, lb, cd, order, ic, kernel == "simd")
-    out = np.empty_like(d2)
-    out[xi.perm[0]] = d2
-    return out
-
-
-def _cases():
-    rng = np.random.default_rng(24)
-    far = _surface(rng, "ellipsoid", 512) + 3.0
-    same = _surface(rng, "torus", 1024)
-    return {
-        "surfaces": (_surface(rng, "torus", 2048), _surface(rng, "ellipsoid", 2048)),
-        "duplicates and ties": (_surface(rng, "sphere", 1024), _surface(rng, "sphere", 1024)),
-        "uneven leaves": (_surface(rng, "torus", 700), _surface(rng, "ellipsoid", 333)),  # leaves of 21-22 points
-        "mixed leaves": (_surface(rng, "torus", 2016), _surface(rng, "sphere", 1000)),  # leaves of 31 and 32 points
-        "identical": (same, same.copy()),
-        "far apart": (_surface(rng, "torus", 512), far),
-        "uniform": (rng.random((1024, 3)), rng.random((1024, 3))),
-        "one point": (rng.random((1, 3)), rng.random((64, 3))),
-        "one point each": (rng.random((1, 3)), rng.random((1, 3))),
-        "tiny reference": (rng.random((512, 3)), rng.random((3, 3))),
-    }
-
-
-@pytest.mark.parametrize("name", list(_cases()))
+@pytest.mark.parametrize("name", list(kernel_cases(24)))
 def test_exact_form_gives_the_previous_kernels_distances_bit_for_bit(name):
-    x, y = _cases()[name]
+    x, y = kernel_cases(24)[name]
     for a, b in ((x, y), (y, x)):
-        ref = _nn(a, b, "index")
-        assert np.array_equal(_nn(a, b, "ordered"), ref)
-        assert np.array_equal(_nn(a, b, "simd_exact"), ref), name
-        fused = _nn(a, b, "simd")
+        ref = nn32(a, b, "index")
+        assert np.array_equal(nn32(a, b, "ordered"), ref)
+        assert np.array_equal(nn32(a, b, "simd_exact"), ref), name
+        fused = nn32(a, b, "simd")
         ulp = np.spacing(ref.astype(np.float32))
         assert np.all(np.abs(fused.astype(np.float64) - ref) <= FUSED_ULPS * ulp), name
         # against the brute force on the same float32 coordinates
-        np.testing.assert_allclose(fused, _brute32(a, b), rtol=2e-6, atol=1e-12)
+        np.testing.assert_allclose(fused, brute32(a, b), rtol=2e-6, atol=1e-12)
     if name == "identical":
-        assert not _nn(x, y, "simd").any()  # every point finds itself: exact zeros, fused or not
+        assert not nn32(x, y, "simd").any()  # every point finds itself: exact zeros, fused or not
 
 
 def test_the_vector_path_runs_and_fused_differs():
     # 2048 points: every leaf has 32 points, so every query leaf takes the vector block
-    x, y = _cases()["surfaces"]
+    x, y = kernel_cases(24)["surfaces"]
     xi = build_index(x[None], np.array([2048]), F32_LEAF_SIZE)
     assert np.all(np.diff(xi.start[0, :xi.nleaf[0] + 1]) == SIMD_LEAF)
-    exact, fused = _nn(x, y, "simd_exact"), _nn(x, y, "simd")
+    exact, fused = nn32(x, y, "simd_exact"), nn32(x, y, "simd")
     assert not np.array_equal(exact, fused)  # the fused formula ran (it rounds differently)
     assert np.mean(exact != fused) < 0.5
 
@@ -153,7 +107,7 @@ def test_vector_box_test_matches_the_loop_test_half_by_half():
 
 
 def test_matrix_kernels_agree_and_stay_within_float32_tolerance():
-    cases = _cases()
+    cases = kernel_cases(24)
     S = np.stack([cases["surfaces"][0][:2016], cases["mixed leaves"][0], cases["duplicates and ties"][0]
                   .repeat(2, 0)[:2016]])
     R = np.stack([cases["surfaces"][1][:1100], cases["mixed leaves"][1].repeat(2, 0)[:1100],
@@ -197,7 +151,7 @@ def test_hand_case_on_the_vector_path():
     x = np.stack([np.arange(32.0), np.zeros(32), np.zeros(32)], 1)
     y = x + np.array([0.0, 3.0, 4.0])
     for kernel in ("simd", "simd_exact"):
-        assert np.array_equal(_nn(x, y, kernel), np.full(32, 25.0, np.float32))
+        assert np.array_equal(nn32(x, y, kernel), np.full(32, 25.0, np.float32))
     d = pairwise_chamfer(x[None], y[None], convention="3ds2vs", precision="float32")
     assert d[0, 0] == 10.0  # mean 5 + mean 5
 
