@@ -82,13 +82,19 @@ def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
-def _check_rays(origins, directions) -> tuple[np.ndarray, np.ndarray]:
+def _ray_arrays(origins, directions) -> tuple[np.ndarray, np.ndarray]:
+    """origins, directions → the same as arrays, both (N, 3) (ValueError naming the shapes otherwise)."""
     o = np.asarray(origins)
     d = np.asarray(directions)
     if o.ndim != 2 or o.shape[1] != 3:
         raise ValueError(f"origins must have shape (N, 3), got {o.shape}")
     if d.shape != o.shape:
         raise ValueError(f"directions must have the shape of origins {o.shape}, got {d.shape}")
+    return o, d
+
+
+def _check_rays(origins, directions) -> tuple[np.ndarray, np.ndarray]:
+    o, d = _ray_arrays(origins, directions)
     d = _unit_directions(d)
     return _as_origins(o), d
 
@@ -176,12 +182,7 @@ class _Raycaster:
 
     def _first_hit_fused(self, origins, directions, max_distance, return_index: bool, order):
         """first_hit with the rays prepared by ``_prepare_rays`` (the same checks, messages and values)."""
-        o = np.asarray(origins)
-        d = np.asarray(directions)
-        if o.ndim != 2 or o.shape[1] != 3:
-            raise ValueError(f"origins must have shape (N, 3), got {o.shape}")
-        if d.shape != o.shape:
-            raise ValueError(f"directions must have the shape of origins {o.shape}, got {d.shape}")
+        o, d = _ray_arrays(origins, directions)
         n = len(o)
         t = np.zeros(0)
         if max_distance is not None:
