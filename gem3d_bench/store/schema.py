@@ -256,8 +256,8 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
     layout = meta.get(b"gem3d.layout", b"").decode()
     if layout and not _layout_readable(layout, arr.type, shape):
         raise UserError(f"column {field.name}: stored layout {layout!r} of type {arr.type} is not one this "
-                         f"gem3d-bench reads ({LAYOUT!r} in fixed-size lists, {tour_entropy.LAYOUT!r} in binary, "
-                         f"{', '.join(array_delta.LAYOUTS)} of 2-D arrays); upgrade gem3d-bench")
+                        f"gem3d-bench reads ({LAYOUT!r} in fixed-size lists, {tour_entropy.LAYOUT!r} in binary, "
+                        f"{', '.join(array_delta.LAYOUTS)} of 2-D arrays); upgrade gem3d-bench")
     if layout == tour_entropy.LAYOUT:  # one byte string a row: decoded from the Arrow buffers, no copy
         if n == 0:
             return np.zeros((0, *shape), np.float16)
@@ -266,9 +266,7 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
         data = arr.buffers()[2]
         out = tour_entropy.decode_rows(np.frombuffer(data, np.uint8) if data is not None else np.zeros(0, np.uint8),
                                        offsets.astype(np.int64), tuple(shape), null=null_mask)
-        if null_mask is None:
-            return out
-        return [None if null_mask[i] else out[i] for i in range(n)]
+        return _with_nulls(out, null_mask)
     if layout == LAYOUT:
         if n == 0:  # (a filter may leave a shard no row)
             return np.zeros((0, *shape), np.float16)
@@ -277,9 +275,7 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
         if flat.null_count:  # a null row read back from Parquet has null children: its zero padding
             flat = flat.fill_null(0)
         out = decode_tables(flat.to_numpy(zero_copy_only=False).reshape(n, -1), tuple(shape))
-        if null_mask is None:
-            return out
-        return [None if null_mask[i] else out[i] for i in range(n)]
+        return _with_nulls(out, null_mask)
     if pa.types.is_fixed_size_list(arr.type):
         flat = arr.flatten() if arr.null_count == 0 else arr.values[arr.offset * arr.type.list_size:
                                                                     (arr.offset + n) * arr.type.list_size]
@@ -293,9 +289,7 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
             out = values.reshape(n, *stored)
         if dtype == "bits":
             out = np.unpackbits(out, axis=-1, count=shape[-1]).astype(bool)
-        if null_mask is None:
-            return out
-        return [None if null_mask[i] else out[i] for i in range(n)]
+        return _with_nulls(out, null_mask)
     # variable leading dimension
     offsets = arr.offsets.to_numpy()
     values = arr.values.to_numpy(zero_copy_only=False)
@@ -318,6 +312,13 @@ def decode_array_column(arr: pa.ChunkedArray | pa.Array, field: pa.Field) -> lis
         res.append(a)
     assert k > 0
     return res
+
+
+def _with_nulls(out: np.ndarray, null_mask: np.ndarray | None):
+    """A fixed-shape block (n, ...) as it is, or with null rows: a list of its rows with None where null."""
+    if null_mask is None:
+        return out
+    return [None if null_mask[i] else out[i] for i in range(len(out))]
 
 
 def _layout_readable(layout: str, typ: pa.DataType, shape: list) -> bool:
