@@ -2,7 +2,8 @@
 
 ``fused=False`` must give the per-point distances of the loop-form kernels (chamfer_ordered.nn_pair32_ordered and the
 index-order chamfer_f32.nn_pair32, which stay as the references) bit for bit; ``fused=True`` (the float32 default of
-pairwise_chamfer) within FUSED_ULPS per point; both against the brute force.
+pairwise_chamfer before the keyed kernel) within FUSED_ULPS per point; both against the brute force. The layout,
+thread and tile independence of the default matrix is tested in test_metrics_chamfer_keyed.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE, F32_RTOL
 from gem3d_bench.metrics.chamfer_ordered import _candidates
 from gem3d_bench.metrics.chamfer_simd import (FUSED_ULPS, LANES, SIMD_LEAF, _candidates_ranked, _hits_loop,
                                               _hits_simd, split_halves)
-from gem3d_bench.metrics.pairwise import TILE, _cpu_chamfer_matrix
+from gem3d_bench.metrics.pairwise import _cpu_chamfer_matrix
 
 from chamfer_cases import brute32, kernel_cases, nn32
 from chamfer_cases import surface as _surface
@@ -121,28 +122,6 @@ def test_matrix_kernels_agree_and_stay_within_float32_tolerance():
         exact = _cpu_chamfer_matrix(S, sl, R, rl, conv, "float32", kernel="simd_exact")
         np.testing.assert_allclose(exact, prev, rtol=1e-12, atol=0)  # same distances, another summation order
         np.testing.assert_allclose(d32, prev, rtol=2e-7, atol=0)  # fused: each distance within a few ulp
-
-
-def test_matrix_independent_of_layout_threads_and_tiles():
-    rng = np.random.default_rng(0)
-    S, R = rng.random((TILE + 3, 96, 3)), np.round(rng.random((5, 70, 3)), 1)
-    sl, rl = rng.integers(1, 97, len(S)), rng.integers(1, 71, len(R))
-    sl[:4] = 64  # full 32-point leaves: the vector path
-    rl[:2] = 64
-    ref = pairwise_chamfer(S, R, convention="pointflow", S_lengths=sl, R_lengths=rl, precision="float32")
-    big = np.zeros((5, 140, 6))
-    big[:, ::2, ::2] = R
-    got = pairwise_chamfer(np.asfortranarray(S), big[:, ::2, ::2], convention="pointflow", S_lengths=sl,
-                           R_lengths=rl, precision="float32", n_threads=1)
-    assert np.array_equal(got, ref)
-    one = pairwise_chamfer(S[TILE + 1:TILE + 2, :sl[TILE + 1]], R[3:4, :rl[3]], convention="pointflow",
-                           precision="float32")
-    assert one[0, 0] == ref[TILE + 1, 3]  # a pair's value does not depend on its tile or position
-    padded = S.copy()
-    for i, n in enumerate(sl):
-        padded[i, n:] = 1e6  # whatever lies past a cloud's length is never read
-    assert np.array_equal(pairwise_chamfer(padded, R, convention="pointflow", S_lengths=sl, R_lengths=rl,
-                                           precision="float32"), ref)
 
 
 def test_hand_case_on_the_vector_path():
