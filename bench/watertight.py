@@ -23,6 +23,9 @@ Prints, at the given resolution:
 * ``--only sheets`` (issue #26): issue #26's procedural double-sided and fragmented shells, then the ShapeNet
   fixtures, each before (``double_layers=False, bridge_gaps=False``) and after, in the same run: genus,
   components, handles closed, duplicate / double-layer faces, bridges, process CPU seconds, the genus table.
+* ``--only decimation`` (issue #24): the ShapeNet fixtures' marching-cubes meshes above ``--max-faces`` (made with
+  max_faces=None), decimated by the greedy heap with ``decimate.FAST_HEAP`` off and on (process CPU seconds,
+  alternating, outputs compared bit for bit).
 """
 from __future__ import annotations
 
@@ -389,6 +392,34 @@ def bench_sheet_shapes(resolution):
               f"bridges {ia['gap_bridges']} | cpu {tb:.2f} -> {ta:.2f}", flush=True)
 
 
+def bench_decimation(files, resolution, max_faces):
+    import gem3d_bench.geometry.decimate as gdc
+
+    print(f"decimation to {max_faces} faces (process CPU seconds, FAST_HEAP off / on alternating)")
+    tot = {"heap plain": 0.0, "heap fast": 0.0}
+    for i, p in enumerate(files):
+        out, _ = make_watertight(_load_norm(p), resolution=resolution, max_faces=None)
+        v, f = np.asarray(out.vertices), np.asarray(out.faces)
+        if len(f) <= max_faces:
+            continue
+        res = {}
+        try:
+            for fast in ((False, True) if i % 2 else (True, False)):
+                gdc.FAST_HEAP = fast
+                out, _, t = _timed(decimate, v, f, max_faces)
+                res["heap fast" if fast else "heap plain"] = (out, t)
+        finally:
+            gdc.FAST_HEAP = True
+        same = all(np.array_equal(a, b) for a, b in zip(res["heap fast"][0], res["heap plain"][0]))
+        for k in res:
+            tot[k] += res[k][1]
+        print(f"  {os.path.relpath(p, Path(p).parents[3])[:30]} {len(f)} faces: heap plain {res['heap plain'][1]:.2f} "
+              f"fast {res['heap fast'][1]:.2f} s (identical: {same})", flush=True)
+    if tot["heap fast"]:
+        print(f"  sums: heap plain {tot['heap plain']:.2f} s, fast {tot['heap fast']:.2f} s; plain / fast "
+              f"{tot['heap plain'] / tot['heap fast']:.3f}; load {os.getloadavg()[0]:.2f}")
+
+
 def bench_baselines(shapenet_files, cad_file, resolution):
     import igl
 
@@ -456,7 +487,8 @@ def main():
     ap.add_argument("--limit", type=int, default=0, help="at most N meshes per dataset (0 = all)")
     ap.add_argument("--no-baselines", action="store_true")
     ap.add_argument("--no-genus-shapenet", action="store_true", help="skip the genus before/after section")
-    ap.add_argument("--only", choices=["genus-shapenet", "sheets"], help="run only this section")
+    ap.add_argument("--only", choices=["genus-shapenet", "sheets", "decimation"], help="run only this section")
+    ap.add_argument("--max-faces", type=int, default=200_000, help="decimation section: the face budget")
     ap.add_argument("--json", help="sheets section: write its per-shape rows to this file")
     ap.add_argument("--repeats", type=int, default=1, help="sheets section: best of N cpu timings")
     ap.add_argument("--sheet-resolution", type=int, default=128, help="sheets section: grid of the procedural shapes")
@@ -479,6 +511,9 @@ def main():
             import json
 
             Path(a.json).write_text(json.dumps(rows, indent=1))
+        return
+    if a.only == "decimation":
+        bench_decimation(sn, a.resolution, a.max_faces)
         return
     if a.only == "genus-shapenet":
         bench_genus_shapenet(sn, shared, a.resolution, a.fusion_resolution, a.fusion_views)

@@ -113,3 +113,86 @@ def test_closed_consistent_matches_the_sorting_reference():
     assert not is_closed_consistent(np.zeros((0, 3), np.int64))
     # a face repeating a vertex is never part of a closed consistent mesh (the sorting test let a lone one pass)
     assert not is_closed_consistent(np.array([[0, 0, 1]])) and is_closed_consistent_reference(np.array([[0, 0, 1]]))
+
+
+# --- the aligned, prefetched heap (decimate.FAST_HEAP, issue #24's fourth round) against the plain one -------------
+def test_fast_heap_same_output_as_the_plain_heap(monkeypatch):
+    # ties of equal costs (marching cubes) and distinct costs (jittered tori): the heap's pops, so the outputs, agree
+    import gem3d_bench.geometry.decimate as dec
+
+    cases = [(_marching_cubes_genus2(40), (2000, 300)), (_two_tori(1e-3, 2), (3000, 200))]
+    for (v, f), targets in cases:
+        for target in targets:
+            out = {}
+            for fast in (False, True):
+                monkeypatch.setattr(dec, "FAST_HEAP", fast)
+                out[fast] = decimate(v, f, target)
+            assert out[True][2] == out[False][2] == "ok"
+            assert len(out[True][1]) <= target
+            np.testing.assert_array_equal(out[True][1], out[False][1])
+            np.testing.assert_array_equal(out[True][0], out[False][0])
+
+
+def test_sift_down_with_prefetch_moves_the_same_rows():
+    # a heap with many equal keys popped to empty: the same row sequence (payloads decide between ties) both ways
+    import numba as nb
+
+    from gem3d_bench.geometry.decimate import _heap, _sift_down
+
+    @nb.njit
+    def pops(keys, pf):
+        n = keys.shape[0]
+        h = _heap(n, pf)
+        for i in range(n):
+            h[i, 0], h[i, 1] = keys[i], i
+        for i in range(n // 2 - 1, -1, -1):
+            _sift_down(h, i, n, pf)
+        out = np.empty(n, np.int64)
+        for t in range(n):
+            out[t] = h[0, 1]
+            n -= 1
+            h[0, 0], h[0, 1] = h[n, 0], h[n, 1]
+            _sift_down(h, 0, n, pf)
+        return out
+
+    keys = np.random.default_rng(3).integers(0, 40, 5000)
+    a, b = pops(keys, False), pops(keys, True)
+    np.testing.assert_array_equal(a, b)
+    assert np.all(np.diff(keys[a]) >= 0) and len(np.unique(a)) == len(keys)
+
+
+def test_heap_rows_aligned():
+    from gem3d_bench.geometry.decimate import _heap
+
+    for cap in (1, 7, 64, 1000, 123457):
+        h = _heap(cap, True)
+        assert h.shape == (cap, 2) and h.dtype == np.int64
+        assert h.ctypes.data % 64 == 16  # rows 4j+3 .. 4j+6 (a row's grandchildren) start a cache line
+        assert _heap(cap, False).shape == (cap, 2)
+
+
+def test_prefetch_is_only_a_hint():
+    import numba as nb
+    from numba.core.errors import TypingError
+
+    from gem3d_bench.geometry.prefetch import prefetch
+
+    @nb.njit
+    def total(a, b):
+        s = 0.0
+        for i in range(a.shape[0]):
+            prefetch(a, i + 100_000)  # past the end: no fault, no value changes
+            prefetch(b, np.int32(i))
+            s += a[i] + b[i, 1]
+        return s
+
+    a = np.arange(1000, dtype=np.float64)
+    b = np.arange(2000, dtype=np.float64).reshape(1000, 2)
+    assert total(a, b) == a.sum() + b[:, 1].sum()
+
+    @nb.njit
+    def bad(c):
+        prefetch(c, 0)
+
+    with pytest.raises(TypingError):
+        bad(np.zeros((2, 2, 2)))

@@ -12,6 +12,14 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from .prefetch import prefetch
+
+# the heap's rows aligned so that a row's two children share half a cache line and its four grandchildren one
+# line, and the eight rows three levels below prefetched while the sift compares (_sift_down), the next entry's stamps
+# prefetched while the popped one is tested: the same heap operations, so the same output bit for bit. False: the
+# kernel before issue #24's fourth round (the reference; bench/profile_stages.py --baseline decimate)
+FAST_HEAP = True
+
 
 def is_closed_consistent(f: np.ndarray) -> bool:
     """f : (F, 3) int → whether the mesh is closed, edge-manifold and consistently oriented.
@@ -108,18 +116,32 @@ def _collapse_cost(Q, V, u, v, w_len):
     return (max(cost, 0.0) + w_len * (ex * ex + ey * ey + ez * ez)) + 0.0, px, py, pz
 
 
+@nb.njit(cache=True)
+def _heap(cap, align):
+    """(cap, 2) int64 rows; align: row 0 at 16 bytes past a 64-byte boundary, so that rows 4j + 3 .. 4j + 6 (the
+    grandchildren of j) fill one cache line and rows 2j + 1, 2j + 2 (its children) half of one."""
+    b = np.empty((cap + 4, 2), np.int64)
+    off = ((16 - b.ctypes.data) % 64) // 16 if align else 0
+    return b[off:off + cap]
+
+
 @nb.njit(cache=True, inline="always")
-def _sift_down(h, j, nh):
+def _sift_down(h, j, nh, pf=False):
     """Restore the min-heap h (nh rows of (cost bits, payload) int64) below position j.
 
     Bottom-up (Floyd): the hole at j follows the smaller child down to a leaf, then the
     element that was at j climbs back while its parent is >= it. That ends where the plain
     sift-down (stop at the first child >= the element) ends, ties included, with one
     comparison per level instead of two. Cost and payload share a row: one cache line a level.
+    pf: prefetch the eight rows three levels below j (8j + 7 .. 8j + 14: two lines of a heap from ``_heap(cap, True)``)
+    before each level's comparison; the memory the descent will read next is then on its way.
     """
     x0, x1 = h[j, 0], h[j, 1]
     top = j
     while True:
+        if pf:
+            prefetch(h, 8 * j + 7)
+            prefetch(h, 8 * j + 11)
         l = 2 * j + 1
         if l >= nh:
             break
@@ -171,11 +193,12 @@ def _gather_live(x, start, ln, pool, falive, buf):
 
 
 @nb.njit(cache=True)
-def _qem_decimate(V, F, target, min_cos):
+def _qem_decimate(V, F, target, min_cos, fast=False):
     """Collapse edges (cheapest quadric error first) of a closed manifold mesh until target faces.
 
     V : (n, 3) float64 (modified) ; F : (m, 3) int64. Returns falive (m,) bool, valive (n,) bool and
-    the collapsed faces G (m, 3) int32 (rows where falive).
+    the collapsed faces G (m, 3) int32 (rows where falive). fast: the aligned, prefetched heap
+    (``FAST_HEAP``; the same pushes and pops, so the same output).
     Topology is kept by the link condition (the two edge endpoints share exactly the two
     opposite vertices, which must keep valence >= 3) and fold-overs are refused by a normal test.
 
@@ -240,7 +263,7 @@ def _qem_decimate(V, F, target, min_cos):
     # heap of (cost, key), key = u << 40 | v << 16 | (stamp[u] + stamp[v]) & 0xFFFF: a stale key
     # that happens to pass the stamp test only costs a collapse whose cost is recomputed anyway
     cap = 2 * m + 64
-    h = np.empty((cap, 2), np.int64)
+    h = _heap(cap, fast)
     cbuf = np.empty(1)
     cbits = cbuf.view(np.int64)
     nh = 0
@@ -253,7 +276,7 @@ def _qem_decimate(V, F, target, min_cos):
                 h[nh, 0], h[nh, 1] = cbits[0], (a << 40) | (b << 16)
                 nh += 1
     for i in range(nh // 2 - 1, -1, -1):  # heapify
-        _sift_down(h, i, nh)
+        _sift_down(h, i, nh, fast)
     bufu = np.empty(256, np.int32)
     bufv = np.empty(256, np.int32)
     shared = np.empty(2, np.int64)
@@ -262,7 +285,13 @@ def _qem_decimate(V, F, target, min_cos):
         e = h[0, 1]
         nh -= 1
         h[0, 0], h[0, 1] = h[nh, 0], h[nh, 1]
-        _sift_down(h, 0, nh)
+        _sift_down(h, 0, nh, fast)
+        if fast:  # the next entry's stale test reads these
+            e2 = h[0, 1]
+            prefetch(stamp, e2 >> 40)
+            prefetch(stamp, (e2 >> 16) & 0xFFFFFF)
+            prefetch(valive, e2 >> 40)
+            prefetch(valive, (e2 >> 16) & 0xFFFFFF)
         u, v = e >> 40, (e >> 16) & 0xFFFFFF
         if not (valive[u] and valive[v]) or ((np.int64(stamp[u]) + stamp[v]) & 0xFFFF) != (e & 0xFFFF):
             continue  # stale entry
@@ -352,7 +381,7 @@ def _qem_decimate(V, F, target, min_cos):
             continue
         if nh + cu + 2 > cap:  # grow the heap
             cap = 2 * cap
-            h2 = np.empty((cap, 2), np.int64)
+            h2 = _heap(cap, fast)
             h2[:nh] = h[:nh]
             h = h2
         token += 1
@@ -390,7 +419,7 @@ def decimate(v: np.ndarray, f: np.ndarray, max_faces: int, *, min_cos: float = 0
         return v, f, "skipped"
     V = np.array(v, dtype=np.float64, order="C")
     F = np.array(f, dtype=np.int64, order="C")
-    falive, _, G = _qem_decimate(V, F, int(max_faces), float(min_cos))
+    falive, _, G = _qem_decimate(V, F, int(max_faces), float(min_cos), bool(FAST_HEAP))
     F = G[falive].astype(np.int64)
     used = np.zeros(len(V), bool)
     used[F.reshape(-1)] = True
