@@ -1,7 +1,7 @@
 """Per-shape preprocessing cost by stage, and inside the watertight stage, old kernels vs new (issue #12 item 8).
 
 Usage: .venv/bin/python bench/profile_stages.py [--limit N] [--stages load,normalize,watertight,...]
-       [--only-new] [--baseline all|raypairs|coherent|queries] [--json]
+       [--only-new] [--baseline all|raypairs|coherent|queries|fused|decimate] [--json]
 
 Runs the default pipeline on the ShapeNet fixtures in this process (single-threaded workers
 are what a preprocessing run has) and times every stage with ``time.process_time`` (CPU
@@ -25,7 +25,11 @@ rays traced in input order with raypairs' numpy path (``--baseline coherent`` al
 and ``FAST_PATCH_RAYS = False``, the code before issue #24's second round), the medial iterations' k-NN cache
 refreshed through pykdtree (``FAST_REQUERY = False``), ``points_mesh_distance``'s queries in input order
 (``COHERENT_QUERIES = False``) and ``first_hit``'s numpy preparation of its rays (``FUSED_RAY_PREP = False``;
-``--baseline queries`` alone: these three, the code before issue #24's third round).
+``--baseline queries`` alone: these three, the code before issue #24's third round), and the medial and raypairs
+stages' numpy ray building and searches of issue #24's fourth round (``--baseline fused`` alone: ``FAST_BOUNDS``,
+``FUSED_DIAMETER_RAYS``, ``FUSED_SEES``, ``BUCKET_FILL``, ``TABLE_SEARCH``, ``TOP_QUANTILE``, ``FUSED_AGREE`` and
+``FAST_EXTENT`` off), and the decimator's plain heap of the same round (``--baseline decimate`` alone:
+``decimate.FAST_HEAP = False``, no row alignment or prefetching).
 """
 from __future__ import annotations
 
@@ -51,14 +55,18 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import baseline_kernels as old  # noqa: E402
+import gem3d_bench.geometry.decimate as gdc  # noqa: E402
 import gem3d_bench.geometry.distance as gdi  # noqa: E402
+import gem3d_bench.geometry.extent as gex  # noqa: E402
 import gem3d_bench.geometry.medial as gm  # noqa: E402
 import gem3d_bench.geometry.medial_coverage as gmc  # noqa: E402
+import gem3d_bench.geometry.medial_envelope as gme  # noqa: E402
 import gem3d_bench.geometry.raycast as grc  # noqa: E402
 import gem3d_bench.geometry.sampling as gsm  # noqa: E402
 import gem3d_bench.geometry.watertight as gwt  # noqa: E402
 import gem3d_bench.pipelines.stages.dense as sdn  # noqa: E402
 import gem3d_bench.pipelines.stages.medial as smd  # noqa: E402
+import gem3d_bench.pipelines.stages.rayclamp as srcl  # noqa: E402
 import gem3d_bench.pipelines.stages.raycast as src  # noqa: E402
 import gem3d_bench.pipelines.stages.raypairs as srp  # noqa: E402
 import gem3d_bench.pipelines.stages.surface as ssf  # noqa: E402
@@ -131,12 +139,21 @@ def patched(mode: str, baseline: str = "all"):
         saved.append((mod, name, getattr(mod, name)))
         setattr(mod, name, value)
 
+    if mode == "old" and baseline in ("fused", "all"):  # issue #24's fourth round ("all": and the rest below)
+        for mod, name in ((gme, "FAST_BOUNDS"), (gm, "FUSED_DIAMETER_RAYS"), (gmc, "FUSED_SEES"),
+                          (gmc, "BUCKET_FILL"), (gsm, "TABLE_SEARCH"), (srcl, "TOP_QUANTILE"), (srp, "FUSED_AGREE"),
+                          (gex, "FAST_EXTENT")):
+            put(mod, name, False)
     if mode == "old" and baseline == "raypairs":
         put(srp, "SHARE_RAYS", False)
+    elif mode == "old" and baseline == "decimate":
+        put(gdc, "FAST_HEAP", False)
     elif mode == "old" and baseline == "queries":
         put(gm, "FAST_REQUERY", False)
         put(gdi, "COHERENT_QUERIES", False)
         put(grc, "FUSED_RAY_PREP", False)
+    elif mode == "old" and baseline == "fused":
+        pass  # only the switches above
     elif mode == "old" and baseline == "coherent":
         put(grc, "COHERENT_RAYS", False)
         put(srp, "FAST_PATCH_RAYS", False)
@@ -235,11 +252,14 @@ def main():
     ap.add_argument("--limit", type=int, default=None, help="first N fixtures only")
     ap.add_argument("--stages", default=None, help="comma list (default: the default pipeline)")
     ap.add_argument("--only-new", action="store_true", help="skip the old kernels (per-stage profile only)")
-    ap.add_argument("--baseline", choices=("all", "raypairs", "coherent", "queries"), default="all",
+    ap.add_argument("--baseline", choices=("all", "raypairs", "coherent", "queries", "fused", "decimate"),
+                    default="all",
                     help="old = every previous kernel (all), only raypairs' separate casts (raypairs), only "
                          "the input-order rays and raypairs' numpy path (coherent), or only pykdtree for the medial "
                          "re-queries, the input-order mesh distances and first_hit's numpy ray preparation "
-                         "(queries)")
+                         "(queries), or only the medial and raypairs stages' numpy ray building, k-d bound search, "
+                         "plain FPS fill, np.searchsorted sampling, sorted quantiles, numpy pair agreement and np.ptp "
+                         "(fused), or only the decimator's plain heap (decimate)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     root = Path(args.shared) / "shapenet" / "ShapeNetCore.v2"

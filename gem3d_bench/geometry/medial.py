@@ -79,9 +79,11 @@ import numba as nb
 import numpy as np
 from pykdtree.kdtree import KDTree
 
+from .extent import longest_side
 from .knn import build_knn_tree, requery_candidates
 from .medial_inside import (ACTIVE, CONVERGED, FROZEN, REQUERY, inside_mask, recentre, start_inside,
                             take_back_crossings)
+from .ray_build import cone_casts
 from .raycast import morton_perm, ray_order
 
 GRAD_SCALE_RELEASED = 2 * 0.003**2 / 0.002  # 2 s² / σ² of the released code (= 0.009)
@@ -89,6 +91,10 @@ GRAD_SCALE_RELEASED = 2 * 0.003**2 / 0.002  # 2 s² / σ² of the released code 
 # re-query bounded by the point's previous candidates (pykdtree's candidates bit for bit; ties go to pykdtree).
 # False: every query through pykdtree, the previous path, kept as the reference (the same points, tested).
 FAST_REQUERY = True
+# Issue #24 (fourth round): shape_diameter builds its cone rays in one compiled pass in trace order
+# (``geometry/ray_build.cone_rays``) and casts them with ``first_hit_prepared``. False: the numpy (N, R, 3) arrays
+# through ``first_hit``, the previous path, kept as the reference (the same distances bit for bit, tested).
+FUSED_DIAMETER_RAYS = True
 REQUERY_LEAF = 64  # leaf size of that tree: a re-query's ball holds 50-150 samples (16: 9.5 µs a re-query, 64: 7.1)
 
 
@@ -189,13 +195,15 @@ def shape_diameter(points, normals, raycaster, *, num_rays: int = 50, cone_deg: 
     tw = rng.uniform(0.0, 2.0 * np.pi, size=len(p))
     c, s = np.cos(tw)[:, None], np.sin(tw)[:, None]
     u1, u2 = c * t1 + s * t2, -s * t1 + c * t2
-    dirs = (cap[None, :, 0:1] * u1[:, None, :] + cap[None, :, 1:2] * u2[:, None, :]
-            + cap[None, :, 2:3] * axis[:, None, :])  # (N, R, 3)
-    orig = np.broadcast_to((p - offset * n)[:, None, :], dirs.shape)
-    # traced in the samples' Morton order (issue #24: the same distances, geometry/raycast.py)
-    dist, hit = raycaster.first_hit(orig.reshape(-1, 3), dirs.reshape(-1, 3), order=ray_order(p, per=num_rays))
+    dist = cone_casts(p, n, u1, u2, axis, cap, offset, raycaster) if FUSED_DIAMETER_RAYS else None
+    if dist is None:
+        dirs = (cap[None, :, 0:1] * u1[:, None, :] + cap[None, :, 1:2] * u2[:, None, :]
+                + cap[None, :, 2:3] * axis[:, None, :])  # (N, R, 3)
+        orig = np.broadcast_to((p - offset * n)[:, None, :], dirs.shape)
+        # traced in the samples' Morton order (issue #24: the same distances, geometry/raycast.py)
+        dist, _ = raycaster.first_hit(orig.reshape(-1, 3), dirs.reshape(-1, 3), order=ray_order(p, per=num_rays))
     dist = dist.reshape(len(p), num_rays)
-    hit = hit.reshape(len(p), num_rays)
+    hit = np.isfinite(dist)
     if not hit.any():
         raise ValueError("no ray cast into the interior hit the mesh: is it closed and oriented outward?")
     dist = np.where(hit, dist, np.median(dist[hit]))
@@ -441,7 +449,7 @@ def _extend(pts, full, xs, xn, raycaster, extra: int, tol: float, k: int, shallo
 
     n0 = len(pts)
     pts, c1 = extend_for_coverage(full, pts, xs, xn, raycaster, extra=extra, tol=tol, k=k, shallow=shallow)
-    side = float(np.ptp(np.asarray(mesh.vertices), axis=0).max())
+    side = longest_side(mesh)
     pts, c2 = extend_for_envelope(pts, full, xs[:envelope_samples], xn[:envelope_samples], raycaster,
                                   voxel=side / envelope_resolution, extra=extra - (len(pts) - n0))
     out = {f"extended_{key}": v for key, v in {**c1, **c2}.items()}
@@ -544,13 +552,13 @@ def extract_medial(mesh, *, num_samples: int = 6000, num_points: int | None = 20
             xs, xn, _ = sample_surface(mesh, coverage_samples or 50 * num_points, rng)
             good = np.einsum("ij,ij->i", xn, xn) > 0.5  # degenerate faces have zero normals
             xs, xn = xs[good], xn[good]
-            tol = coverage_tolerance * float(np.ptp(np.asarray(mesh.vertices), axis=0).max())
+            tol = coverage_tolerance * longest_side(mesh)
             pts, picked = select_for_coverage(full, xs, xn, raycaster, num_points=num_points, tol=tol, start=start,
                                               k=coverage_k, budget=coverage_budget, shallow=coverage_shallow)
             if envelope_repair and picked["filled"] > 0:
                 from .medial_envelope import repair_envelope
 
-                side = float(np.ptp(np.asarray(mesh.vertices), axis=0).max())
+                side = longest_side(mesh)
                 pts, rep = repair_envelope(pts, picked["filled"], full, xs[:envelope_samples], xn[:envelope_samples],
                                            raycaster, voxel=side / envelope_resolution,
                                            budget=int(envelope_budget * num_points))

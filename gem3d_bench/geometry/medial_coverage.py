@@ -31,6 +31,17 @@ from pykdtree.kdtree import KDTree
 
 from .raycast import ray_order
 
+# Issue #24 (fourth round): sees() builds its segments in one compiled pass (``geometry/ray_build.py``: float32
+# origins, unit directions and ends in the targets' Morton order) and casts them with ``first_hit_prepared``.
+# False: the numpy arrays through ``first_hit``, the previous path, kept as the reference (the same answers, tested).
+FUSED_SEES = True
+# Issue #24 (fourth round): the FPS fill continues on buckets of the pool along its Morton curve
+# (``_fps_continue_buckets``: the same picks). False: the plain kernel over the whole pool, the previous path,
+# kept as the reference (tested).
+BUCKET_FILL = True
+FILL_BUCKET = 64
+FILL_BUCKET_MIN = 512  # smaller pools: the plain kernel
+
 
 def visible_candidates(points, medial, k: int, raycaster, tol: float) -> tuple[np.ndarray, np.ndarray]:
     """The k nearest medial points of each surface point and whether each sees it.
@@ -55,9 +66,14 @@ def sees(origins, targets, raycaster, tol: float) -> np.ndarray:
     """Whether the first hit from each origin towards its target lies within ``tol`` of the target.
 
     origins, targets : (R, 3) float. Returns (R,) bool (False where origin = target: no direction).
+    With ``FUSED_SEES`` the segments are built by ``ray_build.visibility_rays`` (the same rays and answers).
     """
     o = np.asarray(origins, dtype=np.float64)
     x = np.asarray(targets, dtype=np.float64)
+    if FUSED_SEES and o.ndim == 2 and o.shape[1] == 3 and x.shape == o.shape and np.isfinite(tol) and tol >= 0:
+        out = _sees_fused(np.ascontiguousarray(o), np.ascontiguousarray(x), raycaster, float(tol))
+        if out is not None:
+            return out
     v = x - o
     length = np.linalg.norm(v, axis=1)
     ok = length > 0
@@ -68,6 +84,27 @@ def sees(origins, targets, raycaster, tol: float) -> np.ndarray:
         t, hit = raycaster.first_hit(o[ok], v[ok], max_distance=(length[ok] + tol) * (1 + 1e-5),
                                      order=ray_order(x[ok]))
         out[ok] = hit & (np.abs(t - length[ok]) <= tol)
+    return out
+
+
+def _sees_fused(o, x, raycaster, tol: float):
+    """sees() through ``ray_build.visibility_rays`` and ``first_hit_prepared``; None where the numpy path must
+    decide (a ray it would reject: it raises)."""
+    from .ray_build import segment_lengths, visibility_rays
+
+    length, finite = segment_lengths(o, x)
+    if not finite:
+        return None
+    rows = np.flatnonzero(length > 0)
+    out = np.zeros(len(o), dtype=bool)
+    if len(rows) == 0:
+        return out
+    order = ray_order(x[rows])
+    if order is not None:
+        rows = rows[order]
+    o32, d32, t32 = visibility_rays(o, x, length, rows, tol)
+    t = raycaster.first_hit_prepared(o32, d32, t32)
+    out[rows] = np.isfinite(t) & (np.abs(t - length[rows]) <= tol)
     return out
 
 
@@ -167,13 +204,81 @@ def _fps_continue_kernel(pool, d, m):
     return out
 
 
+@nb.njit(cache=True, nogil=True)
+def _fps_continue_buckets(pool, d, m, perm, bucket):  # pragma: no cover - compiled
+    """_fps_continue_kernel on buckets: the pool in the Morton order ``perm`` cut into runs of ``bucket`` points
+    with their boxes; a new point can only lower the distances of a bucket whose box is nearer than the bucket's
+    largest distance, the others keep theirs (and their largest). The same distances at every step, so the same
+    picks (ties: the lowest pool index, as np.argmax)."""
+    n = pool.shape[0]
+    nb_ = (n + bucket - 1) // bucket
+    q = np.empty((n, 3))
+    dq = np.empty(n)
+    for t in range(n):
+        q[t, 0], q[t, 1], q[t, 2] = pool[perm[t], 0], pool[perm[t], 1], pool[perm[t], 2]
+        dq[t] = d[perm[t]]
+    lo = np.empty((nb_, 3))
+    hi = np.empty((nb_, 3))
+    bmax = np.empty(nb_)
+    barg = np.empty(nb_, dtype=np.int64)  # position in q of the bucket's largest distance (lowest index at ties)
+    for b in range(nb_):
+        a, e = b * bucket, min(n, (b + 1) * bucket)
+        for c in range(3):
+            lo[b, c] = q[a, c]
+            hi[b, c] = q[a, c]
+        bt = a
+        for t in range(a, e):
+            for c in range(3):
+                lo[b, c] = min(lo[b, c], q[t, c])
+                hi[b, c] = max(hi[b, c], q[t, c])
+            if dq[t] > dq[bt] or (dq[t] == dq[bt] and perm[t] < perm[bt]):
+                bt = t
+        bmax[b], barg[b] = dq[bt], bt
+    out = np.empty(m, dtype=np.int64)
+    for i in range(m):
+        bt = barg[0]
+        for b in range(1, nb_):
+            u = barg[b]
+            if bmax[b] > dq[bt] or (bmax[b] == dq[bt] and perm[u] < perm[bt]):
+                bt = u
+        out[i] = perm[bt]
+        dq[bt] = -1.0  # never again (the kernel's order: its own distance 0 is not below -1)
+        cx, cy, cz = q[bt, 0], q[bt, 1], q[bt, 2]
+        for b in range(nb_):
+            if b != bt // bucket:
+                dx = max(lo[b, 0] - cx, 0.0, cx - hi[b, 0])
+                dy = max(lo[b, 1] - cy, 0.0, cy - hi[b, 1])
+                dz = max(lo[b, 2] - cz, 0.0, cz - hi[b, 2])
+                # the box distance is a lower bound of every point's (margin for rounding): nothing would change
+                if np.sqrt(dx * dx + dy * dy + dz * dz) > bmax[b] * (1.0 + 1e-9):
+                    continue
+            a, e = b * bucket, min(n, (b + 1) * bucket)
+            best = a
+            for t in range(a, e):
+                dx = q[t, 0] - cx
+                dy = q[t, 1] - cy
+                dz = q[t, 2] - cz
+                v = np.sqrt(dx * dx + dy * dy + dz * dz)  # the same sum order as the kernel
+                if v < dq[t]:
+                    dq[t] = v
+                if dq[t] > dq[best] or (dq[t] == dq[best] and perm[t] < perm[best]):
+                    best = t
+            bmax[b], barg[b] = dq[best], best
+    return out
+
+
 def _fps_continue(pool, chosen, m: int) -> np.ndarray:
     """Indices of ``m`` more points of ``pool`` (P, 3), farthest first from ``chosen`` (C, 3) and each other."""
     if m <= 0 or len(pool) == 0:
         return np.zeros(0, dtype=np.int64)
     d, _ = KDTree(np.ascontiguousarray(chosen, dtype=np.float64)).query(pool, k=1)
     d = np.array(d, dtype=np.float64).reshape(-1)
-    return _fps_continue_kernel(np.ascontiguousarray(pool, dtype=np.float64), d, min(m, len(pool)))
+    pool = np.ascontiguousarray(pool, dtype=np.float64)
+    if BUCKET_FILL and len(pool) >= FILL_BUCKET_MIN and np.isfinite(pool).all():
+        from .raycast import morton_perm
+
+        return _fps_continue_buckets(pool, d, min(m, len(pool)), morton_perm(pool), FILL_BUCKET)
+    return _fps_continue_kernel(pool, d, min(m, len(pool)))
 
 
 def _greedy_cover(cand_of: np.ndarray, valid: np.ndarray, limit: int) -> np.ndarray:

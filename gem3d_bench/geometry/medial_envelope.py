@@ -15,6 +15,13 @@ from pykdtree.kdtree import KDTree
 from .medial_coverage import _greedy_cover, sees
 from .raycast import ray_order
 
+# Issue #24 (fourth round): envelope_gap takes its candidates from one compiled search over blocks of the medial
+# points (``geometry/bound_search.py``: the same sets; near ties are answered by smallest_bounds), and
+# true_bound_radii lays its rays out as float32 in trace order (``geometry/ray_build.grid_casts``). False: the
+# k-d trees of smallest_bounds for every point and the rays through first_hit, the previous path, kept as the
+# reference (the same radii and gaps, tested).
+FAST_BOUNDS = True
+
 
 def true_bound_radii(medial, raycaster, *, num_dirs: int = 128, quantile: float = 0.8) -> np.ndarray:
     """Bound radii R_i of a perfect decoder: the ``quantile`` of the first-hit distances from each point.
@@ -32,10 +39,16 @@ def true_bound_radii(medial, raycaster, *, num_dirs: int = 128, quantile: float 
     if not 0.0 <= quantile <= 1.0:
         raise ValueError(f"quantile must be in [0, 1], got {quantile}")
     d = fibonacci_directions(num_dirs)
-    # traced in the points' Morton order (issue #24: the same distances, geometry/raycast.py)
-    t, hit = raycaster.first_hit(np.repeat(s, num_dirs, axis=0), np.tile(d, (len(s), 1)),
-                                 order=ray_order(s, per=num_dirs))
-    t = np.where(hit, t, 0.0).reshape(len(s), num_dirs)
+    t = None
+    if FAST_BOUNDS:  # the rays laid out in trace order as float32 (geometry/ray_build.py: the same distances)
+        from .ray_build import grid_casts
+
+        t = grid_casts(s, d, raycaster)
+    if t is None:
+        # traced in the points' Morton order (issue #24: the same distances, geometry/raycast.py)
+        t, _ = raycaster.first_hit(np.repeat(s, num_dirs, axis=0), np.tile(d, (len(s), 1)),
+                                   order=ray_order(s, per=num_dirs))
+    t = np.where(np.isfinite(t), t, 0.0).reshape(len(s), num_dirs)
     return np.quantile(t, quantile, axis=1)
 
 
@@ -136,8 +149,9 @@ def envelope_gap(points, medial, bounds, raycaster, *, num_candidates: int = 3, 
     ``f_i(x) = ‖x − s_i‖ − t_i(x̂) ≥ 0`` on the surface, 0 exactly when s_i sees x. The gap is
     ``min`` over those candidates of ``f_i(x)``: 0 where a medial point sees x *and* bounds it, and about the
     depth of the envelope under x elsewhere. The candidates are searched over every medial point
-    (:func:`smallest_bounds`, as the meshing does); ``pool`` = an int takes them among that many nearest
-    instead (an approximation, the rule before: a far point with a large bound is missed).
+    (:func:`smallest_bounds`, as the meshing does; with ``FAST_BOUNDS`` the same sets from
+    ``bound_search.smallest_bound_sets``, near ties from :func:`smallest_bounds`); ``pool`` = an int takes them
+    among that many nearest instead (an approximation, the rule before: a far point with a large bound is missed).
     Returns (S,) float64.
     """
     x = np.ascontiguousarray(points, dtype=np.float64)
@@ -148,7 +162,15 @@ def envelope_gap(points, medial, bounds, raycaster, *, num_candidates: int = 3, 
     if r.shape != (len(s),):
         raise ValueError(f"bounds must have shape ({len(s)},) (one per medial point), got {r.shape}")
     if pool is None:
-        _, ci2 = smallest_bounds(x, s, r, num_candidates)
+        finite = np.isfinite(x).all() and np.isfinite(s).all() and np.isfinite(r).all()
+        if FAST_BOUNDS and len(x) and len(s) and finite:
+            from .bound_search import smallest_bound_sets
+
+            ci2, tie = smallest_bound_sets(x, s, r, num_candidates)
+            if tie.any():  # the other search may break a tie at the k-th the other way: it decides
+                ci2[tie] = smallest_bounds(x[tie], s, r, num_candidates)[1]
+        else:
+            _, ci2 = smallest_bounds(x, s, r, num_candidates)
         kc = ci2.shape[1]
         ci = ci2.reshape(-1)
         cd = np.linalg.norm(np.repeat(x, kc, axis=0) - s[ci], axis=1)

@@ -221,23 +221,29 @@ class _Raycaster:
         hit = np.isfinite(dist)
         return (dist, hit, face) if return_index else (dist, hit)
 
-    def first_hit_prepared(self, origins, units) -> np.ndarray:
+    def first_hit_prepared(self, origins, units, ends=None) -> np.ndarray:
         """``first_hit``'s distances for rays already in the casters' form (for callers that build their rays
-        in a compiled loop, e.g. ``pipelines/stages/rayclamp.patch_casts``).
+        in a compiled loop, e.g. ``pipelines/stages/rayclamp.patch_casts``, ``geometry/ray_build.py``).
 
         origins : (N, 3) float32, finite; units : (N, 3) float32, what ``first_hit`` traces for its
-        directions: each row normalised in float64 (the row over its ``np.linalg.norm``), then rounded to float32
+        directions: each row normalised in float64 (the row over its ``np.linalg.norm``), then rounded to float32;
+        ends : None, or (N,) float32 > 0, what ``first_hit`` traces for its ``max_distance`` (rounded to float32)
 
-        Returns distances (N,) float64 (``inf`` for misses), the values of ``first_hit(origins, d)[0]`` for
-        any float64 directions d whose normalised rows round to ``units``.
+        Returns distances (N,) float64 (``inf`` for misses), the values of ``first_hit(origins, d,
+        max_distance=e)[0]`` for any float64 directions d whose normalised rows round to ``units`` (and ends e that
+        round to ``ends``).
         """
         o, d = np.asarray(origins), np.asarray(units)
         if o.dtype != np.float32 or d.dtype != np.float32 or o.ndim != 2 or o.shape[1] != 3 or d.shape != o.shape:
             raise ValueError(f"origins and units must both be (N, 3) float32, got {o.dtype} {o.shape} and "
                              f"{d.dtype} {d.shape}")
+        t = None if ends is None else np.asarray(ends)
+        if t is not None and (t.dtype != np.float32 or t.shape != (len(o),) or (len(t) and not (t > 0).all())):
+            raise ValueError(f"ends must be ({len(o)},) float32 > 0, got {t.dtype} {t.shape}")
         dist = np.full(len(o), np.inf, dtype=np.float64)
         if len(o):
-            self._run_chunks(np.ascontiguousarray(o), np.ascontiguousarray(d), dist, None)
+            self._run_chunks(np.ascontiguousarray(o), np.ascontiguousarray(d), dist, None,
+                             None if t is None else np.ascontiguousarray(t))
         return dist
 
     def any_hit(self, origins, directions, max_distance) -> np.ndarray:

@@ -60,6 +60,65 @@ def _points_on_faces(v, f, cross, face, u):
     return pts, nrm
 
 
+# Issue #24 (fourth round): the sampled faces are found through a table of the CDF at 2^16 even steps (each key
+# then bisects the few faces between two entries: np.searchsorted's binary search over 200k faces took 39 ms for
+# 100k keys, cache misses at every level) and the barycentric fold runs in the compiled pass. False: np.searchsorted
+# and the numpy fold, the previous path, kept as the reference (the same faces and points bit for bit, tested).
+TABLE_SEARCH = True
+TABLE_BITS = 16
+
+
+@nb.njit(cache=True, nogil=True)
+def search_right(cdf, keys, bits):  # pragma: no cover - compiled
+    """``np.searchsorted(cdf, keys, side="right")`` for a non-decreasing cdf (F,) float64 without NaN: (K,) int64.
+
+    A table of the answers at the 2^bits points b / 2^bits (exact in float64) brackets the answer of a key in
+    [0, 1): key k lies in [b, b + 1) / 2^bits with b = floor(k · 2^bits) (exact: a power of two), so its answer
+    lies between the table's entries b and b + 1 and is bisected there; other keys bisect the whole array.
+    """
+    f = cdf.shape[0]
+    size = 1 << bits
+    scale = np.float64(size)
+    tab = np.empty(size + 1, dtype=np.int64)
+    j = 0
+    for b in range(size + 1):
+        edge = b / scale
+        while j < f and cdf[j] <= edge:
+            j += 1
+        tab[b] = j
+    out = np.empty(keys.shape[0], dtype=np.int64)
+    for i in range(keys.shape[0]):
+        k = keys[i]
+        lo, hi = 0, f
+        if np.isnan(k):  # numpy orders NaN after every number
+            lo = f
+        elif k >= 0.0 and k < 1.0:
+            b = int(k * scale)
+            lo, hi = tab[b], tab[b + 1]
+        while lo < hi:  # the first index in [lo, hi) with cdf > k (hi if none)
+            mid = (lo + hi) >> 1
+            if cdf[mid] <= k:
+                lo = mid + 1
+            else:
+                hi = mid
+        out[i] = lo
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _fold_points_on_faces(v, f, cross, face, u):  # pragma: no cover - compiled
+    """_points_on_faces after the fold of sample_surface_reference (``u ← 1 − u`` where u0 + u1 > 1; u is
+    modified), with face clipped to F − 1 as np.minimum does."""
+    last = f.shape[0] - 1
+    for i in range(face.shape[0]):
+        if face[i] > last:
+            face[i] = last
+        if u[i, 0] + u[i, 1] > 1.0:
+            u[i, 0] = 1.0 - u[i, 0]
+            u[i, 1] = 1.0 - u[i, 1]
+    return _points_on_faces(v, f, cross, face, u)
+
+
 def sample_surface(mesh, n: int, rng: np.random.Generator):
     """Uniform area-weighted samples on a triangle mesh.
 
@@ -88,6 +147,10 @@ def sample_surface(mesh, n: int, rng: np.random.Generator):
     if not np.isfinite(total) or total <= 0:
         raise ValueError("mesh has zero or non-finite surface area")
     cdf /= cdf[-1]
+    if TABLE_SEARCH:
+        face = search_right(cdf, rng.random(n), TABLE_BITS)
+        pts, nrm = _fold_points_on_faces(v, f, cross, face, rng.random((n, 2)))
+        return pts, nrm, face
     face = np.searchsorted(cdf, rng.random(n), side="right")
     np.minimum(face, len(f) - 1, out=face)
     u = rng.random((n, 2))

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...geometry.extent import longest_side
 from ...geometry.medial import GRAD_SCALE_RELEASED, extract_medial
 from ...geometry.medial_envelope import envelope_gap, true_bound_radii
 from ...geometry.raycast import make_raycaster
@@ -150,7 +151,7 @@ def envelope_miss(mesh, medial, raycaster, samples: int, resolution: int, rng: n
     if samples == 0:
         return float("nan")
     x = sample_surface(mesh, samples, rng)[0]
-    voxel = float(np.ptp(np.asarray(mesh.vertices), axis=0).max()) / resolution
+    voxel = longest_side(mesh) / resolution
     gap = envelope_gap(x, medial, true_bound_radii(medial, raycaster), raycaster)
     return float(np.mean(gap > voxel, dtype=np.float64))
 

@@ -41,7 +41,7 @@ def patch_rays(samples, medial, k: int) -> tuple[np.ndarray, np.ndarray, np.ndar
     return owner, origins, np.repeat(x, kk, axis=0) - origins
 
 
-def patch_casts(samples, medial, raycaster, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def patch_casts(samples, medial, raycaster, k: int, *, trace_order: bool = False) -> tuple:
     """The patch rays of :func:`patch_rays`, cast: what the raypairs stage needs of them, in input order.
 
     samples : (S, 3) float; medial : (n, 3) float, n >= 1; raycaster : ``geometry.raycast`` ray caster
@@ -55,6 +55,8 @@ def patch_casts(samples, medial, raycaster, k: int) -> tuple[np.ndarray, np.ndar
     samples come in random order, and rays of neighbouring samples walk similar paths through the BVH), then
     put back in input order. The values of the numpy path (``raypairs.nearest_rays`` and ``np.linalg.norm``),
     bit for bit (tested; the lengths and directions are the same float64 operations in the same order).
+    ``trace_order`` (issue #24, fourth round): leave the rows in trace order and also return perm (S,) int64, the
+    input index of each row (the gathers back cost about 50 ms a shape for what only the pairs' order needs).
     """
     from ...geometry.raycast import ray_order
 
@@ -72,6 +74,8 @@ def patch_casts(samples, medial, raycaster, k: int) -> tuple[np.ndarray, np.ndar
     t = raycaster.first_hit_prepared(o32, d32)
     t[~(length > 0)] = np.inf  # zero-length rays (a sample on a medial point) were traced along a dummy
     t, length = t.reshape(len(x), kk), length.reshape(len(x), kk)
+    if trace_order:
+        return idx, t, length, np.arange(len(x)) if perm is None else perm
     if perm is not None:  # back to input order
         back = np.empty(len(x), dtype=np.int64)
         back[perm] = np.arange(len(x))
@@ -101,6 +105,53 @@ def _patch_ray_kernel(x, s, idx):  # pragma: no cover - compiled
             else:
                 d32[r, 0], d32[r, 1], d32[r, 2] = np.float32(1.0), np.float32(0.0), np.float32(0.0)
     return o32, d32, length
+
+
+@nb.njit(cache=True, nogil=True)
+def agreeing_kernel(idx, s, x, t, tol):  # pragma: no cover - compiled
+    """The released pairs from the cast rays of each sample's two nearest medial points (``raypairs._agreeing``).
+
+    idx : (S, 2) int64 the two nearest; s : (n, 3) float64 medial points; x : (S, 3) float64 samples; t : (S, 2)
+    float64 first-hit distances (inf: a miss); tol : the agreement tolerance. A pair counts where both rays hit
+    and their hit points ``s + t · (x − s) / ‖x − s‖`` (direction 0 for a zero-length ray) are nearer than tol.
+    Returns pairs (P, 2) int64, the mean of the two hit points (P, 3) float64 and the samples (P,) int64; the
+    values of ``_agreeing``'s numpy expressions, operation by operation (no fast-math).
+    """
+    m = idx.shape[0]
+    keep = np.zeros(m, dtype=np.bool_)
+    ends = np.empty((m, 2, 3))
+    count = 0
+    for i in range(m):
+        if not (np.isfinite(t[i, 0]) and np.isfinite(t[i, 1])):
+            continue
+        for j in range(2):
+            c = idx[i, j]
+            vx, vy, vz = x[i, 0] - s[c, 0], x[i, 1] - s[c, 1], x[i, 2] - s[c, 2]
+            length = np.sqrt(vx * vx + vy * vy + vz * vz)
+            ux = uy = uz = 0.0
+            if length > 0:
+                ux, uy, uz = vx / length, vy / length, vz / length
+            ends[i, j, 0] = s[c, 0] + t[i, j] * ux
+            ends[i, j, 1] = s[c, 1] + t[i, j] * uy
+            ends[i, j, 2] = s[c, 2] + t[i, j] * uz
+        dx = ends[i, 0, 0] - ends[i, 1, 0]
+        dy = ends[i, 0, 1] - ends[i, 1, 1]
+        dz = ends[i, 0, 2] - ends[i, 1, 2]
+        if np.sqrt(dx * dx + dy * dy + dz * dz) < tol:
+            keep[i] = True
+            count += 1
+    pair = np.empty((count, 2), dtype=np.int64)
+    points = np.empty((count, 3))
+    sample = np.empty(count, dtype=np.int64)
+    a = 0
+    for i in range(m):
+        if keep[i]:
+            pair[a, 0], pair[a, 1] = idx[i, 0], idx[i, 1]
+            for c in range(3):
+                points[a, c] = (ends[i, 0, c] + ends[i, 1, c]) / 2.0
+            sample[a] = i
+            a += 1
+    return pair, points, sample
 
 
 def patch_hit_lengths(samples, medial, raycaster, k: int = 8) -> tuple[np.ndarray, np.ndarray]:
@@ -134,7 +185,67 @@ def grouped_quantile(owner, values, n: int, quantile: float) -> np.ndarray:
         raise ValueError(f"owner and values must both have shape (R,), got {owner.shape} and {values.shape}")
     if len(owner) and (owner.min() < 0 or owner.max() >= n):
         raise ValueError(f"owner must lie in [0, {n}), got range [{owner.min()}, {owner.max()}]")
+    if TOP_QUANTILE:
+        out, ok = _grouped_top_kernel(owner, values, int(n), float(quantile), TOP_MAX)
+        if ok:
+            return out
     return _grouped_quantile_kernel(owner, values, int(n), float(quantile))
+
+
+# Issue #24 (fourth round): a high quantile needs only each group's largest few values (the 0.99-quantile of c
+# values: positions floor(0.99 (c − 1)) and the next, about c / 100 + 1 from the top), kept per group in one pass
+# over the values (``_grouped_top_kernel``) instead of a counting sort and a sort of every group; the same order
+# statistics, so the same values bit for bit (tested). False, or more than TOP_MAX values needed in a group: the
+# counting sort, the previous path, kept as the reference.
+TOP_QUANTILE = True
+TOP_MAX = 64
+
+
+@nb.njit(cache=True, nogil=True)
+def _grouped_top_kernel(owner, values, n, quantile, top_max):  # pragma: no cover - compiled
+    """grouped_quantile from each group's ``c − floor(quantile (c − 1))`` largest finite values (descending);
+    returns (out, True), or (anything, False) where a group needs more than top_max of them."""
+    count = np.zeros(n, dtype=np.int64)
+    for i in range(len(owner)):
+        if np.isfinite(values[i]):
+            count[owner[i]] += 1
+    need = np.zeros(n, dtype=np.int64)
+    out = np.full(n, np.nan)
+    for g in range(n):
+        c = count[g]
+        if c > 0:
+            need[g] = c - np.int64(np.floor(quantile * np.float64(c - 1)))
+            if need[g] > top_max:
+                return out, False
+    top = np.empty((n, top_max))
+    fill = np.zeros(n, dtype=np.int64)
+    for i in range(len(owner)):
+        v = values[i]
+        if not np.isfinite(v):
+            continue
+        g = owner[i]
+        m, f = need[g], fill[g]
+        if f == m:
+            if not v > top[g, m - 1]:
+                continue  # not among the m largest (an equal value changes no order statistic)
+            pos = m - 1
+        else:
+            pos = f
+            fill[g] = f + 1
+        while pos > 0 and top[g, pos - 1] < v:
+            top[g, pos] = top[g, pos - 1]
+            pos -= 1
+        top[g, pos] = v
+    for g in range(n):
+        c = count[g]
+        if c == 0:
+            continue
+        pos = quantile * np.float64(c - 1)
+        lo = np.int64(np.floor(pos))
+        hi = min(lo + 1, c - 1)
+        a, b = top[g, c - 1 - lo], top[g, c - 1 - hi]  # ascending position p is descending index c − 1 − p
+        out[g] = a + (b - a) * (pos - lo)
+    return out, True
 
 
 @nb.njit(cache=True, nogil=True)

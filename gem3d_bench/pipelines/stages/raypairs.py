@@ -43,11 +43,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...geometry.extent import longest_side
 from ...geometry.medial_coverage import visibility_coverage, visible_candidates
 from ...geometry.raycast import make_raycaster
 from ...store.schema import Column
 from ..stage import ShapeContext, StageError, StageSpec, register_stage
-from .rayclamp import grouped_quantile, grouped_quantile_reference, patch_casts, patch_clamps
+from .rayclamp import agreeing_kernel, grouped_quantile, grouped_quantile_reference, patch_casts, patch_clamps
 
 RULES = ("released", "visible")
 # per rule: (num_samples, num_pairs) when the config leaves them None
@@ -60,6 +61,12 @@ SHARE_RAYS = True
 # (rayclamp.patch_casts) and takes the clamps' quantiles with a counting sort (rayclamp.grouped_quantile); False:
 # the numpy path before (nearest_rays, the lexsort quantile), kept as the reference: the same rows bit for bit
 FAST_PATCH_RAYS = True
+# issue #24 (fourth round): with FAST_PATCH_RAYS, the cast rays stay in trace order (the clamps' quantiles and the
+# coverage do not depend on the order) and the released pairs come from one compiled pass over them
+# (rayclamp.agreeing_kernel: the numpy expressions of _agreeing, operation by operation), put back in sample order;
+# False: input order and _agreeing on the (S, 2, 3) arrays, kept as the reference (the same pairs, points, clamps
+# and coverage bit for bit, tested)
+FUSED_AGREE = True
 
 
 @dataclass(frozen=True)
@@ -178,7 +185,14 @@ def shared_released(x, medial, raycaster, *, k: int, tol: float, agree_tol: floa
     and the unbounded cast agree). Equal results except where a sample has two exactly equidistant medial
     points, which a k-nearest query may order differently from a 1- or 2-nearest one.
     """
-    if FAST_PATCH_RAYS:
+    perm = None
+    if FAST_PATCH_RAYS and FUSED_AGREE:
+        # rows in trace order: the quantiles and the coverage do not depend on the order of the samples, the pairs
+        # are put back in sample order below
+        idx, t, length, perm = patch_casts(x, medial, raycaster, k, trace_order=True)
+        length = length.reshape(-1)
+        quantile_of = grouped_quantile
+    elif FAST_PATCH_RAYS:
         idx, t, length = patch_casts(x, medial, raycaster, k)
         length = length.reshape(-1)
         quantile_of = grouped_quantile
@@ -193,6 +207,13 @@ def shared_released(x, medial, raycaster, *, k: int, tol: float, agree_tol: floa
     coverage = float(np.mean(seen.any(axis=1), dtype=np.float64))
     if not pairs:
         return clamp, coverage, None
+    if perm is not None:
+        pair, points, sample = agreeing_kernel(np.ascontiguousarray(idx[:, :RELEASED_PAIR_K]), medial,
+                                               np.ascontiguousarray(np.asarray(x, dtype=np.float64)[perm]),
+                                               np.ascontiguousarray(t[:, :RELEASED_PAIR_K]), float(agree_tol))
+        sample = perm[sample]
+        back = np.argsort(sample, kind="stable")  # sample order (each sample gives at most one pair)
+        return clamp, coverage, (pair[back], points[back], sample[back])
     if FAST_PATCH_RAYS:  # the first two ranks' origins and vectors, as nearest_rays makes them
         r2 = idx[:, :RELEASED_PAIR_K]
         o = medial[r2]
@@ -235,7 +256,7 @@ def run(ctx: ShapeContext, cfg: RaypairsConfig) -> None:
         rc = cached[1]
     else:
         rc = make_raycaster(ctx.mesh, cfg.backend)
-    extent = float(np.ptp(np.asarray(ctx.mesh.vertices), axis=0).max())
+    extent = longest_side(ctx.mesh)
     medial = np.asarray(pts, dtype=np.float64)[:n_valid]
     clamp_valid = None
     if _can_share(cfg, dense, n_valid):  # the default: one cast of the patch rays serves all three
