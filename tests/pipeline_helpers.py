@@ -1,5 +1,8 @@
 """Shared helpers for pipeline tests (small, fast configs)."""
+import contextlib
+import io
 import resource
+import subprocess
 import sys
 
 import pyarrow as pa
@@ -43,6 +46,22 @@ def counting(monkeypatch, name) -> list:
 
 def cli(*args):
     return [sys.executable, "-m", "gem3d_bench", *map(str, args)]
+
+
+def cli_in_process(*args) -> subprocess.CompletedProcess:
+    """``gem3d-bench ARGS`` through ``gem3d_bench.cli.main`` in this process (what the console script and
+    ``python -m gem3d_bench`` call: ``sys.exit(main())``), stdout and stderr captured, as a CompletedProcess.
+
+    For the refusals that happen inside a command (one ``error:`` line, exit 2): it saves the ~4 s interpreter,
+    torch and sub-command import of each subprocess. An exception ``main`` does not turn into a line propagates
+    (the test fails with it, as a traceback on a subprocess's stderr would). Tests about the process boundary
+    (signals, locks, ``ulimit``, a real exit status) keep real processes through :func:`cli`."""
+    from gem3d_bench.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in args])
+    return subprocess.CompletedProcess(cli(*args), code, out.getvalue(), err.getvalue())
 
 
 def read_all(out, sub="shapes", drop_timing=True) -> pa.Table:

@@ -4,7 +4,7 @@ import subprocess
 
 import pytest
 
-from pipeline_helpers import cli
+from pipeline_helpers import cli, cli_in_process
 
 FAST = ["--stages", "load,normalize,surface", "--set", "stages.surface.num_points=64",
         "--set", "stages.surface.dense_points=2000"]
@@ -12,6 +12,12 @@ FAST = ["--stages", "load,normalize,surface", "--set", "stages.surface.num_point
 
 def run(*args, timeout=600):
     return subprocess.run(cli(*args), capture_output=True, text=True, timeout=timeout)
+
+
+def here(*args):
+    """``run`` through ``cli.main`` in this process (pipeline_helpers.cli_in_process): the same line and code
+    without a subprocess start; the first refusal below and the preprocess runs keep a real process."""
+    return cli_in_process(*args)
 
 
 @pytest.mark.parametrize("args,msg", [
@@ -25,7 +31,8 @@ def run(*args, timeout=600):
 def test_user_errors_exit_2_one_line(shared_data, tmp_path, args, msg):
     (tmp_path / "empty").mkdir()
     subs = {"{shapenet}": str(shared_data / "shapenet/ShapeNetCore.v2"), "{empty}": str(tmp_path / "empty")}
-    r = run("preprocess", *[subs.get(a, a) for a in args], "--out", tmp_path / "o")
+    r = (run if msg == "does not exist" else here)("preprocess", *[subs.get(a, a) for a in args], "--out",
+                                                   tmp_path / "o")
     assert r.returncode == 2, r.stderr
     assert msg in r.stderr
     assert "Traceback" not in r.stderr and r.stderr.strip().startswith("error:") or "error:" in r.stderr
@@ -41,15 +48,15 @@ def test_preprocess_inspect_json(shared_data, tmp_path):
     s = json.loads(r.stdout)
     assert s["total"] == 19 and s["ok"] + s["failed"] == 19 and s["counts"]["shapes"] + s["counts"]["failures"] == 19
     assert "resolved config" in r.stderr  # the whole config is printed
-    r = run("inspect", out, "--json")
+    r = here("inspect", out, "--json")
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)
     assert rep["shapes"] == s["counts"]["shapes"]
     assert rep["by_category_split"] == {"bench/train": 8, "chair/train": 11}
     assert rep["config"]["dataset"]["categories"] == ["chair", "bench"]
-    r = run("inspect", out)
+    r = here("inspect", out)
     assert r.returncode == 0 and "chair" in r.stdout
-    r = run("inspect", tmp_path)
+    r = here("inspect", tmp_path)
     assert r.returncode == 2 and "not a gem3d-bench dataset" in r.stderr
 
 

@@ -15,7 +15,7 @@ import pytest
 
 from gem3d_bench.common import atomic, config, device, machine, progress, runfolder
 from gem3d_bench.common.errors import ConfigError, MachineError, UserError
-from pipeline_helpers import cli, one_error_line
+from pipeline_helpers import cli, cli_in_process, one_error_line
 
 CHEAP = ["--stages", "load,normalize,surface", "--set", "stages.surface.num_points=64",
          "--set", "stages.surface.dense_points=2000", "--executor", "inline"]
@@ -295,10 +295,9 @@ def test_preprocess_overwrite_keeps_unrelated_files(tmp_path):
     base = ["preprocess", "--dataset", "folder", "--root", src, "--out", out, *CHEAP]
     assert subprocess.run(cli(*base), capture_output=True, timeout=300).returncode == 0
     (out / "notes.txt").write_text("mine")
-    r = subprocess.run(cli(*base, "--set", "stages.surface.num_points=32", "--overwrite"), capture_output=True,
-                       text=True, timeout=300)
+    # the overwrite and the refusal through cli.main in this process (no second and third interpreter start)
+    r = cli_in_process(*base, "--set", "stages.surface.num_points=32", "--overwrite")
     assert r.returncode == 0, r.stderr[-2000:]
     assert (out / "notes.txt").read_text() == "mine"
-    r = subprocess.run(cli("preprocess", "--dataset", "folder", "--root", src, "--out", src, *CHEAP),
-                       capture_output=True, text=True, timeout=300)
+    r = cli_in_process("preprocess", "--dataset", "folder", "--root", src, "--out", src, *CHEAP)
     assert "is the input" in one_error_line(r)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipeline_helpers import cli, fsize_limit
+from pipeline_helpers import cli, cli_in_process, fsize_limit
 
 SAMPLE = ["--num-points", "256", "--skeleton-steps", "4", "--latent-steps", "4", "--resolution", "32",
           "--bound-dirs", "64", "--device", "cpu"]
@@ -25,6 +25,12 @@ RECON = ["--resolution", "40", "--bound-dirs", "64", "--device", "cpu"]
 
 def run(*args, **kw):
     return subprocess.run(cli(*args), capture_output=True, text=True, timeout=600, **kw)
+
+
+def run_here(*args):
+    """The refusals inside a command, through ``cli.main`` in this process (no 4 s subprocess start): the
+    process boundary (exit status 2 of a real process, locks, ``ulimit``, signals) is checked by ``run``."""
+    return cli_in_process(*args)
 
 
 def one_line_error(r, *needles) -> str:
@@ -80,8 +86,8 @@ def fill(mnt: Path, leave: int) -> None:
 def test_sample_settings_are_refused_before_any_work(tmp_path, args, needle):
     out = tmp_path / "o"
     # the runs do not exist: the settings are checked first
-    r = run("sample", "--skeleton", tmp_path / "nope", "--latent", tmp_path / "nope", "--category", "torus",
-            "--out", out, "--device", "cpu", *args)
+    r = run_here("sample", "--skeleton", tmp_path / "nope", "--latent", tmp_path / "nope", "--category", "torus",
+                 "--out", out, "--device", "cpu", *args)
     line = one_line_error(r, needle)
     assert args[1] in line  # names the value too
     assert not out.exists()
@@ -95,7 +101,8 @@ def test_sample_settings_are_refused_before_any_work(tmp_path, args, needle):
 ])
 def test_reconstruct_settings_are_refused_before_any_work(tmp_path, args, needle):
     out = tmp_path / "o"
-    r = run("reconstruct", "--autoencoder", tmp_path / "nope", "--data", tmp_path / "nope", "--out", out, *args)
+    r = run_here("reconstruct", "--autoencoder", tmp_path / "nope", "--data", tmp_path / "nope", "--out", out,
+                 *args)
     line = one_line_error(r, needle)
     assert args[1] in line
     assert not out.exists()
@@ -194,29 +201,30 @@ def test_out_that_is_an_input_a_file_or_another_kind_is_one_line(tiny_runs, mode
     ae, skel, lat = (tiny_runs[k][0] for k in ("autoencoder", "skeleton", "latent"))
     a_file = tmp_path / "a_file"
     a_file.write_text("mine")
-    one_line_error(run(*recon_args(tiny_runs, model_dataset, a_file)), "not a folder")  # was a traceback
+    one_line_error(run(*recon_args(tiny_runs, model_dataset, a_file)), "not a folder")  # was a traceback (a real process)
     assert a_file.read_text() == "mine"
     def listing():  # every input, with its marker's bytes: nothing may be added, removed or rewritten
         return {str(p): (sorted(q.name for q in Path(p).iterdir()), (Path(p) / ".gem3d-bench.json").read_bytes()
                          if (Path(p) / ".gem3d-bench.json").exists() else None) for p in (model_dataset, ae, skel, lat)}
 
     before = listing()
-    one_line_error(run(*recon_args(tiny_runs, model_dataset, model_dataset)), "is the input")
-    one_line_error(run(*recon_args(tiny_runs, model_dataset, Path(model_dataset) / "recon")), "lies inside the input")
-    one_line_error(run(*sample_args(tiny_runs, lat)), "is the input")
-    one_line_error(run(*sample_args(tiny_runs, Path(skel) / "gen")), "lies inside the input")
+    one_line_error(run_here(*recon_args(tiny_runs, model_dataset, model_dataset)), "is the input")
+    one_line_error(run_here(*recon_args(tiny_runs, model_dataset, Path(model_dataset) / "recon")),
+                   "lies inside the input")
+    one_line_error(run_here(*sample_args(tiny_runs, lat)), "is the input")
+    one_line_error(run_here(*sample_args(tiny_runs, Path(skel) / "gen")), "lies inside the input")
     assert listing() == before
     # an input inside --out is refused where the command would write it: here the category folder
     wrap = tmp_path / "wrap"
     shutil.copytree(skel, wrap / "torus")
     args = sample_args(tiny_runs, wrap)
     args[args.index("--skeleton") + 1] = wrap / "torus"
-    one_line_error(run(*args), "contains the input")
+    one_line_error(run_here(*args), "contains the input")
     assert sorted(p.name for p in wrap.iterdir()) == ["torus"]
     other = tmp_path / "recon_out"
     RunFolder(other, "reconstruct", command="reconstruct").open().close()
-    one_line_error(run(*sample_args(tiny_runs, other)), "holds a gem3d-bench reconstruct")
-    one_line_error(run(*sample_args(tiny_runs, a_file)), "not a folder")
+    one_line_error(run_here(*sample_args(tiny_runs, other)), "holds a gem3d-bench reconstruct")
+    one_line_error(run_here(*sample_args(tiny_runs, a_file)), "not a folder")
 
 
 # -- 3. machine errors: one line, exit 2, no partial file; a re-run finishes ---------------------------------

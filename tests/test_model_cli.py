@@ -9,11 +9,16 @@ import pytest
 import trimesh
 
 from model_helpers import write_shapes
-from pipeline_helpers import cli
+from pipeline_helpers import cli, cli_in_process
 
 
 def run(*args, timeout=900):
     return subprocess.run(cli(*args), capture_output=True, text=True, timeout=timeout)
+
+
+def here(*args):
+    """``run`` through ``cli.main`` in this process (pipeline_helpers.cli_in_process): the same line and code."""
+    return cli_in_process(*args)
 
 
 def one_line_error(r, *needles):
@@ -61,15 +66,16 @@ def test_sample_writes_gem3d_names_that_score_gen_reads(tiny_runs, model_dataset
     common = ["--skeleton", tiny_runs["skeleton"][0], "--latent", tiny_runs["latent"][0], "--category", "torus",
               "--num-points", "256", "--skeleton-steps", "8", "--latent-steps", "6", "--resolution", "48",
               "--device", "cpu"]
-    assert run("sample", *common, "--seeds", "7,8", "--out", tmp_path / "same").returncode == 0
-    assert run("sample", *common, "--seeds", "8", "--out", tmp_path / "one").returncode == 0
+    # (in this process: another process than the first run's, without a second interpreter and torch start)
+    assert here("sample", *common, "--seeds", "7,8", "--out", tmp_path / "same").returncode == 0
+    assert here("sample", *common, "--seeds", "8", "--out", tmp_path / "one").returncode == 0
     ref = np.load(folder / "torus_gen_skel_seed_8.npy")
     np.testing.assert_array_equal(np.load(tmp_path / "same" / "torus" / "torus_gen_skel_seed_8.npy"), ref)
     np.testing.assert_allclose(np.load(tmp_path / "one" / "torus" / "torus_gen_skel_seed_8.npy"), ref, atol=1e-5)
     if (folder / "torus-8-0.ply").is_file():
         assert (tmp_path / "same" / "torus" / "torus-8-0.ply").read_bytes() == (folder / "torus-8-0.ply").read_bytes()
-    g = run("score", "gen", "--samples", folder, "--ref", model_dataset, "--category", "torus", "--split", "all",
-            "--emd", "none", "--json")
+    g = here("score", "gen", "--samples", folder, "--ref", model_dataset, "--category", "torus", "--split", "all",
+             "--emd", "none", "--json")
     assert g.returncode == 0, g.stderr[-3000:]
     res = json.loads(g.stdout)
     assert res["categories"]["torus"]["counts"]["samples"] == len(meshes)
@@ -84,11 +90,11 @@ def test_reconstruct_is_matched_by_score_recon(tiny_runs, model_dataset, tmp_pat
     s = json.loads(r.stdout)
     assert s["shapes"] == 2 and s["written"] == 2 and not s["failures"]
     assert (out / "torus" / "torus_b.ply").is_file() and (out / "capsule" / "capsule_b.ply").is_file()
-    again = json.loads(run("reconstruct", "--autoencoder", tiny_runs["autoencoder"][0], "--data", model_dataset,
-                           "--out", out, "--resolution", "48", "--device", "cpu", "--json").stdout)
+    again = json.loads(here("reconstruct", "--autoencoder", tiny_runs["autoencoder"][0], "--data", model_dataset,
+                            "--out", out, "--resolution", "48", "--device", "cpu", "--json").stdout)
     assert again["kept_existing"] == 2 and again["written"] == 0  # a re-run resumes
-    sc = run("score", "recon", "--pred", out, "--ref", model_dataset, "--split", "test", "--points", "5000",
-             "--json")
+    sc = here("score", "recon", "--pred", out, "--ref", model_dataset, "--split", "test", "--points", "5000",
+              "--json")
     assert sc.returncode == 0, sc.stderr[-3000:]
     summary = json.loads(sc.stdout)
     assert summary["references"] == 2 and summary["counts"] == {"ok": 2} and summary["coverage"] == 1.0
@@ -98,24 +104,26 @@ def test_reconstruct_is_matched_by_score_recon(tiny_runs, model_dataset, tmp_pat
 
 @pytest.mark.slow  # uses the tiny_runs fixture (three tiny trainings, about 40 s): CI runs it (CI=true)
 def test_one_line_errors(tiny_runs, model_dataset, no_medial_dataset, tmp_path):
+    # a real process for the exit status; the others through cli.main in this process (the same lines and
+    # codes, without a 4 s interpreter and torch start each)
     one_line_error(run("train", "autoencoder", "--data", no_medial_dataset, "--out", tmp_path / "a",
                        "--config", "tiny", "--device", "cpu"), "medial")
-    one_line_error(run("train", "skeleton", "--data", model_dataset, "--out", tmp_path / "b", "--config", "tiny",
-                       "--set", "data.categories=nosuchthing", "--device", "cpu"), "nosuchthing")
-    one_line_error(run("train", "skeleton", "--data", model_dataset, "--out", tmp_path / "c", "--config", "tiny",
-                       "--set", "data.split=val", "--device", "cpu"), "val")
-    one_line_error(run("train", "skeleton", "--data", model_dataset, "--out", tmp_path / "d", "--config", "tiny",
-                       "--set", "train.stepz=3"), "stepz")
-    one_line_error(run("train", "latent", "--data", model_dataset, "--out", tmp_path / "e", "--config", "tiny"),
+    one_line_error(here("train", "skeleton", "--data", model_dataset, "--out", tmp_path / "b", "--config", "tiny",
+                        "--set", "data.categories=nosuchthing", "--device", "cpu"), "nosuchthing")
+    one_line_error(here("train", "skeleton", "--data", model_dataset, "--out", tmp_path / "c", "--config", "tiny",
+                        "--set", "data.split=val", "--device", "cpu"), "val")
+    one_line_error(here("train", "skeleton", "--data", model_dataset, "--out", tmp_path / "d", "--config", "tiny",
+                        "--set", "train.stepz=3"), "stepz")
+    one_line_error(here("train", "latent", "--data", model_dataset, "--out", tmp_path / "e", "--config", "tiny"),
                    "--autoencoder")
-    one_line_error(run("sample", "--skeleton", tmp_path / "nope", "--latent", tiny_runs["latent"][0],
-                       "--category", "torus", "--out", tmp_path / "f"), "nope")
-    one_line_error(run("sample", "--skeleton", tiny_runs["autoencoder"][0], "--latent", tiny_runs["latent"][0],
-                       "--category", "torus", "--out", tmp_path / "g"), "autoencoder")
-    one_line_error(run("sample", "--skeleton", tiny_runs["skeleton"][0], "--latent", tiny_runs["latent"][0],
-                       "--category", "airplane", "--out", tmp_path / "h"), "airplane")
-    one_line_error(run("reconstruct", "--autoencoder", tiny_runs["autoencoder"][0], "--data", model_dataset,
-                       "--split", "val", "--out", tmp_path / "i"), "val")
-    one_line_error(run("train", "autoencoder", "--data", model_dataset, "--out", tiny_runs["autoencoder"][0],
-                       "--config", "tiny", "--set", "train.lr=0.5", "--resume", "--device", "cpu"),
+    one_line_error(here("sample", "--skeleton", tmp_path / "nope", "--latent", tiny_runs["latent"][0],
+                        "--category", "torus", "--out", tmp_path / "f"), "nope")
+    one_line_error(here("sample", "--skeleton", tiny_runs["autoencoder"][0], "--latent", tiny_runs["latent"][0],
+                        "--category", "torus", "--out", tmp_path / "g"), "autoencoder")
+    one_line_error(here("sample", "--skeleton", tiny_runs["skeleton"][0], "--latent", tiny_runs["latent"][0],
+                        "--category", "airplane", "--out", tmp_path / "h"), "airplane")
+    one_line_error(here("reconstruct", "--autoencoder", tiny_runs["autoencoder"][0], "--data", model_dataset,
+                        "--split", "val", "--out", tmp_path / "i"), "val")
+    one_line_error(here("train", "autoencoder", "--data", model_dataset, "--out", tiny_runs["autoencoder"][0],
+                        "--config", "tiny", "--set", "train.lr=0.5", "--resume", "--device", "cpu"),
                    "another config")

@@ -29,6 +29,22 @@ def demo_meshes(tmp_path_factory):
     return make_demo_shapes(tmp_path_factory.mktemp("demo") / "meshes")
 
 
+# five of the demo's 13 meshes (1152, 72, 60, 208 and 3072 faces; two shards of 4): the cap test restarts the
+# worker for every shape it fails (a process start, about 2 s each)
+FEW = ("capsule/capsule_a", "chair/chair_solid_back", "plate/plate_0holes", "plate/plate_5holes", "torus/torus_a")
+
+
+@pytest.fixture(scope="module")
+def few_meshes(demo_meshes, tmp_path_factory):
+    root = tmp_path_factory.mktemp("few") / "meshes"
+    lines = (demo_meshes / "metadata.csv").read_text().splitlines()
+    for sid in FEW:
+        (root / sid).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(demo_meshes / f"{sid}.ply", root / f"{sid}.ply")
+    (root / "metadata.csv").write_text("\n".join([lines[0]] + [ln for ln in lines if ln.split(",")[0] in FEW]) + "\n")
+    return root
+
+
 def test_config_validation():
     base = {"dataset": {"kind": "folder", "root": "/x"}}
     with pytest.raises(ConfigError, match=r"unknown key\(s\) \['bogus'\]"):
@@ -120,17 +136,18 @@ def test_changed_config_refused_unless_overwrite(demo_meshes, tmp_path):
 
 
 @pytest.mark.slow  # about 30 s on 2 cores (waits out real timeouts): CI runs it (CI=true)
-def test_timeout_memory_and_size_caps(demo_meshes, tmp_path):
+def test_timeout_memory_and_size_caps(few_meshes, tmp_path):
     # a million surface samples per shape take well over 20 ms on any machine
     slow = {**CHEAP_STAGES, "surface": {"num_points": 16, "dense_points": 1_000_000}}
-    s = run_preprocess(cfg_for(demo_meshes, stages=slow, workers=1, timeout=0.02), tmp_path / "t")
-    assert s.failed == 13 and s.failed_by_stage == {"timeout": 13}
+    s = run_preprocess(cfg_for(few_meshes, stages=slow, workers=1, timeout=0.02), tmp_path / "t")
+    assert s.failed == 5 and s.failed_by_stage == {"timeout": 5}
     f = gem3d_bench.open_dataset(tmp_path / "t").failures()
     assert f.message.str.contains("timeout").all() and (f.error_type == "Timeout").all()
-    s = run_preprocess(cfg_for(demo_meshes, workers=1, max_memory_mb=1), tmp_path / "m")
-    assert s.failed_by_stage == {"memory": 13}
+    assert sorted(f.shape_id) == sorted(FEW)
+    s = run_preprocess(cfg_for(few_meshes, workers=1, max_memory_mb=1), tmp_path / "m")
+    assert s.failed_by_stage == {"memory": 5}
     stages = {**CHEAP_STAGES, "load": {"max_faces": 100}}
-    s = run_preprocess(cfg_for(demo_meshes, stages=stages, executor="inline"), tmp_path / "f")
+    s = run_preprocess(cfg_for(few_meshes, stages=stages, executor="inline"), tmp_path / "f")
     f = gem3d_bench.open_dataset(tmp_path / "f").failures()
     assert s.failed == len(f) > 0 and f.message.str.contains("over the limit of 100").all()
     assert s.ok > 0  # the small plates pass

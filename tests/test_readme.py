@@ -24,9 +24,13 @@ SHARED = (REPO / ".." / "shared").resolve()
 SMALL_DATA = {
     ("preprocess",): ["--workers", "2"],
     ("train",): ["--set", "train.steps=12", "--set", "train.log_every=4"],
-    # enough autoencoder steps for an envelope with an inside (every released training rule)
-    ("train", "autoencoder"): ["--set", "train.steps=600"],
-    # a tiny model of a few CPU steps may leave a thin-walled mug's envelope empty (its row then says so):
+    # the tiny preset's own 300 autoencoder steps: enough for the test mug's envelope to have an inside, so the
+    # reconstruct → score recon → report chain runs on a real mesh (measured on the fixtures, released rules:
+    # empty at step 100, the whole mug, 175k vertices, at 200 and at 300; the test checks it below)
+    ("train", "autoencoder"): ["--set", "train.steps=300"],
+    # CPU-sized decoding, as `gem3d-bench demo` does: a 96³ grid and 250 bound directions (2.6× less CPU time
+    # than the default 128³ and 1000 on the mug; bound_radii over 1000 directions was most of it)
+    ("reconstruct",): ["--resolution", "96", "--bound-dirs", "250"],
     # the walkthrough is checked for running end to end, not for the tiny model's quality
     ("score", "recon"): ["--min-coverage", "0"],
     ("sample",): ["--resolution", "48", "--skeleton-steps", "4", "--latent-steps", "4"],
@@ -65,22 +69,14 @@ def test_readme_walkthrough_runs_on_the_fixtures(tmp_path):
                 args = args + extra
         r = subprocess.run([sys.executable, "-m", "gem3d_bench", *args], cwd=tmp_path, capture_output=True,
                            text=True, timeout=1500, env=env)
-        if args[:2] == ["report", "results/recon.parquet"] and r.returncode == 2 and _no_envelope(tmp_path):
-            # known (issue 20's note): the tiny CPU model leaves the fixtures' one thin-walled test mug with an
-            # empty envelope; reconstruct records why and report says there is nothing to tabulate, in one line
-            assert "no shape is scored 'ok'" in r.stderr, r.stderr[-2000:]
-            continue
         assert r.returncode == 0, f"gem3d-bench {' '.join(args)}\n{r.stderr[-3000:]}"
+        if args[0] == "reconstruct":  # the recon chain below needs the test mug's mesh
+            rec = json.loads((tmp_path / "runs/recon/reconstruct.json").read_text())
+            assert rec["written"] == rec["shapes"] == 1 and not rec["failures"], rec
     # what the chain made: a dataset, three runs, meshes, two results and two reports
     m = json.loads((tmp_path / "data/sn/manifest.json").read_text())
     assert m["status"] == "complete" and m["counts"]["shapes"] >= 17
     assert (tmp_path / "runs/recon/reconstruct.json").is_file() and list((tmp_path / "runs/gen/chair").glob("*.ply"))
     assert (tmp_path / "results/recon.parquet").is_file() and (tmp_path / "results/gen_chair.json").is_file()
-    for rep in ("reports/recon", "reports/gen") if not _no_envelope(tmp_path) else ("reports/gen",):
+    for rep in ("reports/recon", "reports/gen"):
         assert list((tmp_path / rep).glob("*.md")), rep
-
-
-def _no_envelope(root: Path) -> bool:
-    """Every reconstruction failed with an empty envelope (recorded with its reason in reconstruct.json)."""
-    rec = json.loads((root / "runs/recon/reconstruct.json").read_text())
-    return rec["written"] == 0 and all("envelope has no surface" in f["reason"] for f in rec["failures"])

@@ -29,7 +29,7 @@ from gem3d_bench.scoring.config import GenConfig, ReconConfig
 from gem3d_bench.scoring.gen import GEN_SCHEMA_VERSION
 from gem3d_bench.scoring.recon import score_recon
 from gem3d_bench.scoring.results import RECON_SCHEMA_VERSION
-from pipeline_helpers import cli, one_error_line
+from pipeline_helpers import cli, cli_in_process, one_error_line
 
 FAST = ["--points", "2000", "--emd", "none", "--iou-resolution", "32"]
 FEW = ["--points", "2000", "--emd", "none", "--iou-resolution", "32", "--min-coverage", "0"]
@@ -194,8 +194,9 @@ def test_score_gen_over_the_file_size_limit_is_one_line(small, tmp_path):
     args = ("score", "gen", "--samples", small["samples"], "--ref", small["gds"], "--category", "m", "--split", "all",
             "--emd", "none")
     # first without the limit, so that numba's cache of the matrix kernels is written (a cold cache is a file the
-    # limited run would have to write first; with test files in parallel no other test need have compiled them)
-    warm = run(*args, "--out", tmp_path / "warm" / "g.json")
+    # limited run would have to write first; with test files in parallel no other test need have compiled them);
+    # in this process: the cache files are the same, without a second interpreter start
+    warm = cli_in_process(*args, "--out", tmp_path / "warm" / "g.json")
     assert warm.returncode == 0, warm.stderr[-2000:]
     r = run(*args, "--out", out, limit=2000)
     line = one_error_line(r)
