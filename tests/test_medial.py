@@ -567,22 +567,25 @@ def test_released_helpers(released):
     assert len(set(idx.tolist())) == 20
 
 
-def test_fps_continue_kernel_matches_numpy_loop():
+def fps_fill_reference(pool, chosen, m):
+    """The FPS fill of medial_coverage._fps_continue as a numpy loop: m picks (int) from pool (P, 3) after chosen."""
     from pykdtree.kdtree import KDTree
 
+    d, _ = KDTree(np.ascontiguousarray(chosen, dtype=np.float64)).query(pool, k=1)
+    d = np.asarray(d, dtype=np.float64).reshape(-1)
+    out = []
+    for _ in range(min(m, len(pool))):
+        j = int(np.argmax(d))
+        out.append(j)
+        d = np.minimum(d, np.linalg.norm(pool - pool[j], axis=1))
+        d[j] = -1.0
+    return np.array(out)
+
+
+def test_fps_continue_kernel_matches_numpy_loop():
     from gem3d_bench.geometry.medial_coverage import _fps_continue
 
-    def reference(pool, chosen, m):
-        d, _ = KDTree(np.ascontiguousarray(chosen, dtype=np.float64)).query(pool, k=1)
-        d = np.asarray(d, dtype=np.float64).reshape(-1)
-        out = []
-        for _ in range(min(m, len(pool))):
-            j = int(np.argmax(d))
-            out.append(j)
-            d = np.minimum(d, np.linalg.norm(pool - pool[j], axis=1))
-            d[j] = -1.0
-        return np.array(out)
-
+    reference = fps_fill_reference
     rng = np.random.default_rng(5)
     for n, m in ((500, 100), (300, 300), (50, 80)):
         pool = rng.random((n, 3))

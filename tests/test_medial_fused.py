@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
-from pykdtree.kdtree import KDTree
 
 import gem3d_bench.geometry.extent as gex
 import gem3d_bench.geometry.medial as gm
@@ -17,6 +16,7 @@ import gem3d_bench.pipelines.stages.rayclamp as rcl
 import gem3d_bench.pipelines.stages.raypairs as srp
 from gem3d_bench.geometry.bound_search import smallest_bound_sets
 from gem3d_bench.geometry.raycast import make_raycaster
+from test_medial import fps_fill_reference
 
 SWITCHES = ((gme, "FAST_BOUNDS"), (gm, "FUSED_DIAMETER_RAYS"), (gmc, "FUSED_SEES"), (gmc, "BUCKET_FILL"),
             (gsm, "TABLE_SEARCH"), (rcl, "TOP_QUANTILE"), (srp, "FUSED_AGREE"), (gex, "FAST_EXTENT"))
@@ -186,18 +186,6 @@ def test_sample_surface_is_the_previous_one_and_the_reference(torus, monkeypatch
         assert a.dtype == b.dtype and np.array_equal(a, b) and np.array_equal(a, c)
 
 
-def fill_reference(pool, chosen, m):
-    d, _ = KDTree(np.ascontiguousarray(chosen, dtype=np.float64)).query(pool, k=1)
-    d = np.asarray(d, dtype=np.float64).reshape(-1)
-    out = []
-    for _ in range(min(m, len(pool))):
-        j = int(np.argmax(d))
-        out.append(j)
-        d = np.minimum(d, np.linalg.norm(pool - pool[j], axis=1))
-        d[j] = -1.0
-    return np.array(out)
-
-
 def test_bucketed_fill_is_the_plain_fps_continuation(monkeypatch):
     rng = np.random.default_rng(5)
     for n, m in ((600, 100), (1000, 1000), (2500, 400), (800, 900)):
@@ -206,7 +194,7 @@ def test_bucketed_fill_is_the_plain_fps_continuation(monkeypatch):
         pool[n // 2: n // 2 + 60] = np.round(pool[n // 2: n // 2 + 60], 1)  # a lattice: equal distances
         chosen = rng.random((20, 3))
         new, old = both(monkeypatch, lambda: gmc._fps_continue(pool, chosen, m))
-        assert np.array_equal(new, old) and np.array_equal(new, fill_reference(pool, chosen, m))
+        assert np.array_equal(new, old) and np.array_equal(new, fps_fill_reference(pool, chosen, m))
 
 
 def test_top_quantile_is_the_sorted_one_and_the_reference(monkeypatch):
