@@ -35,9 +35,11 @@ def test_ray_order_is_a_grouped_morton_permutation(monkeypatch):
     # consecutive groups are near each other along the curve: much nearer than in random order
     pts = p[g[:, 0] // 4]
     assert np.linalg.norm(np.diff(pts, axis=0), axis=1).mean() < 0.2 * np.linalg.norm(np.diff(p, axis=0), axis=1).mean()
+    assert np.array_equal(grc.point_order(p, per=4), order[::4] // 4)  # the points' order alone
     assert ray_order(p[:100], per=4) is None  # 400 rays < ORDER_MIN: input order
+    assert grc.point_order(p[:100], per=4) is None
     monkeypatch.setattr(grc, "COHERENT_RAYS", False)
-    assert ray_order(p, per=4) is None
+    assert ray_order(p, per=4) is None and grc.point_order(p, per=4) is None
     with pytest.raises(ValueError, match=r"points must have shape \(M, 3\), got \(5, 2\)"):
         ray_order(np.zeros((5, 2)))
     with pytest.raises(ValueError, match="per must be >= 1, got 0"):

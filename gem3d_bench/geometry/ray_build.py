@@ -17,7 +17,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .raycast import ray_order
+from .raycast import point_order
 
 
 @nb.njit(cache=True, nogil=True)
@@ -96,23 +96,18 @@ def visibility_rays(o, x, length, rows, tol):  # pragma: no cover - compiled
 
 def cone_casts(p, n, u1, u2, axis, cap, offset, raycaster):
     """``medial.shape_diameter``'s first-hit distances (N·R,) float64 (``inf``: a miss) in input order, the rays
-    built by :func:`cone_rays` in the samples' Morton order (``raycast.ray_order``) and cast by
+    built by :func:`cone_rays` in the samples' Morton order (``raycast.point_order``) and cast by
     ``first_hit_prepared``; None where the numpy path must decide (a ray it would reject: it raises).
 
     p, n, u1, u2, axis : (N, 3) float64; cap : (R, 3) float64; offset : float (see :func:`cone_rays`).
     """
     nr = len(cap)
-    order = ray_order(p, per=nr)
-    perm = np.arange(len(p)) if order is None else order[::nr] // nr
-    o32, d32, ok = cone_rays(p, n, *(np.ascontiguousarray(a) for a in (u1, u2, axis, cap)), float(offset), perm)
+    perm = point_order(p, per=nr)
+    o32, d32, ok = cone_rays(p, n, *(np.ascontiguousarray(a) for a in (u1, u2, axis, cap)), float(offset),
+                             np.arange(len(p)) if perm is None else perm)
     if not ok:
         return None
-    t = raycaster.first_hit_prepared(o32, d32)
-    if order is None:
-        return t
-    dist = np.empty(len(t))
-    dist.reshape(len(p), nr)[perm] = t.reshape(len(p), nr)
-    return dist
+    return _input_order(raycaster.first_hit_prepared(o32, d32), perm, nr)
 
 
 def grid_casts(points, directions, raycaster):
@@ -131,11 +126,17 @@ def grid_casts(points, directions, raycaster):
     if not np.isfinite(o32).all():
         return None
     nd = len(units)
-    order = ray_order(points, per=nd)
-    perm = np.arange(len(o32)) if order is None else order[::nd] // nd
-    t = raycaster.first_hit_prepared(np.repeat(o32[perm], nd, axis=0), np.tile(units, (len(o32), 1)))
-    if order is None:
+    perm = point_order(points, per=nd)
+    t = raycaster.first_hit_prepared(np.repeat(o32 if perm is None else o32[perm], nd, axis=0),
+                                     np.tile(units, (len(o32), 1)))
+    return _input_order(t, perm, nd)
+
+
+def _input_order(t, perm, per):
+    """t : (M·per,) float64 per-ray results, the rays of point perm[a] in rows a·per … a·per + per − 1 → the
+    same results with point i's rays in rows i·per …; perm None: already in input order."""
+    if perm is None:
         return t
     dist = np.empty(len(t))
-    dist.reshape(len(o32), nd)[perm] = t.reshape(len(o32), nd)
+    dist.reshape(len(perm), per)[perm] = t.reshape(len(perm), per)
     return dist

@@ -428,6 +428,14 @@ def ray_order(points, per: int = 1) -> np.ndarray | None:
     each group's rays in their order; or None (input order) when :data:`COHERENT_RAYS` is off or there are
     fewer than :data:`ORDER_MIN` rays.
     """
+    perm = point_order(points, per)
+    return perm if perm is None or per == 1 else (perm[:, None] * per + np.arange(per)).reshape(-1)
+
+
+def point_order(points, per: int = 1) -> np.ndarray | None:
+    """The points' order in :func:`ray_order` (M,) int64, or None where it keeps input order: for callers that lay
+    out each point's ``per`` rays themselves (``ray_order(points, per)[::per] // per``, without the (M·per,) array).
+    """
     p = np.ascontiguousarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"points must have shape (M, 3), got {p.shape}")
@@ -435,8 +443,7 @@ def ray_order(points, per: int = 1) -> np.ndarray | None:
         raise ValueError(f"per must be >= 1, got {per}")
     if not COHERENT_RAYS or len(p) * per < ORDER_MIN or not np.isfinite(p).all():
         return None
-    perm = _morton_perm(p)
-    return perm if per == 1 else (perm[:, None] * per + np.arange(per)).reshape(-1)
+    return _morton_perm(p)
 
 
 @nb.njit(cache=True, nogil=True)

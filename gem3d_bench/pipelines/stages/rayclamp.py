@@ -58,15 +58,14 @@ def patch_casts(samples, medial, raycaster, k: int, *, trace_order: bool = False
     ``trace_order`` (issue #24, fourth round): leave the rows in trace order and also return perm (S,) int64, the
     input index of each row (the gathers back cost about 50 ms a shape for what only the pairs' order needs).
     """
-    from ...geometry.raycast import ray_order
+    from ...geometry.raycast import point_order
 
     x = np.ascontiguousarray(samples, dtype=np.float64)
     s = np.ascontiguousarray(medial, dtype=np.float64)
     if x.ndim != 2 or x.shape[1] != 3 or s.ndim != 2 or s.shape[1] != 3 or len(s) < 1:
         raise ValueError(f"samples must be (S, 3) and medial (n >= 1, 3), got {x.shape} and {s.shape}")
     kk = min(int(k), len(s))
-    order = ray_order(x, per=kk)  # None: input order (COHERENT_RAYS off, or few rays)
-    perm = None if order is None else order[::kk] // kk
+    perm = point_order(x, per=kk)  # None: input order (COHERENT_RAYS off, or few rays)
     xq = x if perm is None else x[perm]
     _, idx = KDTree(s).query(xq, k=kk)
     idx = np.ascontiguousarray(np.asarray(idx, dtype=np.int64).reshape(len(x), kk))
