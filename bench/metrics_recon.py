@@ -10,10 +10,12 @@ Prints throughput and ratios for
 4. (issue #24) where a float32 Chamfer matrix's time goes (builds, kernel, a call's fixed cost), the keyed
    float32 kernel (``chamfer_keyed``) against the vector one it replaced (``chamfer_simd``) and the ordered one
    (one thread, CPU seconds; two threads, wall), the matrix's
-   wall time on 1 and 2 numba threads, and ``nearest_neighbor``'s
+   wall time on 1 and 2 numba threads, the binned index build (``chamfer_build``) against build_index +
+   split_halves, and ``nearest_neighbor``'s
    two-point index kernel against the one-point one (``chamfer._batch_nn``).
 Uses the ShapeNet fixtures in ../shared/data when present, procedural shapes otherwise.
 Run: .venv/bin/python bench/metrics_recon.py [--quick] [--no-occupancy] [--chamfer-only (no occupancy, no EMD)]
+[--schedule (the float32 matrix's two-thread schedule replayed from per-task costs)]
 """
 from __future__ import annotations
 
@@ -134,6 +136,9 @@ def bench_chamfer(meshes):
         "float32 previous": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float32", previous=True),
         "float32 ordered": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float32", kernel="ordered"),
         "float32 simd": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float32", kernel="simd"),
+        "float32 keyed": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float32", kernel="keyed"),
+        "float32 keyed_binned": lambda: _cpu_chamfer_matrix(S, ln, R, ln, "3ds2vs", "float32",
+                                                            kernel="keyed_binned"),
         "float32": lambda: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32"),
     }
     times = {name: [] for name in variants}
@@ -151,11 +156,16 @@ def bench_chamfer(meshes):
               f"bit-identical: {same} (max rel diff {rel:.1e})")
     rel_o = float(np.max(np.abs(mats["float32"] - mats["float32 ordered"]) / mats["float32 ordered"]))
     rel_s = float(np.max(np.abs(mats["float32"] - mats["float32 simd"]) / mats["float32 simd"]))
-    print(f"    float32 keyed kernel (chamfer_keyed, the default) vs the vector kernel it replaced "
+    print(f"    float32 default (the keyed kernel on the binned index) vs the vector kernel keyed replaced "
           f"(chamfer_simd): {pps['float32']:,.0f} vs {pps['float32 simd']:,.0f} pairs/s -> ratio "
           f"{pps['float32'] / pps['float32 simd']:.2f}x (max rel diff {rel_s:.1e}); vs the ordered float32 kernel "
           f"{pps['float32 ordered']:,.0f} pairs/s -> {pps['float32'] / pps['float32 ordered']:.2f}x (max rel diff "
           f"{rel_o:.1e}); index-order float32: {pps['float32'] / pps['float32 previous']:.2f}x")
+    rel_b = float(np.max(np.abs(mats["float32 keyed_binned"] - mats["float32 keyed"]) / mats["float32 keyed"]))
+    print(f"    float32 keyed_binned (the keyed kernel on chamfer_build's binned index) vs keyed (the index of "
+          f"build_index + split_halves): {pps['float32 keyed_binned']:,.0f} vs {pps['float32 keyed']:,.0f} pairs/s -> "
+          f"ratio {pps['float32 keyed_binned'] / pps['float32 keyed']:.2f}x (max rel diff {rel_b:.1e}); the default "
+          f"(pairwise_chamfer, float32) {pps['float32']:,.0f}")
     print(f"    float32 (new) vs float64 previous (the default before issue #24): ratio "
           f"{pps['float32'] / pps['float64 previous']:.2f}x")
     print(f"    float32 vs float64 (new kernels): ratio {pps['float32'] / pps['float64']:.2f}x; max rel diff "
@@ -166,6 +176,8 @@ def bench_chamfer(meshes):
     print(f"    batched chamfer_distance (paired, builds included) {k / t_b:,.0f} pairs/s")
     chamfer_breakdown(S, R)
     chamfer_threads(S, R)
+    if "--schedule" in sys.argv:
+        chamfer_schedule(S, R)
     bench_nearest(S, R)
 
 
@@ -180,6 +192,7 @@ def chamfer_breakdown(S, R):
     import numba
 
     from gem3d_bench.metrics.chamfer import build_index
+    from gem3d_bench.metrics.chamfer_build import build_indices_binned
     from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE
     from gem3d_bench.metrics.chamfer_simd import split_halves
     from gem3d_bench.metrics.pairwise import _tile_sums32, _tile_sums32_keyed, _tile_sums32_simd
@@ -193,6 +206,10 @@ def chamfer_breakdown(S, R):
             ix = split_halves(build_index(X, ln, F32_LEAF_SIZE), copy=False)
             out.append((ix, ix.pts.astype(np.float32), ix.boxt.astype(np.float32)))
         return out
+
+    def binned_builds():
+        return [(ix, ix.pts.astype(np.float32), ix.boxt.astype(np.float32))
+                for ix in build_indices_binned(S, ln, R, ln, F32_LEAF_SIZE)]
 
     (si, sp, sbt), (ri, rp, rbt) = builds()
     ia = np.arange(k)
@@ -215,6 +232,7 @@ def chamfer_breakdown(S, R):
         "simd exact": lambda th: _tile_sums32_simd(*tile_args, False, th),
         "ordered": lambda th: _tile_sums32(*tile_args),
         "builds": lambda th: builds(),
+        "binned builds": lambda th: binned_builds(),
         "100 calls, 1 pair of 1 point": lambda th: [_tile_sums32_keyed(*one_args, th) for _ in range(100)],
         "matrix": lambda th: pairwise_chamfer(S, R, convention="3ds2vs", precision="float32"),
     }
@@ -241,18 +259,22 @@ def chamfer_breakdown(S, R):
     _, w2 = res[2]
     us = {name: c1[name] / (k * k) * 1e6 for name in ("keyed", "keyed exact", "simd", "simd exact", "ordered")}
     print(f"    float32 matrix {k}x{k}, one thread, CPU ms (medians of 5, alternating): all {c1['matrix'] * 1e3:.1f} = "
-          f"index builds (build_index + split_halves + float32 copies) {c1['builds'] * 1e3:.1f} "
-          f"({c1['builds'] / c1['matrix']:.0%}) + kernel {c1['keyed'] * 1e3:.1f} "
+          f"index builds (binned, both sets + float32 copies) {c1['binned builds'] * 1e3:.1f} "
+          f"({c1['binned builds'] / c1['matrix']:.0%}) + kernel {c1['keyed'] * 1e3:.1f} "
           f"({c1['keyed'] / c1['matrix']:.0%}) + the rest (tiling, sums to distances, Python) "
-          f"{(c1['matrix'] - c1['builds'] - c1['keyed']) * 1e3:.1f}; one kernel call's fixed cost "
+          f"{(c1['matrix'] - c1['binned builds'] - c1['keyed']) * 1e3:.1f}; one kernel call's fixed cost "
           f"{c1['100 calls, 1 pair of 1 point'] * 1e4:.0f} us (one call per 64x64 tile)")
     print(f"    kernel alone, one thread, CPU us a pair: keyed {us['keyed']:.0f} (exact {us['keyed exact']:.0f}), "
           f"simd (previous default) {us['simd']:.0f} (exact {us['simd exact']:.0f}), ordered {us['ordered']:.0f} -> "
           f"keyed vs simd {us['simd'] / us['keyed']:.2f}x (exact {us['simd exact'] / us['keyed exact']:.2f}x), vs "
           f"ordered {us['ordered'] / us['keyed']:.2f}x")
+    print(f"    index builds, one thread, CPU ms: binned (chamfer_build, both sets in one region) "
+          f"{c1['binned builds'] * 1e3:.1f} vs build_index + split_halves {c1['builds'] * 1e3:.1f} -> "
+          f"{c1['builds'] / c1['binned builds']:.2f}x; two threads, wall: {w2['binned builds'] * 1e3:.1f} vs "
+          f"{w2['builds'] * 1e3:.1f}")
     print(f"    two threads, wall ms (medians of 5): all {w2['matrix'] * 1e3:.1f} "
           f"({k * k / w2['matrix']:,.0f} pairs/s) = "
-          f"index builds {w2['builds'] * 1e3:.1f} + kernel "
+          f"index builds {w2['binned builds'] * 1e3:.1f} + kernel "
           f"{w2['keyed'] * 1e3:.1f} (simd {w2['simd'] * 1e3:.1f}; {w2['simd'] / w2['keyed']:.2f}x)")
 
 
@@ -274,6 +296,112 @@ def chamfer_threads(S, R):
           f"2 threads {two:.3f} s ({k * k / two:,.0f} pairs/s, {one / two:.2f}x; process CPU {cpu2:.3f} s = "
           f"{cpu2 / two:.2f} cores busy on average; numba threads available {numba.config.NUMBA_NUM_THREADS}; the "
           f"pairs are handed to the threads one at a time)")
+
+
+def chamfer_schedule(S, R):
+    """The two-thread schedule of a float32 matrix, replayed from per-task costs (issue #24; ``--schedule``).
+
+    Each cloud's build and each pair's kernel call is timed alone on one numba thread (wall, medians of 5 rounds,
+    a 1-point call's fixed cost subtracted; each build phase then scaled to its batch call's CPU time); the phases are then replayed on two threads as the code hands them
+    out: numba's prange default (equal contiguous shares) for ``build_index`` / ``split_halves``, one task at a time
+    (the next to the first free thread) for the pair kernel and the binned build. It tells how much a schedule can
+    leave a core idle on a machine whose two cores really run in parallel (this one often does not: see the
+    threads line); it is a replay, not a two-thread measurement.
+    """
+    import numba
+
+    from gem3d_bench.metrics.chamfer import build_index
+    from gem3d_bench.metrics.chamfer_build import build_index_binned, build_indices_binned
+    from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE
+    from gem3d_bench.metrics.chamfer_simd import split_halves
+    from gem3d_bench.metrics.pairwise import _tile_sums32_keyed
+
+    k = len(S)
+    clouds_ = np.concatenate([S, R])
+    one = np.array([S.shape[1]])
+    tiny = np.zeros((1, 1, 3))
+
+    def once(fn):
+        t = time.perf_counter()
+        fn()
+        return time.perf_counter() - t
+
+    def idx(X):
+        ix = split_halves(build_index(X, np.full(len(X), X.shape[1]), F32_LEAF_SIZE), copy=False)
+        return ix, ix.pts.astype(np.float32), ix.boxt.astype(np.float32)
+
+    (si, sp, sbt), (ri, rp, rbt) = idx(S), idx(R)
+    (ti, tp, tbt) = idx(tiny)
+    s1 = np.empty((1, 1, 4))
+
+    def pair(a, b, x=(si, sp, sbt), y=(ri, rp, rbt)):
+        (xi, xp, xbt), (yi, yp, ybt) = x, y
+        ia, ib = np.array([a]), np.array([b])
+        return lambda: _tile_sums32_keyed(ia, xp, xi.start, xi.nleaf, xi.box, xi.boxt, xbt, xi.lengths, ib, yp,
+                                          yi.start, yi.nleaf, yi.box, yi.boxt, ybt, yi.lengths, s1, True, 1)
+
+    ix1 = build_index(tiny, np.array([1]), F32_LEAF_SIZE)
+    tasks = {
+        "build": ([(lambda c=c: build_index(clouds_[c:c + 1], one, F32_LEAF_SIZE)) for c in range(2 * k)],
+                  lambda: build_index(tiny, np.array([1]), F32_LEAF_SIZE)),
+        "split": ([(lambda ix=build_index(clouds_[c:c + 1], one, F32_LEAF_SIZE): split_halves(ix))  # on a copy
+                   for c in range(2 * k)], lambda: split_halves(ix1)),
+        "binned": ([(lambda c=c: build_index_binned(clouds_[c:c + 1], one, F32_LEAF_SIZE)) for c in range(2 * k)],
+                   lambda: build_index_binned(tiny, np.array([1]), F32_LEAF_SIZE)),
+        "pairs": ([pair(a, b) for a in range(k) for b in range(k)], pair(0, 0, (ti, tp, tbt), (ti, tp, tbt))),
+    }
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    cost = {}
+    try:
+        for name, (fns, empty) in tasks.items():
+            for fn in fns:
+                fn()
+            rounds = np.array([[once(fn) for fn in fns] for _ in range(5)])
+            fixed = float(np.median([once(empty) for _ in range(30)]))
+            cost[name] = np.maximum(np.median(rounds, 0) - fixed, 0.0)
+        # one-cloud calls carry per-call costs a batch call does not: scale each phase's costs to its batch CPU time
+        # (one thread, medians of 5), keeping their spread across clouds
+        lk = np.full(k, S.shape[1])
+        batch = {"build": lambda: (build_index(S, lk, F32_LEAF_SIZE), build_index(R, lk, F32_LEAF_SIZE)),
+                 "binned": lambda: build_indices_binned(S, lk, R, lk, F32_LEAF_SIZE)}
+        fresh = [(build_index(S, lk, F32_LEAF_SIZE), build_index(R, lk, F32_LEAF_SIZE)) for _ in range(3)]
+        batch["split"] = lambda: [split_halves(ix, copy=False) for ix in fresh.pop()]  # unsorted leaves each time
+        for name, fn in batch.items():
+            cpu = []
+            for _ in range(3 if name == "split" else 5):
+                c = time.process_time()
+                fn()
+                cpu.append(time.process_time() - c)
+            cost[name] *= float(np.median(cpu)) / max(float(cost[name].sum()), 1e-12)
+    finally:
+        numba.set_num_threads(old)
+
+    def static(c):  # numba's prange default on 2 threads: equal contiguous shares
+        h = (len(c) + 1) // 2
+        return [float(c[:h].sum()), float(c[h:].sum())]
+
+    def dynamic(c):  # one at a time from a counter: the next task goes to the first free thread
+        busy = [0.0, 0.0]
+        for t in c:
+            busy[int(np.argmin(busy))] += float(t)
+        return busy
+
+    b, sp_, bn, pc = cost["build"], cost["split"], cost["binned"], cost["pairs"]
+    plans = {"before (build_index S | R, split_halves S | R: static shares; pairs one at a time)":
+             [("build S", static(b[:k])), ("build R", static(b[k:])), ("split S", static(sp_[:k])),
+              ("split R", static(sp_[k:])), ("pairs", dynamic(pc))],
+             "after (binned build of S and R in one region, one cloud at a time; pairs one at a time)":
+             [("builds", dynamic(bn)), ("pairs", dynamic(pc))]}
+    print(f"    two-thread schedule of the {k}x{k} float32 matrix, replayed from one-thread task costs (medians of 5; "
+          f"a pair {np.median(pc) * 1e6:.0f} us median, {pc.min() * 1e6:.0f}-{pc.max() * 1e6:.0f}; a cloud's build "
+          f"{np.median(b) * 1e6:.0f} + split {np.median(sp_) * 1e6:.0f} us vs binned {np.median(bn) * 1e6:.0f}):")
+    for plan, phases in plans.items():
+        wall = sum(max(v) for _, v in phases)
+        busy = [sum(v[i] for _, v in phases) for i in (0, 1)]
+        parts = ", ".join(f"{n} {v[0] * 1e3:.2f}/{v[1] * 1e3:.2f}" for n, v in phases)
+        print(f"      {plan}: {parts} ms (thread 0/1 busy); wall {wall * 1e3:.2f} ms, idle {2 * wall - sum(busy):.2e} s "
+              f"= {(2 * wall - sum(busy)) / (2 * wall):.1%} of 2 threads x wall")
 
 
 def bench_nearest(S, R):

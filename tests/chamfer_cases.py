@@ -49,16 +49,22 @@ def brute32(x, y):
 def nn32(x, y, kernel):
     """Per-point squared distances (float32, x's input order) of one direction with one float32 kernel: "index"
     (chamfer_f32.nn_pair32), "ordered", "simd" / "simd_exact" and "keyed" / "keyed_exact" (the last four on
-    split_halves of the index, as pairwise_chamfer calls them)."""
+    split_halves of the index, as pairwise_chamfer calls them), "keyed_binned" ("keyed" on
+    chamfer_build.build_indices_binned's index)."""
     from gem3d_bench.metrics.chamfer import build_index
     from gem3d_bench.metrics.chamfer_f32 import F32_LEAF_SIZE, nn_pair32
     from gem3d_bench.metrics.chamfer_keyed import nn_pair32_keyed, scan_keys
     from gem3d_bench.metrics.chamfer_ordered import nn_pair32_ordered
     from gem3d_bench.metrics.chamfer_simd import nn_pair32_simd, split_halves
 
-    xi = build_index(x[None], np.array([len(x)]), F32_LEAF_SIZE)
-    yi = build_index(y[None], np.array([len(y)]), F32_LEAF_SIZE)
-    if kernel.startswith(("simd", "keyed")):
+    if kernel == "keyed_binned":
+        from gem3d_bench.metrics.chamfer_build import build_indices_binned
+
+        xi, yi = build_indices_binned(x[None], np.array([len(x)]), y[None], np.array([len(y)]), F32_LEAF_SIZE)
+    else:
+        xi = build_index(x[None], np.array([len(x)]), F32_LEAF_SIZE)
+        yi = build_index(y[None], np.array([len(y)]), F32_LEAF_SIZE)
+    if kernel.startswith(("simd", "keyed")) and kernel != "keyed_binned":
         xi, yi = split_halves(xi), split_halves(yi)
     lmax = max(xi.box.shape[1], yi.box.shape[1])
     lb, cd = np.empty(lmax), np.empty(lmax)
@@ -72,8 +78,8 @@ def nn32(x, y, kernel):
         nn_pair32_ordered(*args, lb, cd, np.empty(lmax, np.int64))
     elif kernel in ("simd", "simd_exact"):
         nn_pair32_simd(*args, lb, cd, np.empty(lmax, np.int64), np.empty(lmax, np.int64), kernel == "simd")
-    elif kernel in ("keyed", "keyed_exact"):
-        nn_pair32_keyed(*args, lb, cd, np.empty(scan_keys(lmax), np.int64), np.empty(1), kernel == "keyed")
+    elif kernel in ("keyed", "keyed_exact", "keyed_binned"):
+        nn_pair32_keyed(*args, lb, cd, np.empty(scan_keys(lmax), np.int64), np.empty(1), kernel != "keyed_exact")
     else:
         raise ValueError(f"unknown kernel {kernel!r}")
     out = np.empty_like(d2)

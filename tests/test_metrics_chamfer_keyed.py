@@ -81,7 +81,10 @@ def test_matrix_kernels_agree_and_stay_within_float32_tolerance():
     for conv in CONVENTIONS:
         d64 = pairwise_chamfer(S, R, convention=conv, S_lengths=sl, R_lengths=rl)
         d32 = pairwise_chamfer(S, R, convention=conv, S_lengths=sl, R_lengths=rl, precision="float32")
-        assert np.array_equal(d32, _cpu_chamfer_matrix(S, sl, R, rl, conv, "float32", kernel="keyed"))
+        assert np.array_equal(d32, _cpu_chamfer_matrix(S, sl, R, rl, conv, "float32", kernel="keyed_binned"))
+        keyed = _cpu_chamfer_matrix(S, sl, R, rl, conv, "float32", kernel="keyed")  # the default's reference
+        np.testing.assert_allclose(d32, keyed, rtol=FUSED_ULPS * 2.0 ** -23, atol=0)  # ties: chamfer_build
+        np.testing.assert_allclose(keyed, d64, rtol=F32_RTOL)
         np.testing.assert_allclose(d32, d64, rtol=F32_RTOL)
         exact = _cpu_chamfer_matrix(S, sl, R, rl, conv, "float32", kernel="keyed_exact")
         prev = _cpu_chamfer_matrix(S, sl, R, rl, conv, "float32", previous=True)

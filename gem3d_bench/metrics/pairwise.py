@@ -2,7 +2,8 @@
 
 ``pairwise_chamfer(S, R)`` builds the kd-leaf index of every cloud once (|S| + |R| builds,
 see :mod:`.chamfer`; float64: the kernels of :mod:`.chamfer_ordered`, float32: the vector blocks of
-:mod:`.chamfer_simd` visited in the order of :mod:`.chamfer_keyed`; the previous vector kernel, the ordered
+:mod:`.chamfer_simd` visited in the order of :mod:`.chamfer_keyed`, on indices built by :mod:`.chamfer_build`
+(both sets in one parallel region); build_index + split_halves, the previous vector kernel, the ordered
 float32 kernel and the index-order ones of :mod:`.chamfer` and
 :mod:`.chamfer_f32` staying as references) and then evaluates the |S| x |R| pairs tile by tile, in
 parallel over the CPU cores (numba threads; float32: pairs handed out one at a time, so a thread on a
@@ -26,6 +27,7 @@ import numpy as np
 
 from ._validate import as_batched_points, check_choice, describe
 from .chamfer import CONVENTIONS, LEAF_SIZE, build_index, combine, pair_sums
+from .chamfer_build import build_indices_binned
 from .chamfer_f32 import F32_LEAF_SIZE, pair_sums32
 from .chamfer_ordered import ORDERED_LEAF_SIZE, pair_sums32_ordered, pair_sums_ordered
 from .chamfer_keyed import pair_sums32_keyed, scan_keys
@@ -36,11 +38,12 @@ from .emd_gather import GATHER_LEAF_SIZE, approx_match_cost_gathered
 
 PRECISIONS = ("float64", "float32")
 TILE = 64  # clouds per tile side: a tile's indices stay in the L2/L3 caches
-# the CPU matrix kernels (_cpu_chamfer_matrix's ``kernel``): float32 "keyed" (default, fused distances, the leaves
-# picked by integer keys, chamfer_keyed), "keyed_exact" (the per-point distances of "ordered", bit for bit), "simd"
-# (the previous default: fused), "simd_exact", "ordered", "index" (the index-order kernels, previous=True); float64
+# the CPU matrix kernels (_cpu_chamfer_matrix's ``kernel``): float32 "keyed_binned" (default: "keyed" on the index
+# of chamfer_build.build_indices_binned, the same leaves built faster), "keyed" (the previous default, fused
+# distances, the leaves picked by integer keys, chamfer_keyed), "keyed_exact" (the per-point distances of "ordered",
+# bit for bit), "simd" (fused), "simd_exact", "ordered", "index" (the index-order kernels, previous=True); float64
 # "ordered" (default) and "index"
-KERNELS = {"float32": ("keyed", "keyed_exact", "simd", "simd_exact", "ordered", "index"),
+KERNELS = {"float32": ("keyed_binned", "keyed", "keyed_exact", "simd", "simd_exact", "ordered", "index"),
            "float64": ("ordered", "index")}
 
 
@@ -328,7 +331,8 @@ def pairwise_chamfer(S, R, *, convention: str, S_lengths=None, R_lengths=None, d
     precision : CPU kernel: "float64" (exact distances) or "float32" (float32 distances, float64 sums: within
         ``chamfer_f32.F32_RTOL`` relative of "float64"; faster, bench/metrics_recon.py). float64 runs the
         two-point leaf blocks of :mod:`.chamfer_ordered`, float32 the vector blocks of :mod:`.chamfer_simd` with the
-        leaves picked by integer keys (:mod:`.chamfer_keyed`; issue #24)
+        leaves picked by integer keys (:mod:`.chamfer_keyed`) on the binned index build (:mod:`.chamfer_build`;
+        issue #24)
 
     Returns D (|S|, |R|) float64, D[i, j] = CD(S[i], R[j]).
     """
@@ -354,18 +358,22 @@ def _cpu_chamfer_matrix(sa, sl, ra, rl, convention: str, precision: str, previou
     "simd" fused distances (within ``chamfer_simd.FUSED_ULPS`` per point, tests/test_metrics_chamfer_simd.py);
     "keyed" / "keyed_exact" the same kernels with the leaves picked by integer keys (:mod:`.chamfer_keyed`), on the
     same index: per-point distances within ``FUSED_ULPS`` of "simd" / bit for bit those of "simd_exact"
-    (tests/test_metrics_chamfer_keyed.py).
+    (tests/test_metrics_chamfer_keyed.py); "keyed_binned" (the default) "keyed" on the index of
+    :func:`.chamfer_build.build_indices_binned`: "keyed"'s bits where no split value ties, otherwise per-point
+    distances within ``FUSED_ULPS`` of "keyed" (tests/test_metrics_chamfer_build.py).
     """
     if kernel is None:
         kernel = "index" if previous else KERNELS[precision][0]
     check_choice(kernel, f"kernel (precision {precision})", KERNELS[precision])
     leaf = F32_LEAF_SIZE if precision == "float32" else LEAF_SIZE if kernel == "index" else ORDERED_LEAF_SIZE
-    si = build_index(sa, sl, leaf)
-    ri = build_index(ra, rl, leaf)
     keyed = kernel.startswith("keyed")
     simd = kernel.startswith("simd")
-    if keyed or simd:
-        si, ri = split_halves(si, copy=False), split_halves(ri, copy=False)
+    if kernel == "keyed_binned":  # the leaves of build_index + split_halves (ties aside), binned selection
+        si, ri = build_indices_binned(sa, sl, ra, rl, leaf)
+    else:
+        si, ri = build_index(sa, sl, leaf), build_index(ra, rl, leaf)
+        if keyed or simd:
+            si, ri = split_halves(si, copy=False), split_halves(ri, copy=False)
     if precision == "float32":
         sp32, rp32 = si.pts.astype(np.float32), ri.pts.astype(np.float32)
         sbt32, rbt32 = si.boxt.astype(np.float32), ri.boxt.astype(np.float32)
@@ -374,7 +382,7 @@ def _cpu_chamfer_matrix(sa, sl, ra, rl, convention: str, precision: str, previou
         sums = np.empty((len(ia), len(ib), 4))
         if keyed:
             _tile_sums32_keyed(ia, sp32, si.start, si.nleaf, si.box, si.boxt, sbt32, si.lengths, ib, rp32,
-                               ri.start, ri.nleaf, ri.box, ri.boxt, rbt32, ri.lengths, sums, kernel == "keyed",
+                               ri.start, ri.nleaf, ri.box, ri.boxt, rbt32, ri.lengths, sums, kernel != "keyed_exact",
                                nb.get_num_threads())
         elif simd:
             _tile_sums32_simd(ia, sp32, si.start, si.nleaf, si.box, si.boxt, sbt32, si.lengths, ib, rp32,
