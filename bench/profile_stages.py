@@ -1,15 +1,16 @@
 """Per-shape preprocessing cost by stage, and inside the watertight stage, old kernels vs new (issue #12 item 8).
 
 Usage: .venv/bin/python bench/profile_stages.py [--limit N] [--stages load,normalize,watertight,...]
-       [--only-new] [--baseline all|raypairs|coherent|queries|fused|decimate] [--json]
+       [--only-new] [--baseline all|raypairs|coherent|queries|fused|decimate|fifth] [--json]
 
 Runs the default pipeline on the ShapeNet fixtures in this process (single-threaded workers
 are what a preprocessing run has) and times every stage with ``time.process_time`` (CPU
 seconds: the machine is shared, wall time is not a measure). Each shape runs twice, once with
 the previous kernels patched in (``old``) and once as the package is (``new``), alternating
 which goes first; the table prints per stage the median / mean / max CPU seconds of both and
-the ratio old / new of the totals, then the same for the parts of the watertight, medial and raypairs
-stages (``stage: part``; ``rays`` is the CPU time inside the ray casters' calls of that stage). Both
+the ratio old / new of the totals, then the same for the parts of the watertight, medial, raycast and raypairs
+stages (``stage: part``; ``rays`` is the CPU time inside the ray casters' calls of that stage, ``_run_chunks``
+the part of it inside embree's chunked casts, the rest being the numpy/numba preparation around them). Both
 runs must produce the same row (every column, bit for bit): the bench says so or names the
 columns that differ.
 
@@ -29,7 +30,10 @@ refreshed through pykdtree (``FAST_REQUERY = False``), ``points_mesh_distance``'
 stages' numpy ray building and searches of issue #24's fourth round (``--baseline fused`` alone: ``FAST_BOUNDS``,
 ``FUSED_DIAMETER_RAYS``, ``FUSED_SEES``, ``BUCKET_FILL``, ``TABLE_SEARCH``, ``TOP_QUANTILE``, ``FUSED_AGREE`` and
 ``FAST_EXTENT`` off), and the decimator's plain heap of the same round (``--baseline decimate`` alone:
-``decimate.FAST_HEAP = False``, no row alignment or prefetching).
+``decimate.FAST_HEAP = False``, no row alignment or prefetching), and raypairs' patch rays cast to infinity, the
+coverage selection's nearest pick of every sample and its re-checks casting every nearest point's segment again (``--baseline fifth``
+alone: ``rayclamp.BOUNDED_PATCH_RAYS``, ``medial_coverage.FILTERED_AFFECTED`` and ``REUSE_NEAREST_SEES`` off, issue
+#24's fifth round).
 """
 from __future__ import annotations
 
@@ -88,10 +92,13 @@ PARTS = [(swt, "make_watertight"), (gwt, "_clean"), (gwt, "_hole_patches"), (gwt
          (smd, "envelope_miss"), (smd, "true_bound_radii"), (smd, "envelope_gap"),
          (srp, "shared_released"), (srp, "patch_casts"), (srp, "nearest_rays"), (srp, "grouped_quantile"),
          (srp, "grouped_quantile_reference"), (srp, "_agreeing"),
-         (grc._Raycaster, "first_hit"), (grc._Raycaster, "first_hit_prepared"), (grc._Raycaster, "any_hit")]
-RAY_CALLS = ("first_hit", "first_hit_prepared", "any_hit")  # summed per stage as "rays"
-PART_LABELS = {"__call__": "radii (closest points)"}
-PART_STAGES = ("watertight", "medial", "raypairs")  # stages whose parts are printed
+         (grc._Raycaster, "first_hit"), (grc._Raycaster, "first_hit_prepared"), (grc._Raycaster, "any_hit"),
+         (grc._Raycaster, "first_hit_grid"), (src, "ray_targets"), (grc.EmbreeRaycaster, "_run_chunks"),
+         (gmc, "affected"), (gmc, "affected_reference"), (srcl, "bounded_patch_hits")]
+RAY_CALLS = ("first_hit", "first_hit_prepared", "any_hit", "first_hit_grid")  # summed per stage as "rays"
+PART_LABELS = {"__call__": "radii (closest points)", "_run_chunks": "_run_chunks (embree)",
+               "affected_reference": "affected", "bounded_patch_hits": "patch rays"}
+PART_STAGES = ("watertight", "medial", "raycast", "raypairs")  # stages whose parts are printed
 _STAGE = [""]  # the stage running now (part times are kept per stage)
 
 
@@ -144,6 +151,10 @@ def patched(mode: str, baseline: str = "all"):
                           (gmc, "BUCKET_FILL"), (gsm, "TABLE_SEARCH"), (srcl, "TOP_QUANTILE"), (srp, "FUSED_AGREE"),
                           (gex, "FAST_EXTENT")):
             put(mod, name, False)
+    if mode == "old" and baseline in ("fifth", "all"):  # issue #24's fifth round
+        put(srcl, "BOUNDED_PATCH_RAYS", False)
+        put(gmc, "FILTERED_AFFECTED", False)
+        put(gmc, "REUSE_NEAREST_SEES", False)
     if mode == "old" and baseline == "raypairs":
         put(srp, "SHARE_RAYS", False)
     elif mode == "old" and baseline == "decimate":
@@ -152,7 +163,7 @@ def patched(mode: str, baseline: str = "all"):
         put(gm, "FAST_REQUERY", False)
         put(gdi, "COHERENT_QUERIES", False)
         put(grc, "FUSED_RAY_PREP", False)
-    elif mode == "old" and baseline == "fused":
+    elif mode == "old" and baseline in ("fused", "fifth"):
         pass  # only the switches above
     elif mode == "old" and baseline == "coherent":
         put(grc, "COHERENT_RAYS", False)
@@ -252,14 +263,16 @@ def main():
     ap.add_argument("--limit", type=int, default=None, help="first N fixtures only")
     ap.add_argument("--stages", default=None, help="comma list (default: the default pipeline)")
     ap.add_argument("--only-new", action="store_true", help="skip the old kernels (per-stage profile only)")
-    ap.add_argument("--baseline", choices=("all", "raypairs", "coherent", "queries", "fused", "decimate"),
+    ap.add_argument("--baseline", choices=("all", "raypairs", "coherent", "queries", "fused", "decimate", "fifth"),
                     default="all",
                     help="old = every previous kernel (all), only raypairs' separate casts (raypairs), only "
                          "the input-order rays and raypairs' numpy path (coherent), or only pykdtree for the medial "
                          "re-queries, the input-order mesh distances and first_hit's numpy ray preparation "
                          "(queries), or only the medial and raypairs stages' numpy ray building, k-d bound search, "
                          "plain FPS fill, np.searchsorted sampling, sorted quantiles, numpy pair agreement and np.ptp "
-                         "(fused), or only the decimator's plain heap (decimate)")
+                         "(fused), or only the decimator's plain heap (decimate), or only raypairs' patch rays "
+                         "cast to infinity, the coverage rounds' nearest pick of every sample and their re-cast "
+                         "nearest segments (fifth)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     root = Path(args.shared) / "shapenet" / "ShapeNetCore.v2"

@@ -29,6 +29,7 @@ import numba as nb
 import numpy as np
 from pykdtree.kdtree import KDTree
 
+from .affected import affected, affected_reference
 from .raycast import ray_order
 
 # Issue #24 (fourth round): sees() builds its segments in one compiled pass (``geometry/ray_build.py``: float32
@@ -41,6 +42,14 @@ FUSED_SEES = True
 BUCKET_FILL = True
 FILL_BUCKET = 64
 FILL_BUCKET_MIN = 512  # smaller pools: the plain kernel
+# Issue #24 (fifth round): the samples a round's picks may affect are found by a compiled filter and pykdtree asked
+# only for those (``geometry/affected.py``: the same samples). False: pykdtree's nearest pick of every sample so far,
+# the previous path, kept as the reference (tested).
+FILTERED_AFFECTED = True
+# Issue #24 (fifth round): a re-checked sample whose nearest chosen point is the one of its previous check (the same
+# index: the chosen points only grow at the end) keeps that point's answer instead of casting the same segment again.
+# False: every re-check casts it, the previous path, kept as the reference (the same results, tested).
+REUSE_NEAREST_SEES = True
 
 
 def visible_candidates(points, medial, k: int, raycaster, tol: float) -> tuple[np.ndarray, np.ndarray]:
@@ -126,8 +135,14 @@ def covered(points, medial, k: int, raycaster, tol: float, *, dist: str = "exact
     return _covered(points, medial, k, raycaster, tol, dist)[:2]
 
 
-def _covered(points, medial, k: int, raycaster, tol: float, dist: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`covered`, plus seer (S,) int64: the nearest medial point that sees each point (-1 if none)."""
+def _covered(points, medial, k: int, raycaster, tol: float, dist: str, known=None) -> tuple:
+    """:func:`covered`, plus seer (S,) int64: the nearest medial point that sees each point (-1 if none).
+
+    known : None, or (nearest (S,) int64, sees (S,) bool, both (S,) arrays to update): each point's nearest medial
+    point at a previous call on the same ``medial`` grown at its end (-1: none) and whether it saw the point; where
+    the nearest is the same index, its answer is taken (the same segment) instead of cast again, and both arrays
+    are then set to this call's (``dist="bound"`` only).
+    """
     if dist not in ("exact", "bound", "none"):
         raise ValueError(f"dist must be 'exact', 'bound' or 'none', got {dist!r}")
     x = np.ascontiguousarray(points, dtype=np.float64)
@@ -138,7 +153,15 @@ def _covered(points, medial, k: int, raycaster, tol: float, dist: str) -> tuple[
         return _covered_ranks(x, s, kk, raycaster, tol, tree, 0)
     d1, nn = tree.query(x, k=1)
     nn = np.asarray(nn, dtype=np.int64).reshape(-1)
-    seen = sees(s[nn], x, raycaster, tol)
+    if known is None:
+        seen = sees(s[nn], x, raycaster, tol)
+    else:
+        prev_nn, prev_seen = known
+        seen = prev_seen.copy()
+        new = np.flatnonzero(nn != prev_nn)
+        seen[new] = sees(s[nn[new]], x[new], raycaster, tol)
+        prev_nn[:] = nn
+        prev_seen[:] = seen
     seer = np.where(seen, nn, -1)
     d_k = np.full(len(x), np.nan)
     if dist == "bound":
@@ -384,12 +407,16 @@ def _coverage_rounds(pts, used, chosen: list, x, nx, raycaster, total: int, tol:
     seen = np.zeros(len(x), dtype=bool)
     seer = np.full(len(x), -1, dtype=np.int64)  # index into cur (which only grows at its end)
     d_k = np.zeros(len(x))
+    reuse = REUSE_NEAREST_SEES
+    last_nn = np.full(len(x), -1, dtype=np.int64)  # each sample's nearest in cur at its last check (-1: none yet)
+    last_sees = np.zeros(len(x), dtype=bool)  # and whether that point saw it
     for r in range(rounds):
         # d_k exact where a sample is unseen (it decides which candidates would enter its k nearest), an
         # upper bound where it is seen (only to find the samples a new point may change: a superset, so
         # the same results as exact distances everywhere, for a tenth of the k-nearest queries)
         sl = slice(chunk[r], chunk[r + 1])
-        seen[sl], d_k[sl], seer[sl] = _covered(x[sl], cur, k, raycaster, tol, "bound")
+        known = (last_nn[sl], last_sees[sl]) if reuse else None  # views: _covered fills them
+        seen[sl], d_k[sl], seer[sl] = _covered(x[sl], cur, k, raycaster, tol, "bound", known)
         # an even share of what is left per round: picks made together push each other out of the
         # samples' k nearest, which only the next round's check sees
         room = -(-(total - len(cur)) // (rounds - r))
@@ -431,9 +458,12 @@ def _coverage_rounds(pts, used, chosen: list, x, nx, raycaster, total: int, tol:
         chosen.append(pool[pick])
         cur = np.concatenate(chosen)
         # only samples with a new point nearer than their k-th nearest can change status
-        d_new, _ = KDTree(pool[pick]).query(x[:chunk[r + 1]], k=1)
-        aff = np.flatnonzero(np.asarray(d_new).reshape(-1) < d_k[:chunk[r + 1]])
-        seen[aff], d_k[aff], seer[aff] = _covered(x[aff], cur, k, raycaster, tol, "bound")
+        find = affected if FILTERED_AFFECTED else affected_reference
+        aff = find(x[:chunk[r + 1]], d_k[:chunk[r + 1]], pool[pick])
+        known = (last_nn[aff], last_sees[aff]) if reuse else None  # copies (fancy index): written back below
+        seen[aff], d_k[aff], seer[aff] = _covered(x[aff], cur, k, raycaster, tol, "bound", known)
+        if reuse:
+            last_nn[aff], last_sees[aff] = known
     return chosen, seer, d_k
 
 

@@ -21,6 +21,15 @@ import numba as nb
 import numpy as np
 from pykdtree.kdtree import KDTree
 
+# Issue #24 (fifth round): patch_casts ends each patch ray just past its sample (``PATCH_END_MARGIN``; the sample lies
+# on the surface, so nearly every first hit is nearer than that) and casts only the few rays with no hit before
+# that end again, to infinity. A first hit nearer than the end is the unbounded cast's, bit for bit (the end only
+# prunes the traversal beyond it; tested on every ray of 12 fixtures): 1.16x fewer CPU seconds on the 800k patch rays
+# cast alone, 1.01-1.14x inside the stage (docs/SCALING.md). False: every ray to infinity, the previous path, kept as
+# the reference.
+BOUNDED_PATCH_RAYS = True
+PATCH_END_MARGIN = 1e-3  # relative: the end at length · (1 + margin) (a hit at the sample is within ~1e-7 of it)
+
 
 def patch_rays(samples, medial, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The patch rays: from each of a sample's k nearest medial points towards the sample.
@@ -69,8 +78,9 @@ def patch_casts(samples, medial, raycaster, k: int, *, trace_order: bool = False
     xq = x if perm is None else x[perm]
     _, idx = KDTree(s).query(xq, k=kk)
     idx = np.ascontiguousarray(np.asarray(idx, dtype=np.int64).reshape(len(x), kk))
-    o32, d32, length = _patch_ray_kernel(xq, s, idx)
-    t = raycaster.first_hit_prepared(o32, d32)
+    o32, d32, length, ends = _patch_ray_kernel(xq, s, idx, PATCH_END_MARGIN)
+    t = bounded_patch_hits(raycaster, o32, d32, length, ends) if BOUNDED_PATCH_RAYS else \
+        raycaster.first_hit_prepared(o32, d32)
     t[~(length > 0)] = np.inf  # zero-length rays (a sample on a medial point) were traced along a dummy
     t, length = t.reshape(len(x), kk), length.reshape(len(x), kk)
     if trace_order:
@@ -82,15 +92,40 @@ def patch_casts(samples, medial, raycaster, k: int, *, trace_order: bool = False
     return idx, t, length
 
 
+def bounded_patch_hits(raycaster, origins, units, length, ends=None) -> np.ndarray:
+    """``raycaster.first_hit_prepared(origins, units)`` of rays whose first hit is expected near ``length``.
+
+    origins, units : (N, 3) float32 as ``first_hit_prepared`` takes them; length : (N,) float64, the distance from
+    each origin to a surface point on its ray (0: a ray whose result the caller discards; cast to a tiny end);
+    ends : None, or (N,) float32 > 0, the first casts' ends (default ``length · (1 + PATCH_END_MARGIN)``, at least
+    1e-30; ``_patch_ray_kernel`` writes them). Each ray is cast to its end first and, where it met nothing before
+    that end, again to infinity. Returns (N,) float64 first-hit distances (inf: a miss), the unbounded casts' values
+    whatever the ends.
+    """
+    ln = np.asarray(length, dtype=np.float64)
+    if ln.shape != (len(origins),):
+        raise ValueError(f"length must have shape ({len(origins)},), got {ln.shape}")
+    if ends is None:
+        ends = np.maximum(ln * (1.0 + PATCH_END_MARGIN), 1e-30).astype(np.float32)
+    t = raycaster.first_hit_prepared(origins, units, ends)
+    again = np.flatnonzero(~np.isfinite(t) & (ln > 0))
+    if len(again):
+        t[again] = raycaster.first_hit_prepared(np.ascontiguousarray(origins[again]),
+                                                np.ascontiguousarray(units[again]))
+    return t
+
+
 @nb.njit(cache=True, nogil=True)
-def _patch_ray_kernel(x, s, idx):  # pragma: no cover - compiled
+def _patch_ray_kernel(x, s, idx, margin):  # pragma: no cover - compiled
     """Origins s[idx] (float32), unit directions of x − s (normalised in float64, then float32; (1, 0, 0) where
-    the length is 0) and lengths ‖x − s‖ (float64): the numpy expressions of ``raycast._unit_directions`` and
-    ``np.linalg.norm``, operation by operation (no fast-math)."""
+    the length is 0), lengths ‖x − s‖ (float64): the numpy expressions of ``raycast._unit_directions`` and
+    ``np.linalg.norm``, operation by operation (no fast-math); and ray ends (float32) ``max(length · (1 + margin),
+    1e-30)`` for ``bounded_patch_hits``."""
     m, kk = idx.shape
     o32 = np.empty((m * kk, 3), dtype=np.float32)
     d32 = np.empty((m * kk, 3), dtype=np.float32)
     length = np.empty(m * kk)
+    ends = np.empty(m * kk, dtype=np.float32)
     for i in range(m):
         for j in range(kk):
             r = i * kk + j
@@ -98,12 +133,13 @@ def _patch_ray_kernel(x, s, idx):  # pragma: no cover - compiled
             vx, vy, vz = x[i, 0] - s[c, 0], x[i, 1] - s[c, 1], x[i, 2] - s[c, 2]
             nrm = np.sqrt(vx * vx + vy * vy + vz * vz)
             length[r] = nrm
+            ends[r] = np.float32(max(nrm * (1.0 + margin), 1e-30))
             o32[r, 0], o32[r, 1], o32[r, 2] = np.float32(s[c, 0]), np.float32(s[c, 1]), np.float32(s[c, 2])
             if nrm > 0:
                 d32[r, 0], d32[r, 1], d32[r, 2] = np.float32(vx / nrm), np.float32(vy / nrm), np.float32(vz / nrm)
             else:
                 d32[r, 0], d32[r, 1], d32[r, 2] = np.float32(1.0), np.float32(0.0), np.float32(0.0)
-    return o32, d32, length
+    return o32, d32, length, ends
 
 
 @nb.njit(cache=True, nogil=True)
