@@ -34,12 +34,16 @@ demo: $(STAMP)
 
 # `make test` leaves out the tests marked slow (the README walkthrough, the Ray cluster, long trainings) unless
 # CI=true: CI runs everything (.ci/run sets it), and so does `make test-all`. The 10 slowest are listed.
+# Both run on TEST_WORKERS pytest-xdist workers (default 2, CI's cores); `TEST_WORKERS=0` is one process. A
+# test module (or a group of modules sharing a fixture, tests/conftest.py) is one work unit, heaviest first.
 SLOW := $(if $(filter true 1,$(CI)),,-m "not slow")
+TEST_WORKERS ?= 2
+XDIST := $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder)
 test: $(STAMP) browser
-	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=10 $(SLOW) tests
+	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=10 $(XDIST) $(SLOW) tests
 
 test-all: $(STAMP) browser
-	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=10 tests
+	$(BIN)/python -m pytest -q -p no:cacheprovider --durations=10 $(XDIST) tests
 
 bench: $(STAMP)
 	for f in bench/*.py; do $(BIN)/python $$f || exit 1; done

@@ -70,7 +70,7 @@ def _misbehave(task):
     if sid == EXIT_ID:
         os._exit(3)  # a native crash: the process vanishes without a word
     if sid == HANG_ID:
-        time.sleep(120)
+        time.sleep(300)
     if sid == HOG_ID:
         hog = np.ones(HOG_MB * 2**20 // 8)  # touched pages: resident
         time.sleep(60)
@@ -123,24 +123,25 @@ def test_identical_to_local_all_stages_and_shipped_inputs(cluster, demo_meshes, 
         {str(p) for p in demo_meshes.rglob("*") if p.is_file()}
 
 
-@pytest.mark.slow  # about 30 s on 2 cores (every stage on the cluster): CI runs it (CI=true)
+@pytest.mark.slow  # about 2 min on 2 cores (waits out a 40 s timeout locally and on Ray): CI runs it (CI=true)
 def test_faults_become_failure_rows_as_locally(cluster, demo_meshes, tmp_path, monkeypatch):
-    # 20 s: on a VM whose first-touch page faults are slow (1.5 GB took 15 s on one) the hog must pass its cap
-    # before the timeout, or it is reported as a hang
-    base = dict(workers=2, timeout=20.0, max_memory_mb=HOG_MB - 300)
+    # 40 s: on a VM whose first-touch page faults are slow (1.5 GB took 15 s on one) the hog must pass its cap
+    # before the timeout, or it is reported as a hang; 20 s was not enough on Ray with the suite's other
+    # pytest-xdist worker busy beside it (the hog was reported as a timeout)
+    base = dict(workers=2, timeout=40.0, max_memory_mb=HOG_MB - 300)
     monkeypatch.setattr(runner_mod, "worker_process", local_faulty)
     s_local = run_preprocess(cfg_for(demo_meshes, **base), tmp_path / "local")
     monkeypatch.setattr(ray_backend, "process_task", ray_faulty)
     t0 = time.monotonic()
     s_ray = run_preprocess(cfg_for(demo_meshes, executor="ray", **base), tmp_path / "ray")
-    assert time.monotonic() - t0 < 120
+    assert time.monotonic() - t0 < 240  # the hang (300 s) was killed at its timeout, not waited out
     want = {EXIT_ID: ("worker", "WorkerCrash"), HANG_ID: ("timeout", "Timeout"), HOG_ID: ("memory", "MemoryLimit")}
     for s, name in ((s_local, "local"), (s_ray, "ray")):
         f = gem3d_bench.open_dataset(tmp_path / name).failures()
         got = {r.shape_id: (r.stage, r.error_type) for r in f.itertuples()}
         assert got == want, (name, got)
         msgs = dict(zip(f.shape_id, f.message))
-        assert msgs[HANG_ID] == "exceeded the per-shape timeout of 20 s (worker killed)"
+        assert msgs[HANG_ID] == "exceeded the per-shape timeout of 40 s (worker killed)"
         assert msgs[HOG_ID] == f"worker memory over {HOG_MB - 300} MB (worker killed)"
         assert msgs[EXIT_ID].startswith("worker process died (")
         assert s.ok == 10 and s.failed == 3 and s.failed_by_stage == {"worker": 1, "timeout": 1, "memory": 1}
