@@ -136,12 +136,12 @@ def covered(points, medial, k: int, raycaster, tol: float, *, dist: str = "exact
 
 
 def _covered(points, medial, k: int, raycaster, tol: float, dist: str, known=None) -> tuple:
-    """:func:`covered`, plus seer (S,) int64: the nearest medial point that sees each point (-1 if none).
+    """:func:`covered`, plus seer (S,) int64: the nearest medial point that sees each point (-1 if none), and
+    (nearest (S,) int64, sees (S,) bool): each point's nearest medial point and whether that one saw it (None for
+    ``dist="exact"``), to pass as ``known`` to a later call.
 
-    known : None, or (nearest (S,) int64, sees (S,) bool, both (S,) arrays to update): each point's nearest medial
-    point at a previous call on the same ``medial`` grown at its end (-1: none) and whether it saw the point; where
-    the nearest is the same index, its answer is taken (the same segment) instead of cast again, and both arrays
-    are then set to this call's (``dist="bound"`` only).
+    known : None, or that pair from a previous call on the same ``medial`` grown at its end (nearest -1: none);
+    where the nearest is the same index, its answer is taken (the same segment) instead of cast again.
     """
     if dist not in ("exact", "bound", "none"):
         raise ValueError(f"dist must be 'exact', 'bound' or 'none', got {dist!r}")
@@ -150,18 +150,17 @@ def _covered(points, medial, k: int, raycaster, tol: float, dist: str, known=Non
     kk = min(k, len(s))
     tree = KDTree(s)
     if dist == "exact":
-        return _covered_ranks(x, s, kk, raycaster, tol, tree, 0)
+        return *_covered_ranks(x, s, kk, raycaster, tol, tree, 0), None
     d1, nn = tree.query(x, k=1)
     nn = np.asarray(nn, dtype=np.int64).reshape(-1)
     if known is None:
         seen = sees(s[nn], x, raycaster, tol)
     else:
         prev_nn, prev_seen = known
-        seen = prev_seen.copy()
+        seen = np.array(prev_seen, dtype=bool)
         new = np.flatnonzero(nn != prev_nn)
         seen[new] = sees(s[nn[new]], x[new], raycaster, tol)
-        prev_nn[:] = nn
-        prev_seen[:] = seen
+    nearest = (nn, seen.copy())  # before the other ranks' answers are added to seen
     seer = np.where(seen, nn, -1)
     d_k = np.full(len(x), np.nan)
     if dist == "bound":
@@ -176,7 +175,7 @@ def _covered(points, medial, k: int, raycaster, tol: float, dist: str, known=Non
             d_k[rest] = dk_rest
     elif dist == "bound" and len(rest):
         d_k[rest] = np.asarray(d1, dtype=np.float64).reshape(-1)[rest]
-    return seen, d_k, seer
+    return seen, d_k, seer, nearest
 
 
 def _covered_ranks(x, s, kk, raycaster, tol, tree, first: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -415,8 +414,9 @@ def _coverage_rounds(pts, used, chosen: list, x, nx, raycaster, total: int, tol:
         # upper bound where it is seen (only to find the samples a new point may change: a superset, so
         # the same results as exact distances everywhere, for a tenth of the k-nearest queries)
         sl = slice(chunk[r], chunk[r + 1])
-        known = (last_nn[sl], last_sees[sl]) if reuse else None  # views: _covered fills them
-        seen[sl], d_k[sl], seer[sl] = _covered(x[sl], cur, k, raycaster, tol, "bound", known)
+        known = (last_nn[sl], last_sees[sl]) if reuse else None
+        seen[sl], d_k[sl], seer[sl], (last_nn[sl], last_sees[sl]) = _covered(x[sl], cur, k, raycaster, tol, "bound",
+                                                                             known)
         # an even share of what is left per round: picks made together push each other out of the
         # samples' k nearest, which only the next round's check sees
         room = -(-(total - len(cur)) // (rounds - r))
@@ -460,10 +460,9 @@ def _coverage_rounds(pts, used, chosen: list, x, nx, raycaster, total: int, tol:
         # only samples with a new point nearer than their k-th nearest can change status
         find = affected if FILTERED_AFFECTED else affected_reference
         aff = find(x[:chunk[r + 1]], d_k[:chunk[r + 1]], pool[pick])
-        known = (last_nn[aff], last_sees[aff]) if reuse else None  # copies (fancy index): written back below
-        seen[aff], d_k[aff], seer[aff] = _covered(x[aff], cur, k, raycaster, tol, "bound", known)
-        if reuse:
-            last_nn[aff], last_sees[aff] = known
+        known = (last_nn[aff], last_sees[aff]) if reuse else None
+        seen[aff], d_k[aff], seer[aff], (last_nn[aff], last_sees[aff]) = _covered(x[aff], cur, k, raycaster, tol,
+                                                                                   "bound", known)
     return chosen, seer, d_k
 
 
